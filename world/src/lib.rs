@@ -1,0 +1,28 @@
+//! murmur-world: the pure 2D flocking simulation.
+//!
+//! No processes, no IPC, no policies: robots as double integrators, parry2d obstacles,
+//! neighbour search on a spatial grid, exact LiDAR sectors, the GRF energies and rewards of
+//! "Learning Efficient Flocking Control based on Gibbs Random Fields", the paper's metrics,
+//! and TOML scenarios. Everything here is deterministic given a seed.
+
+pub mod action;
+pub mod energy;
+pub mod grid;
+pub mod hash;
+pub mod lidar;
+pub mod metrics;
+pub mod obstacle;
+pub mod observation;
+pub mod params;
+pub mod scenario;
+pub mod sim;
+pub mod target;
+
+pub use action::{ActionDist, N_ACTIONS};
+pub use glam::Vec2;
+pub use lidar::N_SECTORS;
+pub use metrics::Metrics;
+pub use observation::{Neighbor, Observation, StateView};
+pub use params::WorldParams;
+pub use scenario::{Overrides, Scenario, ScenarioError};
+pub use sim::{RobotInit, World};

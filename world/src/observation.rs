@@ -1,0 +1,102 @@
+//! The per-robot local observation o_i = {o_ii, {o_ij}, {A_j}, o_io} (paper §III-C).
+//!
+//! The action distributions A_j are not stored here: they arrive from the neighbours (in
+//! process from the simulator's last step, in the swarm runtime from each neighbour's own
+//! shared-memory service) and are handed to the policy beside the observation, in the same
+//! order as [`Observation::neighbors`].
+//!
+//! [`Observation::build`] is the one place an observation is made from a swarm state, so the
+//! in-process simulator and an agent process holding a received frame build the same bytes.
+
+use crate::grid::Grid;
+use crate::lidar::N_SECTORS;
+use glam::Vec2;
+
+/// The relative state o_ij of a neighbour j.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Neighbor {
+    pub id: u32,
+    /// p_j - p_i
+    pub rel_p: Vec2,
+    /// v_j - v_i
+    pub rel_v: Vec2,
+}
+
+/// Everything robot i knows when it decides.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Observation {
+    pub id: u32,
+    pub flock: u16,
+    /// o_ii: own position and velocity, and the flock's desired position and velocity.
+    pub p: Vec2,
+    pub v: Vec2,
+    pub target_p: Vec2,
+    pub target_v: Vec2,
+    /// o_ij for every j in N_i (same flock, within d_in), ascending by id.
+    pub neighbors: Vec<Neighbor>,
+    /// o_io: LiDAR sector distances (see [`crate::lidar`]).
+    pub lidar: [f32; N_SECTORS],
+    /// The robot is stopped after a collision; its command is ignored this step.
+    pub stopped: bool,
+}
+
+/// Read-only view of a swarm state, as the simulator holds it or as a frame carries it.
+#[derive(Clone, Copy, Debug)]
+pub struct StateView<'a> {
+    pub p: &'a [Vec2],
+    pub v: &'a [Vec2],
+    pub flock: &'a [u16],
+    pub stopped: &'a [bool],
+    pub lidar: &'a [[f32; N_SECTORS]],
+    /// (p_c, v_c) of each flock, indexed by flock id.
+    pub targets: &'a [(Vec2, Vec2)],
+}
+
+/// Is j a neighbour of i? The single definition of N_i: same flock, j ≠ i, |p_j - p_i| ≤ d_in.
+#[inline]
+pub fn is_neighbor(view: &StateView, i: usize, j: usize, d_in: f32) -> bool {
+    i != j && view.flock[i] == view.flock[j] && view.p[i].distance_squared(view.p[j]) <= d_in * d_in
+}
+
+/// The neighbour ids of robot i, ascending, written into `out`. With a grid built on
+/// `view.p` for a radius ≥ d_in the search is O(1) per robot; without, it scans every robot.
+pub fn neighbors_into(view: &StateView, grid: Option<&Grid>, i: usize, d_in: f32, out: &mut Vec<u32>) {
+    out.clear();
+    match grid {
+        Some(g) => {
+            g.for_each_within(view.p, view.p[i], d_in, |j| {
+                if is_neighbor(view, i, j, d_in) {
+                    out.push(j as u32);
+                }
+            });
+            out.sort_unstable();
+        }
+        None => out.extend(
+            (0..view.p.len()).filter(|&j| is_neighbor(view, i, j, d_in)).map(|j| j as u32),
+        ),
+    }
+}
+
+impl Observation {
+    /// Fill `self` for robot `i` with neighbour ids `neighbors` (ascending), reusing the
+    /// neighbour buffer.
+    pub fn build(&mut self, view: &StateView, i: usize, neighbors: &[u32]) {
+        let (p, v) = (view.p[i], view.v[i]);
+        let flock = view.flock[i];
+        let (tp, tv) = view.targets[flock as usize];
+        self.id = i as u32;
+        self.flock = flock;
+        self.p = p;
+        self.v = v;
+        self.target_p = tp;
+        self.target_v = tv;
+        self.lidar = view.lidar[i];
+        self.stopped = view.stopped[i];
+        self.neighbors.clear();
+        self.neighbors.extend(neighbors.iter().map(|&j| Neighbor {
+            id: j,
+            rel_p: view.p[j as usize] - p,
+            rel_v: view.v[j as usize] - v,
+        }));
+    }
+}

@@ -1,0 +1,603 @@
+//! Scenarios: TOML files (shipped in `scenarios/`, or any path) that describe an arena,
+//! flocks with their spawn and target, obstacles (fixed and randomly drawn), parameter
+//! overrides and the episode length. A seed makes every random draw reproducible.
+
+use crate::obstacle::{Arena, Obstacle, ObstacleSpec, StaticScene};
+use crate::params::WorldParams;
+use crate::sim::{RobotInit, World, MAX_ROBOTS};
+use crate::target::{Target, TargetSpec};
+use glam::Vec2;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::f32::consts::TAU;
+use std::path::Path;
+
+/// The scenarios shipped with murmur, by name.
+pub const BUILTIN: [(&str, &str); 4] = [
+    ("train", include_str!("../../scenarios/train.toml")),
+    ("paper-grid", include_str!("../../scenarios/paper-grid.toml")),
+    ("crossing", include_str!("../../scenarios/crossing.toml")),
+    ("course", include_str!("../../scenarios/course.toml")),
+];
+
+/// Upper bound on robots per flock and obstacles accepted from files and the command line.
+pub const MAX_ROBOTS_PER_FLOCK: usize = 10_000;
+pub const MAX_OBSTACLES: usize = 10_000;
+pub const MAX_STEPS: u64 = 10_000_000;
+
+/// A scenario error, already one line: names the file (or built-in) and the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{source_name}: {message}")]
+pub struct ScenarioError {
+    pub source_name: String,
+    pub message: String,
+}
+
+/// How a flock's robots are placed at the start.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SpawnSpec {
+    /// A jittered triangular lattice around `center` (the robots nearest the centre).
+    Cluster {
+        center: [f32; 2],
+        spacing: f32,
+        #[serde(default)]
+        jitter: f32,
+        #[serde(default)]
+        speed_max: f32,
+    },
+    /// Uniformly at random in a box, at least `min_separation` apart and clear of obstacles.
+    Uniform {
+        min: [f32; 2],
+        max: [f32; 2],
+        min_separation: f32,
+        #[serde(default)]
+        speed_max: f32,
+    },
+}
+
+/// A flock's target in a scenario file: a fixed motion, or a random straight line.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum FlockTarget {
+    Fixed(TargetSpec),
+    Random(RandomLine),
+}
+
+/// p_c starts at `start` and moves in a random direction at a random speed ≤ `speed_max`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RandomLine {
+    pub kind: RandomLineKind,
+    pub start: [f32; 2],
+    pub speed_max: f32,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RandomLineKind {
+    RandomLine,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlockSpec {
+    pub robots: usize,
+    pub spawn: SpawnSpec,
+    pub target: FlockTarget,
+}
+
+/// Randomly drawn obstacles: circles and convex polygons of a size range in a box.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RandomObstacles {
+    pub count: usize,
+    /// Draw the count itself uniformly from 0..=count (the training scenario).
+    #[serde(default)]
+    pub random_count: bool,
+    pub min: [f32; 2],
+    pub max: [f32; 2],
+    /// Circumradius range [lo, hi] (m).
+    pub radius: [f32; 2],
+    /// Fraction of obstacles that are convex polygons rather than circles.
+    #[serde(default)]
+    pub polygon_fraction: f32,
+    /// Minimum free gap between obstacles, and between obstacles and cluster spawns (m).
+    pub clearance: f32,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObstaclesSpec {
+    #[serde(default)]
+    pub fixed: Vec<ObstacleSpec>,
+    #[serde(default)]
+    pub random: Option<RandomObstacles>,
+}
+
+/// A whole scenario file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub steps: u64,
+    #[serde(default)]
+    pub arena: Option<Arena>,
+    #[serde(default)]
+    pub params: WorldParams,
+    pub flocks: Vec<FlockSpec>,
+    #[serde(default)]
+    pub obstacles: ObstaclesSpec,
+    #[serde(skip)]
+    pub source_name: String,
+}
+
+/// Command-line overrides of a scenario.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Overrides {
+    /// Robots in every flock.
+    pub robots: Option<usize>,
+    /// Number of random obstacles (fixes the count even where the file draws it).
+    pub obstacles: Option<usize>,
+    pub steps: Option<u64>,
+}
+
+/// Turn a TOML error into one line with file, line, column and the offending text.
+fn toml_error(source_name: &str, text: &str, e: &toml::de::Error) -> ScenarioError {
+    let message = match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            let col = before.len() - before.rfind('\n').map_or(0, |k| k + 1) + 1;
+            let line_text = text.lines().nth(line - 1).unwrap_or("").trim();
+            format!("line {line}, column {col}: {} (at `{line_text}`)", e.message().trim())
+        }
+        None => e.message().trim().to_string(),
+    };
+    ScenarioError { source_name: source_name.to_string(), message: message.replace('\n', " ") }
+}
+
+fn finite2(field: &str, v: [f32; 2]) -> Result<Vec2, String> {
+    let p = Vec2::from(v);
+    if p.is_finite() {
+        Ok(p)
+    } else {
+        Err(format!("{field} must be finite, got {v:?}"))
+    }
+}
+
+fn non_negative(field: &str, v: f32) -> Result<(), String> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(format!("{field} must be a finite number ≥ 0, got {v}"))
+    }
+}
+
+impl Scenario {
+    /// Names of the built-in scenarios.
+    pub fn builtin_names() -> Vec<&'static str> {
+        BUILTIN.iter().map(|(n, _)| *n).collect()
+    }
+
+    /// Parse scenario text; `source_name` is what errors call it.
+    pub fn parse(source_name: &str, text: &str) -> Result<Self, ScenarioError> {
+        let mut s: Scenario = toml::from_str(text).map_err(|e| toml_error(source_name, text, &e))?;
+        s.source_name = source_name.to_string();
+        s.validate()
+            .map_err(|message| ScenarioError { source_name: source_name.to_string(), message })?;
+        Ok(s)
+    }
+
+    /// A built-in scenario by name, or a TOML file by path.
+    pub fn load(name_or_path: &str) -> Result<Self, ScenarioError> {
+        if let Some((name, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
+            return Self::parse(&format!("scenario `{name}` (scenarios/{name}.toml)"), text);
+        }
+        let path = Path::new(name_or_path);
+        if path.extension().is_some_and(|e| e == "toml") || path.exists() {
+            let text = std::fs::read_to_string(path).map_err(|e| ScenarioError {
+                source_name: name_or_path.to_string(),
+                message: format!("cannot read: {e}"),
+            })?;
+            return Self::parse(name_or_path, &text);
+        }
+        Err(ScenarioError {
+            source_name: format!("scenario `{name_or_path}`"),
+            message: format!(
+                "unknown scenario (built-in: {}; or give a path to a .toml file)",
+                Self::builtin_names().join(", ")
+            ),
+        })
+    }
+
+    /// Check every number; the message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        self.params.validate().map_err(|e| format!("params.{e}"))?;
+        if self.steps == 0 || self.steps > MAX_STEPS {
+            return Err(format!("steps must be in 1..={MAX_STEPS}, got {}", self.steps));
+        }
+        if let Some(a) = &self.arena {
+            a.validate()?;
+        }
+        if self.flocks.is_empty() {
+            return Err("needs at least one [[flocks]] entry".into());
+        }
+        if self.flocks.len() > u16::MAX as usize {
+            return Err("too many flocks".into());
+        }
+        for (k, f) in self.flocks.iter().enumerate() {
+            let at = |field: &str| format!("flocks[{k}].{field}");
+            if f.robots == 0 || f.robots > MAX_ROBOTS_PER_FLOCK {
+                return Err(format!(
+                    "{} must be in 1..={MAX_ROBOTS_PER_FLOCK}, got {}",
+                    at("robots"),
+                    f.robots
+                ));
+            }
+            match &f.spawn {
+                SpawnSpec::Cluster { center, spacing, jitter, speed_max } => {
+                    finite2(&at("spawn.center"), *center)?;
+                    if !spacing.is_finite() || *spacing <= 0.0 {
+                        return Err(format!("{} must be > 0, got {spacing}", at("spawn.spacing")));
+                    }
+                    non_negative(&at("spawn.jitter"), *jitter)?;
+                    non_negative(&at("spawn.speed_max"), *speed_max)?;
+                }
+                SpawnSpec::Uniform { min, max, min_separation, speed_max } => {
+                    let (a, b) = (finite2(&at("spawn.min"), *min)?, finite2(&at("spawn.max"), *max)?);
+                    if b.x <= a.x || b.y <= a.y {
+                        return Err(format!("{} must be below {}", at("spawn.min"), at("spawn.max")));
+                    }
+                    non_negative(&at("spawn.min_separation"), *min_separation)?;
+                    non_negative(&at("spawn.speed_max"), *speed_max)?;
+                }
+            }
+            match &f.target {
+                FlockTarget::Fixed(t) => {
+                    Target::new(t).map_err(|e| format!("{}: {e}", at("target")))?;
+                }
+                FlockTarget::Random(r) => {
+                    finite2(&at("target.start"), r.start)?;
+                    non_negative(&at("target.speed_max"), r.speed_max)?;
+                }
+            }
+        }
+        for (k, o) in self.obstacles.fixed.iter().enumerate() {
+            Obstacle::new(o.clone()).map_err(|e| format!("obstacles.fixed[{k}]: {e}"))?;
+        }
+        if let Some(r) = &self.obstacles.random {
+            if r.count > MAX_OBSTACLES {
+                return Err(format!("obstacles.random.count must be ≤ {MAX_OBSTACLES}, got {}", r.count));
+            }
+            let (a, b) = (finite2("obstacles.random.min", r.min)?, finite2("obstacles.random.max", r.max)?);
+            if b.x <= a.x || b.y <= a.y {
+                return Err("obstacles.random.min must be below obstacles.random.max".into());
+            }
+            let [lo, hi] = r.radius;
+            if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo) {
+                return Err(format!("obstacles.random.radius must be [lo, hi] with 0 < lo ≤ hi, got {:?}", r.radius));
+            }
+            if !(0.0..=1.0).contains(&r.polygon_fraction) {
+                return Err(format!(
+                    "obstacles.random.polygon_fraction must be in [0, 1], got {}",
+                    r.polygon_fraction
+                ));
+            }
+            non_negative("obstacles.random.clearance", r.clearance)?;
+        }
+        Ok(())
+    }
+
+    /// Apply command-line overrides; errors name the flag.
+    pub fn apply(&mut self, o: &Overrides) -> Result<(), String> {
+        if let Some(n) = o.robots {
+            if n == 0 || n > MAX_ROBOTS_PER_FLOCK {
+                return Err(format!("--robots must be in 1..={MAX_ROBOTS_PER_FLOCK}, got {n}"));
+            }
+            for f in &mut self.flocks {
+                f.robots = n;
+            }
+        }
+        if let Some(m) = o.obstacles {
+            if m > MAX_OBSTACLES {
+                return Err(format!("--obstacles must be in 0..={MAX_OBSTACLES}, got {m}"));
+            }
+            match &mut self.obstacles.random {
+                Some(r) => {
+                    r.count = m;
+                    r.random_count = false;
+                }
+                None if m == 0 => {}
+                None => {
+                    return Err(format!(
+                        "--obstacles: scenario `{}` has no random obstacles to set the count of",
+                        self.name
+                    ))
+                }
+            }
+        }
+        if let Some(s) = o.steps {
+            if s == 0 || s > MAX_STEPS {
+                return Err(format!("--steps must be in 1..={MAX_STEPS}, got {s}"));
+            }
+            self.steps = s;
+        }
+        let total: usize = self.flocks.iter().map(|f| f.robots).sum();
+        if total > MAX_ROBOTS {
+            return Err(format!("{total} robots in all exceed the limit of {MAX_ROBOTS}"));
+        }
+        Ok(())
+    }
+
+    /// Total number of robots.
+    pub fn robots(&self) -> usize {
+        self.flocks.iter().map(|f| f.robots).sum()
+    }
+
+    /// Draw the obstacles and robots for `seed` and build the world.
+    pub fn build(&self, seed: u64) -> Result<World, ScenarioError> {
+        self.build_inner(seed)
+            .map_err(|message| ScenarioError { source_name: self.source_name.clone(), message })
+    }
+
+    fn build_inner(&self, seed: u64) -> Result<World, String> {
+        // Independent streams so that, e.g., more robots do not move the obstacles.
+        let rng_for = |stream: u64| {
+            let mut r = ChaCha8Rng::seed_from_u64(seed);
+            r.set_stream(stream);
+            r
+        };
+        let r = self.params.physics.radius;
+
+        // Cluster spawns keep random obstacles away.
+        let keep_clear: Vec<(Vec2, f32)> = self
+            .flocks
+            .iter()
+            .filter_map(|f| match &f.spawn {
+                SpawnSpec::Cluster { center, spacing, jitter, .. } => {
+                    let ring = cluster_radius(f.robots, *spacing);
+                    Some((Vec2::from(*center), ring + jitter + r))
+                }
+                SpawnSpec::Uniform { .. } => None,
+            })
+            .collect();
+
+        let mut obstacles = Vec::new();
+        for spec in &self.obstacles.fixed {
+            obstacles.push(Obstacle::new(spec.clone())?);
+        }
+        if let Some(ro) = &self.obstacles.random {
+            let mut rng = rng_for(1);
+            let count = if ro.random_count { rng.random_range(0..=ro.count) } else { ro.count };
+            let (lo, hi) = (Vec2::from(ro.min), Vec2::from(ro.max));
+            let mut placed: Vec<(Vec2, f32)> = obstacles
+                .iter()
+                .map(|o: &Obstacle| {
+                    let c = (o.aabb.min + o.aabb.max) * 0.5;
+                    (c, (o.aabb.max - c).length())
+                })
+                .collect();
+            let mut attempts = 0usize;
+            let mut drawn = 0usize;
+            while drawn < count {
+                attempts += 1;
+                if attempts > 2000 + 500 * count {
+                    return Err(format!(
+                        "could not place {count} random obstacles without overlap in the box {:?}..{:?} \
+                         (placed {drawn}); lower --obstacles or widen obstacles.random",
+                        ro.min, ro.max
+                    ));
+                }
+                let c = Vec2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
+                let rad = rng.random_range(ro.radius[0]..=ro.radius[1]);
+                let polygon = rng.random::<f32>() < ro.polygon_fraction;
+                let sides = rng.random_range(3..=6usize);
+                let phase = rng.random_range(0.0..TAU);
+                let clear = |(q, qr): &(Vec2, f32)| c.distance(*q) >= rad + qr + ro.clearance;
+                if !placed.iter().all(clear) || !keep_clear.iter().all(clear) {
+                    continue;
+                }
+                let spec = if polygon {
+                    ObstacleSpec::Polygon {
+                        points: (0..sides)
+                            .map(|k| {
+                                let a = phase + TAU * k as f32 / sides as f32;
+                                [c.x + rad * a.cos(), c.y + rad * a.sin()]
+                            })
+                            .collect(),
+                    }
+                } else {
+                    ObstacleSpec::Circle { center: c.into(), radius: rad }
+                };
+                obstacles.push(Obstacle::new(spec)?);
+                placed.push((c, rad));
+                drawn += 1;
+            }
+        }
+        let scene = StaticScene::new(obstacles, self.arena.as_ref());
+
+        let mut targets = Vec::new();
+        let mut robots = Vec::new();
+        for (k, f) in self.flocks.iter().enumerate() {
+            let mut rng = rng_for(100 + k as u64);
+            targets.push(match &f.target {
+                FlockTarget::Fixed(t) => Target::new(t)?,
+                FlockTarget::Random(rl) => {
+                    let speed = rng.random_range(0.0..=rl.speed_max);
+                    let a = rng.random_range(0.0..TAU);
+                    Target::Line { start: Vec2::from(rl.start), velocity: speed * Vec2::new(a.cos(), a.sin()) }
+                }
+            });
+            let flock = k as u16;
+            let speed = |rng: &mut ChaCha8Rng, max: f32| {
+                let s = rng.random_range(0.0..=max);
+                let a = rng.random_range(0.0..TAU);
+                s * Vec2::new(a.cos(), a.sin())
+            };
+            match &f.spawn {
+                SpawnSpec::Cluster { center, spacing, jitter, speed_max } => {
+                    for p in lattice_points(f.robots, *spacing) {
+                        let j = if *jitter > 0.0 {
+                            Vec2::new(rng.random_range(-jitter..=*jitter), rng.random_range(-jitter..=*jitter))
+                        } else {
+                            Vec2::ZERO
+                        };
+                        let v = speed(&mut rng, *speed_max);
+                        robots.push(RobotInit { p: Vec2::from(*center) + p + j, v, flock });
+                    }
+                }
+                SpawnSpec::Uniform { min, max, min_separation, speed_max } => {
+                    let (lo, hi) = (Vec2::from(*min), Vec2::from(*max));
+                    let mut attempts = 0usize;
+                    let first = robots.len();
+                    while robots.len() - first < f.robots {
+                        attempts += 1;
+                        if attempts > 5000 + 1000 * f.robots {
+                            return Err(format!(
+                                "could not place {} robots of flock {k} at least {min_separation} m apart \
+                                 and clear of obstacles in {min:?}..{max:?}; lower --robots or --obstacles",
+                                f.robots
+                            ));
+                        }
+                        let p = Vec2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
+                        let sep2 = min_separation * min_separation;
+                        if robots.iter().any(|q: &RobotInit| q.p.distance_squared(p) < sep2) {
+                            continue;
+                        }
+                        if scene.nearest_point(p).is_some_and(|(_, d)| d < r + 0.5 * min_separation) {
+                            continue;
+                        }
+                        let v = speed(&mut rng, *speed_max);
+                        robots.push(RobotInit { p, v, flock });
+                    }
+                }
+            }
+        }
+        World::new(self.params, scene, self.arena, targets, &robots)
+    }
+}
+
+/// The `n` points of a triangular lattice with spacing `d` nearest the origin, centred.
+pub fn lattice_points(n: usize, d: f32) -> Vec<Vec2> {
+    let h = d * 3f32.sqrt() / 2.0;
+    let k = ((n as f32).sqrt().ceil() as i32) + 2;
+    let mut pts: Vec<Vec2> = Vec::new();
+    for row in -k..=k {
+        for col in -k..=k {
+            let x = col as f32 * d + if row.rem_euclid(2) == 1 { 0.5 * d } else { 0.0 };
+            pts.push(Vec2::new(x, row as f32 * h));
+        }
+    }
+    pts.sort_by(|a, b| a.length_squared().total_cmp(&b.length_squared()).then(a.x.total_cmp(&b.x)).then(a.y.total_cmp(&b.y)));
+    pts.truncate(n);
+    let c = pts.iter().copied().sum::<Vec2>() / n.max(1) as f32;
+    pts.iter().map(|&p| p - c).collect()
+}
+
+/// Radius of the disk that holds `lattice_points(n, d)`.
+fn cluster_radius(n: usize, d: f32) -> f32 {
+    lattice_points(n, d).iter().map(|p| p.length()).fold(0.0, f32::max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_builtin_parses_and_builds() {
+        for name in Scenario::builtin_names() {
+            let mut s = Scenario::load(name).unwrap();
+            if name == "crossing" {
+                s.apply(&Overrides { robots: Some(10), ..Default::default() }).unwrap();
+            }
+            let w = s.build(1).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(w.len(), s.robots());
+        }
+    }
+
+    #[test]
+    fn same_seed_same_world_other_seed_other_obstacles() {
+        let s = Scenario::load("paper-grid").unwrap();
+        let a = s.build(5).unwrap();
+        let b = s.build(5).unwrap();
+        let c = s.build(6).unwrap();
+        assert_eq!(a.positions(), b.positions());
+        let centers = |w: &World| w.scene().obstacles.iter().map(|o| o.aabb.min).collect::<Vec<_>>();
+        assert_eq!(centers(&a), centers(&b));
+        assert_ne!(centers(&a), centers(&c));
+    }
+
+    #[test]
+    fn crossing_has_two_flocks_of_100_and_two_non_convex_obstacles() {
+        let s = Scenario::load("crossing").unwrap();
+        assert_eq!(s.flocks.len(), 2);
+        assert!(s.flocks.iter().all(|f| f.robots == 100));
+        let w = s.build(1).unwrap();
+        assert_eq!(w.scene().obstacles.len(), 22);
+        assert_eq!(w.scene().obstacles.iter().filter(|o| !o.is_convex()).count(), 2);
+    }
+
+    #[test]
+    fn course_is_seven_robots_on_a_closed_clockwise_rectangle_of_60_s() {
+        let s = Scenario::load("course").unwrap();
+        assert_eq!(s.robots(), 7);
+        let w = s.build(1).unwrap();
+        assert!(w.scene().obstacles.iter().any(|o| !o.is_convex()));
+        let t = match &s.flocks[0].target {
+            FlockTarget::Fixed(t) => Target::new(t).unwrap(),
+            _ => panic!("course target must be fixed"),
+        };
+        let (p0, _) = t.at(0.0);
+        let (p60, _) = t.at(60.0);
+        assert!(p0.distance(p60) < 1e-3, "one lap in 60 s");
+        // Clockwise: the signed area swept by the path is negative.
+        let pts: Vec<Vec2> = (0..60).map(|k| t.at(k as f32).0).collect();
+        let area: f32 = (0..pts.len()).map(|i| pts[i].perp_dot(pts[(i + 1) % pts.len()])).sum();
+        assert!(area < 0.0);
+    }
+
+    #[test]
+    fn bad_input_names_the_field() {
+        let e = Scenario::parse("x.toml", "name = \"a\"\nsteps = \"many\"\nflocks = []\n").unwrap_err();
+        assert!(e.to_string().starts_with("x.toml: line 2"), "{e}");
+        assert!(e.to_string().contains("steps"), "{e}");
+        let text = BUILTIN[1].1;
+        let nan = text.replacen("spacing = 1.0", "spacing = nan", 1);
+        assert_ne!(nan, text);
+        let e = Scenario::parse("y.toml", &nan).unwrap_err();
+        assert!(e.to_string().contains("flocks[0].spawn.spacing"), "{e}");
+        let unknown = text.replacen("steps = 500", "steps = 500\nstepz = 3", 1);
+        let e = Scenario::parse("z.toml", &unknown).unwrap_err();
+        assert!(e.to_string().contains("stepz") && !e.to_string().contains('\n'), "{e}");
+        let e = Scenario::load("no-such-scenario").unwrap_err();
+        assert!(e.to_string().contains("unknown scenario"), "{e}");
+    }
+
+    #[test]
+    fn overrides_are_checked() {
+        let mut s = Scenario::load("paper-grid").unwrap();
+        assert!(s.apply(&Overrides { robots: Some(0), ..Default::default() }).is_err());
+        assert!(s.apply(&Overrides { robots: Some(100_000_000), ..Default::default() }).is_err());
+        assert!(s.apply(&Overrides { steps: Some(0), ..Default::default() }).is_err());
+        s.apply(&Overrides { robots: Some(12), obstacles: Some(7), steps: Some(9) }).unwrap();
+        let w = s.build(3).unwrap();
+        assert_eq!(w.len(), 12);
+        assert_eq!(w.scene().obstacles.len(), 7);
+        assert_eq!(s.steps, 9);
+    }
+
+    #[test]
+    fn lattice_is_spaced() {
+        let pts = lattice_points(30, 1.0);
+        assert_eq!(pts.len(), 30);
+        for i in 0..pts.len() {
+            for j in i + 1..pts.len() {
+                assert!(pts[i].distance(pts[j]) > 0.999);
+            }
+        }
+    }
+}
