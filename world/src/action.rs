@@ -3,6 +3,7 @@
 
 use glam::Vec2;
 use std::f32::consts::PI;
+use std::sync::OnceLock;
 
 /// Number of discrete directions (azimuth lπ/16).
 pub const N_DIRECTIONS: usize = 32;
@@ -23,8 +24,13 @@ pub type ActionDist = [f32; N_ACTIONS];
 /// Unit vector of discrete direction `l` (azimuth lπ/16).
 #[inline]
 pub fn direction(l: usize) -> Vec2 {
-    let a = l as f32 * (PI / 16.0);
-    Vec2::new(a.cos(), a.sin())
+    static DIRS: OnceLock<[Vec2; N_DIRECTIONS]> = OnceLock::new();
+    DIRS.get_or_init(|| {
+        std::array::from_fn(|l| {
+            let a = l as f32 * (PI / 16.0);
+            Vec2::new(a.cos(), a.sin())
+        })
+    })[l]
 }
 
 /// The acceleration that action `index` commands for a robot with velocity `v` whose flock

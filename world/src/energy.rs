@@ -95,7 +95,13 @@ pub struct Energies {
 }
 
 /// Pairwise sums of one robot: Σ_j ψ_ij and |N_i|.
-pub fn pairwise_sum(i_p: Vec2, i_v: Vec2, nbrs: impl Iterator<Item = (Vec2, Vec2)>, g: &GrfParams, o: &OpenParams) -> (f32, usize) {
+pub fn pairwise_sum(
+    i_p: Vec2,
+    i_v: Vec2,
+    nbrs: impl Iterator<Item = (Vec2, Vec2)>,
+    g: &GrfParams,
+    o: &OpenParams,
+) -> (f32, usize) {
     let mut s = 0.0;
     let mut n = 0;
     for (pj, vj) in nbrs {
@@ -112,7 +118,11 @@ pub fn combine(unary_i: &[f32], pair_sums: &[(f32, usize)], out: &mut Energies) 
     let h_u: f32 = unary_i.iter().sum();
     let edges: usize = pair_sums.iter().map(|&(_, k)| k).sum();
     let pair_total: f32 = pair_sums.iter().map(|&(s, _)| s).sum();
-    let h_p = if edges > 0 { n as f32 / edges as f32 * pair_total } else { 0.0 };
+    let h_p = if edges > 0 {
+        n as f32 / edges as f32 * pair_total
+    } else {
+        0.0
+    };
     out.local_rewards.clear();
     let mut h_hat = 0.0;
     for (u, &(s, k)) in unary_i.iter().zip(pair_sums) {
@@ -215,10 +225,24 @@ mod tests {
         let n = pts.len() as f32;
         let vel = vec![Vec2::new(0.3, 0.1); pts.len()];
         let mut e = Energies::default();
-        combine(&vec![0.0; pts.len()], &pair_sums(&pts, &vel, o.d_in), &mut e);
+        combine(
+            &vec![0.0; pts.len()],
+            &pair_sums(&pts, &vel, o.d_in),
+            &mut e,
+        );
         let min = -n * G.c_p1;
-        assert!((e.pairwise - min).abs() < 1e-5, "H_p {} vs {}", e.pairwise, min);
-        assert!((e.pairwise_decoupled - min).abs() < 1e-5, "Ĥ_p {} vs {}", e.pairwise_decoupled, min);
+        assert!(
+            (e.pairwise - min).abs() < 1e-5,
+            "H_p {} vs {}",
+            e.pairwise,
+            min
+        );
+        assert!(
+            (e.pairwise_decoupled - min).abs() < 1e-5,
+            "Ĥ_p {} vs {}",
+            e.pairwise_decoupled,
+            min
+        );
         // Any perturbation of the lattice raises both energies above the common minimum.
         let mut rng_state = 12345u32;
         for trial in 0..50 {
@@ -236,7 +260,11 @@ mod tests {
             let mut e2 = Energies::default();
             combine(&vec![0.0; q.len()], &pair_sums(&q, &v2, o.d_in), &mut e2);
             assert!(e2.pairwise > min, "trial {trial}: H_p {}", e2.pairwise);
-            assert!(e2.pairwise_decoupled > min, "trial {trial}: Ĥ_p {}", e2.pairwise_decoupled);
+            assert!(
+                e2.pairwise_decoupled > min,
+                "trial {trial}: Ĥ_p {}",
+                e2.pairwise_decoupled
+            );
         }
     }
 
@@ -245,8 +273,16 @@ mod tests {
         // Robots 0 and 1 are 1 m apart and neighbours; robot 2 is 1.1 m from robot 1 and
         // 2.1 m from robot 0 (only 1's neighbour). d_r = 1, d_in = 1.2.
         let o = o();
-        let p = [Vec2::new(0.0, 0.0), Vec2::new(1.0, 0.0), Vec2::new(2.1, 0.0)];
-        let v = [Vec2::new(0.1, 0.0), Vec2::new(0.0, 0.0), Vec2::new(-0.1, 0.0)];
+        let p = [
+            Vec2::new(0.0, 0.0),
+            Vec2::new(1.0, 0.0),
+            Vec2::new(2.1, 0.0),
+        ];
+        let v = [
+            Vec2::new(0.1, 0.0),
+            Vec2::new(0.0, 0.0),
+            Vec2::new(-0.1, 0.0),
+        ];
         let a = [Vec2::new(0.5, 0.0), Vec2::ZERO, Vec2::new(0.0, 0.2)];
         let target = (Vec2::new(1.0, 1.0), Vec2::new(0.1, 0.0));
         // By hand:
@@ -268,14 +304,20 @@ mod tests {
             (-(u1 + (psi01 + psi12) / 2.0)).exp(),
             (-(u2 + psi12)).exp(),
         ];
-        let un: Vec<f32> =
-            (0..3).map(|i| unary(p[i], v[i], a[i], target, None, &G, &o).total()).collect();
+        let un: Vec<f32> = (0..3)
+            .map(|i| unary(p[i], v[i], a[i], target, None, &G, &o).total())
+            .collect();
         let sums = pair_sums(&p, &v, o.d_in);
         assert_eq!(sums.iter().map(|s| s.1).collect::<Vec<_>>(), vec![1, 2, 1]);
         let mut e = Energies::default();
         combine(&un, &sums, &mut e);
         for i in 0..3 {
-            assert!((e.local_rewards[i] - want[i]).abs() < 1e-6, "r_{i}: {} vs {}", e.local_rewards[i], want[i]);
+            assert!(
+                (e.local_rewards[i] - want[i]).abs() < 1e-6,
+                "r_{i}: {} vs {}",
+                e.local_rewards[i],
+                want[i]
+            );
         }
         // Global: H_p = |V|/|E| Σ ordered pairs = 3/4 · 2(ψ01 + ψ12).
         let h = u0 + u1 + u2 + 0.75 * 2.0 * (psi01 + psi12);
@@ -285,12 +327,36 @@ mod tests {
     #[test]
     fn obstacle_terms() {
         let o = o();
-        let far = NearestObstacle { rel_p: Vec2::new(0.6, 0.0), vel: Vec2::ZERO, dist: 0.6 };
-        let u = unary(Vec2::ZERO, Vec2::ZERO, Vec2::ZERO, (Vec2::ZERO, Vec2::ZERO), Some(&far), &G, &o);
+        let far = NearestObstacle {
+            rel_p: Vec2::new(0.6, 0.0),
+            vel: Vec2::ZERO,
+            dist: 0.6,
+        };
+        let u = unary(
+            Vec2::ZERO,
+            Vec2::ZERO,
+            Vec2::ZERO,
+            (Vec2::ZERO, Vec2::ZERO),
+            Some(&far),
+            &G,
+            &o,
+        );
         assert_eq!(u.obstacle, 0.0); // beyond d_or
         assert_eq!(u.aversion, 0.0); // not approaching
-        let near = NearestObstacle { rel_p: Vec2::new(0.25, 0.0), vel: Vec2::ZERO, dist: 0.25 };
-        let u = unary(Vec2::ZERO, Vec2::new(0.5, 0.0), Vec2::ZERO, (Vec2::ZERO, Vec2::ZERO), Some(&near), &G, &o);
+        let near = NearestObstacle {
+            rel_p: Vec2::new(0.25, 0.0),
+            vel: Vec2::ZERO,
+            dist: 0.25,
+        };
+        let u = unary(
+            Vec2::ZERO,
+            Vec2::new(0.5, 0.0),
+            Vec2::ZERO,
+            (Vec2::ZERO, Vec2::ZERO),
+            Some(&near),
+            &G,
+            &o,
+        );
         let m = 1.0 - (2.0f32 * 0.25).exp();
         assert!((u.obstacle - 0.03 * m * m).abs() < 1e-7);
         // v_oi = -0.5 x̂, p_oi = 0.25 x̂: -v·p/|p|² = 0.125/0.0625 = 2.

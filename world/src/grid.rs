@@ -99,7 +99,10 @@ impl Grid {
         for y in cy.saturating_sub(1)..=(cy + 1).min(self.ny - 1) {
             let row = y * self.nx;
             let (x0, x1) = (cx.saturating_sub(1), (cx + 1).min(self.nx - 1));
-            let (s, e) = (self.starts[row + x0] as usize, self.starts[row + x1 + 1] as usize);
+            let (s, e) = (
+                self.starts[row + x0] as usize,
+                self.starts[row + x1 + 1] as usize,
+            );
             for &j in &self.items[s..e] {
                 if points[j as usize].distance_squared(p) <= r2 {
                     f(j as usize);
@@ -125,7 +128,12 @@ mod tests {
             // cell-count bound to enlarge cells).
             let spread = if trial % 2 == 0 { 10.0 } else { 5000.0 };
             let pts: Vec<Vec2> = (0..n)
-                .map(|_| Vec2::new(rng.random_range(-spread..spread), rng.random_range(-spread..spread)))
+                .map(|_| {
+                    Vec2::new(
+                        rng.random_range(-spread..spread),
+                        rng.random_range(-spread..spread),
+                    )
+                })
                 .collect();
             let radius = rng.random_range(0.3..3.0);
             grid.build(&pts, radius);
@@ -133,8 +141,9 @@ mod tests {
                 let mut got = Vec::new();
                 grid.for_each_within(&pts, p, radius, |j| got.push(j));
                 got.sort_unstable();
-                let want: Vec<usize> =
-                    (0..n).filter(|&j| pts[j].distance_squared(p) <= radius * radius).collect();
+                let want: Vec<usize> = (0..n)
+                    .filter(|&j| pts[j].distance_squared(p) <= radius * radius)
+                    .collect();
                 assert_eq!(got, want, "trial {trial} point {i}");
             }
         }

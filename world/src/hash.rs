@@ -48,7 +48,10 @@ mod tests {
         let mut a = TrajectoryHash::default();
         a.state(Vec2::new(1.0, 2.0), Vec2::ZERO);
         let mut b = TrajectoryHash::default();
-        b.state(Vec2::new(1.0, f32::from_bits(2.0f32.to_bits() + 1)), Vec2::ZERO);
+        b.state(
+            Vec2::new(1.0, f32::from_bits(2.0f32.to_bits() + 1)),
+            Vec2::ZERO,
+        );
         assert_ne!(a, b);
         // Pinned value: changing the hash breaks comparisons with recorded runs.
         assert_eq!(a.hex(), "3ca572be2933acd8");

@@ -5,14 +5,18 @@
 //! "Learning Efficient Flocking Control based on Gibbs Random Fields", the paper's metrics,
 //! and TOML scenarios. Everything here is deterministic given a seed.
 
+// The simulator keeps robots as a structure of arrays; indexing several arrays by robot id
+// reads better than zipped iterators.
+#![allow(clippy::needless_range_loop)]
+
 pub mod action;
 pub mod energy;
 pub mod grid;
 pub mod hash;
 pub mod lidar;
 pub mod metrics;
-pub mod obstacle;
 pub mod observation;
+pub mod obstacle;
 pub mod params;
 pub mod scenario;
 pub mod sim;

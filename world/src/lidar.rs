@@ -33,16 +33,52 @@ fn boundary_dirs() -> &'static [Vec2; N_SECTORS] {
     })
 }
 
-/// Unwrapped index of the sector that contains azimuth `angle` (radians).
+/// atan2 to about 1e-5 rad, without libm: only used as a first guess of the sector, which
+/// [`sector_of`] then settles exactly against the boundary vectors.
 #[inline]
-fn sector_unwrapped(angle: f32) -> i32 {
-    ((angle + 0.5 * DELTA) / DELTA).floor() as i32
+fn approx_atan2(y: f32, x: f32) -> f32 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let (num, den) = if ax >= ay { (ay, ax) } else { (ax, ay) };
+    let t = if den > 0.0 { num / den } else { 0.0 };
+    let t2 = t * t;
+    let mut a = t
+        * (0.999_977_26
+            + t2 * (-0.332_623_47
+                + t2 * (0.193_543_46
+                    + t2 * (-0.116_432_87 + t2 * (0.052_653_32 - t2 * 0.011_721_2)))));
+    if ay > ax {
+        a = 0.5 * PI - a;
+    }
+    if x < 0.0 {
+        a = PI - a;
+    }
+    if y < 0.0 {
+        -a
+    } else {
+        a
+    }
 }
 
-/// Sector that contains the direction of `d` (must be non-zero).
+/// Sector that contains the direction of `d` (must be non-zero). Membership is decided
+/// exactly by the boundary vectors: d is in sector k iff it lies at or after boundary k and
+/// strictly before boundary k+1, counter-clockwise. The same vectors cut the primitives, so
+/// the sector of a nearest point and the boundary crossings always agree.
 #[inline]
 pub fn sector_of(d: Vec2) -> usize {
-    sector_unwrapped(d.y.atan2(d.x)).rem_euclid(N_SECTORS as i32) as usize
+    let dirs = boundary_dirs();
+    const MASK: usize = N_SECTORS - 1;
+    // +N_SECTORS keeps the argument positive, so truncation is floor.
+    let mut k = ((approx_atan2(d.y, d.x) + 0.5 * DELTA) / DELTA + N_SECTORS as f32) as usize & MASK;
+    for _ in 0..4 {
+        if dirs[k].perp_dot(d) < 0.0 {
+            k = (k + MASK) & MASK;
+        } else if d.perp_dot(dirs[(k + 1) & MASK]) <= 0.0 {
+            k = (k + 1) & MASK;
+        } else {
+            break;
+        }
+    }
+    k
 }
 
 /// The nearest obstacle point seen by one scan.
@@ -72,7 +108,11 @@ struct Scanner {
 
 impl Scanner {
     fn new(range: f32) -> Self {
-        Self { range, sectors: [range; N_SECTORS], nearest: None }
+        Self {
+            range,
+            sectors: [range; N_SECTORS],
+            nearest: None,
+        }
     }
 
     #[inline]
@@ -96,20 +136,21 @@ impl Scanner {
         self.offer_nearest(Vec2::ZERO, 0.0, vel);
     }
 
-    /// Visit every sector boundary strictly inside the CCW angular span
-    /// `[start, start + sweep]`, with its unwrapped index and unit direction.
+    /// Visit every sector boundary crossed going counter-clockwise (by less than π) from
+    /// direction `from` to direction `to`, with its unwrapped index and unit direction.
     #[inline]
-    fn boundaries_in(start: f32, sweep: f32, mut f: impl FnMut(i32, Vec2)) {
+    fn boundaries_between(ks: usize, ke: usize, mut f: impl FnMut(i32, Vec2)) {
         let dirs = boundary_dirs();
-        let end = start + sweep;
-        let mut j = sector_unwrapped(start) + 1;
-        while (j as f32 - 0.5) * DELTA < end {
-            f(j, dirs[j.rem_euclid(N_SECTORS as i32) as usize]);
-            j += 1;
+        let n = N_SECTORS as i32;
+        let (ks, ke) = (ks as i32, ke as i32);
+        let crossings = (ke - ks).rem_euclid(n);
+        for j in ks + 1..=ks + crossings {
+            f(j, dirs[j.rem_euclid(n) as usize]);
         }
     }
 
-    fn segment(&mut self, a: Vec2, b: Vec2, vel: Vec2) {
+    /// Segment `[a, b]` (robot-relative) whose end points lie in sectors `ka` and `kb`.
+    fn segment(&mut self, a: Vec2, ka: usize, b: Vec2, kb: usize, vel: Vec2) {
         let c = closest_on_segment(a, b, Vec2::ZERO);
         let dc = c.length();
         if dc >= self.range {
@@ -125,17 +166,22 @@ impl Scanner {
             }
             return;
         }
-        self.offer(sector_of(c) as i32, dc);
-        let (aa, ab) = (a.y.atan2(a.x), b.y.atan2(b.x));
-        let mut sweep = ab - aa;
-        if sweep > PI {
-            sweep -= 2.0 * PI;
-        } else if sweep < -PI {
-            sweep += 2.0 * PI;
-        }
-        let start = if sweep < 0.0 { ab } else { aa };
+        let kc = if c == a {
+            ka
+        } else if c == b {
+            kb
+        } else {
+            sector_of(c)
+        };
+        self.offer(kc as i32, dc);
+        // Sweep counter-clockwise from one end to the other (the segment subtends < π).
+        let (from, to) = if a.perp_dot(b) >= 0.0 {
+            (ka, kb)
+        } else {
+            (kb, ka)
+        };
         let e = b - a;
-        Self::boundaries_in(start, sweep.abs(), |j, u| {
+        Self::boundaries_between(from, to, |j, u| {
             let den = u.perp_dot(e);
             if den.abs() < 1e-12 {
                 return;
@@ -160,11 +206,16 @@ impl Scanner {
         }
         let dir = c / dcen;
         self.offer_nearest(dir * d, d, vel);
-        let ang = c.y.atan2(c.x);
-        self.offer(sector_unwrapped(ang), d);
-        let half = (radius / dcen).asin();
+        self.offer(sector_of(c) as i32, d);
+        // Tangent directions: dir rotated by ± the half-angle asin(R/|c|).
+        let (sin_h, cos_h) = (
+            radius / dcen,
+            (1.0 - (radius / dcen).powi(2)).max(0.0).sqrt(),
+        );
+        let from = Vec2::new(dir.x * cos_h + dir.y * sin_h, dir.y * cos_h - dir.x * sin_h);
+        let to = Vec2::new(dir.x * cos_h - dir.y * sin_h, dir.y * cos_h + dir.x * sin_h);
         let c2r2 = dcen * dcen - radius * radius;
-        Self::boundaries_in(ang - half, 2.0 * half, |j, u| {
+        Self::boundaries_between(sector_of(from), sector_of(to), |j, u| {
             let b = u.dot(c);
             let disc = b * b - c2r2;
             if b > 0.0 && disc >= 0.0 {
@@ -199,20 +250,40 @@ pub fn scan(
                     s.inside(Vec2::ZERO);
                     continue;
                 }
+                // Only edges facing the robot can hold the nearest point of a wedge: a ray from
+                // the centre enters the solid through one, and a local distance minimum on the
+                // outline has the centre on its outer side. The outline is counter-clockwise, so
+                // an edge faces the centre iff it runs clockwise as seen from there. Vertex
+                // sectors are computed once and carried to the next edge.
                 let n = vertices.len();
+                let mut carried: Option<usize> = None;
                 for i in 0..n {
-                    s.segment(vertices[i] - origin, vertices[(i + 1) % n] - origin, Vec2::ZERO);
+                    let a = vertices[i] - origin;
+                    let b = vertices[(i + 1) % n] - origin;
+                    if a.perp_dot(b) >= 0.0 {
+                        carried = None;
+                        continue;
+                    }
+                    let ka = carried.unwrap_or_else(|| sector_of(a));
+                    let kb = sector_of(b);
+                    s.segment(a, ka, b, kb, Vec2::ZERO);
+                    carried = Some(kb);
                 }
             }
         }
     }
     for &[a, b] in &scene.walls {
-        s.segment(a - origin, b - origin, Vec2::ZERO);
+        let (a, b) = (a - origin, b - origin);
+        let k = |d: Vec2| if d == Vec2::ZERO { 0 } else { sector_of(d) };
+        s.segment(a, k(a), b, k(b), Vec2::ZERO);
     }
     for &(c, v) in movers {
         s.circle(c - origin, mover_radius, v);
     }
-    Scan { sectors: s.sectors, nearest: s.nearest }
+    Scan {
+        sectors: s.sectors,
+        nearest: s.nearest,
+    }
 }
 
 #[cfg(test)]
@@ -224,6 +295,7 @@ mod tests {
     use parry2d::shape::{Ball, Segment};
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+    use std::f32::consts::TAU;
 
     /// Minimum over `rays` rays per sector (plus both exact boundary rays) of the first hit.
     fn dense_ray_scan(
@@ -247,7 +319,8 @@ mod tests {
                     }
                 }
                 for &[p, q] in &scene.walls {
-                    if let Some(t) = Segment::new(p, q).cast_ray(&Pose::IDENTITY, &ray, range, true) {
+                    if let Some(t) = Segment::new(p, q).cast_ray(&Pose::IDENTITY, &ray, range, true)
+                    {
                         best = best.min(t);
                     }
                 }
@@ -268,7 +341,10 @@ mod tests {
         for _ in 0..rng.random_range(3..9) {
             let c = Vec2::new(rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0));
             let spec = match rng.random_range(0..3) {
-                0 => ObstacleSpec::Circle { center: c.into(), radius: rng.random_range(0.1..0.8) },
+                0 => ObstacleSpec::Circle {
+                    center: c.into(),
+                    radius: rng.random_range(0.1..0.8),
+                },
                 1 => {
                     // Random convex polygon: sorted angles on a circle.
                     let n = rng.random_range(3..7);
@@ -301,7 +377,11 @@ mod tests {
                 obstacles.push(o);
             }
         }
-        let arena = Arena { min: [-4.0, -4.0], max: [4.0, 4.0], walls: true };
+        let arena = Arena {
+            min: [-4.0, -4.0],
+            max: [4.0, 4.0],
+            walls: true,
+        };
         let movers = (0..rng.random_range(0..4))
             .map(|_| {
                 (
@@ -369,6 +449,19 @@ mod tests {
     }
 
     #[test]
+    fn sector_of_agrees_with_atan2_away_from_boundaries() {
+        for k in 0..3600 {
+            let a = k as f32 * TAU / 3600.0 - PI;
+            let want = (((a + 0.5 * DELTA) / DELTA).floor() as i32).rem_euclid(32) as usize;
+            let off = ((a + 0.5 * DELTA) / DELTA).fract().abs();
+            if off > 1e-4 && off < 1.0 - 1e-4 {
+                assert_eq!(sector_of(Vec2::new(a.cos(), a.sin())), want, "angle {a}");
+            }
+        }
+        assert!((approx_atan2(-1.0, -1.0) + 0.75 * PI).abs() < 1e-5);
+    }
+
+    #[test]
     fn empty_scene_reads_range_everywhere() {
         let s = scan(Vec2::ZERO, &StaticScene::default(), &[], 0.15, 2.0);
         assert!(s.sectors.iter().all(|&d| d == 2.0));
@@ -378,14 +471,24 @@ mod tests {
     #[test]
     fn circle_straight_ahead_lands_in_sector_zero() {
         let scene = StaticScene::new(
-            vec![Obstacle::new(ObstacleSpec::Circle { center: [1.0, 0.0], radius: 0.02 }).unwrap()],
+            vec![Obstacle::new(ObstacleSpec::Circle {
+                center: [1.0, 0.0],
+                radius: 0.02,
+            })
+            .unwrap()],
             None,
         );
         let s = scan(Vec2::ZERO, &scene, &[], 0.15, 2.0);
         assert!((s.sectors[0] - 0.98).abs() < 1e-6);
         assert!(s.sectors[1..].iter().all(|&d| d == 2.0));
         // Moving disk of another flock: its velocity is reported.
-        let s = scan(Vec2::ZERO, &StaticScene::default(), &[(Vec2::new(0.0, 1.0), Vec2::X)], 0.15, 2.0);
+        let s = scan(
+            Vec2::ZERO,
+            &StaticScene::default(),
+            &[(Vec2::new(0.0, 1.0), Vec2::X)],
+            0.15,
+            2.0,
+        );
         assert_eq!(sector_of(Vec2::Y), 8);
         assert!((s.sectors[8] - 0.85).abs() < 1e-6);
         assert_eq!(s.nearest.unwrap().vel, Vec2::X);

@@ -46,7 +46,8 @@ pub struct Metrics {
     /// Smallest centre-to-centre distance between any two robots seen in the episode
     /// (pairs closer than the sensing radius; None if no two robots ever came that close).
     pub min_distance: Option<f64>,
-    /// Connected components of the neighbour graph at the last step.
+    /// Connected components of the neighbour graph at the last step (filled in by the world,
+    /// which holds the graph).
     pub clusters: usize,
     /// Mean |a_i| (m/s²) over robots and steps.
     pub control_effort: f64,
@@ -61,7 +62,6 @@ pub struct MetricsAccumulator {
     min_distance: f32,
     effort_sum: f64,
     effort_n: u64,
-    clusters: usize,
 }
 
 /// cos∠(a, b), or None if either is (nearly) zero.
@@ -73,11 +73,22 @@ fn cosine(a: Vec2, b: Vec2) -> Option<f32> {
 
 impl MetricsAccumulator {
     pub fn new(robots: usize) -> Self {
-        Self { robots: vec![RobotSums::default(); robots], min_distance: f32::INFINITY, ..Default::default() }
+        Self {
+            robots: vec![RobotSums::default(); robots],
+            min_distance: f32::INFINITY,
+            ..Default::default()
+        }
     }
 
     /// Record robot i's state at one step. `neighbor_v` are its neighbours' velocities.
-    pub fn robot(&mut self, i: usize, p: Vec2, v: Vec2, target_p: Vec2, neighbor_v: impl Iterator<Item = Vec2>) {
+    pub fn robot(
+        &mut self,
+        i: usize,
+        p: Vec2,
+        v: Vec2,
+        target_p: Vec2,
+        neighbor_v: impl Iterator<Item = Vec2>,
+    ) {
         let r = &mut self.robots[i];
         let (mut s, mut n) = (0.0f32, 0u32);
         for vj in neighbor_v {
@@ -113,33 +124,46 @@ impl MetricsAccumulator {
         self.effort_n += 1;
     }
 
-    pub fn end_step(&mut self, clusters: usize) {
+    pub fn end_step(&mut self) {
         self.steps += 1;
-        self.clusters = clusters;
     }
 
     pub fn finish(&self) -> Metrics {
         let n = self.robots.len();
         let safe: Vec<&RobotSums> = self.robots.iter().filter(|r| !r.collided).collect();
         let ratio = |s: f64, k: u64| if k > 0 { s / k as f64 } else { 0.0 };
-        let order = ratio(safe.iter().map(|r| r.order_sum).sum(), safe.iter().map(|r| r.order_n).sum());
-        let tracking =
-            ratio(safe.iter().map(|r| r.tracking_sum).sum(), safe.iter().map(|r| r.tracking_n).sum());
+        let order = ratio(
+            safe.iter().map(|r| r.order_sum).sum(),
+            safe.iter().map(|r| r.order_n).sum(),
+        );
+        let tracking = ratio(
+            safe.iter().map(|r| r.tracking_sum).sum(),
+            safe.iter().map(|r| r.tracking_n).sum(),
+        );
         let last: Vec<f32> = safe.iter().filter_map(|r| r.last_order).collect();
         let final_order = ratio(last.iter().map(|&o| o as f64).sum(), last.len() as u64);
-        let final_tracking =
-            ratio(safe.iter().map(|r| r.last_tracking as f64).sum(), safe.len() as u64);
+        let final_tracking = ratio(
+            safe.iter().map(|r| r.last_tracking as f64).sum(),
+            safe.len() as u64,
+        );
         Metrics {
             robots: n,
             steps: self.steps,
-            success_rate: if n > 0 { safe.len() as f64 / n as f64 } else { 0.0 },
+            success_rate: if n > 0 {
+                safe.len() as f64 / n as f64
+            } else {
+                0.0
+            },
             order,
             tracking,
             final_order,
             final_tracking,
             collisions: self.collisions,
-            min_distance: self.min_distance.is_finite().then_some(self.min_distance as f64),
-            clusters: self.clusters,
+            min_distance: self
+                .min_distance
+                .is_finite()
+                .then_some(self.min_distance as f64),
+            clusters: 0,
             control_effort: ratio(self.effort_sum, self.effort_n),
         }
     }
@@ -183,7 +207,7 @@ mod tests {
             m.robot(1, Vec2::new(1.0, 0.0), v, Vec2::ZERO, [v].into_iter());
             // Robot 2 flies against the flock, but it collides, so it does not count.
             m.robot(2, Vec2::new(5.0, 0.0), -v, Vec2::ZERO, [v].into_iter());
-            m.end_step(2);
+            m.end_step();
         }
         m.collided(2);
         m.collision_events(1);
@@ -201,7 +225,7 @@ mod tests {
         let mut m = MetricsAccumulator::new(2);
         m.robot(0, Vec2::ZERO, Vec2::X, Vec2::ZERO, [-Vec2::X].into_iter());
         m.robot(1, Vec2::ZERO, -Vec2::X, Vec2::ZERO, [Vec2::X].into_iter());
-        m.end_step(1);
+        m.end_step();
         assert_eq!(m.finish().order, -1.0);
     }
 

@@ -60,7 +60,13 @@ pub fn is_neighbor(view: &StateView, i: usize, j: usize, d_in: f32) -> bool {
 
 /// The neighbour ids of robot i, ascending, written into `out`. With a grid built on
 /// `view.p` for a radius ≥ d_in the search is O(1) per robot; without, it scans every robot.
-pub fn neighbors_into(view: &StateView, grid: Option<&Grid>, i: usize, d_in: f32, out: &mut Vec<u32>) {
+pub fn neighbors_into(
+    view: &StateView,
+    grid: Option<&Grid>,
+    i: usize,
+    d_in: f32,
+    out: &mut Vec<u32>,
+) {
     out.clear();
     match grid {
         Some(g) => {
@@ -72,7 +78,9 @@ pub fn neighbors_into(view: &StateView, grid: Option<&Grid>, i: usize, d_in: f32
             out.sort_unstable();
         }
         None => out.extend(
-            (0..view.p.len()).filter(|&j| is_neighbor(view, i, j, d_in)).map(|j| j as u32),
+            (0..view.p.len())
+                .filter(|&j| is_neighbor(view, i, j, d_in))
+                .map(|j| j as u32),
         ),
     }
 }

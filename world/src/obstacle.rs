@@ -55,9 +55,15 @@ impl Aabb {
 /// The boundary primitive the LiDAR and the energies work on.
 #[derive(Clone, Debug)]
 pub enum Boundary {
-    Circle { center: Vec2, radius: f32 },
+    Circle {
+        center: Vec2,
+        radius: f32,
+    },
     /// Closed polygon outline as a vertex loop.
-    Polygon { vertices: Vec<Vec2>, convex: bool },
+    Polygon {
+        vertices: Vec<Vec2>,
+        convex: bool,
+    },
 }
 
 /// One static obstacle.
@@ -73,7 +79,9 @@ pub struct Obstacle {
 
 impl std::fmt::Debug for Obstacle {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Obstacle").field("spec", &self.spec).finish()
+        f.debug_struct("Obstacle")
+            .field("spec", &self.spec)
+            .finish()
     }
 }
 
@@ -128,8 +136,14 @@ impl Obstacle {
                 }
                 let r = Vec2::splat(*radius);
                 Ok(Self {
-                    boundary: Boundary::Circle { center: c, radius: *radius },
-                    aabb: Aabb { min: c - r, max: c + r },
+                    boundary: Boundary::Circle {
+                        center: c,
+                        radius: *radius,
+                    },
+                    aabb: Aabb {
+                        min: c - r,
+                        max: c + r,
+                    },
                     shape: SharedShape::new(Ball::new(*radius)),
                     pose: Pose::from_translation(c),
                     spec,
@@ -169,7 +183,10 @@ impl Obstacle {
                 };
                 Ok(Self {
                     aabb: Aabb::from_points(&v),
-                    boundary: Boundary::Polygon { vertices: v, convex },
+                    boundary: Boundary::Polygon {
+                        vertices: v,
+                        convex,
+                    },
                     shape,
                     pose: Pose::IDENTITY,
                     spec,
@@ -321,7 +338,9 @@ mod tests {
         let (q, d) = u.nearest_point(Vec2::new(1.5, 2.0));
         assert!((d - 0.5).abs() < 1e-5, "d = {d}, q = {q}");
         // A ray down the notch hits the notch floor at y = 1.
-        let t = u.cast_ray(Vec2::new(1.5, 5.0), Vec2::new(0.0, -1.0), 10.0).unwrap();
+        let t = u
+            .cast_ray(Vec2::new(1.5, 5.0), Vec2::new(0.0, -1.0), 10.0)
+            .unwrap();
         assert!((t - 4.0).abs() < 1e-5, "t = {t}");
     }
 
@@ -341,9 +360,14 @@ mod tests {
             points: vec![[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]],
         };
         assert!(Obstacle::new(bow_tie).unwrap_err().contains("cross"));
-        let two = ObstacleSpec::Polygon { points: vec![[0.0, 0.0], [1.0, 1.0]] };
+        let two = ObstacleSpec::Polygon {
+            points: vec![[0.0, 0.0], [1.0, 1.0]],
+        };
         assert!(Obstacle::new(two).is_err());
-        let nan = ObstacleSpec::Circle { center: [f32::NAN, 0.0], radius: 1.0 };
+        let nan = ObstacleSpec::Circle {
+            center: [f32::NAN, 0.0],
+            radius: 1.0,
+        };
         assert!(Obstacle::new(nan).is_err());
     }
 }

@@ -16,7 +16,10 @@ use std::path::Path;
 /// The scenarios shipped with murmur, by name.
 pub const BUILTIN: [(&str, &str); 4] = [
     ("train", include_str!("../../scenarios/train.toml")),
-    ("paper-grid", include_str!("../../scenarios/paper-grid.toml")),
+    (
+        "paper-grid",
+        include_str!("../../scenarios/paper-grid.toml"),
+    ),
     ("crossing", include_str!("../../scenarios/crossing.toml")),
     ("course", include_str!("../../scenarios/course.toml")),
 ];
@@ -153,11 +156,17 @@ fn toml_error(source_name: &str, text: &str, e: &toml::de::Error) -> ScenarioErr
             let line = before.matches('\n').count() + 1;
             let col = before.len() - before.rfind('\n').map_or(0, |k| k + 1) + 1;
             let line_text = text.lines().nth(line - 1).unwrap_or("").trim();
-            format!("line {line}, column {col}: {} (at `{line_text}`)", e.message().trim())
+            format!(
+                "line {line}, column {col}: {} (at `{line_text}`)",
+                e.message().trim()
+            )
         }
         None => e.message().trim().to_string(),
     };
-    ScenarioError { source_name: source_name.to_string(), message: message.replace('\n', " ") }
+    ScenarioError {
+        source_name: source_name.to_string(),
+        message: message.replace('\n', " "),
+    }
 }
 
 fn finite2(field: &str, v: [f32; 2]) -> Result<Vec2, String> {
@@ -185,10 +194,13 @@ impl Scenario {
 
     /// Parse scenario text; `source_name` is what errors call it.
     pub fn parse(source_name: &str, text: &str) -> Result<Self, ScenarioError> {
-        let mut s: Scenario = toml::from_str(text).map_err(|e| toml_error(source_name, text, &e))?;
+        let mut s: Scenario =
+            toml::from_str(text).map_err(|e| toml_error(source_name, text, &e))?;
         s.source_name = source_name.to_string();
-        s.validate()
-            .map_err(|message| ScenarioError { source_name: source_name.to_string(), message })?;
+        s.validate().map_err(|message| ScenarioError {
+            source_name: source_name.to_string(),
+            message,
+        })?;
         Ok(s)
     }
 
@@ -218,7 +230,10 @@ impl Scenario {
     pub fn validate(&self) -> Result<(), String> {
         self.params.validate().map_err(|e| format!("params.{e}"))?;
         if self.steps == 0 || self.steps > MAX_STEPS {
-            return Err(format!("steps must be in 1..={MAX_STEPS}, got {}", self.steps));
+            return Err(format!(
+                "steps must be in 1..={MAX_STEPS}, got {}",
+                self.steps
+            ));
         }
         if let Some(a) = &self.arena {
             a.validate()?;
@@ -239,18 +254,38 @@ impl Scenario {
                 ));
             }
             match &f.spawn {
-                SpawnSpec::Cluster { center, spacing, jitter, speed_max } => {
+                SpawnSpec::Cluster {
+                    center,
+                    spacing,
+                    jitter,
+                    speed_max,
+                } => {
                     finite2(&at("spawn.center"), *center)?;
                     if !spacing.is_finite() || *spacing <= 0.0 {
-                        return Err(format!("{} must be > 0, got {spacing}", at("spawn.spacing")));
+                        return Err(format!(
+                            "{} must be > 0, got {spacing}",
+                            at("spawn.spacing")
+                        ));
                     }
                     non_negative(&at("spawn.jitter"), *jitter)?;
                     non_negative(&at("spawn.speed_max"), *speed_max)?;
                 }
-                SpawnSpec::Uniform { min, max, min_separation, speed_max } => {
-                    let (a, b) = (finite2(&at("spawn.min"), *min)?, finite2(&at("spawn.max"), *max)?);
+                SpawnSpec::Uniform {
+                    min,
+                    max,
+                    min_separation,
+                    speed_max,
+                } => {
+                    let (a, b) = (
+                        finite2(&at("spawn.min"), *min)?,
+                        finite2(&at("spawn.max"), *max)?,
+                    );
                     if b.x <= a.x || b.y <= a.y {
-                        return Err(format!("{} must be below {}", at("spawn.min"), at("spawn.max")));
+                        return Err(format!(
+                            "{} must be below {}",
+                            at("spawn.min"),
+                            at("spawn.max")
+                        ));
                     }
                     non_negative(&at("spawn.min_separation"), *min_separation)?;
                     non_negative(&at("spawn.speed_max"), *speed_max)?;
@@ -271,15 +306,24 @@ impl Scenario {
         }
         if let Some(r) = &self.obstacles.random {
             if r.count > MAX_OBSTACLES {
-                return Err(format!("obstacles.random.count must be ≤ {MAX_OBSTACLES}, got {}", r.count));
+                return Err(format!(
+                    "obstacles.random.count must be ≤ {MAX_OBSTACLES}, got {}",
+                    r.count
+                ));
             }
-            let (a, b) = (finite2("obstacles.random.min", r.min)?, finite2("obstacles.random.max", r.max)?);
+            let (a, b) = (
+                finite2("obstacles.random.min", r.min)?,
+                finite2("obstacles.random.max", r.max)?,
+            );
             if b.x <= a.x || b.y <= a.y {
                 return Err("obstacles.random.min must be below obstacles.random.max".into());
             }
             let [lo, hi] = r.radius;
             if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo) {
-                return Err(format!("obstacles.random.radius must be [lo, hi] with 0 < lo ≤ hi, got {:?}", r.radius));
+                return Err(format!(
+                    "obstacles.random.radius must be [lo, hi] with 0 < lo ≤ hi, got {:?}",
+                    r.radius
+                ));
             }
             if !(0.0..=1.0).contains(&r.polygon_fraction) {
                 return Err(format!(
@@ -296,7 +340,9 @@ impl Scenario {
     pub fn apply(&mut self, o: &Overrides) -> Result<(), String> {
         if let Some(n) = o.robots {
             if n == 0 || n > MAX_ROBOTS_PER_FLOCK {
-                return Err(format!("--robots must be in 1..={MAX_ROBOTS_PER_FLOCK}, got {n}"));
+                return Err(format!(
+                    "--robots must be in 1..={MAX_ROBOTS_PER_FLOCK}, got {n}"
+                ));
             }
             for f in &mut self.flocks {
                 f.robots = n;
@@ -304,7 +350,9 @@ impl Scenario {
         }
         if let Some(m) = o.obstacles {
             if m > MAX_OBSTACLES {
-                return Err(format!("--obstacles must be in 0..={MAX_OBSTACLES}, got {m}"));
+                return Err(format!(
+                    "--obstacles must be in 0..={MAX_OBSTACLES}, got {m}"
+                ));
             }
             match &mut self.obstacles.random {
                 Some(r) => {
@@ -328,7 +376,9 @@ impl Scenario {
         }
         let total: usize = self.flocks.iter().map(|f| f.robots).sum();
         if total > MAX_ROBOTS {
-            return Err(format!("{total} robots in all exceed the limit of {MAX_ROBOTS}"));
+            return Err(format!(
+                "{total} robots in all exceed the limit of {MAX_ROBOTS}"
+            ));
         }
         Ok(())
     }
@@ -340,8 +390,10 @@ impl Scenario {
 
     /// Draw the obstacles and robots for `seed` and build the world.
     pub fn build(&self, seed: u64) -> Result<World, ScenarioError> {
-        self.build_inner(seed)
-            .map_err(|message| ScenarioError { source_name: self.source_name.clone(), message })
+        self.build_inner(seed).map_err(|message| ScenarioError {
+            source_name: self.source_name.clone(),
+            message,
+        })
     }
 
     fn build_inner(&self, seed: u64) -> Result<World, String> {
@@ -358,7 +410,12 @@ impl Scenario {
             .flocks
             .iter()
             .filter_map(|f| match &f.spawn {
-                SpawnSpec::Cluster { center, spacing, jitter, .. } => {
+                SpawnSpec::Cluster {
+                    center,
+                    spacing,
+                    jitter,
+                    ..
+                } => {
                     let ring = cluster_radius(f.robots, *spacing);
                     Some((Vec2::from(*center), ring + jitter + r))
                 }
@@ -372,7 +429,11 @@ impl Scenario {
         }
         if let Some(ro) = &self.obstacles.random {
             let mut rng = rng_for(1);
-            let count = if ro.random_count { rng.random_range(0..=ro.count) } else { ro.count };
+            let count = if ro.random_count {
+                rng.random_range(0..=ro.count)
+            } else {
+                ro.count
+            };
             let (lo, hi) = (Vec2::from(ro.min), Vec2::from(ro.max));
             let mut placed: Vec<(Vec2, f32)> = obstacles
                 .iter()
@@ -411,7 +472,10 @@ impl Scenario {
                             .collect(),
                     }
                 } else {
-                    ObstacleSpec::Circle { center: c.into(), radius: rad }
+                    ObstacleSpec::Circle {
+                        center: c.into(),
+                        radius: rad,
+                    }
                 };
                 obstacles.push(Obstacle::new(spec)?);
                 placed.push((c, rad));
@@ -429,7 +493,10 @@ impl Scenario {
                 FlockTarget::Random(rl) => {
                     let speed = rng.random_range(0.0..=rl.speed_max);
                     let a = rng.random_range(0.0..TAU);
-                    Target::Line { start: Vec2::from(rl.start), velocity: speed * Vec2::new(a.cos(), a.sin()) }
+                    Target::Line {
+                        start: Vec2::from(rl.start),
+                        velocity: speed * Vec2::new(a.cos(), a.sin()),
+                    }
                 }
             });
             let flock = k as u16;
@@ -439,18 +506,35 @@ impl Scenario {
                 s * Vec2::new(a.cos(), a.sin())
             };
             match &f.spawn {
-                SpawnSpec::Cluster { center, spacing, jitter, speed_max } => {
+                SpawnSpec::Cluster {
+                    center,
+                    spacing,
+                    jitter,
+                    speed_max,
+                } => {
                     for p in lattice_points(f.robots, *spacing) {
                         let j = if *jitter > 0.0 {
-                            Vec2::new(rng.random_range(-jitter..=*jitter), rng.random_range(-jitter..=*jitter))
+                            Vec2::new(
+                                rng.random_range(-jitter..=*jitter),
+                                rng.random_range(-jitter..=*jitter),
+                            )
                         } else {
                             Vec2::ZERO
                         };
                         let v = speed(&mut rng, *speed_max);
-                        robots.push(RobotInit { p: Vec2::from(*center) + p + j, v, flock });
+                        robots.push(RobotInit {
+                            p: Vec2::from(*center) + p + j,
+                            v,
+                            flock,
+                        });
                     }
                 }
-                SpawnSpec::Uniform { min, max, min_separation, speed_max } => {
+                SpawnSpec::Uniform {
+                    min,
+                    max,
+                    min_separation,
+                    speed_max,
+                } => {
                     let (lo, hi) = (Vec2::from(*min), Vec2::from(*max));
                     let mut attempts = 0usize;
                     let first = robots.len();
@@ -463,12 +547,19 @@ impl Scenario {
                                 f.robots
                             ));
                         }
-                        let p = Vec2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
+                        let p =
+                            Vec2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
                         let sep2 = min_separation * min_separation;
-                        if robots.iter().any(|q: &RobotInit| q.p.distance_squared(p) < sep2) {
+                        if robots
+                            .iter()
+                            .any(|q: &RobotInit| q.p.distance_squared(p) < sep2)
+                        {
                             continue;
                         }
-                        if scene.nearest_point(p).is_some_and(|(_, d)| d < r + 0.5 * min_separation) {
+                        if scene
+                            .nearest_point(p)
+                            .is_some_and(|(_, d)| d < r + 0.5 * min_separation)
+                        {
                             continue;
                         }
                         let v = speed(&mut rng, *speed_max);
@@ -492,7 +583,12 @@ pub fn lattice_points(n: usize, d: f32) -> Vec<Vec2> {
             pts.push(Vec2::new(x, row as f32 * h));
         }
     }
-    pts.sort_by(|a, b| a.length_squared().total_cmp(&b.length_squared()).then(a.x.total_cmp(&b.x)).then(a.y.total_cmp(&b.y)));
+    pts.sort_by(|a, b| {
+        a.length_squared()
+            .total_cmp(&b.length_squared())
+            .then(a.x.total_cmp(&b.x))
+            .then(a.y.total_cmp(&b.y))
+    });
     pts.truncate(n);
     let c = pts.iter().copied().sum::<Vec2>() / n.max(1) as f32;
     pts.iter().map(|&p| p - c).collect()
@@ -500,7 +596,10 @@ pub fn lattice_points(n: usize, d: f32) -> Vec<Vec2> {
 
 /// Radius of the disk that holds `lattice_points(n, d)`.
 fn cluster_radius(n: usize, d: f32) -> f32 {
-    lattice_points(n, d).iter().map(|p| p.length()).fold(0.0, f32::max)
+    lattice_points(n, d)
+        .iter()
+        .map(|p| p.length())
+        .fold(0.0, f32::max)
 }
 
 #[cfg(test)]
@@ -512,7 +611,11 @@ mod tests {
         for name in Scenario::builtin_names() {
             let mut s = Scenario::load(name).unwrap();
             if name == "crossing" {
-                s.apply(&Overrides { robots: Some(10), ..Default::default() }).unwrap();
+                s.apply(&Overrides {
+                    robots: Some(10),
+                    ..Default::default()
+                })
+                .unwrap();
             }
             let w = s.build(1).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(w.len(), s.robots());
@@ -526,7 +629,13 @@ mod tests {
         let b = s.build(5).unwrap();
         let c = s.build(6).unwrap();
         assert_eq!(a.positions(), b.positions());
-        let centers = |w: &World| w.scene().obstacles.iter().map(|o| o.aabb.min).collect::<Vec<_>>();
+        let centers = |w: &World| {
+            w.scene()
+                .obstacles
+                .iter()
+                .map(|o| o.aabb.min)
+                .collect::<Vec<_>>()
+        };
         assert_eq!(centers(&a), centers(&b));
         assert_ne!(centers(&a), centers(&c));
     }
@@ -538,7 +647,14 @@ mod tests {
         assert!(s.flocks.iter().all(|f| f.robots == 100));
         let w = s.build(1).unwrap();
         assert_eq!(w.scene().obstacles.len(), 22);
-        assert_eq!(w.scene().obstacles.iter().filter(|o| !o.is_convex()).count(), 2);
+        assert_eq!(
+            w.scene()
+                .obstacles
+                .iter()
+                .filter(|o| !o.is_convex())
+                .count(),
+            2
+        );
     }
 
     #[test]
@@ -556,13 +672,16 @@ mod tests {
         assert!(p0.distance(p60) < 1e-3, "one lap in 60 s");
         // Clockwise: the signed area swept by the path is negative.
         let pts: Vec<Vec2> = (0..60).map(|k| t.at(k as f32).0).collect();
-        let area: f32 = (0..pts.len()).map(|i| pts[i].perp_dot(pts[(i + 1) % pts.len()])).sum();
+        let area: f32 = (0..pts.len())
+            .map(|i| pts[i].perp_dot(pts[(i + 1) % pts.len()]))
+            .sum();
         assert!(area < 0.0);
     }
 
     #[test]
     fn bad_input_names_the_field() {
-        let e = Scenario::parse("x.toml", "name = \"a\"\nsteps = \"many\"\nflocks = []\n").unwrap_err();
+        let e =
+            Scenario::parse("x.toml", "name = \"a\"\nsteps = \"many\"\nflocks = []\n").unwrap_err();
         assert!(e.to_string().starts_with("x.toml: line 2"), "{e}");
         assert!(e.to_string().contains("steps"), "{e}");
         let text = BUILTIN[1].1;
@@ -572,7 +691,10 @@ mod tests {
         assert!(e.to_string().contains("flocks[0].spawn.spacing"), "{e}");
         let unknown = text.replacen("steps = 500", "steps = 500\nstepz = 3", 1);
         let e = Scenario::parse("z.toml", &unknown).unwrap_err();
-        assert!(e.to_string().contains("stepz") && !e.to_string().contains('\n'), "{e}");
+        assert!(
+            e.to_string().contains("stepz") && !e.to_string().contains('\n'),
+            "{e}"
+        );
         let e = Scenario::load("no-such-scenario").unwrap_err();
         assert!(e.to_string().contains("unknown scenario"), "{e}");
     }
@@ -580,10 +702,30 @@ mod tests {
     #[test]
     fn overrides_are_checked() {
         let mut s = Scenario::load("paper-grid").unwrap();
-        assert!(s.apply(&Overrides { robots: Some(0), ..Default::default() }).is_err());
-        assert!(s.apply(&Overrides { robots: Some(100_000_000), ..Default::default() }).is_err());
-        assert!(s.apply(&Overrides { steps: Some(0), ..Default::default() }).is_err());
-        s.apply(&Overrides { robots: Some(12), obstacles: Some(7), steps: Some(9) }).unwrap();
+        assert!(s
+            .apply(&Overrides {
+                robots: Some(0),
+                ..Default::default()
+            })
+            .is_err());
+        assert!(s
+            .apply(&Overrides {
+                robots: Some(100_000_000),
+                ..Default::default()
+            })
+            .is_err());
+        assert!(s
+            .apply(&Overrides {
+                steps: Some(0),
+                ..Default::default()
+            })
+            .is_err());
+        s.apply(&Overrides {
+            robots: Some(12),
+            obstacles: Some(7),
+            steps: Some(9),
+        })
+        .unwrap();
         let w = s.build(3).unwrap();
         assert_eq!(w.len(), 12);
         assert_eq!(w.scene().obstacles.len(), 7);

@@ -11,8 +11,8 @@ use crate::grid::Grid;
 use crate::hash::TrajectoryHash;
 use crate::lidar::{self, NearestObstacle, N_SECTORS};
 use crate::metrics::{count_clusters, Metrics, MetricsAccumulator};
-use crate::obstacle::{Arena, StaticScene};
 use crate::observation::{Observation, StateView};
+use crate::obstacle::{Arena, StaticScene};
 use crate::params::WorldParams;
 use crate::target::Target;
 use glam::Vec2;
@@ -31,7 +31,7 @@ pub const MAX_ROBOTS: usize = 65_536;
 
 /// Below this many robots the LiDAR pass runs on one thread (rayon's fork/join costs more
 /// than it saves for small swarms).
-const PARALLEL_MIN_ROBOTS: usize = 96;
+const PARALLEL_MIN_ROBOTS: usize = 32;
 
 pub struct World {
     params: WorldParams,
@@ -79,10 +79,17 @@ impl World {
     ) -> Result<Self, String> {
         params.validate()?;
         if robots.len() > MAX_ROBOTS {
-            return Err(format!("{} robots exceed the limit of {MAX_ROBOTS}", robots.len()));
+            return Err(format!(
+                "{} robots exceed the limit of {MAX_ROBOTS}",
+                robots.len()
+            ));
         }
         if let Some(r) = robots.iter().find(|r| r.flock as usize >= targets.len()) {
-            return Err(format!("robot of flock {} but only {} targets", r.flock, targets.len()));
+            return Err(format!(
+                "robot of flock {} but only {} targets",
+                r.flock,
+                targets.len()
+            ));
         }
         let n = robots.len();
         let mut w = World {
@@ -93,7 +100,10 @@ impl World {
             step: 0,
             time: 0.0,
             p: robots.iter().map(|r| r.p).collect(),
-            v: robots.iter().map(|r| r.v.clamp_length_max(params.physics.v_max)).collect(),
+            v: robots
+                .iter()
+                .map(|r| r.v.clamp_length_max(params.physics.v_max))
+                .collect(),
             a: vec![Vec2::ZERO; n],
             flock: robots.iter().map(|r| r.flock).collect(),
             stop_left: vec![0; n],
@@ -184,8 +194,11 @@ impl World {
     pub fn energies(&self) -> &Energies {
         &self.energies
     }
+    /// The episode metrics so far (clusters: of the current neighbour graph).
     pub fn metrics(&self) -> Metrics {
-        self.metrics.finish()
+        let mut m = self.metrics.finish();
+        m.clusters = count_clusters(&self.nbr_offsets, &self.nbr_ids);
+        m
     }
     pub fn trajectory_hash(&self) -> TrajectoryHash {
         self.hash
@@ -209,7 +222,11 @@ impl World {
 
     /// Apply one acceleration per robot (id order) and advance to the next state.
     pub fn step(&mut self, accelerations: &[Vec2]) {
-        assert_eq!(accelerations.len(), self.len(), "one acceleration per robot");
+        assert_eq!(
+            accelerations.len(),
+            self.len(),
+            "one acceleration per robot"
+        );
         let ph = self.params.physics;
         for i in 0..self.len() {
             if self.stop_left[i] > 0 {
@@ -219,7 +236,11 @@ impl World {
                 continue;
             }
             let a = accelerations[i];
-            let a = if a.is_finite() { a.clamp_length_max(ph.a_max) } else { Vec2::ZERO };
+            let a = if a.is_finite() {
+                a.clamp_length_max(ph.a_max)
+            } else {
+                Vec2::ZERO
+            };
             self.a[i] = a;
             self.v[i] = (self.v[i] + a * ph.dt).clamp_length_max(ph.v_max);
             self.p[i] += self.v[i] * ph.dt;
@@ -236,13 +257,19 @@ impl World {
         let op = self.params.open;
         let r = ph.radius;
         self.target_now.clear();
-        self.target_now.extend(self.targets.iter().map(|t| t.at(self.time)));
+        self.target_now
+            .extend(self.targets.iter().map(|t| t.at(self.time)));
 
         // One grid query per robot classifies the robots around it: neighbours (same flock,
         // within d_in), movers (other flocks, within LiDAR range of their surface) and
         // contacts (closer than 2r).
         let mover_range = op.d_o_max + r;
-        let query = op.d_in.max(mover_range).max(2.0 * r);
+        let query = if self.targets.len() > 1 {
+            op.d_in.max(mover_range)
+        } else {
+            op.d_in
+        }
+        .max(2.0 * r);
         self.grid.build(&self.p, query);
         self.nbr_offsets.clear();
         self.nbr_ids.clear();
@@ -292,15 +319,24 @@ impl World {
             let m = &movers[mo[i] as usize..mo[i + 1] as usize];
             lidar::scan(p[i], scene, m, r, op.d_o_max)
         };
-        let write = |(i, (l, nn)): (usize, (&mut [f32; N_SECTORS], &mut Option<NearestObstacle>))| {
-            let s = scan_one(i);
-            *l = s.sectors;
-            *nn = s.nearest;
-        };
+        let write =
+            |(i, (l, nn)): (usize, (&mut [f32; N_SECTORS], &mut Option<NearestObstacle>))| {
+                let s = scan_one(i);
+                *l = s.sectors;
+                *nn = s.nearest;
+            };
         if self.parallel {
-            self.lidar.par_iter_mut().zip(self.nearest.par_iter_mut()).enumerate().for_each(write);
+            self.lidar
+                .par_iter_mut()
+                .zip(self.nearest.par_iter_mut())
+                .enumerate()
+                .for_each(write);
         } else {
-            self.lidar.iter_mut().zip(self.nearest.iter_mut()).enumerate().for_each(write);
+            self.lidar
+                .iter_mut()
+                .zip(self.nearest.iter_mut())
+                .enumerate()
+                .for_each(write);
         }
 
         // Contact onsets. A robot touching an obstacle (nearest point closer than its radius)
@@ -333,9 +369,16 @@ impl World {
         let (g, p, v) = (&self.params.grf, &self.p, &self.v);
         for i in 0..n {
             let f = self.flock[i] as usize;
-            self.unary[i] =
-                energy::unary(p[i], v[i], self.a[i], self.target_now[f], self.nearest[i].as_ref(), g, &op)
-                    .total();
+            self.unary[i] = energy::unary(
+                p[i],
+                v[i],
+                self.a[i],
+                self.target_now[f],
+                self.nearest[i].as_ref(),
+                g,
+                &op,
+            )
+            .total();
             let nb = &self.nbr_ids[self.nbr_offsets[i] as usize..self.nbr_offsets[i + 1] as usize];
             self.pair_sums[i] = energy::pairwise_sum(
                 p[i],
@@ -354,12 +397,19 @@ impl World {
         }
         if self.step > 0 {
             for i in 0..n {
-                let nb = &self.nbr_ids[self.nbr_offsets[i] as usize..self.nbr_offsets[i + 1] as usize];
+                let nb =
+                    &self.nbr_ids[self.nbr_offsets[i] as usize..self.nbr_offsets[i + 1] as usize];
                 let f = self.flock[i] as usize;
-                self.metrics.robot(i, p[i], v[i], self.target_now[f].0, nb.iter().map(|&j| v[j as usize]));
+                self.metrics.robot(
+                    i,
+                    p[i],
+                    v[i],
+                    self.target_now[f].0,
+                    nb.iter().map(|&j| v[j as usize]),
+                );
                 self.metrics.control(self.a[i]);
             }
-            self.metrics.end_step(count_clusters(&self.nbr_offsets, &self.nbr_ids));
+            self.metrics.end_step();
         }
     }
 }

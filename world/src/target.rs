@@ -25,8 +25,16 @@ pub enum TargetSpec {
 /// A target ready to be evaluated at any time.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Target {
-    Line { start: Vec2, velocity: Vec2 },
-    Path { points: Vec<Vec2>, cumulative: Vec<f32>, speed: f32, closed: bool },
+    Line {
+        start: Vec2,
+        velocity: Vec2,
+    },
+    Path {
+        points: Vec<Vec2>,
+        cumulative: Vec<f32>,
+        speed: f32,
+        closed: bool,
+    },
 }
 
 impl Target {
@@ -37,9 +45,17 @@ impl Target {
                 if !s.is_finite() || !v.is_finite() {
                     return Err("target.start and target.velocity must be finite".into());
                 }
-                Ok(Target::Line { start: s, velocity: v })
+                Ok(Target::Line {
+                    start: s,
+                    velocity: v,
+                })
             }
-            TargetSpec::Path { waypoints, speed, period, closed } => {
+            TargetSpec::Path {
+                waypoints,
+                speed,
+                period,
+                closed,
+            } => {
                 let mut points: Vec<Vec2> = waypoints.iter().map(|&p| Vec2::from(p)).collect();
                 if points.len() < 2 {
                     return Err("target.waypoints needs at least 2 points".into());
@@ -68,7 +84,12 @@ impl Target {
                 if !speed.is_finite() || speed < 0.0 {
                     return Err(format!("target.speed must be finite and ≥ 0, got {speed}"));
                 }
-                Ok(Target::Path { points, cumulative, speed, closed: *closed })
+                Ok(Target::Path {
+                    points,
+                    cumulative,
+                    speed,
+                    closed: *closed,
+                })
             }
         }
     }
@@ -77,7 +98,12 @@ impl Target {
     pub fn at(&self, t: f32) -> (Vec2, Vec2) {
         match self {
             Target::Line { start, velocity } => (*start + *velocity * t, *velocity),
-            Target::Path { points, cumulative, speed, closed } => {
+            Target::Path {
+                points,
+                cumulative,
+                speed,
+                closed,
+            } => {
                 let length = *cumulative.last().unwrap();
                 let mut s = speed * t;
                 if *closed {
@@ -85,7 +111,10 @@ impl Target {
                 } else if s >= length {
                     return (*points.last().unwrap(), Vec2::ZERO);
                 }
-                let seg = cumulative.partition_point(|&c| c <= s).clamp(1, points.len() - 1) - 1;
+                let seg = cumulative
+                    .partition_point(|&c| c <= s)
+                    .clamp(1, points.len() - 1)
+                    - 1;
                 let dir = (points[seg + 1] - points[seg]).normalize();
                 (points[seg] + dir * (s - cumulative[seg]), dir * *speed)
             }
@@ -99,7 +128,11 @@ mod tests {
 
     #[test]
     fn line_moves_at_constant_velocity() {
-        let t = Target::new(&TargetSpec::Line { start: [1.0, 2.0], velocity: [0.5, 0.0] }).unwrap();
+        let t = Target::new(&TargetSpec::Line {
+            start: [1.0, 2.0],
+            velocity: [0.5, 0.0],
+        })
+        .unwrap();
         assert_eq!(t.at(2.0), (Vec2::new(2.0, 2.0), Vec2::new(0.5, 0.0)));
     }
 
