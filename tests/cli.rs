@@ -3,12 +3,19 @@
 use std::process::{Command, Output};
 
 fn murmur(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_murmur")).args(args).output().expect("murmur runs")
+    Command::new(env!("CARGO_BIN_EXE_murmur"))
+        .args(args)
+        .output()
+        .expect("murmur runs")
 }
 
 fn json(args: &[&str]) -> serde_json::Value {
     let out = murmur(args);
-    assert!(out.status.success(), "murmur {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "murmur {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).expect("stdout is one JSON object")
 }
 
@@ -18,16 +25,47 @@ fn fails_with(args: &[&str], needle: &str) {
     let out = murmur(args);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "murmur {args:?} should fail");
-    assert_eq!(err.trim_end().lines().count(), 1, "one line expected, got:\n{err}");
+    assert_eq!(
+        err.trim_end().lines().count(),
+        1,
+        "one line expected, got:\n{err}"
+    );
     assert!(err.contains(needle), "`{needle}` not in: {err}");
-    assert!(!err.contains("panicked") && !err.contains("internal error"), "{err}");
+    assert!(
+        !err.contains("panicked") && !err.contains("internal error"),
+        "{err}"
+    );
 }
 
 #[test]
 fn run_json_has_the_promised_fields_and_is_deterministic() {
-    let args = ["run", "--scenario", "paper-grid", "--robots", "30", "--obstacles", "30", "--seed", "1", "--steps", "120", "--json"];
+    let args = [
+        "run",
+        "--scenario",
+        "paper-grid",
+        "--robots",
+        "30",
+        "--obstacles",
+        "30",
+        "--seed",
+        "1",
+        "--steps",
+        "120",
+        "--json",
+    ];
     let a = json(&args);
-    for key in ["robots", "steps", "seed", "policy", "success_rate", "order", "tracking", "collisions", "min_distance", "trajectory_hash"] {
+    for key in [
+        "robots",
+        "steps",
+        "seed",
+        "policy",
+        "success_rate",
+        "order",
+        "tracking",
+        "collisions",
+        "min_distance",
+        "trajectory_hash",
+    ] {
         assert!(a.get(key).is_some(), "missing `{key}` in {a}");
     }
     assert_eq!(a["robots"], 30);
@@ -46,7 +84,16 @@ fn olfati_saber_flocks_on_the_small_paper_grid() {
     // Behaviour, not timing: with 10 robots and 10 obstacles the flock is ordered, safe and
     // stays near its moving target.
     for seed in ["1", "2"] {
-        let r = json(&["run", "--robots", "10", "--obstacles", "10", "--seed", seed, "--json"]);
+        let r = json(&[
+            "run",
+            "--robots",
+            "10",
+            "--obstacles",
+            "10",
+            "--seed",
+            seed,
+            "--json",
+        ]);
         let order = r["order"].as_f64().unwrap();
         let tracking = r["final_tracking"].as_f64().unwrap();
         assert!(order > 0.8, "seed {seed}: order {order}");
@@ -61,7 +108,16 @@ fn every_builtin_scenario_runs() {
         let r = json(&["run", "--scenario", s, "--steps", "20", "--json"]);
         assert_eq!(r["scenario"], s);
     }
-    let r = json(&["run", "--scenario", "crossing", "--robots", "12", "--steps", "20", "--json"]);
+    let r = json(&[
+        "run",
+        "--scenario",
+        "crossing",
+        "--robots",
+        "12",
+        "--steps",
+        "20",
+        "--json",
+    ]);
     assert_eq!(r["robots"], 24);
 }
 
@@ -70,35 +126,84 @@ fn human_summary_is_readable() {
     let out = murmur(&["run", "--robots", "5", "--obstacles", "3", "--steps", "10"]);
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("success rate") && text.contains("trajectory hash"), "{text}");
+    assert!(
+        text.contains("success rate") && text.contains("trajectory hash"),
+        "{text}"
+    );
 }
 
 #[test]
 fn bad_input_is_one_line_and_non_zero() {
     fails_with(&["run", "--scenario", "nowhere"], "unknown scenario");
-    fails_with(&["run", "--policy", "telepathy"], "unknown policy `telepathy`");
+    fails_with(
+        &["run", "--policy", "telepathy"],
+        "unknown policy `telepathy`",
+    );
     fails_with(&["run", "--robots", "0"], "--robots must be in 1..=");
-    fails_with(&["run", "--robots", "100000000"], "--robots must be in 1..=");
-    fails_with(&["run", "--obstacles", "100000000"], "--obstacles must be in 0..=");
+    fails_with(
+        &["run", "--robots", "100000000"],
+        "--robots must be in 1..=",
+    );
+    fails_with(
+        &["run", "--obstacles", "100000000"],
+        "--obstacles must be in 0..=",
+    );
     fails_with(&["run", "--steps", "0"], "--steps must be in 1..=");
-    fails_with(&["run", "--scenario", "course", "--obstacles", "3"], "no random obstacles");
+    fails_with(
+        &["run", "--scenario", "course", "--obstacles", "3"],
+        "no random obstacles",
+    );
     // Too many obstacles to place: a clear message, not a hang.
-    fails_with(&["run", "--robots", "10", "--obstacles", "5000"], "could not place");
-    fails_with(&["run", "--scenario", "/nonexistent/x.toml"], "/nonexistent/x.toml: cannot read");
+    fails_with(
+        &["run", "--robots", "10", "--obstacles", "5000"],
+        "could not place",
+    );
+    fails_with(
+        &["run", "--scenario", "/nonexistent/x.toml"],
+        "/nonexistent/x.toml: cannot read",
+    );
 }
 
 #[test]
 fn bad_scenario_files_name_file_line_and_field() {
     let dir = std::env::temp_dir().join(format!("murmur-cli-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let good = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/paper-grid.toml")).unwrap();
+    let good = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenarios/paper-grid.toml"
+    ))
+    .unwrap();
     let cases = [
-        ("syntax.toml", good.replacen("steps = 500", "steps = = 500", 1), "line "),
-        ("type.toml", good.replacen("steps = 500", "steps = \"long\"", 1), "steps"),
-        ("unknown.toml", good.replacen("steps = 500", "steps = 500\nspeed = 2", 1), "unknown field `speed`"),
-        ("nan.toml", good.replacen("jitter = 0.1", "jitter = nan", 1), "flocks[0].spawn.jitter"),
-        ("negative.toml", good.replacen("count = 30", "count = -3", 1), "line "),
-        ("radius.toml", good.replacen("radius = [0.2, 0.5]", "radius = [0.5, 0.2]", 1), "obstacles.random.radius"),
+        (
+            "syntax.toml",
+            good.replacen("steps = 500", "steps = = 500", 1),
+            "line ",
+        ),
+        (
+            "type.toml",
+            good.replacen("steps = 500", "steps = \"long\"", 1),
+            "steps",
+        ),
+        (
+            "unknown.toml",
+            good.replacen("steps = 500", "steps = 500\nspeed = 2", 1),
+            "unknown field `speed`",
+        ),
+        (
+            "nan.toml",
+            good.replacen("jitter = 0.1", "jitter = nan", 1),
+            "flocks[0].spawn.jitter",
+        ),
+        (
+            "negative.toml",
+            good.replacen("count = 30", "count = -3", 1),
+            "line ",
+        ),
+        (
+            "radius.toml",
+            good.replacen("radius = [0.2, 0.5]", "radius = [0.5, 0.2]", 1),
+            "obstacles.random.radius",
+        ),
     ];
     for (name, text, needle) in cases {
         assert_ne!(text, good, "{name}: the edit did not apply");

@@ -140,17 +140,8 @@ pub fn combine(unary_i: &[f32], pair_sums: &[(f32, usize)], out: &mut Energies) 
 mod tests {
     use super::*;
 
-    const G: GrfParams = GrfParams {
-        c_p1: 0.03,
-        c_p2: 1.5,
-        c_v: 0.001,
-        c_k: 0.02,
-        c_c: 0.00001,
-        c_t1: 0.005,
-        c_t2: 3.0,
-        c_o1: 0.03,
-        c_o2: 2.0,
-    };
+    /// The paper's coefficients (the defaults).
+    const G: GrfParams = GrfParams::PAPER;
 
     fn o() -> OpenParams {
         OpenParams::default()

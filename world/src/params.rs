@@ -65,19 +65,24 @@ pub struct GrfParams {
     pub c_o2: f32,
 }
 
+impl GrfParams {
+    /// The paper's training parameters (§V-A).
+    pub const PAPER: GrfParams = GrfParams {
+        c_p1: 0.03,
+        c_p2: 1.5,
+        c_v: 0.001,
+        c_k: 0.02,
+        c_c: 0.00001,
+        c_t1: 0.005,
+        c_t2: 3.0,
+        c_o1: 0.03,
+        c_o2: 2.0,
+    };
+}
+
 impl Default for GrfParams {
     fn default() -> Self {
-        Self {
-            c_p1: 0.03,
-            c_p2: 1.5,
-            c_v: 0.001,
-            c_k: 0.02,
-            c_c: 0.00001,
-            c_t1: 0.005,
-            c_t2: 3.0,
-            c_o1: 0.03,
-            c_o2: 2.0,
-        }
+        Self::PAPER
     }
 }
 
