@@ -42,7 +42,7 @@ fn time_world(iters: u64, parallel: bool) -> Duration {
         for _ in 0..steps {
             let targets = w.targets();
             for (i, a) in acc.iter_mut().enumerate() {
-                *a = targets[w.flocks()[i] as usize].1 - w.velocities()[i];
+                *a = targets[w.flocks()[i] as usize].v - w.velocities()[i];
             }
             w.step(std::hint::black_box(&acc));
         }

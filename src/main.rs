@@ -1,6 +1,7 @@
 //! `murmur`: the command-line front end. Thin: parse, wire, print.
 
 mod run;
+mod swarm;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -20,6 +21,12 @@ struct Cli {
 enum Command {
     /// Run a scenario in-process and print its metrics.
     Run(run::RunArgs),
+    /// Run the world and one process per robot over the swarm runtime, supervised.
+    Launch(swarm::LaunchArgs),
+    /// The world process of a swarm run (started by `launch`, or by hand).
+    World(swarm::WorldArgs),
+    /// One robot's agent process of a swarm run (started by `launch`, or by hand).
+    Agent(swarm::AgentArgs),
 }
 
 fn main() -> ExitCode {
@@ -47,6 +54,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Run(args) => run::run(args),
+        Command::Launch(args) => swarm::launch(args),
+        Command::World(args) => swarm::world(args),
+        Command::Agent(args) => swarm::agent(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

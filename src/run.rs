@@ -4,9 +4,9 @@ use anyhow::{anyhow, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use murmur_policies::{Rollout, DEFAULT_POLICY};
-use murmur_world::{Overrides, Scenario};
-use serde::Serialize;
-use std::time::Instant;
+use murmur_world::{Overrides, Scenario, World};
+use serde::{Deserialize, Serialize};
+use std::time::{Duration, Instant};
 
 /// Scenario selection shared by every command that builds a world.
 #[derive(Args, Clone, Debug)]
@@ -32,6 +32,33 @@ pub struct ScenarioArgs {
 }
 
 impl ScenarioArgs {
+    /// Fingerprint of everything that determines a run's trajectory, so an agent started
+    /// with other settings than its world refuses to run instead of silently diverging.
+    pub fn config_hash(&self) -> Result<u32> {
+        let text = Scenario::load(&self.scenario).map(|s| format!("{s:?}"))?;
+        let key = format!(
+            "{text}|{:?}|{:?}|{}|{:?}|{}",
+            self.robots, self.obstacles, self.seed, self.steps, self.policy
+        );
+        // FNV-1a 32.
+        Ok(key.bytes().fold(0x811c_9dc5u32, |h, b| (h ^ b as u32).wrapping_mul(0x0100_0193)))
+    }
+
+    /// The same flags, to hand to a child process.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut a = vec!["--scenario".into(), self.scenario.clone(), "--seed".into(), self.seed.to_string()];
+        a.extend(["--policy".into(), self.policy.clone()]);
+        for (flag, v) in [("--robots", self.robots), ("--obstacles", self.obstacles)] {
+            if let Some(v) = v {
+                a.extend([flag.into(), v.to_string()]);
+            }
+        }
+        if let Some(s) = self.steps {
+            a.extend(["--steps".into(), s.to_string()]);
+        }
+        a
+    }
+
     /// The scenario with the overrides applied; errors name the file, field or flag.
     pub fn scenario(&self) -> Result<Scenario> {
         let mut s = Scenario::load(&self.scenario)?;
@@ -54,95 +81,119 @@ pub struct RunArgs {
     pub json: bool,
 }
 
-#[derive(Serialize)]
-struct RunReport {
-    scenario: String,
-    robots: usize,
-    obstacles: usize,
-    steps: u64,
-    seed: u64,
-    policy: String,
-    success_rate: f64,
-    order: f64,
-    tracking: f64,
-    final_order: f64,
-    final_tracking: f64,
-    collisions: u64,
-    min_distance: Option<f64>,
-    clusters: usize,
-    control_effort: f64,
-    trajectory_hash: String,
-    decide_us_per_robot: f64,
-    wall_s: f64,
+/// The result of a run, in-process or through the swarm runtime.
+#[derive(Serialize, Deserialize, Debug, Clone)]
+pub struct RunReport {
+    pub scenario: String,
+    pub robots: usize,
+    pub obstacles: usize,
+    pub steps: u64,
+    pub seed: u64,
+    pub policy: String,
+    pub success_rate: f64,
+    pub order: f64,
+    pub tracking: f64,
+    pub final_order: f64,
+    pub final_tracking: f64,
+    pub collisions: u64,
+    pub min_distance: Option<f64>,
+    pub clusters: usize,
+    pub control_effort: f64,
+    pub trajectory_hash: String,
+    /// In-process runs: mean decision time per robot.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub decide_us_per_robot: Option<f64>,
+    pub wall_s: f64,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub transport: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub mode: Option<String>,
+    /// Swarm runs: time until every agent was connected.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub startup_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub latency_us: Option<serde_json::Value>,
+}
+
+impl RunReport {
+    /// The metrics part, from a finished world.
+    pub fn from_world(scenario: &Scenario, args: &ScenarioArgs, w: &World, wall: Duration) -> Self {
+        let m = w.metrics();
+        RunReport {
+            scenario: scenario.name.clone(),
+            robots: m.robots,
+            obstacles: w.scene().obstacles.len(),
+            steps: m.steps,
+            seed: args.seed,
+            policy: args.policy.clone(),
+            success_rate: m.success_rate,
+            order: m.order,
+            tracking: m.tracking,
+            final_order: m.final_order,
+            final_tracking: m.final_tracking,
+            collisions: m.collisions,
+            min_distance: m.min_distance,
+            clusters: m.clusters,
+            control_effort: m.control_effort,
+            trajectory_hash: w.trajectory_hash().hex(),
+            decide_us_per_robot: None,
+            wall_s: wall.as_secs_f64(),
+            transport: None,
+            mode: None,
+            startup_s: None,
+            latency_us: None,
+        }
+    }
+
+    /// `--json`: one object on stdout; otherwise the readable summary.
+    pub fn print(&self, json: bool) -> Result<()> {
+        if json {
+            println!("{}", serde_json::to_string(self)?);
+        } else {
+            print_summary(self);
+        }
+        Ok(())
+    }
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn step_bar(what: &str, steps: u64) -> ProgressBar {
+    ProgressBar::new(steps).with_style(
+        ProgressStyle::with_template(&format!("{{spinner}} {what} {{pos}}/{{len}} steps [{{elapsed_precise}}] {{wide_bar}} {{eta}}"))
+            .expect("static template"),
+    )
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
     let a = &args.scenario;
     let scenario = a.scenario()?;
     let world = scenario.build(a.seed)?;
-    let obstacles = world.scene().obstacles.len();
-    let mut rollout =
-        Rollout::new(world, &a.policy, a.seed).map_err(|e| anyhow!("--policy: {e}"))?;
-    tracing::info!(scenario = %scenario.name, robots = scenario.robots(), obstacles, "run");
-
-    let bar = ProgressBar::new(scenario.steps).with_style(
-        ProgressStyle::with_template(
-            "{spinner} run {pos}/{len} steps [{elapsed_precise}] {wide_bar} {eta}",
-        )
-        .expect("static template"),
-    );
+    let mut rollout = Rollout::new(world, &a.policy, a.seed).map_err(|e| anyhow!("--policy: {e}"))?;
+    tracing::info!(scenario = %scenario.name, robots = scenario.robots(), "run");
+    let bar = step_bar("run", scenario.steps);
     let start = Instant::now();
     for _ in 0..scenario.steps {
         rollout.step();
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let wall = start.elapsed();
-
-    let w = rollout.world();
-    let m = w.metrics();
-    let report = RunReport {
-        scenario: scenario.name.clone(),
-        robots: m.robots,
-        obstacles,
-        steps: m.steps,
-        seed: a.seed,
-        policy: a.policy.clone(),
-        success_rate: m.success_rate,
-        order: m.order,
-        tracking: m.tracking,
-        final_order: m.final_order,
-        final_tracking: m.final_tracking,
-        collisions: m.collisions,
-        min_distance: m.min_distance,
-        clusters: m.clusters,
-        control_effort: m.control_effort,
-        trajectory_hash: w.trajectory_hash().hex(),
-        decide_us_per_robot: rollout.mean_decide_time().as_secs_f64() * 1e6,
-        wall_s: wall.as_secs_f64(),
-    };
-    if args.json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        print_summary(&report);
-    }
-    Ok(())
+    let mut report = RunReport::from_world(&scenario, a, rollout.world(), start.elapsed());
+    report.decide_us_per_robot = Some(rollout.mean_decide_time().as_secs_f64() * 1e6);
+    report.print(args.json)
 }
 
 fn print_summary(r: &RunReport) {
+    let how = match (&r.transport, &r.mode) {
+        (Some(t), Some(m)) => format!("murmur launch ({t}, {m})"),
+        _ => "murmur run".to_string(),
+    };
     println!(
-        "murmur run: {} — {} robots, {} obstacles, {} steps, seed {}, policy {}",
+        "{how}: {} — {} robots, {} obstacles, {} steps, seed {}, policy {}",
         r.scenario, r.robots, r.obstacles, r.steps, r.seed, r.policy
     );
     println!("  success rate Φs   {:.3}", r.success_rate);
-    println!(
-        "  order Φo          {:.3} (final {:.3})",
-        r.order, r.final_order
-    );
-    println!(
-        "  tracking Φt       {:.3} m (final {:.3} m)",
-        r.tracking, r.final_tracking
-    );
+    println!("  order Φo          {:.3} (final {:.3})", r.order, r.final_order);
+    println!("  tracking Φt       {:.3} m (final {:.3} m)", r.tracking, r.final_tracking);
     println!("  collisions        {}", r.collisions);
     match r.min_distance {
         Some(d) => println!("  min distance      {d:.3} m"),
@@ -150,10 +201,27 @@ fn print_summary(r: &RunReport) {
     }
     println!("  clusters          {}", r.clusters);
     println!("  control effort    {:.3} m/s²", r.control_effort);
-    println!(
-        "  decide            {:.2} µs per robot",
-        r.decide_us_per_robot
-    );
+    if let Some(d) = r.decide_us_per_robot {
+        println!("  decide            {d:.2} µs per robot");
+    }
+    if let Some(lat) = &r.latency_us {
+        println!("  latency (µs)      p50      p90      p99    p99.9      max");
+        for stage in ["to_agent", "decide", "to_world", "step"] {
+            let s = &lat[stage];
+            let f = |k: &str| s[k].as_f64().unwrap_or(f64::NAN);
+            println!(
+                "    {stage:<10} {:>9.1}{:>9.1}{:>9.1}{:>9.1}{:>9.1}",
+                f("p50"),
+                f("p90"),
+                f("p99"),
+                f("p999"),
+                f("max")
+            );
+        }
+    }
+    if let Some(s) = r.startup_s {
+        println!("  startup           {s:.3} s");
+    }
     println!("  wall time         {:.3} s", r.wall_s);
     println!("  trajectory hash   {}", r.trajectory_hash);
 }

@@ -1,3 +1,162 @@
-//! murmur-agents: the per-robot agent node (receive a frame, build the observation, call the
-//! shared decision function of `murmur-policies`, publish distribution and command). Lands with
-//! the runtime issue; until then this crate only fixes its place in the dependency graph.
+//! murmur-agents: the per-robot agent node.
+//!
+//! Each step the agent takes the world's frame (in place, from shared memory for iceoryx2),
+//! builds its own observation with the same [`Observation::build`] as the in-process
+//! simulator, reads its neighbours' distributions of the previous step from their own
+//! services, calls the same [`murmur_policies::decide`], publishes its new distribution and
+//! sends its command. Given the same seed this reproduces the in-process run bit for bit.
+
+use murmur_policies::{decide, make, policy_rng, Policy, PolicyRng};
+use murmur_runtime::clock::monotonic_ns;
+use murmur_runtime::msg::{Command, DistMsg, FrameLayout, MSG_VERSION};
+use murmur_runtime::world_node::HELLO_STEP;
+use murmur_runtime::AgentPort;
+use murmur_world::action::{self, ActionDist};
+use murmur_world::observation::{is_neighbor, neighbors_into};
+use murmur_world::{Observation, WorldParams};
+use std::time::Duration;
+
+/// What an agent needs to know about its run.
+#[derive(Clone, Debug)]
+pub struct AgentOptions {
+    pub id: u32,
+    /// Robots in the run (must match the world's frames).
+    pub n_robots: usize,
+    /// Fingerprint of the run configuration (must match the world's frames).
+    pub config_hash: u32,
+    pub params: WorldParams,
+    pub policy: String,
+    pub seed: u64,
+    /// Give up if no frame arrives for this long (no world, or the world died).
+    pub frame_timeout: Duration,
+    /// The transport delivers distributions by push (uds, threads): tell it the peers.
+    pub push_peers: bool,
+}
+
+/// What an agent did.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct AgentSummary {
+    pub steps: u64,
+    /// Neighbour distributions that were not there when needed (uniform used instead).
+    /// Always 0 in a healthy lock-step run.
+    pub missing_dists: u64,
+}
+
+/// Robots that may be robot `i`'s neighbours at the next step: same flock within
+/// d_in + 2·v_max·dt (+5 cm), since two robots close by at most 2·v_max·dt per step.
+fn push_peers(view: &murmur_world::StateView, i: usize, params: &WorldParams, out: &mut Vec<u32>) {
+    let reach = params.open.d_in + 2.0 * params.physics.v_max * params.physics.dt + 0.05;
+    out.clear();
+    out.extend((0..view.p.len()).filter(|&j| is_neighbor(view, i, j, reach)).map(|j| j as u32));
+}
+
+/// Run one agent until the world says the run is over.
+pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentSummary, String> {
+    let mut policy: Box<dyn Policy> = make(&opts.policy, &opts.params)?;
+    let mut rng: PolicyRng = policy_rng(opts.seed, opts.id);
+    let i = opts.id as usize;
+    let mut obs = Observation::default();
+    let mut nbrs: Vec<u32> = Vec::new();
+    let mut peers: Vec<u32> = Vec::new();
+    let mut dists: Vec<ActionDist> = Vec::new();
+    let mut summary = AgentSummary::default();
+
+    let hello = Command { version: MSG_VERSION, robot: opts.id, step: HELLO_STEP, ..Default::default() };
+    // Until the first frame comes, say hello every 50 ms: the world may not be listening yet
+    // (messages sent before its subscriber exists are not kept).
+    let mut first = true;
+    let mut waited = Duration::ZERO;
+    loop {
+        let mut step = 0u64;
+        let mut shutdown = false;
+        let mut frame_stamp = 0u64;
+        let mut recv_ns = 0u64;
+        let mut bad: Option<String> = None;
+        if first {
+            port.send_command(&hello)?;
+        }
+        let timeout = if first { Duration::from_millis(50) } else { opts.frame_timeout };
+        let got = port.recv_frame(timeout, &mut |h, words| {
+            recv_ns = monotonic_ns();
+            if h.shutdown != 0 {
+                shutdown = true;
+                return;
+            }
+            if h.version != MSG_VERSION || h.config_hash != opts.config_hash || h.n_robots as usize != opts.n_robots {
+                bad = Some(format!(
+                    "the world's frames do not match this agent (version {} vs {MSG_VERSION}, config {:08x} vs {:08x}, \
+                     robots {} vs {}): start it with the world's scenario, seed and policy",
+                    h.version, h.config_hash, opts.config_hash, h.n_robots, opts.n_robots
+                ));
+                return;
+            }
+            let layout = FrameLayout::new(h.n_robots as usize, h.n_flocks as usize);
+            let view = match layout.view(words) {
+                Ok(v) => v,
+                Err(e) => {
+                    bad = Some(e);
+                    return;
+                }
+            };
+            step = h.step;
+            frame_stamp = h.stamp_ns;
+            neighbors_into(&view, None, i, opts.params.open.d_in, &mut nbrs);
+            obs.build(&view, i, &nbrs);
+            if opts.push_peers {
+                push_peers(&view, i, &opts.params, &mut peers);
+            }
+        })?;
+        if !got && first && waited < opts.frame_timeout {
+            waited += timeout;
+            continue;
+        }
+        first = false;
+        if !got {
+            return Err(format!(
+                "robot {}: no frame from the world for {:.1} s (is `murmur world` running with the same --run?)",
+                opts.id,
+                opts.frame_timeout.as_secs_f64()
+            ));
+        }
+        if let Some(e) = bad {
+            return Err(format!("robot {}: {e}", opts.id));
+        }
+        if shutdown {
+            return Ok(summary);
+        }
+        // Neighbours' distributions of the previous step (uniform before the first).
+        dists.clear();
+        for nb in &obs.neighbors {
+            let d = if step == 0 {
+                None
+            } else {
+                port.read_dist(nb.id, step - 1)?
+            };
+            match d {
+                Some(m) => dists.push(m.probs),
+                None => {
+                    if step > 0 {
+                        summary.missing_dists += 1;
+                    }
+                    dists.push(action::uniform());
+                }
+            }
+        }
+        let refs: Vec<&ActionDist> = dists.iter().collect();
+        let d = decide(policy.as_mut(), &obs, &refs, &mut rng, opts.params.physics.a_max);
+        let decided_ns = monotonic_ns();
+        let msg = DistMsg { version: MSG_VERSION, robot: opts.id, step, stamp_ns: decided_ns, probs: d.dist };
+        port.publish_dist(&msg, &peers)?;
+        port.send_command(&Command {
+            version: MSG_VERSION,
+            robot: opts.id,
+            step,
+            accel: d.accel.into(),
+            frame_stamp_ns: frame_stamp,
+            recv_ns,
+            decided_ns,
+            sent_ns: 0,
+        })?;
+        summary.steps += 1;
+    }
+}

@@ -1,5 +1,12 @@
-//! murmur-runtime: messages, transports, the world node, clocks and latency measurement.
-//!
-//! It knows nothing of policies. The iceoryx2 transport, the message layouts and the world
-//! node land with the runtime issue; until then this crate only fixes its place in the
-//! dependency graph (`world <- runtime <- agents`).
+//! murmur-runtime: the swarm runtime. Messages, transports, the world node, clocks and
+//! latency measurement. It knows nothing of policies: agents plug their decision in through
+//! the `agents` crate.
+
+pub mod clock;
+pub mod latency;
+pub mod msg;
+pub mod transport;
+
+pub use transport::{AgentPort, TransportKind, Wait, WorldPort};
+pub mod world_node;
+pub mod supervise;

@@ -26,7 +26,7 @@ pub use action::{ActionDist, N_ACTIONS};
 pub use glam::Vec2;
 pub use lidar::N_SECTORS;
 pub use metrics::Metrics;
-pub use observation::{Neighbor, Observation, StateView};
+pub use observation::{Neighbor, Observation, StateView, TargetState};
 pub use params::WorldParams;
 pub use scenario::{Overrides, Scenario, ScenarioError};
 pub use sim::{RobotInit, World};

@@ -40,16 +40,33 @@ pub struct Observation {
     pub stopped: bool,
 }
 
-/// Read-only view of a swarm state, as the simulator holds it or as a frame carries it.
+/// Status bit: the robot is stopped after touching an obstacle.
+pub const STATUS_STOPPED: u8 = 1;
+/// Status bit: the robot has collided at least once this episode.
+pub const STATUS_COLLIDED: u8 = 2;
+/// Status bit: the robot's controller is gone (set by the swarm runtime, never by the world).
+pub const STATUS_FAILED: u8 = 4;
+
+/// A flock's desired position p_c and velocity v_c.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct TargetState {
+    pub p: Vec2,
+    pub v: Vec2,
+}
+
+/// Read-only view of a swarm state, as the simulator holds it or as a frame carries it
+/// (the swarm runtime lays its frames out so that these slices borrow shared memory).
 #[derive(Clone, Copy, Debug)]
 pub struct StateView<'a> {
     pub p: &'a [Vec2],
     pub v: &'a [Vec2],
     pub flock: &'a [u16],
-    pub stopped: &'a [bool],
+    /// `STATUS_*` bits per robot.
+    pub status: &'a [u8],
     pub lidar: &'a [[f32; N_SECTORS]],
-    /// (p_c, v_c) of each flock, indexed by flock id.
-    pub targets: &'a [(Vec2, Vec2)],
+    /// Target of each flock, indexed by flock id.
+    pub targets: &'a [TargetState],
 }
 
 /// Is j a neighbour of i? The single definition of N_i: same flock, j ≠ i, |p_j - p_i| ≤ d_in.
@@ -91,7 +108,7 @@ impl Observation {
     pub fn build(&mut self, view: &StateView, i: usize, neighbors: &[u32]) {
         let (p, v) = (view.p[i], view.v[i]);
         let flock = view.flock[i];
-        let (tp, tv) = view.targets[flock as usize];
+        let TargetState { p: tp, v: tv } = view.targets[flock as usize];
         self.id = i as u32;
         self.flock = flock;
         self.p = p;
@@ -99,7 +116,7 @@ impl Observation {
         self.target_p = tp;
         self.target_v = tv;
         self.lidar = view.lidar[i];
-        self.stopped = view.stopped[i];
+        self.stopped = view.status[i] & STATUS_STOPPED != 0;
         self.neighbors.clear();
         self.neighbors.extend(neighbors.iter().map(|&j| Neighbor {
             id: j,

@@ -11,7 +11,7 @@ use crate::grid::Grid;
 use crate::hash::TrajectoryHash;
 use crate::lidar::{self, NearestObstacle, N_SECTORS};
 use crate::metrics::{count_clusters, Metrics, MetricsAccumulator};
-use crate::observation::{Observation, StateView};
+use crate::observation::{Observation, StateView, TargetState, STATUS_COLLIDED, STATUS_STOPPED};
 use crate::obstacle::{Arena, StaticScene};
 use crate::params::WorldParams;
 use crate::target::Target;
@@ -46,10 +46,10 @@ pub struct World {
     a: Vec<Vec2>,
     flock: Vec<u16>,
     stop_left: Vec<u32>,
-    stopped: Vec<bool>,
+    status: Vec<u8>,
     in_obstacle_contact: Vec<bool>,
     // Sensing of the current state.
-    target_now: Vec<(Vec2, Vec2)>,
+    target_now: Vec<TargetState>,
     grid: Grid,
     nbr_offsets: Vec<u32>,
     nbr_ids: Vec<u32>,
@@ -107,7 +107,7 @@ impl World {
             a: vec![Vec2::ZERO; n],
             flock: robots.iter().map(|r| r.flock).collect(),
             stop_left: vec![0; n],
-            stopped: vec![false; n],
+            status: vec![0; n],
             in_obstacle_contact: vec![false; n],
             target_now: Vec::new(),
             grid: Grid::default(),
@@ -169,8 +169,8 @@ impl World {
     pub fn num_flocks(&self) -> usize {
         self.targets.len()
     }
-    /// (p_c, v_c) of each flock now.
-    pub fn targets(&self) -> &[(Vec2, Vec2)] {
+    /// Target (p_c, v_c) of each flock now.
+    pub fn targets(&self) -> &[TargetState] {
         &self.target_now
     }
     pub fn lidar(&self) -> &[[f32; N_SECTORS]] {
@@ -181,7 +181,11 @@ impl World {
     }
     /// Robot i is stopped after touching an obstacle.
     pub fn is_stopped(&self, i: usize) -> bool {
-        self.stopped[i]
+        self.status[i] & STATUS_STOPPED != 0
+    }
+    /// `STATUS_*` bits of every robot.
+    pub fn status(&self) -> &[u8] {
+        &self.status
     }
     /// The accelerations applied in the last step (after clamping; zero while stopped).
     pub fn applied_accelerations(&self) -> &[Vec2] {
@@ -209,7 +213,7 @@ impl World {
             p: &self.p,
             v: &self.v,
             flock: &self.flock,
-            stopped: &self.stopped,
+            status: &self.status,
             lidar: &self.lidar,
             targets: &self.target_now,
         }
@@ -257,8 +261,10 @@ impl World {
         let op = self.params.open;
         let r = ph.radius;
         self.target_now.clear();
-        self.target_now
-            .extend(self.targets.iter().map(|t| t.at(self.time)));
+        self.target_now.extend(self.targets.iter().map(|t| {
+            let (p, v) = t.at(self.time);
+            TargetState { p, v }
+        }));
 
         // One grid query per robot classifies the robots around it: neighbours (same flock,
         // within d_in), movers (other flocks, within LiDAR range of their surface) and
@@ -347,6 +353,7 @@ impl World {
             if touching && !self.in_obstacle_contact[i] {
                 events += 1;
                 self.metrics.collided(i);
+                self.status[i] |= STATUS_COLLIDED;
                 self.stop_left[i] = ph.stop_steps();
                 self.v[i] = Vec2::ZERO;
             }
@@ -359,10 +366,13 @@ impl World {
             }
             self.metrics.collided(i as usize);
             self.metrics.collided(j as usize);
+            self.status[i as usize] |= STATUS_COLLIDED;
+            self.status[j as usize] |= STATUS_COLLIDED;
         }
         self.metrics.collision_events(events);
         for i in 0..n {
-            self.stopped[i] = self.stop_left[i] > 0;
+            self.status[i] = (self.status[i] & !STATUS_STOPPED)
+                | if self.stop_left[i] > 0 { STATUS_STOPPED } else { 0 };
         }
 
         // Energies and rewards of the (post-contact) state with the applied accelerations.
@@ -373,7 +383,7 @@ impl World {
                 p[i],
                 v[i],
                 self.a[i],
-                self.target_now[f],
+                (self.target_now[f].p, self.target_now[f].v),
                 self.nearest[i].as_ref(),
                 g,
                 &op,
@@ -404,7 +414,7 @@ impl World {
                     i,
                     p[i],
                     v[i],
-                    self.target_now[f].0,
+                    self.target_now[f].p,
                     nb.iter().map(|&j| v[j as usize]),
                 );
                 self.metrics.control(self.a[i]);

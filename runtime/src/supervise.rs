@@ -1,0 +1,107 @@
+//! Child processes of a launch: spawned so that they die with their parent, watched, and
+//! always killed and reaped — on success, on failure, on Ctrl-C.
+
+use std::os::unix::process::CommandExt;
+use std::process::{Child, Command, ExitStatus};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// Catch SIGINT and SIGTERM from now on; [`interrupted`] tells whether one came.
+pub fn catch_interrupts() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+pub fn interrupted() -> bool {
+    INTERRUPTED.load(Ordering::SeqCst)
+}
+
+/// Raise the soft open-file limit to the hard limit (every iceoryx2 connection is a file).
+pub fn raise_fd_limit() {
+    // SAFETY: plain getrlimit/setrlimit on a local struct.
+    unsafe {
+        let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+        if libc::getrlimit(libc::RLIMIT_NOFILE, &mut r) == 0 && r.rlim_cur < r.rlim_max {
+            r.rlim_cur = r.rlim_max;
+            libc::setrlimit(libc::RLIMIT_NOFILE, &r);
+        }
+    }
+}
+
+/// A set of children that never outlive the supervisor.
+#[derive(Default)]
+pub struct Supervisor {
+    children: Vec<(String, Child)>,
+}
+
+impl Supervisor {
+    /// Spawn `cmd` as child `name`. The kernel kills it if this process dies (PDEATHSIG), so
+    /// not even a SIGKILL of the launcher leaves orphans.
+    pub fn spawn(&mut self, name: &str, mut cmd: Command) -> Result<&mut Child, String> {
+        // SAFETY: prctl is async-signal-safe and touches no memory of the parent.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                Ok(())
+            });
+        }
+        let child = cmd.spawn().map_err(|e| format!("cannot start {name}: {e}"))?;
+        self.children.push((name.to_string(), child));
+        Ok(&mut self.children.last_mut().expect("just pushed").1)
+    }
+
+    /// The first child (in spawn order) that has exited since the last call, if any.
+    pub fn poll_exited(&mut self) -> Result<Option<(String, ExitStatus)>, String> {
+        for k in 0..self.children.len() {
+            let (name, child) = &mut self.children[k];
+            if let Some(status) = child.try_wait().map_err(|e| format!("wait for {name}: {e}"))? {
+                let (name, _) = self.children.remove(k);
+                return Ok(Some((name, status)));
+            }
+        }
+        Ok(None)
+    }
+
+    /// Wait up to `grace` for every child to exit by itself, then kill the rest; reap all.
+    pub fn finish(&mut self, grace: Duration) {
+        let until = std::time::Instant::now() + grace;
+        while std::time::Instant::now() < until && self.children.iter_mut().any(|(_, c)| matches!(c.try_wait(), Ok(None))) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        self.kill_all();
+    }
+
+    /// Kill and reap every child.
+    pub fn kill_all(&mut self) {
+        for (_, c) in &mut self.children {
+            let _ = c.kill();
+        }
+        for (_, c) in &mut self.children {
+            let _ = c.wait();
+        }
+        self.children.clear();
+    }
+
+    pub fn len(&self) -> usize {
+        self.children.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.children.is_empty()
+    }
+}
+
+impl Drop for Supervisor {
+    fn drop(&mut self) {
+        self.kill_all();
+    }
+}

@@ -1,0 +1,367 @@
+//! The iceoryx2 transport: zero-copy shared memory between processes.
+//!
+//! Services, all under the run's own prefix (`global.prefix`), so two runs never meet:
+//! - `frame` (publish-subscribe, `[u32]` payload + [`FrameHeader`]): the world loans one sample
+//!   per step, writes the frame into it in place, and sends it to every agent at once; buffer 1
+//!   with safe overflow, so a slow or dead agent never blocks the world.
+//! - `frame_ready` (event): wakes the agents.
+//! - `cmd` (publish-subscribe, [`Command`]): every agent publishes, the world subscribes.
+//! - `cmd_ready` (event): wakes the world.
+//! - `agent/{i}/dist` (blackboard, keys 0 and 1 = step parity, value [`DistMsg`]): agent i writes
+//!   its distribution of step k under key k mod 2; a neighbour reads key (k-1) mod 2 at step k
+//!   straight from i's shared memory, no event, no syscall. Lock-step makes this race-free: i
+//!   cannot write step k+1 (the same key) before the world has every command of step k.
+
+use super::{AgentPort, Wait, WorldPort};
+use crate::msg::{Command, DistMsg, FrameHeader};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::reader::{EntryHandle, Reader};
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::writer::EntryHandleMut;
+use iceoryx2::prelude::*;
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+type Svc = ipc::Service;
+
+/// Largest swarm this transport is configured for (service port limits).
+pub const MAX_AGENTS: usize = 1024;
+/// Readers of one agent's distribution (its neighbours, with room for churn).
+const MAX_DIST_READERS: usize = 64;
+/// Distribution readers an agent keeps open (least recently used are dropped).
+const DIST_CACHE: usize = 48;
+
+fn err(what: &str) -> impl Fn(&dyn std::fmt::Debug) -> String + '_ {
+    move |e| format!("iceoryx2: {what}: {e:?}")
+}
+
+/// The iceoryx2 file prefix of run `run_id`.
+pub fn prefix(run_id: &str) -> String {
+    format!("murmur_{run_id}_")
+}
+
+fn config(run_id: &str) -> Result<Config, String> {
+    // iceoryx2 logs to stdout; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
+    set_log_level_from_env_or(LogLevel::Error);
+    // The defaults, not a config file: a run must not depend on the host's iceoryx2.toml.
+    let mut cfg = Config::default();
+    cfg.global.prefix = FileName::new(prefix(run_id).as_bytes()).map_err(|e| err("run id")(&e))?;
+    // Each run has its own prefix and is cleaned as a whole at its end; scanning for dead
+    // nodes at every port creation makes 200 agents start in seconds instead of < 1 s.
+    cfg.global.service.cleanup_dead_nodes_on_open = false;
+    cfg.global.node.cleanup_dead_nodes_on_creation = false;
+    cfg.global.node.cleanup_dead_nodes_on_destruction = false;
+    Ok(cfg)
+}
+
+fn node(run_id: &str, name: &str) -> Result<Node<Svc>, String> {
+    let cfg = config(run_id)?;
+    let name = NodeName::new(name).map_err(|e| err("node name")(&e))?;
+    NodeBuilder::new()
+        .name(&name)
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| err("create node")(&e))
+}
+
+fn service_name(s: &str) -> Result<ServiceName, String> {
+    ServiceName::new(s).map_err(|e| err("service name")(&e))
+}
+
+/// The four services shared by world and agents, opened with identical settings.
+struct Shared {
+    frame: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u32], FrameHeader>,
+    frame_ready: iceoryx2::service::port_factory::event::PortFactory<Svc>,
+    cmd: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, Command, ()>,
+    cmd_ready: iceoryx2::service::port_factory::event::PortFactory<Svc>,
+}
+
+fn check_size(n_robots: usize) -> Result<(), String> {
+    if n_robots > MAX_AGENTS {
+        return Err(format!("{n_robots} robots exceed the iceoryx2 transport's limit of {MAX_AGENTS} agents"));
+    }
+    Ok(())
+}
+
+impl Shared {
+    fn open(node: &Node<Svc>, n_robots: usize) -> Result<Self, String> {
+        check_size(n_robots)?;
+        let ports = n_robots + 4;
+        let frame = node
+            .service_builder(&service_name("frame")?)
+            .publish_subscribe::<[u32]>()
+            .user_header::<FrameHeader>()
+            .max_publishers(1)
+            .max_subscribers(ports)
+            .max_nodes(ports + 1)
+            .history_size(0)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| err("frame service")(&e))?;
+        let frame_ready = node
+            .service_builder(&service_name("frame_ready")?)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(ports)
+            .max_nodes(ports + 1)
+            .open_or_create()
+            .map_err(|e| err("frame_ready service")(&e))?;
+        let cmd = node
+            .service_builder(&service_name("cmd")?)
+            .publish_subscribe::<Command>()
+            .max_publishers(ports)
+            .max_subscribers(2)
+            .max_nodes(ports + 1)
+            .history_size(0)
+            .subscriber_max_buffer_size(4)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| err("cmd service")(&e))?;
+        let cmd_ready = node
+            .service_builder(&service_name("cmd_ready")?)
+            .event()
+            .max_notifiers(ports)
+            .max_listeners(2)
+            .max_nodes(ports + 1)
+            .open_or_create()
+            .map_err(|e| err("cmd_ready service")(&e))?;
+        Ok(Self { frame, frame_ready, cmd, cmd_ready })
+    }
+}
+
+/// The world's end.
+pub struct IpcWorld {
+    _node: Node<Svc>,
+    publisher: Publisher<Svc, [u32], FrameHeader>,
+    notifier: Notifier<Svc>,
+    subscriber: Subscriber<Svc, Command, ()>,
+    listener: Listener<Svc>,
+    wait: Wait,
+}
+
+impl IpcWorld {
+    pub fn new(run_id: &str, n_robots: usize, frame_words: usize, wait: Wait) -> Result<Self, String> {
+        let node = node(run_id, "world")?;
+        let s = Shared::open(&node, n_robots)?;
+        let publisher = s
+            .frame
+            .publisher_builder()
+            .initial_max_slice_len(frame_words)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| err("frame publisher")(&e))?;
+        let notifier = s.frame_ready.notifier_builder().create().map_err(|e| err("frame notifier")(&e))?;
+        let subscriber = s.cmd.subscriber_builder().create().map_err(|e| err("cmd subscriber")(&e))?;
+        let listener = s.cmd_ready.listener_builder().create().map_err(|e| err("cmd listener")(&e))?;
+        Ok(Self { _node: node, publisher, notifier, subscriber, listener, wait })
+    }
+}
+
+impl WorldPort for IpcWorld {
+    fn publish_frame(&mut self, header: &FrameHeader, words: usize, fill: &mut dyn FnMut(&mut [u32])) -> Result<(), String> {
+        let mut sample = self.publisher.loan_slice(words).map_err(|e| err("loan frame")(&e))?;
+        *sample.user_header_mut() = *header;
+        fill(sample.payload_mut());
+        sample.user_header_mut().stamp_ns = crate::clock::monotonic_ns();
+        sample.send().map_err(|e| err("send frame")(&e))?;
+        self.notifier.notify().map_err(|e| err("notify frame")(&e))?;
+        Ok(())
+    }
+
+    fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
+        Ok(self.subscriber.receive().map_err(|e| err("receive command")(&e))?.map(|s| *s))
+    }
+
+    fn wait_command(&mut self, timeout: Duration) -> Result<(), String> {
+        if let Wait::SpinThenBlock(spin) = self.wait {
+            let until = Instant::now() + spin.min(timeout);
+            while Instant::now() < until {
+                if self.subscriber.has_samples().map_err(|e| err("poll commands")(&e))? {
+                    return Ok(());
+                }
+                std::hint::spin_loop();
+            }
+        }
+        self.listener.timed_wait(|_| {}, timeout).map_err(|e| err("wait commands")(&e))?;
+        Ok(())
+    }
+}
+
+/// One neighbour's distribution, opened once and kept while it stays useful.
+struct DistReader {
+    _service: iceoryx2::service::port_factory::blackboard::PortFactory<Svc, u32>,
+    _reader: Reader<Svc, u32>,
+    slots: [EntryHandle<Svc, u32, DistMsg>; 2],
+    last_used: u64,
+}
+
+/// An agent's end.
+pub struct IpcAgent {
+    run_id: String,
+    node: Node<Svc>,
+    subscriber: Subscriber<Svc, [u32], FrameHeader>,
+    listener: Listener<Svc>,
+    publisher: Publisher<Svc, Command, ()>,
+    notifier: Notifier<Svc>,
+    _dist_service: iceoryx2::service::port_factory::blackboard::PortFactory<Svc, u32>,
+    dist_slots: [EntryHandleMut<Svc, u32, DistMsg>; 2],
+    readers: HashMap<u32, DistReader>,
+    last_step: Option<u64>,
+    uses: u64,
+    wait: Wait,
+}
+
+impl IpcAgent {
+    pub fn new(run_id: &str, id: u32, n_robots: usize, wait: Wait) -> Result<Self, String> {
+        let node = node(run_id, &format!("agent-{id}"))?;
+        let s = Shared::open(&node, n_robots)?;
+        let subscriber = s.frame.subscriber_builder().buffer_size(1).create().map_err(|e| err("frame subscriber")(&e))?;
+        let listener = s.frame_ready.listener_builder().create().map_err(|e| err("frame listener")(&e))?;
+        let publisher = s
+            .cmd
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| err("cmd publisher")(&e))?;
+        let notifier = s.cmd_ready.notifier_builder().create().map_err(|e| err("cmd notifier")(&e))?;
+        let dist_service = node
+            .service_builder(&service_name(&format!("agent/{id}/dist"))?)
+            .blackboard_creator::<u32>()
+            .max_readers(MAX_DIST_READERS)
+            .max_nodes(MAX_DIST_READERS + 1)
+            .add::<DistMsg>(0, DistMsg::default())
+            .add::<DistMsg>(1, DistMsg::default())
+            .create()
+            .map_err(|e| err("distribution blackboard")(&e))?;
+        let writer = dist_service.writer_builder().create().map_err(|e| err("distribution writer")(&e))?;
+        let dist_slots = [
+            writer.entry::<DistMsg>(&0).map_err(|e| err("distribution slot")(&e))?,
+            writer.entry::<DistMsg>(&1).map_err(|e| err("distribution slot")(&e))?,
+        ];
+        Ok(Self {
+            run_id: run_id.to_string(),
+            node,
+            subscriber,
+            listener,
+            publisher,
+            notifier,
+            _dist_service: dist_service,
+            dist_slots,
+            readers: HashMap::new(),
+            last_step: None,
+            uses: 0,
+            wait,
+        })
+    }
+
+    fn open_reader(&self, peer: u32) -> Result<DistReader, String> {
+        let service = self
+            .node
+            .service_builder(&service_name(&format!("agent/{peer}/dist"))?)
+            .blackboard_opener::<u32>()
+            .open()
+            .map_err(|e| err(&format!("open agent {peer}'s distribution"))(&e))?;
+        let reader = service.reader_builder().create().map_err(|e| err("distribution reader")(&e))?;
+        let slots = [
+            reader.entry::<DistMsg>(&0).map_err(|e| err("distribution slot")(&e))?,
+            reader.entry::<DistMsg>(&1).map_err(|e| err("distribution slot")(&e))?,
+        ];
+        Ok(DistReader { _service: service, _reader: reader, slots, last_used: 0 })
+    }
+
+    /// The run this agent belongs to.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+}
+
+impl AgentPort for IpcAgent {
+    fn recv_frame(&mut self, timeout: Duration, f: &mut dyn FnMut(&FrameHeader, &[u32])) -> Result<bool, String> {
+        let deadline = Instant::now() + timeout;
+        let spin_until = match self.wait {
+            Wait::SpinThenBlock(d) => Instant::now() + d,
+            Wait::Block => Instant::now(),
+        };
+        loop {
+            while let Some(sample) = self.subscriber.receive().map_err(|e| err("receive frame")(&e))? {
+                let h = *sample.user_header();
+                if self.last_step.is_none_or(|s| h.step > s) || h.shutdown != 0 {
+                    self.last_step = Some(h.step);
+                    f(&h, sample.payload());
+                    return Ok(true);
+                }
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(false);
+            }
+            if now < spin_until {
+                std::hint::spin_loop();
+                continue;
+            }
+            self.listener.timed_wait(|_| {}, deadline - now).map_err(|e| err("wait frame")(&e))?;
+        }
+    }
+
+    fn publish_dist(&mut self, msg: &DistMsg, _peers: &[u32]) -> Result<(), String> {
+        self.dist_slots[(msg.step % 2) as usize].update_with_copy(*msg);
+        Ok(())
+    }
+
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
+        self.uses += 1;
+        if !self.readers.contains_key(&peer) {
+            if self.readers.len() >= DIST_CACHE {
+                let oldest = self.readers.iter().min_by_key(|(_, r)| r.last_used).map(|(&k, _)| k);
+                if let Some(k) = oldest {
+                    self.readers.remove(&k);
+                }
+            }
+            let r = self.open_reader(peer)?;
+            self.readers.insert(peer, r);
+        }
+        let r = self.readers.get_mut(&peer).expect("inserted above");
+        r.last_used = self.uses;
+        let m = *r.slots[(step % 2) as usize].get();
+        Ok((m.step == step && m.version != 0).then_some(m))
+    }
+
+    fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
+        let mut c = *cmd;
+        c.sent_ns = crate::clock::monotonic_ns();
+        self.publisher.send_copy(c).map_err(|e| err("send command")(&e))?;
+        self.notifier.notify().map_err(|e| err("notify command")(&e))?;
+        Ok(())
+    }
+}
+
+/// Remove every shared-memory and service file of run `run_id` (call when the run is over).
+pub fn cleanup(run_id: &str) {
+    let prefix = prefix(run_id);
+    let remove_matching = |dir: &std::path::Path| {
+        let Ok(entries) = std::fs::read_dir(dir) else { return };
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let p = e.path();
+                let _ = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+            }
+        }
+    };
+    remove_matching(std::path::Path::new("/dev/shm"));
+    let root = std::path::Path::new("/tmp/iceoryx2");
+    remove_matching(root);
+    if let Ok(entries) = std::fs::read_dir(root) {
+        for e in entries.flatten() {
+            if e.path().is_dir() {
+                remove_matching(&e.path());
+            }
+        }
+    }
+}

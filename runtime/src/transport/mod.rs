@@ -1,0 +1,127 @@
+//! Transports: the same topology behind one pair of traits, so that the benchmark compares
+//! like with like.
+//!
+//! - world → all agents: one frame per step ([`WorldPort::publish_frame`] /
+//!   [`AgentPort::recv_frame`]);
+//! - agent → world: one command per step;
+//! - agent ↔ agent: each agent publishes its distribution of step k, and at step k+1 reads
+//!   its neighbours' distributions of step k. iceoryx2 lets the reader pull it from the
+//!   publisher's own shared memory; the copying transports push it to every robot that can
+//!   become a neighbour within one step (the `peers` argument).
+//!
+//! Implementations: [`ipc`] (iceoryx2, zero-copy, the default), [`uds`] (Unix datagram
+//! sockets + bincode, the copying baseline), [`threads`] (all nodes as threads in one
+//! process over crossbeam channels: no isolation, the lower bound).
+
+pub mod ipc;
+pub mod threads;
+pub mod uds;
+
+use crate::msg::{Command, DistMsg, FrameHeader};
+use std::collections::HashMap;
+use std::fmt;
+use std::str::FromStr;
+use std::time::Duration;
+
+/// Which transport a run uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum TransportKind {
+    Iceoryx2,
+    Uds,
+    Threads,
+}
+
+impl TransportKind {
+    pub const ALL: [TransportKind; 3] = [TransportKind::Iceoryx2, TransportKind::Uds, TransportKind::Threads];
+    pub fn name(&self) -> &'static str {
+        match self {
+            TransportKind::Iceoryx2 => "iceoryx2",
+            TransportKind::Uds => "uds",
+            TransportKind::Threads => "threads",
+        }
+    }
+}
+
+impl fmt::Display for TransportKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for TransportKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| format!("unknown transport `{s}` (known: iceoryx2, uds, threads)"))
+    }
+}
+
+/// The world's end of a transport.
+pub trait WorldPort {
+    /// Send one frame; `fill` writes the payload words in place (into shared memory for
+    /// iceoryx2).
+    fn publish_frame(&mut self, header: &FrameHeader, words: usize, fill: &mut dyn FnMut(&mut [u32])) -> Result<(), String>;
+    /// A command that has arrived, if any (non-blocking).
+    fn try_recv_command(&mut self) -> Result<Option<Command>, String>;
+    /// Block until a command may have arrived or `timeout` passed.
+    fn wait_command(&mut self, timeout: Duration) -> Result<(), String>;
+}
+
+/// An agent's end of a transport.
+pub trait AgentPort {
+    /// Wait up to `timeout` for a frame newer than the last one seen and hand it to `f` in
+    /// place. Returns false on timeout.
+    fn recv_frame(&mut self, timeout: Duration, f: &mut dyn FnMut(&FrameHeader, &[u32])) -> Result<bool, String>;
+    /// Publish this agent's distribution. Push transports deliver it to `peers` (robots
+    /// that may be neighbours next step); iceoryx2 ignores `peers`, readers pull.
+    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String>;
+    /// Robot `peer`'s distribution of step `step`, if it is there.
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String>;
+    fn send_command(&mut self, cmd: &Command) -> Result<(), String>;
+}
+
+/// Wait strategy of the side that waits for the other.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Wait {
+    /// Sleep on the wake-up event/socket/channel at once.
+    Block,
+    /// Poll for this long first, then block. Worth it only while every process has a core.
+    SpinThenBlock(Duration),
+}
+
+impl Wait {
+    /// Spin for 50 µs when the world and all agents fit on the machine's cores, else block.
+    pub fn auto(processes: usize) -> Wait {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if processes <= cores {
+            Wait::SpinThenBlock(Duration::from_micros(50))
+        } else {
+            Wait::Block
+        }
+    }
+}
+
+/// Received distributions of the push transports, two steps deep (step parity), by peer.
+#[derive(Default)]
+pub(crate) struct DistCache {
+    slots: HashMap<u32, [Option<DistMsg>; 2]>,
+}
+
+impl DistCache {
+    pub(crate) fn insert(&mut self, m: DistMsg) {
+        self.slots.entry(m.robot).or_default()[(m.step % 2) as usize] = Some(m);
+    }
+
+    pub(crate) fn get(&self, peer: u32, step: u64) -> Option<DistMsg> {
+        self.slots.get(&peer)?[(step % 2) as usize].filter(|m| m.step == step)
+    }
+
+    /// Forget peers not heard from since `step - 2`.
+    pub(crate) fn prune(&mut self, step: u64) {
+        if self.slots.len() > 256 {
+            self.slots.retain(|_, s| s.iter().flatten().any(|m| m.step + 2 >= step));
+        }
+    }
+}

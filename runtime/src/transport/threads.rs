@@ -1,0 +1,141 @@
+//! All nodes as threads of one process over crossbeam channels: no isolation, no
+//! serialisation, the lower bound. Same topology: one frame per agent per step (an `Arc`,
+//! so nothing is copied), distributions pushed to the robots that may be neighbours next
+//! step, commands to the world.
+
+use super::{AgentPort, DistCache, WorldPort};
+use crate::msg::{Command, DistMsg, FrameHeader};
+use crossbeam::channel::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::Arc;
+use std::time::Duration;
+
+type Frame = Arc<(FrameHeader, Vec<u32>)>;
+
+pub struct ThreadsWorld {
+    frames: Vec<Sender<Frame>>,
+    commands: Receiver<Command>,
+    pending: Option<Command>,
+}
+
+pub struct ThreadsAgent {
+    frames: Receiver<Frame>,
+    commands: Sender<Command>,
+    inbox: Receiver<DistMsg>,
+    peers: Arc<Vec<Sender<DistMsg>>>,
+    cache: DistCache,
+    last_step: Option<u64>,
+}
+
+/// The world's end and every agent's end, wired together.
+pub fn wire(n_robots: usize) -> (ThreadsWorld, Vec<ThreadsAgent>) {
+    let (cmd_tx, cmd_rx) = channel::unbounded();
+    let (inbox_tx, inbox_rx): (Vec<_>, Vec<_>) = (0..n_robots).map(|_| channel::unbounded()).unzip();
+    let peers = Arc::new(inbox_tx);
+    let mut frames = Vec::with_capacity(n_robots);
+    let agents = inbox_rx
+        .into_iter()
+        .map(|inbox| {
+            let (ftx, frx) = channel::bounded(4);
+            frames.push(ftx);
+            ThreadsAgent {
+                frames: frx,
+                commands: cmd_tx.clone(),
+                inbox,
+                peers: Arc::clone(&peers),
+                cache: DistCache::default(),
+                last_step: None,
+            }
+        })
+        .collect();
+    (ThreadsWorld { frames, commands: cmd_rx, pending: None }, agents)
+}
+
+const GONE: &str = "threads: the other side has gone";
+
+impl WorldPort for ThreadsWorld {
+    fn publish_frame(&mut self, header: &FrameHeader, words: usize, fill: &mut dyn FnMut(&mut [u32])) -> Result<(), String> {
+        let mut buf = vec![0u32; words];
+        fill(&mut buf);
+        let mut h = *header;
+        h.stamp_ns = crate::clock::monotonic_ns();
+        let frame = Arc::new((h, buf));
+        for tx in &self.frames {
+            // An agent thread that has ended is not an error for the world.
+            let _ = tx.send(Arc::clone(&frame));
+        }
+        Ok(())
+    }
+
+    fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
+        if let Some(c) = self.pending.take() {
+            return Ok(Some(c));
+        }
+        match self.commands.try_recv() {
+            Ok(c) => Ok(Some(c)),
+            Err(TryRecvError::Empty) => Ok(None),
+            Err(TryRecvError::Disconnected) => Err(GONE.into()),
+        }
+    }
+
+    fn wait_command(&mut self, timeout: Duration) -> Result<(), String> {
+        if self.pending.is_some() {
+            return Ok(());
+        }
+        match self.commands.recv_timeout(timeout) {
+            Ok(c) => {
+                self.pending = Some(c);
+                Ok(())
+            }
+            Err(RecvTimeoutError::Timeout) => Ok(()),
+            Err(RecvTimeoutError::Disconnected) => Err(GONE.into()),
+        }
+    }
+}
+
+impl ThreadsAgent {
+    fn drain_inbox(&mut self) {
+        while let Ok(d) = self.inbox.try_recv() {
+            self.cache.insert(d);
+        }
+    }
+}
+
+impl AgentPort for ThreadsAgent {
+    fn recv_frame(&mut self, timeout: Duration, f: &mut dyn FnMut(&FrameHeader, &[u32])) -> Result<bool, String> {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            let frame = match self.frames.recv_timeout(left) {
+                Ok(fr) => fr,
+                Err(RecvTimeoutError::Timeout) => return Ok(false),
+                Err(RecvTimeoutError::Disconnected) => return Err(GONE.into()),
+            };
+            let (h, words) = &*frame;
+            if self.last_step.is_none_or(|s| h.step > s) || h.shutdown != 0 {
+                self.last_step = Some(h.step);
+                self.drain_inbox();
+                self.cache.prune(h.step);
+                f(h, words);
+                return Ok(true);
+            }
+        }
+    }
+
+    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String> {
+        for &p in peers {
+            let _ = self.peers[p as usize].send(*msg);
+        }
+        Ok(())
+    }
+
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
+        self.drain_inbox();
+        Ok(self.cache.get(peer, step))
+    }
+
+    fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
+        let mut c = *cmd;
+        c.sent_ns = crate::clock::monotonic_ns();
+        self.commands.send(c).map_err(|_| GONE.to_string())
+    }
+}

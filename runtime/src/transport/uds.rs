@@ -1,0 +1,300 @@
+//! The copying baseline: Unix datagram sockets and bincode, same topology as iceoryx2.
+//!
+//! Every node binds `<dir>/world.sock` or `<dir>/agent-<i>.sock`. The world encodes each frame
+//! once and sends it to every agent (N kernel copies in, N out: the cost grows as N², which
+//! is the point of the comparison). Agents push their distribution to every robot that can
+//! be their neighbour at the next step, and send their command to the world.
+//!
+//! Sockets are non-blocking. Linux queues only `net.unix.max_dgram_qlen` (often 10)
+//! datagrams per socket, so a sender that finds a queue full drains its own socket while it
+//! retries: no two nodes can wait on each other forever.
+
+use super::{AgentPort, DistCache, Wait, WorldPort};
+use crate::msg::{Command, DistMsg, FrameHeader};
+use bincode::{Decode, Encode};
+use std::collections::VecDeque;
+use std::io::ErrorKind;
+use std::os::unix::net::UnixDatagram;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Largest datagram we send or accept (a frame of 1024 robots is ≈ 150 KB).
+const MAX_DATAGRAM: usize = 1 << 20;
+
+#[derive(Encode, Decode)]
+enum Wire {
+    Frame(FrameHeader, Vec<u32>),
+    Dist(DistMsg),
+    Cmd(Command),
+}
+
+fn cfg() -> impl bincode::config::Config {
+    bincode::config::standard().with_fixed_int_encoding()
+}
+
+/// The socket directory of run `run_id`.
+pub fn dir(run_id: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("murmur-uds-{run_id}"))
+}
+
+fn agent_path(dir: &Path, id: u32) -> PathBuf {
+    dir.join(format!("agent-{id}.sock"))
+}
+
+fn world_path(dir: &Path) -> PathBuf {
+    dir.join("world.sock")
+}
+
+fn bind(path: &Path) -> Result<UnixDatagram, String> {
+    if let Some(d) = path.parent() {
+        std::fs::create_dir_all(d).map_err(|e| format!("uds: create {}: {e}", d.display()))?;
+    }
+    let _ = std::fs::remove_file(path);
+    let s = UnixDatagram::bind(path).map_err(|e| format!("uds: bind {}: {e}", path.display()))?;
+    s.set_nonblocking(true).map_err(|e| format!("uds: {e}"))?;
+    set_buffers(&s);
+    Ok(s)
+}
+
+/// Ask for 4 MiB socket buffers (capped by net.core.{r,w}mem_max).
+fn set_buffers(s: &UnixDatagram) {
+    use std::os::fd::AsRawFd;
+    let size: libc::c_int = 4 << 20;
+    for opt in [libc::SO_SNDBUF, libc::SO_RCVBUF] {
+        // SAFETY: valid fd and a c_int option value of the right size.
+        unsafe {
+            libc::setsockopt(
+                s.as_raw_fd(),
+                libc::SOL_SOCKET,
+                opt,
+                &size as *const _ as *const libc::c_void,
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            );
+        }
+    }
+}
+
+/// Wait until `s` is readable or `timeout` passes.
+fn poll_readable(s: &UnixDatagram, timeout: Duration) {
+    use std::os::fd::AsRawFd;
+    let mut fd = libc::pollfd { fd: s.as_raw_fd(), events: libc::POLLIN, revents: 0 };
+    let ms = timeout.as_millis().min(i32::MAX as u128) as i32;
+    // SAFETY: one valid pollfd.
+    unsafe { libc::poll(&mut fd, 1, ms.max(if timeout.is_zero() { 0 } else { 1 })) };
+}
+
+/// A node's socket with its receive buffer.
+struct Socket {
+    sock: UnixDatagram,
+    buf: Vec<u8>,
+}
+
+impl Socket {
+    fn new(sock: UnixDatagram) -> Self {
+        Self { sock, buf: vec![0; MAX_DATAGRAM] }
+    }
+
+    /// One datagram if there is one.
+    fn try_recv(&mut self) -> Result<Option<Wire>, String> {
+        match self.sock.recv(&mut self.buf) {
+            Ok(n) => bincode::decode_from_slice(&self.buf[..n], cfg())
+                .map(|(w, _)| Some(w))
+                .map_err(|e| format!("uds: bad datagram: {e}")),
+            Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(None),
+            Err(e) => Err(format!("uds: recv: {e}")),
+        }
+    }
+
+    /// Send, draining our own socket into `stash` while the peer's queue is full.
+    fn send(&mut self, bytes: &[u8], to: &Path, stash: &mut dyn FnMut(Wire)) -> Result<(), String> {
+        let give_up = Instant::now() + Duration::from_secs(10);
+        loop {
+            match self.sock.send_to(bytes, to) {
+                Ok(_) => return Ok(()),
+                Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                    while let Some(w) = self.try_recv()? {
+                        stash(w);
+                    }
+                    if Instant::now() > give_up {
+                        return Err(format!("uds: {} stayed full for 10 s", to.display()));
+                    }
+                    std::thread::yield_now();
+                }
+                Err(e) => return Err(format!("uds: send to {}: {e}", to.display())),
+            }
+        }
+    }
+}
+
+/// The world's end.
+pub struct UdsWorld {
+    socket: Socket,
+    agents: Vec<PathBuf>,
+    commands: VecDeque<Command>,
+    frame_buf: Vec<u32>,
+    wait: Wait,
+}
+
+impl UdsWorld {
+    pub fn new(run_id: &str, n_robots: usize, wait: Wait) -> Result<Self, String> {
+        let d = dir(run_id);
+        let socket = Socket::new(bind(&world_path(&d))?);
+        let agents = (0..n_robots as u32).map(|i| agent_path(&d, i)).collect();
+        Ok(Self { socket, agents, commands: VecDeque::new(), frame_buf: Vec::new(), wait })
+    }
+}
+
+impl WorldPort for UdsWorld {
+    fn publish_frame(&mut self, header: &FrameHeader, words: usize, fill: &mut dyn FnMut(&mut [u32])) -> Result<(), String> {
+        self.frame_buf.resize(words, 0);
+        fill(&mut self.frame_buf);
+        let mut h = *header;
+        h.stamp_ns = crate::clock::monotonic_ns();
+        let bytes = bincode::encode_to_vec(Wire::Frame(h, std::mem::take(&mut self.frame_buf)), cfg())
+            .map_err(|e| format!("uds: encode frame: {e}"))?;
+        let commands = &mut self.commands;
+        let mut stash = |w: Wire| {
+            if let Wire::Cmd(c) = w {
+                commands.push_back(c);
+            }
+        };
+        for path in &self.agents {
+            self.socket.send(&bytes, path, &mut stash)?;
+        }
+        Ok(())
+    }
+
+    fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
+        if let Some(c) = self.commands.pop_front() {
+            return Ok(Some(c));
+        }
+        while let Some(w) = self.socket.try_recv()? {
+            if let Wire::Cmd(c) = w {
+                return Ok(Some(c));
+            }
+        }
+        Ok(None)
+    }
+
+    fn wait_command(&mut self, timeout: Duration) -> Result<(), String> {
+        if !self.commands.is_empty() {
+            return Ok(());
+        }
+        if let Wait::SpinThenBlock(spin) = self.wait {
+            let until = Instant::now() + spin.min(timeout);
+            while Instant::now() < until {
+                if let Some(w) = self.socket.try_recv()? {
+                    if let Wire::Cmd(c) = w {
+                        self.commands.push_back(c);
+                    }
+                    return Ok(());
+                }
+            }
+        }
+        poll_readable(&self.socket.sock, timeout);
+        Ok(())
+    }
+}
+
+/// An agent's end.
+pub struct UdsAgent {
+    socket: Socket,
+    dir: PathBuf,
+    world: PathBuf,
+    cache: DistCache,
+    pending_frame: Option<(FrameHeader, Vec<u32>)>,
+    last_step: Option<u64>,
+    wait: Wait,
+}
+
+impl UdsAgent {
+    pub fn new(run_id: &str, id: u32, wait: Wait) -> Result<Self, String> {
+        let d = dir(run_id);
+        let socket = Socket::new(bind(&agent_path(&d, id))?);
+        Ok(Self {
+            socket,
+            world: world_path(&d),
+            dir: d,
+            cache: DistCache::default(),
+            pending_frame: None,
+            last_step: None,
+            wait,
+        })
+    }
+
+    fn absorb(&mut self, w: Wire) {
+        match w {
+            Wire::Frame(h, words) => self.pending_frame = Some((h, words)),
+            Wire::Dist(d) => self.cache.insert(d),
+            Wire::Cmd(_) => {}
+        }
+    }
+
+    fn send(&mut self, bytes: &[u8], to: &Path) -> Result<(), String> {
+        let mut stashed = Vec::new();
+        let r = self.socket.send(bytes, to, &mut |w| stashed.push(w));
+        for w in stashed {
+            self.absorb(w);
+        }
+        r
+    }
+}
+
+impl AgentPort for UdsAgent {
+    fn recv_frame(&mut self, timeout: Duration, f: &mut dyn FnMut(&FrameHeader, &[u32])) -> Result<bool, String> {
+        let deadline = Instant::now() + timeout;
+        let spin_until = match self.wait {
+            Wait::SpinThenBlock(d) => Instant::now() + d,
+            Wait::Block => Instant::now(),
+        };
+        loop {
+            while let Some(w) = self.socket.try_recv()? {
+                self.absorb(w);
+            }
+            if let Some((h, words)) = self.pending_frame.take() {
+                if self.last_step.is_none_or(|s| h.step > s) || h.shutdown != 0 {
+                    self.last_step = Some(h.step);
+                    self.cache.prune(h.step);
+                    f(&h, &words);
+                    return Ok(true);
+                }
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(false);
+            }
+            if now >= spin_until {
+                poll_readable(&self.socket.sock, deadline - now);
+            }
+        }
+    }
+
+    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String> {
+        let bytes = bincode::encode_to_vec(Wire::Dist(*msg), cfg()).map_err(|e| format!("uds: encode: {e}"))?;
+        for &p in peers {
+            let to = agent_path(&self.dir, p);
+            self.send(&bytes, &to)?;
+        }
+        Ok(())
+    }
+
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
+        while let Some(w) = self.socket.try_recv()? {
+            self.absorb(w);
+        }
+        Ok(self.cache.get(peer, step))
+    }
+
+    fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
+        let mut c = *cmd;
+        c.sent_ns = crate::clock::monotonic_ns();
+        let bytes = bincode::encode_to_vec(Wire::Cmd(c), cfg()).map_err(|e| format!("uds: encode: {e}"))?;
+        let to = self.world.clone();
+        self.send(&bytes, &to)
+    }
+}
+
+/// Remove the socket directory of run `run_id`.
+pub fn cleanup(run_id: &str) {
+    let _ = std::fs::remove_dir_all(dir(run_id));
+}

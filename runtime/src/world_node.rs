@@ -1,0 +1,153 @@
+//! The world node in lock-step mode: publish frame k, wait for all N commands of step k,
+//! integrate, repeat. As fast as the agents answer; deterministic; the same trajectory as the
+//! in-process run with the same seed.
+
+use crate::clock::monotonic_ns;
+use crate::latency::StepLatency;
+use crate::msg::{Command, FrameHeader, FrameLayout, MSG_VERSION};
+use crate::transport::WorldPort;
+use murmur_world::{Vec2, World};
+use std::time::{Duration, Instant};
+
+/// `Command::step` of the hello an agent sends once its ports exist.
+pub const HELLO_STEP: u64 = u64::MAX;
+
+#[derive(Clone, Copy, Debug)]
+pub struct LockstepOptions {
+    pub steps: u64,
+    pub config_hash: u32,
+    /// How long to wait for every agent's hello.
+    pub startup_timeout: Duration,
+    /// How long one step may wait for its commands.
+    pub step_timeout: Duration,
+}
+
+/// What a lock-step run measured.
+#[derive(Debug, Default)]
+pub struct LockstepReport {
+    pub steps: u64,
+    pub latency: StepLatency,
+    /// Time from the first frame to the last integration.
+    pub wall: Duration,
+    /// Time until every agent had said hello.
+    pub startup: Duration,
+}
+
+fn list_ids(ids: impl Iterator<Item = usize>) -> String {
+    let ids: Vec<String> = ids.map(|i| i.to_string()).collect();
+    if ids.len() > 20 {
+        format!("{} … ({} in all)", ids[..20].join(", "), ids.len())
+    } else {
+        ids.join(", ")
+    }
+}
+
+/// Wait until every one of `n` agents has sent its hello.
+pub fn wait_for_agents(port: &mut dyn WorldPort, n: usize, timeout: Duration) -> Result<Duration, String> {
+    let start = Instant::now();
+    let mut seen = vec![false; n];
+    let mut count = 0;
+    while count < n {
+        while let Some(c) = port.try_recv_command()? {
+            let i = c.robot as usize;
+            if c.step == HELLO_STEP && i < n && !seen[i] {
+                seen[i] = true;
+                count += 1;
+            }
+        }
+        let elapsed = start.elapsed();
+        if count < n {
+            if elapsed >= timeout {
+                return Err(format!(
+                    "agents never came: no hello within {:.1} s from robot(s) {}",
+                    timeout.as_secs_f64(),
+                    list_ids((0..n).filter(|&i| !seen[i]))
+                ));
+            }
+            port.wait_command((timeout - elapsed).min(Duration::from_millis(50)))?;
+        }
+    }
+    Ok(start.elapsed())
+}
+
+fn header(world: &World, step: u64, config_hash: u32, shutdown: bool) -> FrameHeader {
+    FrameHeader {
+        version: MSG_VERSION,
+        n_robots: world.len() as u32,
+        n_flocks: world.num_flocks() as u32,
+        config_hash,
+        step,
+        sim_time: world.time() as f64,
+        stamp_ns: 0,
+        shutdown: shutdown as u64,
+    }
+}
+
+/// Run `opts.steps` lock-step steps of `world` with the agents behind `port`.
+/// `progress` is called after every step.
+pub fn run_lockstep(
+    world: &mut World,
+    port: &mut dyn WorldPort,
+    opts: &LockstepOptions,
+    progress: &mut dyn FnMut(u64),
+) -> Result<LockstepReport, String> {
+    let n = world.len();
+    let layout = FrameLayout::new(n, world.num_flocks());
+    let mut report = LockstepReport { startup: wait_for_agents(port, n, opts.startup_timeout)?, ..Default::default() };
+    let mut got: Vec<Option<Command>> = vec![None; n];
+    let mut accels = vec![Vec2::ZERO; n];
+    let start = Instant::now();
+    let result = (|| {
+        for k in 0..opts.steps {
+            let step = world.step_index();
+            let h = header(world, step, opts.config_hash, false);
+            port.publish_frame(&h, layout.words(), &mut |words| layout.write(&world.view(), words))?;
+            got.iter_mut().for_each(|g| *g = None);
+            let mut count = 0;
+            let deadline = Instant::now() + opts.step_timeout;
+            let mut frame_stamp = 0;
+            let mut last = 0;
+            while count < n {
+                while let Some(c) = port.try_recv_command()? {
+                    let now = monotonic_ns();
+                    let i = c.robot as usize;
+                    if c.step != step || i >= n || got[i].is_some() {
+                        continue; // a hello, or a stale or duplicate command
+                    }
+                    report.latency.to_agent.record_span(c.frame_stamp_ns, c.recv_ns);
+                    report.latency.decide.record_span(c.recv_ns, c.decided_ns);
+                    report.latency.to_world.record_span(c.sent_ns, now);
+                    frame_stamp = c.frame_stamp_ns;
+                    last = now;
+                    got[i] = Some(c);
+                    count += 1;
+                }
+                if count < n {
+                    let now = Instant::now();
+                    if now >= deadline {
+                        return Err(format!(
+                            "step {step}: no command within {:.1} s from robot(s) {}",
+                            opts.step_timeout.as_secs_f64(),
+                            list_ids((0..n).filter(|&i| got[i].is_none()))
+                        ));
+                    }
+                    port.wait_command(deadline - now)?;
+                }
+            }
+            report.latency.step.record_span(frame_stamp, last);
+            for (a, c) in accels.iter_mut().zip(&got) {
+                let c = c.expect("all commands arrived");
+                *a = Vec2::from(c.accel);
+            }
+            world.step(&accels);
+            report.steps = k + 1;
+            progress(k + 1);
+        }
+        Ok(())
+    })();
+    report.wall = start.elapsed();
+    // Tell the agents to go, whatever happened (best effort).
+    let h = header(world, world.step_index(), opts.config_hash, true);
+    let _ = port.publish_frame(&h, layout.words(), &mut |words| layout.write(&world.view(), words));
+    result.map(|()| report)
+}

@@ -1,0 +1,302 @@
+//! `murmur world`, `murmur agent` and `murmur launch`: the swarm runtime's processes.
+
+use crate::run::{step_bar, RunReport, ScenarioArgs};
+use anyhow::{anyhow, bail, Context, Result};
+use clap::{Args, ValueEnum};
+use murmur_agents::{run_agent, AgentOptions};
+use murmur_runtime::supervise::{self, Supervisor};
+use murmur_runtime::transport::{ipc, threads, uds};
+use murmur_runtime::world_node::{run_lockstep, LockstepOptions, LockstepReport};
+use murmur_runtime::{AgentPort, TransportKind, Wait, WorldPort};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Mode {
+    /// The world waits for every command of a step before it integrates.
+    Lockstep,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum WaitArg {
+    /// Spin briefly before sleeping when every process has its own core, else sleep at once.
+    Auto,
+    /// Always sleep on the wake-up event at once.
+    Block,
+    /// Spin 50 µs before sleeping.
+    Spin,
+}
+
+/// Flags common to the swarm commands.
+#[derive(Args, Clone, Debug)]
+pub struct SwarmArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Transport between the world and the agents.
+    #[arg(long, default_value = "iceoryx2", value_parser = parse_transport)]
+    pub transport: TransportKind,
+    /// How waiting sides wait.
+    #[arg(long, value_enum, default_value_t = WaitArg::Auto)]
+    pub wait: WaitArg,
+}
+
+fn parse_transport(s: &str) -> Result<TransportKind, String> {
+    s.parse()
+}
+
+impl SwarmArgs {
+    fn wait(&self, processes: usize) -> Wait {
+        match self.wait {
+            WaitArg::Auto => Wait::auto(processes),
+            WaitArg::Block => Wait::Block,
+            WaitArg::Spin => Wait::SpinThenBlock(Duration::from_micros(50)),
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct WorldArgs {
+    #[command(flatten)]
+    pub swarm: SwarmArgs,
+    /// Run id: names the shared-memory services; agents join with the same id.
+    #[arg(long)]
+    pub run: String,
+    /// Wait this long for every agent to connect (s).
+    #[arg(long, default_value_t = 30.0)]
+    pub startup_timeout: f64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct AgentArgs {
+    #[command(flatten)]
+    pub swarm: SwarmArgs,
+    /// Run id of the world to join.
+    #[arg(long)]
+    pub run: String,
+    /// This agent's robot id (0-based).
+    #[arg(long)]
+    pub id: u32,
+    /// Give up if no frame comes for this long (s).
+    #[arg(long, default_value_t = 30.0)]
+    pub frame_timeout: f64,
+}
+
+#[derive(Args, Debug)]
+pub struct LaunchArgs {
+    #[command(flatten)]
+    pub swarm: SwarmArgs,
+    #[arg(long, value_enum, default_value_t = Mode::Lockstep)]
+    pub mode: Mode,
+    /// Run id (default: a fresh one).
+    #[arg(long)]
+    pub run: Option<String>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn check_run_id(run: &str) -> Result<()> {
+    if run.is_empty() || run.len() > 64 || !run.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-') {
+        bail!("--run `{run}`: use 1 to 64 letters, digits or '-'");
+    }
+    Ok(())
+}
+
+fn seconds(flag: &str, s: f64) -> Result<Duration> {
+    if !(s.is_finite() && s > 0.0 && s <= 86_400.0) {
+        bail!("{flag} must be a number of seconds in (0, 86400], got {s}");
+    }
+    Ok(Duration::from_secs_f64(s))
+}
+
+fn lockstep_options(a: &SwarmArgs, steps: u64, startup: Duration) -> Result<LockstepOptions> {
+    Ok(LockstepOptions {
+        steps,
+        config_hash: a.scenario.config_hash()?,
+        startup_timeout: startup,
+        step_timeout: Duration::from_secs(10),
+    })
+}
+
+fn report(a: &SwarmArgs, scenario: &murmur_world::Scenario, world: &murmur_world::World, ls: &LockstepReport) -> RunReport {
+    let mut r = RunReport::from_world(scenario, &a.scenario, world, ls.wall);
+    r.transport = Some(a.transport.to_string());
+    r.mode = Some("lockstep".into());
+    r.startup_s = Some(ls.startup.as_secs_f64());
+    r.latency_us = Some(serde_json::to_value(ls.latency.report()).expect("plain numbers"));
+    r
+}
+
+fn agent_options(a: &SwarmArgs, id: u32, frame_timeout: Duration) -> Result<AgentOptions> {
+    let s = a.scenario.scenario()?;
+    let n = s.robots();
+    if id as usize >= n {
+        bail!("--id {id}: the run has {n} robots (ids 0..{})", n - 1);
+    }
+    // Fail here, with the flag's name, rather than inside the first decision.
+    murmur_policies::make(&a.scenario.policy, &s.params).map_err(|e| anyhow!("--policy: {e}"))?;
+    Ok(AgentOptions {
+        id,
+        n_robots: n,
+        config_hash: a.scenario.config_hash()?,
+        params: s.params,
+        policy: a.scenario.policy.clone(),
+        seed: a.scenario.seed,
+        frame_timeout,
+        push_peers: a.transport != TransportKind::Iceoryx2,
+    })
+}
+
+/// `murmur world`: the world process.
+pub fn world(args: WorldArgs) -> Result<()> {
+    check_run_id(&args.run)?;
+    supervise::raise_fd_limit();
+    let a = &args.swarm;
+    let scenario = a.scenario.scenario()?;
+    let mut world = scenario.build(a.scenario.seed)?;
+    murmur_policies::make(&a.scenario.policy, world.params()).map_err(|e| anyhow!("--policy: {e}"))?;
+    let n = world.len();
+    let layout = murmur_runtime::msg::FrameLayout::new(n, world.num_flocks());
+    let wait = a.wait(n + 1);
+    let mut port: Box<dyn WorldPort> = match a.transport {
+        TransportKind::Iceoryx2 => Box::new(ipc::IpcWorld::new(&args.run, n, layout.words(), wait).map_err(|e| anyhow!(e))?),
+        TransportKind::Uds => Box::new(uds::UdsWorld::new(&args.run, n, wait).map_err(|e| anyhow!(e))?),
+        TransportKind::Threads => bail!("--transport threads runs inside `murmur launch` only"),
+    };
+    let opts = lockstep_options(a, scenario.steps, seconds("--startup-timeout", args.startup_timeout)?)?;
+    let bar = step_bar("world", scenario.steps);
+    let ls = run_lockstep(&mut world, port.as_mut(), &opts, &mut |_| bar.inc(1)).map_err(|e| anyhow!(e))?;
+    bar.finish_and_clear();
+    report(a, &scenario, &world, &ls).print(args.json)
+}
+
+/// `murmur agent`: one robot's process.
+pub fn agent(args: AgentArgs) -> Result<()> {
+    check_run_id(&args.run)?;
+    supervise::raise_fd_limit();
+    let a = &args.swarm;
+    let opts = agent_options(a, args.id, seconds("--frame-timeout", args.frame_timeout)?)?;
+    let wait = a.wait(opts.n_robots + 1);
+    let mut port: Box<dyn AgentPort> = match a.transport {
+        TransportKind::Iceoryx2 => Box::new(ipc::IpcAgent::new(&args.run, args.id, opts.n_robots, wait).map_err(|e| anyhow!(e))?),
+        TransportKind::Uds => Box::new(uds::UdsAgent::new(&args.run, args.id, wait).map_err(|e| anyhow!(e))?),
+        TransportKind::Threads => bail!("--transport threads runs inside `murmur launch` only"),
+    };
+    run_agent(port.as_mut(), &opts).map_err(|e| anyhow!(e))?;
+    Ok(())
+}
+
+fn fresh_run_id() -> String {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    format!("{:x}-{:x}", std::process::id(), (t as u64) & 0xff_ffff_ffff)
+}
+
+/// Removes a run's shared memory and sockets when dropped (also on error paths).
+struct RunFiles(String);
+
+impl Drop for RunFiles {
+    fn drop(&mut self) {
+        ipc::cleanup(&self.0);
+        uds::cleanup(&self.0);
+    }
+}
+
+/// `murmur launch`: the world and one process per robot, supervised.
+pub fn launch(args: LaunchArgs) -> Result<()> {
+    let a = &args.swarm;
+    let run = args.run.clone().unwrap_or_else(fresh_run_id);
+    check_run_id(&run)?;
+    supervise::raise_fd_limit();
+    let scenario = a.scenario.scenario()?;
+    let n = scenario.robots();
+    if a.transport == TransportKind::Iceoryx2 && n > ipc::MAX_AGENTS {
+        bail!("--robots: {n} robots exceed the iceoryx2 transport's limit of {} agents", ipc::MAX_AGENTS);
+    }
+    murmur_policies::make(&a.scenario.policy, &scenario.params).map_err(|e| anyhow!("--policy: {e}"))?;
+    if a.transport == TransportKind::Threads {
+        return launch_threads(&args, &scenario);
+    }
+    let _files = RunFiles(run.clone());
+    supervise::catch_interrupts();
+    let exe = std::env::current_exe().context("cannot find the murmur executable")?;
+    let common = |cmd: &mut Command| {
+        cmd.args(a.scenario.to_args())
+            .args(["--transport", a.transport.name(), "--run", &run])
+            .args(["--wait", a.wait.to_possible_value().expect("no skipped variants").get_name()]);
+    };
+    let mut sup = Supervisor::default();
+    let mut w = Command::new(&exe);
+    w.arg("world").arg("--json");
+    common(&mut w);
+    w.stdout(Stdio::piped()).stdin(Stdio::null());
+    let world_stdout = sup.spawn("world", w).map_err(|e| anyhow!(e))?.stdout.take().expect("piped");
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        std::io::Read::read_to_string(&mut { world_stdout }, &mut s).map(|_| s)
+    });
+    for i in 0..n {
+        let mut c = Command::new(&exe);
+        c.arg("agent").args(["--id", &i.to_string()]);
+        common(&mut c);
+        c.stdout(Stdio::null()).stdin(Stdio::null());
+        sup.spawn(&format!("agent {i}"), c).map_err(|e| anyhow!(e))?;
+    }
+    tracing::info!(run = %run, robots = n, transport = %a.transport, "launched");
+    let started = Instant::now();
+    let world_status = loop {
+        if supervise::interrupted() {
+            sup.kill_all();
+            bail!("interrupted: run {run} stopped, {} processes reaped", n + 1);
+        }
+        match sup.poll_exited().map_err(|e| anyhow!(e))? {
+            Some((name, status)) if name == "world" => break status,
+            Some((name, status)) if !status.success() => {
+                sup.kill_all();
+                bail!("{name} failed ({status}); the run was stopped");
+            }
+            _ => std::thread::sleep(Duration::from_millis(2)),
+        }
+    };
+    // The agents leave on the world's shutdown frame; give them a moment, then reap.
+    sup.finish(Duration::from_secs(2));
+    let out = reader.join().map_err(|_| anyhow!("world output reader panicked"))??;
+    if !world_status.success() {
+        bail!("the world process failed ({world_status}) after {:.1} s", started.elapsed().as_secs_f64());
+    }
+    let report: RunReport =
+        serde_json::from_str(out.trim()).with_context(|| format!("unreadable world report: {}", out.trim()))?;
+    report.print(args.json)
+}
+
+/// All nodes as threads of this process.
+fn launch_threads(args: &LaunchArgs, scenario: &murmur_world::Scenario) -> Result<()> {
+    let a = &args.swarm;
+    let mut world = scenario.build(a.scenario.seed)?;
+    let n = world.len();
+    let (mut wport, agents) = threads::wire(n);
+    let opts = lockstep_options(a, scenario.steps, Duration::from_secs(30))?;
+    let handles: Vec<_> = agents
+        .into_iter()
+        .enumerate()
+        .map(|(i, mut port)| {
+            let o = agent_options(a, i as u32, Duration::from_secs(30));
+            std::thread::Builder::new()
+                .name(format!("agent-{i}"))
+                .spawn(move || -> Result<(), String> {
+                    let o = o.map_err(|e| e.to_string())?;
+                    run_agent(&mut port, &o).map(|_| ())
+                })
+                .map_err(|e| anyhow!("cannot start agent thread {i}: {e}"))
+        })
+        .collect::<Result<_>>()?;
+    let bar = step_bar("launch", scenario.steps);
+    let ls = run_lockstep(&mut world, &mut wport, &opts, &mut |_| bar.inc(1));
+    bar.finish_and_clear();
+    drop(wport);
+    for (i, h) in handles.into_iter().enumerate() {
+        h.join().map_err(|_| anyhow!("agent thread {i} panicked"))?.map_err(|e| anyhow!("agent {i}: {e}"))?;
+    }
+    let ls = ls.map_err(|e| anyhow!(e))?;
+    report(a, scenario, &world, &ls).print(args.json)
+}
