@@ -1,5 +1,6 @@
 //! `murmur`: the command-line front end. Thin: parse, wire, print.
 
+mod bench;
 mod run;
 mod swarm;
 
@@ -27,6 +28,9 @@ enum Command {
     World(swarm::WorldArgs),
     /// One robot's agent process of a swarm run (started by `launch`, or by hand).
     Agent(swarm::AgentArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
 }
 
 fn main() -> ExitCode {
@@ -57,6 +61,7 @@ fn main() -> ExitCode {
         Command::Launch(args) => swarm::launch(args),
         Command::World(args) => swarm::world(args),
         Command::Agent(args) => swarm::agent(args),
+        Command::Bench(cmd) => bench::bench(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

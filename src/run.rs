@@ -41,12 +41,19 @@ impl ScenarioArgs {
             self.robots, self.obstacles, self.seed, self.steps, self.policy
         );
         // FNV-1a 32.
-        Ok(key.bytes().fold(0x811c_9dc5u32, |h, b| (h ^ b as u32).wrapping_mul(0x0100_0193)))
+        Ok(key.bytes().fold(0x811c_9dc5u32, |h, b| {
+            (h ^ b as u32).wrapping_mul(0x0100_0193)
+        }))
     }
 
     /// The same flags, to hand to a child process.
     pub fn to_args(&self) -> Vec<String> {
-        let mut a = vec!["--scenario".into(), self.scenario.clone(), "--seed".into(), self.seed.to_string()];
+        let mut a = vec![
+            "--scenario".into(),
+            self.scenario.clone(),
+            "--seed".into(),
+            self.seed.to_string(),
+        ];
         a.extend(["--policy".into(), self.policy.clone()]);
         for (flag, v) in [("--robots", self.robots), ("--obstacles", self.obstacles)] {
             if let Some(v) = v {
@@ -159,8 +166,10 @@ impl RunReport {
 /// A progress bar on stderr (hidden when stderr is not a terminal).
 pub fn step_bar(what: &str, steps: u64) -> ProgressBar {
     ProgressBar::new(steps).with_style(
-        ProgressStyle::with_template(&format!("{{spinner}} {what} {{pos}}/{{len}} steps [{{elapsed_precise}}] {{wide_bar}} {{eta}}"))
-            .expect("static template"),
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {what} {{pos}}/{{len}} steps [{{elapsed_precise}}] {{wide_bar}} {{eta}}"
+        ))
+        .expect("static template"),
     )
 }
 
@@ -168,7 +177,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     let a = &args.scenario;
     let scenario = a.scenario()?;
     let world = scenario.build(a.seed)?;
-    let mut rollout = Rollout::new(world, &a.policy, a.seed).map_err(|e| anyhow!("--policy: {e}"))?;
+    let mut rollout =
+        Rollout::new(world, &a.policy, a.seed).map_err(|e| anyhow!("--policy: {e}"))?;
     tracing::info!(scenario = %scenario.name, robots = scenario.robots(), "run");
     let bar = step_bar("run", scenario.steps);
     let start = Instant::now();
@@ -192,8 +202,14 @@ fn print_summary(r: &RunReport) {
         r.scenario, r.robots, r.obstacles, r.steps, r.seed, r.policy
     );
     println!("  success rate Φs   {:.3}", r.success_rate);
-    println!("  order Φo          {:.3} (final {:.3})", r.order, r.final_order);
-    println!("  tracking Φt       {:.3} m (final {:.3} m)", r.tracking, r.final_tracking);
+    println!(
+        "  order Φo          {:.3} (final {:.3})",
+        r.order, r.final_order
+    );
+    println!(
+        "  tracking Φt       {:.3} m (final {:.3} m)",
+        r.tracking, r.final_tracking
+    );
     println!("  collisions        {}", r.collisions);
     match r.min_distance {
         Some(d) => println!("  min distance      {d:.3} m"),

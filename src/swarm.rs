@@ -4,6 +4,7 @@ use crate::run::{step_bar, RunReport, ScenarioArgs};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, ValueEnum};
 use murmur_agents::{run_agent, AgentOptions};
+use murmur_runtime::floor;
 use murmur_runtime::supervise::{self, Supervisor};
 use murmur_runtime::transport::{ipc, threads, uds};
 use murmur_runtime::world_node::{run_lockstep, LockstepOptions, LockstepReport};
@@ -38,6 +39,9 @@ pub struct SwarmArgs {
     /// How waiting sides wait.
     #[arg(long, value_enum, default_value_t = WaitArg::Auto)]
     pub wait: WaitArg,
+    /// Leave the first K steps out of the latency percentiles (connection set-up).
+    #[arg(long, default_value_t = 0)]
+    pub latency_warmup: u64,
 }
 
 fn parse_transport(s: &str) -> Result<TransportKind, String> {
@@ -66,6 +70,9 @@ pub struct WorldArgs {
     pub startup_timeout: f64,
     #[arg(long)]
     pub json: bool,
+    /// Measure the latency floor instead: this many bare fan-out/fan-in rounds (benchmark).
+    #[arg(long, hide = true)]
+    pub floor: Option<u64>,
 }
 
 #[derive(Args, Debug)]
@@ -81,6 +88,9 @@ pub struct AgentArgs {
     /// Give up if no frame comes for this long (s).
     #[arg(long, default_value_t = 30.0)]
     pub frame_timeout: f64,
+    /// Reply to frames at once without deciding (the benchmark's latency floor).
+    #[arg(long, hide = true)]
+    pub floor: bool,
 }
 
 #[derive(Args, Debug)]
@@ -97,7 +107,10 @@ pub struct LaunchArgs {
 }
 
 fn check_run_id(run: &str) -> Result<()> {
-    if run.is_empty() || run.len() > 64 || !run.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-') {
+    if run.is_empty()
+        || run.len() > 64
+        || !run.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
+    {
         bail!("--run `{run}`: use 1 to 64 letters, digits or '-'");
     }
     Ok(())
@@ -116,10 +129,16 @@ fn lockstep_options(a: &SwarmArgs, steps: u64, startup: Duration) -> Result<Lock
         config_hash: a.scenario.config_hash()?,
         startup_timeout: startup,
         step_timeout: Duration::from_secs(10),
+        warmup_steps: a.latency_warmup,
     })
 }
 
-fn report(a: &SwarmArgs, scenario: &murmur_world::Scenario, world: &murmur_world::World, ls: &LockstepReport) -> RunReport {
+fn report(
+    a: &SwarmArgs,
+    scenario: &murmur_world::Scenario,
+    world: &murmur_world::World,
+    ls: &LockstepReport,
+) -> RunReport {
     let mut r = RunReport::from_world(scenario, &a.scenario, world, ls.wall);
     r.transport = Some(a.transport.to_string());
     r.mode = Some("lockstep".into());
@@ -155,18 +174,38 @@ pub fn world(args: WorldArgs) -> Result<()> {
     let a = &args.swarm;
     let scenario = a.scenario.scenario()?;
     let mut world = scenario.build(a.scenario.seed)?;
-    murmur_policies::make(&a.scenario.policy, world.params()).map_err(|e| anyhow!("--policy: {e}"))?;
+    murmur_policies::make(&a.scenario.policy, world.params())
+        .map_err(|e| anyhow!("--policy: {e}"))?;
     let n = world.len();
     let layout = murmur_runtime::msg::FrameLayout::new(n, world.num_flocks());
     let wait = a.wait(n + 1);
     let mut port: Box<dyn WorldPort> = match a.transport {
-        TransportKind::Iceoryx2 => Box::new(ipc::IpcWorld::new(&args.run, n, layout.words(), wait).map_err(|e| anyhow!(e))?),
-        TransportKind::Uds => Box::new(uds::UdsWorld::new(&args.run, n, wait).map_err(|e| anyhow!(e))?),
+        TransportKind::Iceoryx2 => Box::new(
+            ipc::IpcWorld::new(&args.run, n, layout.words(), wait).map_err(|e| anyhow!(e))?,
+        ),
+        TransportKind::Uds => {
+            Box::new(uds::UdsWorld::new(&args.run, n, wait).map_err(|e| anyhow!(e))?)
+        }
         TransportKind::Threads => bail!("--transport threads runs inside `murmur launch` only"),
     };
-    let opts = lockstep_options(a, scenario.steps, seconds("--startup-timeout", args.startup_timeout)?)?;
+    let startup = seconds("--startup-timeout", args.startup_timeout)?;
+    if let Some(rounds) = args.floor {
+        let stage = floor::floor_world(
+            port.as_mut(),
+            n,
+            layout.words(),
+            rounds,
+            a.latency_warmup,
+            startup,
+        )
+        .map_err(|e| anyhow!(e))?;
+        println!("{}", serde_json::json!({ "floor_us": stage.percentiles() }));
+        return Ok(());
+    }
+    let opts = lockstep_options(a, scenario.steps, startup)?;
     let bar = step_bar("world", scenario.steps);
-    let ls = run_lockstep(&mut world, port.as_mut(), &opts, &mut |_| bar.inc(1)).map_err(|e| anyhow!(e))?;
+    let ls = run_lockstep(&mut world, port.as_mut(), &opts, &mut |_| bar.inc(1))
+        .map_err(|e| anyhow!(e))?;
     bar.finish_and_clear();
     report(a, &scenario, &world, &ls).print(args.json)
 }
@@ -179,16 +218,26 @@ pub fn agent(args: AgentArgs) -> Result<()> {
     let opts = agent_options(a, args.id, seconds("--frame-timeout", args.frame_timeout)?)?;
     let wait = a.wait(opts.n_robots + 1);
     let mut port: Box<dyn AgentPort> = match a.transport {
-        TransportKind::Iceoryx2 => Box::new(ipc::IpcAgent::new(&args.run, args.id, opts.n_robots, wait).map_err(|e| anyhow!(e))?),
-        TransportKind::Uds => Box::new(uds::UdsAgent::new(&args.run, args.id, wait).map_err(|e| anyhow!(e))?),
+        TransportKind::Iceoryx2 => Box::new(
+            ipc::IpcAgent::new(&args.run, args.id, opts.n_robots, wait).map_err(|e| anyhow!(e))?,
+        ),
+        TransportKind::Uds => {
+            Box::new(uds::UdsAgent::new(&args.run, args.id, wait).map_err(|e| anyhow!(e))?)
+        }
         TransportKind::Threads => bail!("--transport threads runs inside `murmur launch` only"),
     };
+    if args.floor {
+        return floor::floor_agent(port.as_mut(), args.id, opts.frame_timeout)
+            .map_err(|e| anyhow!(e));
+    }
     run_agent(port.as_mut(), &opts).map_err(|e| anyhow!(e))?;
     Ok(())
 }
 
 fn fresh_run_id() -> String {
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
     format!("{:x}-{:x}", std::process::id(), (t as u64) & 0xff_ffff_ffff)
 }
 
@@ -204,18 +253,37 @@ impl Drop for RunFiles {
 
 /// `murmur launch`: the world and one process per robot, supervised.
 pub fn launch(args: LaunchArgs) -> Result<()> {
-    let a = &args.swarm;
-    let run = args.run.clone().unwrap_or_else(fresh_run_id);
+    let _ = args.mode; // lock-step is the only mode so far
+    let report = launch_report(&args.swarm, args.run.clone())?;
+    report.print(args.json)
+}
+
+/// Launch a lock-step run and return its report.
+pub fn launch_report(a: &SwarmArgs, run: Option<String>) -> Result<RunReport> {
+    let scenario = a.scenario.scenario()?;
+    murmur_policies::make(&a.scenario.policy, &scenario.params)
+        .map_err(|e| anyhow!("--policy: {e}"))?;
+    if a.transport == TransportKind::Threads {
+        return launch_threads(a, &scenario);
+    }
+    let out = launch_processes(a, run, None)?;
+    serde_json::from_str(out.trim())
+        .with_context(|| format!("unreadable world report: {}", out.trim()))
+}
+
+/// Start the world (`--json`, or `--floor ROUNDS`) and one agent process per robot, supervise
+/// them to the end, clean up the run, and return what the world printed.
+pub fn launch_processes(a: &SwarmArgs, run: Option<String>, floor: Option<u64>) -> Result<String> {
+    let run = run.unwrap_or_else(fresh_run_id);
     check_run_id(&run)?;
     supervise::raise_fd_limit();
     let scenario = a.scenario.scenario()?;
     let n = scenario.robots();
     if a.transport == TransportKind::Iceoryx2 && n > ipc::MAX_AGENTS {
-        bail!("--robots: {n} robots exceed the iceoryx2 transport's limit of {} agents", ipc::MAX_AGENTS);
-    }
-    murmur_policies::make(&a.scenario.policy, &scenario.params).map_err(|e| anyhow!("--policy: {e}"))?;
-    if a.transport == TransportKind::Threads {
-        return launch_threads(&args, &scenario);
+        bail!(
+            "--robots: {n} robots exceed the iceoryx2 transport's limit of {} agents",
+            ipc::MAX_AGENTS
+        );
     }
     let _files = RunFiles(run.clone());
     supervise::catch_interrupts();
@@ -223,14 +291,28 @@ pub fn launch(args: LaunchArgs) -> Result<()> {
     let common = |cmd: &mut Command| {
         cmd.args(a.scenario.to_args())
             .args(["--transport", a.transport.name(), "--run", &run])
-            .args(["--wait", a.wait.to_possible_value().expect("no skipped variants").get_name()]);
+            .args([
+                "--wait",
+                a.wait
+                    .to_possible_value()
+                    .expect("no skipped variants")
+                    .get_name(),
+            ]);
     };
     let mut sup = Supervisor::default();
     let mut w = Command::new(&exe);
     w.arg("world").arg("--json");
+    if let Some(rounds) = floor {
+        w.args(["--floor", &rounds.to_string()]);
+    }
     common(&mut w);
     w.stdout(Stdio::piped()).stdin(Stdio::null());
-    let world_stdout = sup.spawn("world", w).map_err(|e| anyhow!(e))?.stdout.take().expect("piped");
+    let world_stdout = sup
+        .spawn("world", w)
+        .map_err(|e| anyhow!(e))?
+        .stdout
+        .take()
+        .expect("piped");
     let reader = std::thread::spawn(move || {
         let mut s = String::new();
         std::io::Read::read_to_string(&mut { world_stdout }, &mut s).map(|_| s)
@@ -238,9 +320,13 @@ pub fn launch(args: LaunchArgs) -> Result<()> {
     for i in 0..n {
         let mut c = Command::new(&exe);
         c.arg("agent").args(["--id", &i.to_string()]);
+        if floor.is_some() {
+            c.arg("--floor");
+        }
         common(&mut c);
         c.stdout(Stdio::null()).stdin(Stdio::null());
-        sup.spawn(&format!("agent {i}"), c).map_err(|e| anyhow!(e))?;
+        sup.spawn(&format!("agent {i}"), c)
+            .map_err(|e| anyhow!(e))?;
     }
     tracing::info!(run = %run, robots = n, transport = %a.transport, "launched");
     let started = Instant::now();
@@ -260,18 +346,20 @@ pub fn launch(args: LaunchArgs) -> Result<()> {
     };
     // The agents leave on the world's shutdown frame; give them a moment, then reap.
     sup.finish(Duration::from_secs(2));
-    let out = reader.join().map_err(|_| anyhow!("world output reader panicked"))??;
+    let out = reader
+        .join()
+        .map_err(|_| anyhow!("world output reader panicked"))??;
     if !world_status.success() {
-        bail!("the world process failed ({world_status}) after {:.1} s", started.elapsed().as_secs_f64());
+        bail!(
+            "the world process failed ({world_status}) after {:.1} s",
+            started.elapsed().as_secs_f64()
+        );
     }
-    let report: RunReport =
-        serde_json::from_str(out.trim()).with_context(|| format!("unreadable world report: {}", out.trim()))?;
-    report.print(args.json)
+    Ok(out)
 }
 
 /// All nodes as threads of this process.
-fn launch_threads(args: &LaunchArgs, scenario: &murmur_world::Scenario) -> Result<()> {
-    let a = &args.swarm;
+fn launch_threads(a: &SwarmArgs, scenario: &murmur_world::Scenario) -> Result<RunReport> {
     let mut world = scenario.build(a.scenario.seed)?;
     let n = world.len();
     let (mut wport, agents) = threads::wire(n);
@@ -295,8 +383,10 @@ fn launch_threads(args: &LaunchArgs, scenario: &murmur_world::Scenario) -> Resul
     bar.finish_and_clear();
     drop(wport);
     for (i, h) in handles.into_iter().enumerate() {
-        h.join().map_err(|_| anyhow!("agent thread {i} panicked"))?.map_err(|e| anyhow!("agent {i}: {e}"))?;
+        h.join()
+            .map_err(|_| anyhow!("agent thread {i} panicked"))?
+            .map_err(|e| anyhow!("agent {i}: {e}"))?;
     }
     let ls = ls.map_err(|e| anyhow!(e))?;
-    report(a, scenario, &world, &ls).print(args.json)
+    Ok(report(a, scenario, &world, &ls))
 }

@@ -6,7 +6,10 @@ use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 fn murmur(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_murmur")).args(args).output().expect("murmur runs")
+    Command::new(env!("CARGO_BIN_EXE_murmur"))
+        .args(args)
+        .output()
+        .expect("murmur runs")
 }
 
 /// A run id unique to this test process and call site.
@@ -54,16 +57,31 @@ struct Guard(String);
 impl Drop for Guard {
     fn drop(&mut self) {
         let _ = Command::new("pkill").args(["-9", "-f", &self.0]).status();
+        murmur_runtime::transport::ipc::cleanup(&self.0);
+        murmur_runtime::transport::uds::cleanup(&self.0);
     }
 }
 
 fn hash_of(out: &Output) -> String {
-    assert!(out.status.success(), "failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
     v["trajectory_hash"].as_str().expect("hash").to_string()
 }
 
-const SCENARIO: [&str; 8] = ["--robots", "8", "--obstacles", "8", "--steps", "100", "--seed", "3"];
+const SCENARIO: [&str; 8] = [
+    "--robots",
+    "8",
+    "--obstacles",
+    "8",
+    "--steps",
+    "100",
+    "--seed",
+    "3",
+];
 
 #[test]
 fn lockstep_is_bit_identical_to_the_in_process_run_on_every_transport() {
@@ -82,13 +100,24 @@ fn lockstep_is_bit_identical_to_the_in_process_run_on_every_transport() {
         assert_eq!(v["mode"], "lockstep");
         for stage in ["to_agent", "decide", "to_world", "step"] {
             for q in ["p50", "p90", "p99", "p999", "max"] {
-                assert!(v["latency_us"][stage][q].as_f64().is_some_and(|x| x >= 0.0), "{transport} {stage} {q}: {v}");
+                assert!(
+                    v["latency_us"][stage][q].as_f64().is_some_and(|x| x >= 0.0),
+                    "{transport} {stage} {q}: {v}"
+                );
             }
         }
         assert_eq!(v["latency_us"]["step"]["count"], 100, "{transport}");
         assert_eq!(v["latency_us"]["decide"]["count"], 800, "{transport}");
-        assert!(processes_of(&run).is_empty(), "{transport}: left {:?}", processes_of(&run));
-        assert!(files_of(&run).is_empty(), "{transport}: left {:?}", files_of(&run));
+        assert!(
+            processes_of(&run).is_empty(),
+            "{transport}: left {:?}",
+            processes_of(&run)
+        );
+        assert!(
+            files_of(&run).is_empty(),
+            "{transport}: left {:?}",
+            files_of(&run)
+        );
     }
 }
 
@@ -98,7 +127,20 @@ fn two_concurrent_launches_do_not_interfere() {
     let _guards = (Guard(ra.clone()), Guard(rb.clone()));
     let spawn = |run: &str, seed: &str| {
         Command::new(env!("CARGO_BIN_EXE_murmur"))
-            .args(["launch", "--json", "--run", run, "--robots", "6", "--obstacles", "4", "--steps", "60", "--seed", seed])
+            .args([
+                "launch",
+                "--json",
+                "--run",
+                run,
+                "--robots",
+                "6",
+                "--obstacles",
+                "4",
+                "--steps",
+                "60",
+                "--seed",
+                seed,
+            ])
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped())
             .spawn()
@@ -106,7 +148,20 @@ fn two_concurrent_launches_do_not_interfere() {
     };
     let (a, b) = (spawn(&ra, "1"), spawn(&rb, "2"));
     let (a, b) = (a.wait_with_output().unwrap(), b.wait_with_output().unwrap());
-    let want = |seed: &str| hash_of(&murmur(&["run", "--json", "--robots", "6", "--obstacles", "4", "--steps", "60", "--seed", seed]));
+    let want = |seed: &str| {
+        hash_of(&murmur(&[
+            "run",
+            "--json",
+            "--robots",
+            "6",
+            "--obstacles",
+            "4",
+            "--steps",
+            "60",
+            "--seed",
+            seed,
+        ]))
+    };
     assert_eq!(hash_of(&a), want("1"));
     assert_eq!(hash_of(&b), want("2"));
 }
@@ -116,24 +171,45 @@ fn an_agent_without_a_world_gives_up_with_a_clear_message() {
     let run = run_id("no-world");
     let _guard = Guard(run.clone());
     let start = Instant::now();
-    let out = murmur(&["agent", "--run", &run, "--id", "0", "--robots", "4", "--frame-timeout", "0.5"]);
+    let out = murmur(&[
+        "agent",
+        "--run",
+        &run,
+        "--id",
+        "0",
+        "--robots",
+        "4",
+        "--frame-timeout",
+        "0.5",
+    ]);
     assert!(!out.status.success());
     assert!(start.elapsed() < Duration::from_secs(20));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("no frame from the world"), "{err}");
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
-    // The agent's own services are its to remove: a lone agent leaves only what a later
-    // world's cleanup of this run removes; here we just make sure it did not hang.
 }
 
 #[test]
 fn a_world_without_agents_names_the_missing_ones() {
     let run = run_id("no-agents");
     let _guard = Guard(run.clone());
-    let out = murmur(&["world", "--run", &run, "--robots", "3", "--obstacles", "2", "--startup-timeout", "0.5"]);
+    let out = murmur(&[
+        "world",
+        "--run",
+        &run,
+        "--robots",
+        "3",
+        "--obstacles",
+        "2",
+        "--startup-timeout",
+        "0.5",
+    ]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("agents never came") && err.contains("0, 1, 2"), "{err}");
+    assert!(
+        err.contains("agents never came") && err.contains("0, 1, 2"),
+        "{err}"
+    );
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
 }
 
@@ -142,7 +218,10 @@ fn launch_rejects_what_the_runtime_cannot_hold() {
     let out = murmur(&["launch", "--robots", "5000"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("exceed the iceoryx2 transport's limit"), "{err}");
+    assert!(
+        err.contains("exceed the iceoryx2 transport's limit"),
+        "{err}"
+    );
     let out = murmur(&["launch", "--transport", "pigeons"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown transport `pigeons`"));

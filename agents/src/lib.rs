@@ -47,7 +47,11 @@ pub struct AgentSummary {
 fn push_peers(view: &murmur_world::StateView, i: usize, params: &WorldParams, out: &mut Vec<u32>) {
     let reach = params.open.d_in + 2.0 * params.physics.v_max * params.physics.dt + 0.05;
     out.clear();
-    out.extend((0..view.p.len()).filter(|&j| is_neighbor(view, i, j, reach)).map(|j| j as u32));
+    out.extend(
+        (0..view.p.len())
+            .filter(|&j| is_neighbor(view, i, j, reach))
+            .map(|j| j as u32),
+    );
 }
 
 /// Run one agent until the world says the run is over.
@@ -61,7 +65,12 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     let mut dists: Vec<ActionDist> = Vec::new();
     let mut summary = AgentSummary::default();
 
-    let hello = Command { version: MSG_VERSION, robot: opts.id, step: HELLO_STEP, ..Default::default() };
+    let hello = Command {
+        version: MSG_VERSION,
+        robot: opts.id,
+        step: HELLO_STEP,
+        ..Default::default()
+    };
     // Until the first frame comes, say hello every 50 ms: the world may not be listening yet
     // (messages sent before its subscriber exists are not kept).
     let mut first = true;
@@ -75,7 +84,11 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         if first {
             port.send_command(&hello)?;
         }
-        let timeout = if first { Duration::from_millis(50) } else { opts.frame_timeout };
+        let timeout = if first {
+            Duration::from_millis(50)
+        } else {
+            opts.frame_timeout
+        };
         let got = port.recv_frame(timeout, &mut |h, words| {
             recv_ns = monotonic_ns();
             if h.shutdown != 0 {
@@ -102,9 +115,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             frame_stamp = h.stamp_ns;
             neighbors_into(&view, None, i, opts.params.open.d_in, &mut nbrs);
             obs.build(&view, i, &nbrs);
-            if opts.push_peers {
-                push_peers(&view, i, &opts.params, &mut peers);
-            }
+            push_peers(&view, i, &opts.params, &mut peers);
         })?;
         if !got && first && waited < opts.frame_timeout {
             waited += timeout;
@@ -143,10 +154,22 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             }
         }
         let refs: Vec<&ActionDist> = dists.iter().collect();
-        let d = decide(policy.as_mut(), &obs, &refs, &mut rng, opts.params.physics.a_max);
+        let d = decide(
+            policy.as_mut(),
+            &obs,
+            &refs,
+            &mut rng,
+            opts.params.physics.a_max,
+        );
         let decided_ns = monotonic_ns();
-        let msg = DistMsg { version: MSG_VERSION, robot: opts.id, step, stamp_ns: decided_ns, probs: d.dist };
-        port.publish_dist(&msg, &peers)?;
+        let msg = DistMsg {
+            version: MSG_VERSION,
+            robot: opts.id,
+            step,
+            stamp_ns: decided_ns,
+            probs: d.dist,
+        };
+        port.publish_dist(&msg, if opts.push_peers { &peers } else { &[] })?;
         port.send_command(&Command {
             version: MSG_VERSION,
             robot: opts.id,
@@ -157,6 +180,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             decided_ns,
             sent_ns: 0,
         })?;
+        port.prepare_peers(&peers)?;
         summary.steps += 1;
     }
 }

@@ -23,7 +23,9 @@ pub struct Stage {
 impl Default for Stage {
     fn default() -> Self {
         // 1 ns .. 100 s at 3 significant digits.
-        Self { hist: Histogram::new_with_bounds(1, 100_000_000_000, 3).expect("static bounds") }
+        Self {
+            hist: Histogram::new_with_bounds(1, 100_000_000_000, 3).expect("static bounds"),
+        }
     }
 }
 

@@ -8,5 +8,6 @@ pub mod msg;
 pub mod transport;
 
 pub use transport::{AgentPort, TransportKind, Wait, WorldPort};
-pub mod world_node;
+pub mod floor;
 pub mod supervise;
+pub mod world_node;

@@ -78,7 +78,9 @@ impl FrameLayout {
         assert_eq!(words.len(), self.words(), "payload size");
         assert_eq!(view.p.len(), n);
         assert_eq!(view.targets.len(), self.n_flocks);
-        let put = |words: &mut [u32], at: usize, src: &[u32]| words[at..at + src.len()].copy_from_slice(src);
+        let put = |words: &mut [u32], at: usize, src: &[u32]| {
+            words[at..at + src.len()].copy_from_slice(src)
+        };
         put(words, self.p(), bytemuck::cast_slice(view.p));
         put(words, self.v(), bytemuck::cast_slice(view.v));
         put(words, self.lidar(), bytemuck::cast_slice(view.lidar));
@@ -108,7 +110,9 @@ impl FrameLayout {
         Ok(StateView {
             p: bytemuck::cast_slice::<u32, Vec2>(&words[self.p()..self.v()]),
             v: bytemuck::cast_slice::<u32, Vec2>(&words[self.v()..self.lidar()]),
-            lidar: bytemuck::cast_slice::<u32, [f32; N_SECTORS]>(&words[self.lidar()..self.targets()]),
+            lidar: bytemuck::cast_slice::<u32, [f32; N_SECTORS]>(
+                &words[self.lidar()..self.targets()],
+            ),
             targets: bytemuck::cast_slice::<u32, TargetState>(&words[self.targets()..self.flock()]),
             flock: &flock[..n],
             status: &status[..n],
@@ -159,16 +163,33 @@ mod tests {
 
     #[test]
     fn frame_round_trips_through_words() {
-        let p = vec![Vec2::new(1.0, 2.0), Vec2::new(-3.0, 4.5), Vec2::new(0.0, 1.0)];
+        let p = vec![
+            Vec2::new(1.0, 2.0),
+            Vec2::new(-3.0, 4.5),
+            Vec2::new(0.0, 1.0),
+        ];
         let v = vec![Vec2::new(0.1, 0.2), Vec2::ZERO, Vec2::new(-0.3, 0.0)];
         let flock = vec![0u16, 1, 1];
         let status = vec![0u8, 1, 6];
         let lidar = vec![[2.0f32; N_SECTORS], [1.0; N_SECTORS], [0.5; N_SECTORS]];
         let targets = vec![
-            TargetState { p: Vec2::new(5.0, 0.0), v: Vec2::X },
-            TargetState { p: Vec2::new(-5.0, 0.0), v: -Vec2::X },
+            TargetState {
+                p: Vec2::new(5.0, 0.0),
+                v: Vec2::X,
+            },
+            TargetState {
+                p: Vec2::new(-5.0, 0.0),
+                v: -Vec2::X,
+            },
         ];
-        let view = StateView { p: &p, v: &v, flock: &flock, status: &status, lidar: &lidar, targets: &targets };
+        let view = StateView {
+            p: &p,
+            v: &v,
+            flock: &flock,
+            status: &status,
+            lidar: &lidar,
+            targets: &targets,
+        };
         let layout = FrameLayout::new(3, 2);
         let mut words = vec![0xdead_beef; layout.words()];
         layout.write(&view, &mut words);

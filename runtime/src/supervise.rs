@@ -29,7 +29,10 @@ pub fn interrupted() -> bool {
 pub fn raise_fd_limit() {
     // SAFETY: plain getrlimit/setrlimit on a local struct.
     unsafe {
-        let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+        let mut r = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
         if libc::getrlimit(libc::RLIMIT_NOFILE, &mut r) == 0 && r.rlim_cur < r.rlim_max {
             r.rlim_cur = r.rlim_max;
             libc::setrlimit(libc::RLIMIT_NOFILE, &r);
@@ -54,7 +57,9 @@ impl Supervisor {
                 Ok(())
             });
         }
-        let child = cmd.spawn().map_err(|e| format!("cannot start {name}: {e}"))?;
+        let child = cmd
+            .spawn()
+            .map_err(|e| format!("cannot start {name}: {e}"))?;
         self.children.push((name.to_string(), child));
         Ok(&mut self.children.last_mut().expect("just pushed").1)
     }
@@ -63,7 +68,10 @@ impl Supervisor {
     pub fn poll_exited(&mut self) -> Result<Option<(String, ExitStatus)>, String> {
         for k in 0..self.children.len() {
             let (name, child) = &mut self.children[k];
-            if let Some(status) = child.try_wait().map_err(|e| format!("wait for {name}: {e}"))? {
+            if let Some(status) = child
+                .try_wait()
+                .map_err(|e| format!("wait for {name}: {e}"))?
+            {
                 let (name, _) = self.children.remove(k);
                 return Ok(Some((name, status)));
             }
@@ -74,7 +82,12 @@ impl Supervisor {
     /// Wait up to `grace` for every child to exit by itself, then kill the rest; reap all.
     pub fn finish(&mut self, grace: Duration) {
         let until = std::time::Instant::now() + grace;
-        while std::time::Instant::now() < until && self.children.iter_mut().any(|(_, c)| matches!(c.try_wait(), Ok(None))) {
+        while std::time::Instant::now() < until
+            && self
+                .children
+                .iter_mut()
+                .any(|(_, c)| matches!(c.try_wait(), Ok(None)))
+        {
             std::thread::sleep(Duration::from_millis(5));
         }
         self.kill_all();

@@ -20,6 +20,9 @@ pub struct LockstepOptions {
     pub startup_timeout: Duration,
     /// How long one step may wait for its commands.
     pub step_timeout: Duration,
+    /// Leave the first steps out of the latency histograms (connection set-up: agents open
+    /// their neighbours' distribution readers during the first steps).
+    pub warmup_steps: u64,
 }
 
 /// What a lock-step run measured.
@@ -43,7 +46,11 @@ fn list_ids(ids: impl Iterator<Item = usize>) -> String {
 }
 
 /// Wait until every one of `n` agents has sent its hello.
-pub fn wait_for_agents(port: &mut dyn WorldPort, n: usize, timeout: Duration) -> Result<Duration, String> {
+pub fn wait_for_agents(
+    port: &mut dyn WorldPort,
+    n: usize,
+    timeout: Duration,
+) -> Result<Duration, String> {
     let start = Instant::now();
     let mut seen = vec![false; n];
     let mut count = 0;
@@ -93,7 +100,10 @@ pub fn run_lockstep(
 ) -> Result<LockstepReport, String> {
     let n = world.len();
     let layout = FrameLayout::new(n, world.num_flocks());
-    let mut report = LockstepReport { startup: wait_for_agents(port, n, opts.startup_timeout)?, ..Default::default() };
+    let mut report = LockstepReport {
+        startup: wait_for_agents(port, n, opts.startup_timeout)?,
+        ..Default::default()
+    };
     let mut got: Vec<Option<Command>> = vec![None; n];
     let mut accels = vec![Vec2::ZERO; n];
     let start = Instant::now();
@@ -101,7 +111,9 @@ pub fn run_lockstep(
         for k in 0..opts.steps {
             let step = world.step_index();
             let h = header(world, step, opts.config_hash, false);
-            port.publish_frame(&h, layout.words(), &mut |words| layout.write(&world.view(), words))?;
+            port.publish_frame(&h, layout.words(), &mut |words| {
+                layout.write(&world.view(), words)
+            })?;
             got.iter_mut().for_each(|g| *g = None);
             let mut count = 0;
             let deadline = Instant::now() + opts.step_timeout;
@@ -114,7 +126,10 @@ pub fn run_lockstep(
                     if c.step != step || i >= n || got[i].is_some() {
                         continue; // a hello, or a stale or duplicate command
                     }
-                    report.latency.to_agent.record_span(c.frame_stamp_ns, c.recv_ns);
+                    report
+                        .latency
+                        .to_agent
+                        .record_span(c.frame_stamp_ns, c.recv_ns);
                     report.latency.decide.record_span(c.recv_ns, c.decided_ns);
                     report.latency.to_world.record_span(c.sent_ns, now);
                     frame_stamp = c.frame_stamp_ns;
@@ -134,7 +149,9 @@ pub fn run_lockstep(
                     port.wait_command(deadline - now)?;
                 }
             }
-            report.latency.step.record_span(frame_stamp, last);
+            if k >= opts.warmup_steps {
+                report.latency.step.record_span(frame_stamp, last);
+            }
             for (a, c) in accels.iter_mut().zip(&got) {
                 let c = c.expect("all commands arrived");
                 *a = Vec2::from(c.accel);
@@ -148,6 +165,8 @@ pub fn run_lockstep(
     report.wall = start.elapsed();
     // Tell the agents to go, whatever happened (best effort).
     let h = header(world, world.step_index(), opts.config_hash, true);
-    let _ = port.publish_frame(&h, layout.words(), &mut |words| layout.write(&world.view(), words));
+    let _ = port.publish_frame(&h, layout.words(), &mut |words| {
+        layout.write(&world.view(), words)
+    });
     result.map(|()| report)
 }

@@ -372,7 +372,11 @@ impl World {
         self.metrics.collision_events(events);
         for i in 0..n {
             self.status[i] = (self.status[i] & !STATUS_STOPPED)
-                | if self.stop_left[i] > 0 { STATUS_STOPPED } else { 0 };
+                | if self.stop_left[i] > 0 {
+                    STATUS_STOPPED
+                } else {
+                    0
+                };
         }
 
         // Energies and rewards of the (post-contact) state with the applied accelerations.

@@ -81,7 +81,9 @@ struct Shared {
 
 fn check_size(n_robots: usize) -> Result<(), String> {
     if n_robots > MAX_AGENTS {
-        return Err(format!("{n_robots} robots exceed the iceoryx2 transport's limit of {MAX_AGENTS} agents"));
+        return Err(format!(
+            "{n_robots} robots exceed the iceoryx2 transport's limit of {MAX_AGENTS} agents"
+        ));
     }
     Ok(())
 }
@@ -129,7 +131,12 @@ impl Shared {
             .max_nodes(ports + 1)
             .open_or_create()
             .map_err(|e| err("cmd_ready service")(&e))?;
-        Ok(Self { frame, frame_ready, cmd, cmd_ready })
+        Ok(Self {
+            frame,
+            frame_ready,
+            cmd,
+            cmd_ready,
+        })
     }
 }
 
@@ -144,7 +151,12 @@ pub struct IpcWorld {
 }
 
 impl IpcWorld {
-    pub fn new(run_id: &str, n_robots: usize, frame_words: usize, wait: Wait) -> Result<Self, String> {
+    pub fn new(
+        run_id: &str,
+        n_robots: usize,
+        frame_words: usize,
+        wait: Wait,
+    ) -> Result<Self, String> {
         let node = node(run_id, "world")?;
         let s = Shared::open(&node, n_robots)?;
         let publisher = s
@@ -156,39 +168,78 @@ impl IpcWorld {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(|e| err("frame publisher")(&e))?;
-        let notifier = s.frame_ready.notifier_builder().create().map_err(|e| err("frame notifier")(&e))?;
-        let subscriber = s.cmd.subscriber_builder().create().map_err(|e| err("cmd subscriber")(&e))?;
-        let listener = s.cmd_ready.listener_builder().create().map_err(|e| err("cmd listener")(&e))?;
-        Ok(Self { _node: node, publisher, notifier, subscriber, listener, wait })
+        let notifier = s
+            .frame_ready
+            .notifier_builder()
+            .create()
+            .map_err(|e| err("frame notifier")(&e))?;
+        let subscriber = s
+            .cmd
+            .subscriber_builder()
+            .create()
+            .map_err(|e| err("cmd subscriber")(&e))?;
+        let listener = s
+            .cmd_ready
+            .listener_builder()
+            .create()
+            .map_err(|e| err("cmd listener")(&e))?;
+        Ok(Self {
+            _node: node,
+            publisher,
+            notifier,
+            subscriber,
+            listener,
+            wait,
+        })
     }
 }
 
 impl WorldPort for IpcWorld {
-    fn publish_frame(&mut self, header: &FrameHeader, words: usize, fill: &mut dyn FnMut(&mut [u32])) -> Result<(), String> {
-        let mut sample = self.publisher.loan_slice(words).map_err(|e| err("loan frame")(&e))?;
+    fn publish_frame(
+        &mut self,
+        header: &FrameHeader,
+        words: usize,
+        fill: &mut dyn FnMut(&mut [u32]),
+    ) -> Result<(), String> {
+        let mut sample = self
+            .publisher
+            .loan_slice(words)
+            .map_err(|e| err("loan frame")(&e))?;
         *sample.user_header_mut() = *header;
         fill(sample.payload_mut());
         sample.user_header_mut().stamp_ns = crate::clock::monotonic_ns();
         sample.send().map_err(|e| err("send frame")(&e))?;
-        self.notifier.notify().map_err(|e| err("notify frame")(&e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| err("notify frame")(&e))?;
         Ok(())
     }
 
     fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
-        Ok(self.subscriber.receive().map_err(|e| err("receive command")(&e))?.map(|s| *s))
+        Ok(self
+            .subscriber
+            .receive()
+            .map_err(|e| err("receive command")(&e))?
+            .map(|s| *s))
     }
 
     fn wait_command(&mut self, timeout: Duration) -> Result<(), String> {
         if let Wait::SpinThenBlock(spin) = self.wait {
             let until = Instant::now() + spin.min(timeout);
             while Instant::now() < until {
-                if self.subscriber.has_samples().map_err(|e| err("poll commands")(&e))? {
+                if self
+                    .subscriber
+                    .has_samples()
+                    .map_err(|e| err("poll commands")(&e))?
+                {
                     return Ok(());
                 }
                 std::hint::spin_loop();
             }
         }
-        self.listener.timed_wait(|_| {}, timeout).map_err(|e| err("wait commands")(&e))?;
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map_err(|e| err("wait commands")(&e))?;
         Ok(())
     }
 }
@@ -221,8 +272,17 @@ impl IpcAgent {
     pub fn new(run_id: &str, id: u32, n_robots: usize, wait: Wait) -> Result<Self, String> {
         let node = node(run_id, &format!("agent-{id}"))?;
         let s = Shared::open(&node, n_robots)?;
-        let subscriber = s.frame.subscriber_builder().buffer_size(1).create().map_err(|e| err("frame subscriber")(&e))?;
-        let listener = s.frame_ready.listener_builder().create().map_err(|e| err("frame listener")(&e))?;
+        let subscriber = s
+            .frame
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| err("frame subscriber")(&e))?;
+        let listener = s
+            .frame_ready
+            .listener_builder()
+            .create()
+            .map_err(|e| err("frame listener")(&e))?;
         let publisher = s
             .cmd
             .publisher_builder()
@@ -230,7 +290,11 @@ impl IpcAgent {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(|e| err("cmd publisher")(&e))?;
-        let notifier = s.cmd_ready.notifier_builder().create().map_err(|e| err("cmd notifier")(&e))?;
+        let notifier = s
+            .cmd_ready
+            .notifier_builder()
+            .create()
+            .map_err(|e| err("cmd notifier")(&e))?;
         let dist_service = node
             .service_builder(&service_name(&format!("agent/{id}/dist"))?)
             .blackboard_creator::<u32>()
@@ -240,10 +304,17 @@ impl IpcAgent {
             .add::<DistMsg>(1, DistMsg::default())
             .create()
             .map_err(|e| err("distribution blackboard")(&e))?;
-        let writer = dist_service.writer_builder().create().map_err(|e| err("distribution writer")(&e))?;
+        let writer = dist_service
+            .writer_builder()
+            .create()
+            .map_err(|e| err("distribution writer")(&e))?;
         let dist_slots = [
-            writer.entry::<DistMsg>(&0).map_err(|e| err("distribution slot")(&e))?,
-            writer.entry::<DistMsg>(&1).map_err(|e| err("distribution slot")(&e))?,
+            writer
+                .entry::<DistMsg>(&0)
+                .map_err(|e| err("distribution slot")(&e))?,
+            writer
+                .entry::<DistMsg>(&1)
+                .map_err(|e| err("distribution slot")(&e))?,
         ];
         Ok(Self {
             run_id: run_id.to_string(),
@@ -268,12 +339,46 @@ impl IpcAgent {
             .blackboard_opener::<u32>()
             .open()
             .map_err(|e| err(&format!("open agent {peer}'s distribution"))(&e))?;
-        let reader = service.reader_builder().create().map_err(|e| err("distribution reader")(&e))?;
+        let reader = service
+            .reader_builder()
+            .create()
+            .map_err(|e| err("distribution reader")(&e))?;
         let slots = [
-            reader.entry::<DistMsg>(&0).map_err(|e| err("distribution slot")(&e))?,
-            reader.entry::<DistMsg>(&1).map_err(|e| err("distribution slot")(&e))?,
+            reader
+                .entry::<DistMsg>(&0)
+                .map_err(|e| err("distribution slot")(&e))?,
+            reader
+                .entry::<DistMsg>(&1)
+                .map_err(|e| err("distribution slot")(&e))?,
         ];
-        Ok(DistReader { _service: service, _reader: reader, slots, last_used: 0 })
+        Ok(DistReader {
+            _service: service,
+            _reader: reader,
+            slots,
+            last_used: 0,
+        })
+    }
+
+    /// Open peer's reader if it is not cached (dropping the least recently used one if the
+    /// cache is full) and mark it used.
+    fn ensure_reader(&mut self, peer: u32) -> Result<(), String> {
+        self.uses += 1;
+        if !self.readers.contains_key(&peer) {
+            if self.readers.len() >= DIST_CACHE {
+                let oldest = self
+                    .readers
+                    .iter()
+                    .min_by_key(|(_, r)| r.last_used)
+                    .map(|(&k, _)| k);
+                if let Some(k) = oldest {
+                    self.readers.remove(&k);
+                }
+            }
+            let r = self.open_reader(peer)?;
+            self.readers.insert(peer, r);
+        }
+        self.readers.get_mut(&peer).expect("present").last_used = self.uses;
+        Ok(())
     }
 
     /// The run this agent belongs to.
@@ -283,14 +388,22 @@ impl IpcAgent {
 }
 
 impl AgentPort for IpcAgent {
-    fn recv_frame(&mut self, timeout: Duration, f: &mut dyn FnMut(&FrameHeader, &[u32])) -> Result<bool, String> {
+    fn recv_frame(
+        &mut self,
+        timeout: Duration,
+        f: &mut dyn FnMut(&FrameHeader, &[u32]),
+    ) -> Result<bool, String> {
         let deadline = Instant::now() + timeout;
         let spin_until = match self.wait {
             Wait::SpinThenBlock(d) => Instant::now() + d,
             Wait::Block => Instant::now(),
         };
         loop {
-            while let Some(sample) = self.subscriber.receive().map_err(|e| err("receive frame")(&e))? {
+            while let Some(sample) = self
+                .subscriber
+                .receive()
+                .map_err(|e| err("receive frame")(&e))?
+            {
                 let h = *sample.user_header();
                 if self.last_step.is_none_or(|s| h.step > s) || h.shutdown != 0 {
                     self.last_step = Some(h.step);
@@ -306,7 +419,9 @@ impl AgentPort for IpcAgent {
                 std::hint::spin_loop();
                 continue;
             }
-            self.listener.timed_wait(|_| {}, deadline - now).map_err(|e| err("wait frame")(&e))?;
+            self.listener
+                .timed_wait(|_| {}, deadline - now)
+                .map_err(|e| err("wait frame")(&e))?;
         }
     }
 
@@ -316,28 +431,28 @@ impl AgentPort for IpcAgent {
     }
 
     fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
-        self.uses += 1;
-        if !self.readers.contains_key(&peer) {
-            if self.readers.len() >= DIST_CACHE {
-                let oldest = self.readers.iter().min_by_key(|(_, r)| r.last_used).map(|(&k, _)| k);
-                if let Some(k) = oldest {
-                    self.readers.remove(&k);
-                }
-            }
-            let r = self.open_reader(peer)?;
-            self.readers.insert(peer, r);
-        }
-        let r = self.readers.get_mut(&peer).expect("inserted above");
-        r.last_used = self.uses;
+        self.ensure_reader(peer)?;
+        let r = self.readers.get(&peer).expect("ensured above");
         let m = *r.slots[(step % 2) as usize].get();
         Ok((m.step == step && m.version != 0).then_some(m))
+    }
+
+    fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), String> {
+        for &p in peers.iter().take(DIST_CACHE) {
+            self.ensure_reader(p)?;
+        }
+        Ok(())
     }
 
     fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
         let mut c = *cmd;
         c.sent_ns = crate::clock::monotonic_ns();
-        self.publisher.send_copy(c).map_err(|e| err("send command")(&e))?;
-        self.notifier.notify().map_err(|e| err("notify command")(&e))?;
+        self.publisher
+            .send_copy(c)
+            .map_err(|e| err("send command")(&e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| err("notify command")(&e))?;
         Ok(())
     }
 }
@@ -346,11 +461,17 @@ impl AgentPort for IpcAgent {
 pub fn cleanup(run_id: &str) {
     let prefix = prefix(run_id);
     let remove_matching = |dir: &std::path::Path| {
-        let Ok(entries) = std::fs::read_dir(dir) else { return };
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
         for e in entries.flatten() {
             if e.file_name().to_string_lossy().starts_with(&prefix) {
                 let p = e.path();
-                let _ = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                let _ = if p.is_dir() {
+                    std::fs::remove_dir_all(&p)
+                } else {
+                    std::fs::remove_file(&p)
+                };
             }
         }
     };

@@ -32,7 +32,11 @@ pub enum TransportKind {
 }
 
 impl TransportKind {
-    pub const ALL: [TransportKind; 3] = [TransportKind::Iceoryx2, TransportKind::Uds, TransportKind::Threads];
+    pub const ALL: [TransportKind; 3] = [
+        TransportKind::Iceoryx2,
+        TransportKind::Uds,
+        TransportKind::Threads,
+    ];
     pub fn name(&self) -> &'static str {
         match self {
             TransportKind::Iceoryx2 => "iceoryx2",
@@ -62,7 +66,12 @@ impl FromStr for TransportKind {
 pub trait WorldPort {
     /// Send one frame; `fill` writes the payload words in place (into shared memory for
     /// iceoryx2).
-    fn publish_frame(&mut self, header: &FrameHeader, words: usize, fill: &mut dyn FnMut(&mut [u32])) -> Result<(), String>;
+    fn publish_frame(
+        &mut self,
+        header: &FrameHeader,
+        words: usize,
+        fill: &mut dyn FnMut(&mut [u32]),
+    ) -> Result<(), String>;
     /// A command that has arrived, if any (non-blocking).
     fn try_recv_command(&mut self) -> Result<Option<Command>, String>;
     /// Block until a command may have arrived or `timeout` passed.
@@ -73,13 +82,23 @@ pub trait WorldPort {
 pub trait AgentPort {
     /// Wait up to `timeout` for a frame newer than the last one seen and hand it to `f` in
     /// place. Returns false on timeout.
-    fn recv_frame(&mut self, timeout: Duration, f: &mut dyn FnMut(&FrameHeader, &[u32])) -> Result<bool, String>;
+    fn recv_frame(
+        &mut self,
+        timeout: Duration,
+        f: &mut dyn FnMut(&FrameHeader, &[u32]),
+    ) -> Result<bool, String>;
     /// Publish this agent's distribution. Push transports deliver it to `peers` (robots
     /// that may be neighbours next step); iceoryx2 ignores `peers`, readers pull.
     fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String>;
     /// Robot `peer`'s distribution of step `step`, if it is there.
     fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String>;
     fn send_command(&mut self, cmd: &Command) -> Result<(), String>;
+    /// Off the critical path (after the command is sent): get ready to read these peers'
+    /// distributions next step. iceoryx2 opens their readers now, so that opening one
+    /// (≈ 1 ms) does not land inside a decision.
+    fn prepare_peers(&mut self, _peers: &[u32]) -> Result<(), String> {
+        Ok(())
+    }
 }
 
 /// Wait strategy of the side that waits for the other.
@@ -121,7 +140,8 @@ impl DistCache {
     /// Forget peers not heard from since `step - 2`.
     pub(crate) fn prune(&mut self, step: u64) {
         if self.slots.len() > 256 {
-            self.slots.retain(|_, s| s.iter().flatten().any(|m| m.step + 2 >= step));
+            self.slots
+                .retain(|_, s| s.iter().flatten().any(|m| m.step + 2 >= step));
         }
     }
 }

@@ -29,7 +29,8 @@ pub struct ThreadsAgent {
 /// The world's end and every agent's end, wired together.
 pub fn wire(n_robots: usize) -> (ThreadsWorld, Vec<ThreadsAgent>) {
     let (cmd_tx, cmd_rx) = channel::unbounded();
-    let (inbox_tx, inbox_rx): (Vec<_>, Vec<_>) = (0..n_robots).map(|_| channel::unbounded()).unzip();
+    let (inbox_tx, inbox_rx): (Vec<_>, Vec<_>) =
+        (0..n_robots).map(|_| channel::unbounded()).unzip();
     let peers = Arc::new(inbox_tx);
     let mut frames = Vec::with_capacity(n_robots);
     let agents = inbox_rx
@@ -47,13 +48,25 @@ pub fn wire(n_robots: usize) -> (ThreadsWorld, Vec<ThreadsAgent>) {
             }
         })
         .collect();
-    (ThreadsWorld { frames, commands: cmd_rx, pending: None }, agents)
+    (
+        ThreadsWorld {
+            frames,
+            commands: cmd_rx,
+            pending: None,
+        },
+        agents,
+    )
 }
 
 const GONE: &str = "threads: the other side has gone";
 
 impl WorldPort for ThreadsWorld {
-    fn publish_frame(&mut self, header: &FrameHeader, words: usize, fill: &mut dyn FnMut(&mut [u32])) -> Result<(), String> {
+    fn publish_frame(
+        &mut self,
+        header: &FrameHeader,
+        words: usize,
+        fill: &mut dyn FnMut(&mut [u32]),
+    ) -> Result<(), String> {
         let mut buf = vec![0u32; words];
         fill(&mut buf);
         let mut h = *header;
@@ -101,7 +114,11 @@ impl ThreadsAgent {
 }
 
 impl AgentPort for ThreadsAgent {
-    fn recv_frame(&mut self, timeout: Duration, f: &mut dyn FnMut(&FrameHeader, &[u32])) -> Result<bool, String> {
+    fn recv_frame(
+        &mut self,
+        timeout: Duration,
+        f: &mut dyn FnMut(&FrameHeader, &[u32]),
+    ) -> Result<bool, String> {
         let deadline = std::time::Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(std::time::Instant::now());

@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 const MAX_DATAGRAM: usize = 1 << 20;
 
 #[derive(Encode, Decode)]
+#[allow(clippy::large_enum_variant)] // decoded one at a time, never stored in bulk
 enum Wire {
     Frame(FrameHeader, Vec<u32>),
     Dist(DistMsg),
@@ -77,7 +78,11 @@ fn set_buffers(s: &UnixDatagram) {
 /// Wait until `s` is readable or `timeout` passes.
 fn poll_readable(s: &UnixDatagram, timeout: Duration) {
     use std::os::fd::AsRawFd;
-    let mut fd = libc::pollfd { fd: s.as_raw_fd(), events: libc::POLLIN, revents: 0 };
+    let mut fd = libc::pollfd {
+        fd: s.as_raw_fd(),
+        events: libc::POLLIN,
+        revents: 0,
+    };
     let ms = timeout.as_millis().min(i32::MAX as u128) as i32;
     // SAFETY: one valid pollfd.
     unsafe { libc::poll(&mut fd, 1, ms.max(if timeout.is_zero() { 0 } else { 1 })) };
@@ -91,7 +96,10 @@ struct Socket {
 
 impl Socket {
     fn new(sock: UnixDatagram) -> Self {
-        Self { sock, buf: vec![0; MAX_DATAGRAM] }
+        Self {
+            sock,
+            buf: vec![0; MAX_DATAGRAM],
+        }
     }
 
     /// One datagram if there is one.
@@ -120,6 +128,14 @@ impl Socket {
                     }
                     std::thread::yield_now();
                 }
+                // Nobody bound there (yet, or any more): like a publisher without
+                // subscribers, the datagram is lost. Hellos are repeated, and a missing
+                // world shows up as the agent's frame timeout.
+                Err(e)
+                    if matches!(e.kind(), ErrorKind::NotFound | ErrorKind::ConnectionRefused) =>
+                {
+                    return Ok(())
+                }
                 Err(e) => return Err(format!("uds: send to {}: {e}", to.display())),
             }
         }
@@ -140,18 +156,30 @@ impl UdsWorld {
         let d = dir(run_id);
         let socket = Socket::new(bind(&world_path(&d))?);
         let agents = (0..n_robots as u32).map(|i| agent_path(&d, i)).collect();
-        Ok(Self { socket, agents, commands: VecDeque::new(), frame_buf: Vec::new(), wait })
+        Ok(Self {
+            socket,
+            agents,
+            commands: VecDeque::new(),
+            frame_buf: Vec::new(),
+            wait,
+        })
     }
 }
 
 impl WorldPort for UdsWorld {
-    fn publish_frame(&mut self, header: &FrameHeader, words: usize, fill: &mut dyn FnMut(&mut [u32])) -> Result<(), String> {
+    fn publish_frame(
+        &mut self,
+        header: &FrameHeader,
+        words: usize,
+        fill: &mut dyn FnMut(&mut [u32]),
+    ) -> Result<(), String> {
         self.frame_buf.resize(words, 0);
         fill(&mut self.frame_buf);
         let mut h = *header;
         h.stamp_ns = crate::clock::monotonic_ns();
-        let bytes = bincode::encode_to_vec(Wire::Frame(h, std::mem::take(&mut self.frame_buf)), cfg())
-            .map_err(|e| format!("uds: encode frame: {e}"))?;
+        let bytes =
+            bincode::encode_to_vec(Wire::Frame(h, std::mem::take(&mut self.frame_buf)), cfg())
+                .map_err(|e| format!("uds: encode frame: {e}"))?;
         let commands = &mut self.commands;
         let mut stash = |w: Wire| {
             if let Wire::Cmd(c) = w {
@@ -241,7 +269,11 @@ impl UdsAgent {
 }
 
 impl AgentPort for UdsAgent {
-    fn recv_frame(&mut self, timeout: Duration, f: &mut dyn FnMut(&FrameHeader, &[u32])) -> Result<bool, String> {
+    fn recv_frame(
+        &mut self,
+        timeout: Duration,
+        f: &mut dyn FnMut(&FrameHeader, &[u32]),
+    ) -> Result<bool, String> {
         let deadline = Instant::now() + timeout;
         let spin_until = match self.wait {
             Wait::SpinThenBlock(d) => Instant::now() + d,
@@ -270,7 +302,8 @@ impl AgentPort for UdsAgent {
     }
 
     fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String> {
-        let bytes = bincode::encode_to_vec(Wire::Dist(*msg), cfg()).map_err(|e| format!("uds: encode: {e}"))?;
+        let bytes = bincode::encode_to_vec(Wire::Dist(*msg), cfg())
+            .map_err(|e| format!("uds: encode: {e}"))?;
         for &p in peers {
             let to = agent_path(&self.dir, p);
             self.send(&bytes, &to)?;
@@ -288,7 +321,8 @@ impl AgentPort for UdsAgent {
     fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
         let mut c = *cmd;
         c.sent_ns = crate::clock::monotonic_ns();
-        let bytes = bincode::encode_to_vec(Wire::Cmd(c), cfg()).map_err(|e| format!("uds: encode: {e}"))?;
+        let bytes =
+            bincode::encode_to_vec(Wire::Cmd(c), cfg()).map_err(|e| format!("uds: encode: {e}"))?;
         let to = self.world.clone();
         self.send(&bytes, &to)
     }
