@@ -3,6 +3,7 @@
 mod bench;
 mod run;
 mod swarm;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -28,6 +29,8 @@ enum Command {
     World(swarm::WorldArgs),
     /// One robot's agent process of a swarm run (started by `launch`, or by hand).
     Agent(swarm::AgentArgs),
+    /// Train a learned policy (PPO-AA by default) in-process.
+    Train(train::TrainArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -62,6 +65,7 @@ fn main() -> ExitCode {
         Command::World(args) => swarm::world(args),
         Command::Agent(args) => swarm::agent(args),
         Command::Bench(cmd) => bench::bench(cmd),
+        Command::Train(args) => train::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -215,3 +215,63 @@ fn bad_scenario_files_name_file_line_and_field() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn train_writes_a_curve_and_weights_that_run_and_resume() {
+    let dir = std::env::temp_dir().join(format!("murmur-train-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("tiny.toml");
+    std::fs::write(
+        &cfg,
+        "robots = 4\nsteps = 20\nepisodes = 4\nepisodes_per_batch = 2\ncheckpoint_every = 1\n",
+    )
+    .unwrap();
+    let out = dir.join("out");
+    let (c, o) = (cfg.to_str().unwrap(), out.to_str().unwrap());
+    let r = murmur(&["train", "--config", c, "--out", o]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let curve = std::fs::read_to_string(out.join("curve.csv")).unwrap();
+    assert_eq!(curve.lines().count(), 1 + 4, "{curve}");
+    // The trained weights are a policy `run` accepts.
+    let w = out.join("policy.safetensors");
+    let run = json(&[
+        "run",
+        "--policy",
+        w.to_str().unwrap(),
+        "--robots",
+        "4",
+        "--obstacles",
+        "2",
+        "--steps",
+        "10",
+        "--json",
+    ]);
+    assert_eq!(run["policy"], w.to_str().unwrap());
+    // Resume from the first checkpoint and train two more episodes.
+    let ckpt = out.join("checkpoints").join("batch-000002");
+    assert!(
+        ckpt.exists(),
+        "checkpoints: {:?}",
+        std::fs::read_dir(out.join("checkpoints")).map(|d| d.count())
+    );
+    let r = murmur(&[
+        "train",
+        "--config",
+        c,
+        "--out",
+        o,
+        "--resume",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "6",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let curve = std::fs::read_to_string(out.join("curve.csv")).unwrap();
+    assert_eq!(curve.lines().count(), 1 + 6, "{curve}");
+    fails_with(
+        &["train", "--config", "/nonexistent/t.toml", "--out", o],
+        "/nonexistent/t.toml",
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -5,12 +5,25 @@
 //! acceleration). The in-process simulator loop and the agent processes both call it, which
 //! is what makes a lock-step multi-process run reproduce an in-process run bit for bit.
 
+pub mod cfdc;
+pub mod dmpc;
+pub mod hpfc;
+pub mod local_model;
 pub mod olfati_saber;
 mod policy;
+pub mod vasarhelyi;
 
+pub use cfdc::Cfdc;
+pub use dmpc::Dmpc;
+pub use hpfc::Hpfc;
 pub use olfati_saber::OlfatiSaber;
 pub use policy::{
     decide, make, policy_rng, Decision, Policy, PolicyRng, DEFAULT_POLICY, POLICY_NAMES,
 };
+pub use vasarhelyi::Vasarhelyi;
 pub mod rollout;
 pub use rollout::Rollout;
+pub mod learned;
+pub mod nn;
+pub mod ppo;
+pub use learned::{ActionSelection, LearnedPolicy};

@@ -11,7 +11,7 @@
 //! normal is the sector direction.
 
 use crate::policy::{Decision, Policy, PolicyRng};
-use murmur_world::action::{self, ActionDist};
+use murmur_world::action::ActionDist;
 use murmur_world::{Observation, Vec2, WorldParams, N_SECTORS};
 use std::f32::consts::PI;
 
@@ -199,10 +199,7 @@ impl Policy for OlfatiSaber {
         _rng: &mut PolicyRng,
     ) -> Decision {
         let accel = self.acceleration(obs);
-        Decision {
-            dist: action::one_hot(action::nearest(accel, obs.v, obs.target_v)),
-            accel,
-        }
+        Decision::from_accel(accel, obs)
     }
 }
 

@@ -1,0 +1,159 @@
+//! The network's input features: observation layout `murmur-v1`.
+//!
+//! From the per-robot [`Observation`] o_i = {o_ii, {o_ij}, {A_j}, o_io} (paper §III-C):
+//!
+//! Own features (o_ii and o_io), [`N_OWN`] = 39 numbers:
+//!
+//! | index  | feature                    | scale                                    |
+//! |--------|----------------------------|------------------------------------------|
+//! | 0, 1   | (p_i - p_c) / s_p          | s_p = 5 m ([`POS_SCALE`])                |
+//! | 2, 3   | v_i / v_max                | v_max = physics.v_max (0.8 m/s)          |
+//! | 4, 5   | v_c / v_max                |                                          |
+//! | 6      | stopped (0 or 1)           | the robot is stopped after a collision   |
+//! | 7..39  | 1 - d_k / d_o,max, k = 0..32 | d_o,max = open.d_o_max (2 m); 0 = nothing in range, 1 = touching |
+//!
+//! Neighbour features (o_ij), [`N_NBR`] = 4 numbers per neighbour j:
+//! (p_j - p_i) / d_in (2), (v_j - v_i) / v_max (2).
+//!
+//! Keys: A_j, the neighbour's 130-action distribution of the previous step, as is.
+//!
+//! Choices, each for a reason:
+//! - Positions enter only as p_i - p_c and p_j - p_i, never absolutely, so the policy is
+//!   translation invariant (a flock at (100, 100) behaves like one at the origin).
+//! - The frame is not rotated: the action directions are absolute azimuths lπ/16.
+//! - v_i - v_c (the continuous rule a_f) is not a separate feature: it is a linear
+//!   combination of features 2–5 and the first layer is linear.
+//! - s_p = 5 m: a third of the 15 m training arena, so initial offsets stay within ±2 while
+//!   c_t2 = 3 m (the tracking energy's zero) maps to 0.6.
+//! - LiDAR as proximity 1 - d/d_o,max rather than d/d_o,max, so that "no obstacle" is the
+//!   zero input.
+//!
+//! The scales are stored in the weights file and used from there at inference, so a policy
+//! always sees the features it was trained on.
+
+use murmur_world::{Neighbor, Observation, WorldParams, N_SECTORS};
+use serde::{Deserialize, Serialize};
+
+/// Name of this feature layout (weights files record it).
+pub const OBS_LAYOUT: &str = "murmur-v1";
+/// Human-readable description of the layout, written into the weights file's metadata.
+pub const OBS_LAYOUT_DESCRIPTION: &str = "murmur-v1 own=[(p_i-p_c)/s_p x2, v_i/v_max x2, \
+     v_c/v_max x2, stopped, 1-d_k/d_o_max x32] nbr=[(p_j-p_i)/d_in x2, (v_j-v_i)/v_max x2] \
+     key=A_j[130] (previous-step action distribution)";
+/// Own feature count: 2 + 2 + 2 + 1 + 32.
+pub const N_OWN: usize = 7 + N_SECTORS;
+/// Per-neighbour feature count.
+pub const N_NBR: usize = 4;
+/// Default position scale s_p (m).
+pub const POS_SCALE: f32 = 5.0;
+
+/// The scales of the features.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FeatureScales {
+    /// s_p (m), for p_i - p_c.
+    pub pos: f32,
+    /// d_in (m), for p_j - p_i.
+    pub d_in: f32,
+    /// v_max (m/s), for all velocities.
+    pub v_max: f32,
+    /// d_o,max (m), for the LiDAR sectors.
+    pub d_o_max: f32,
+}
+
+impl FeatureScales {
+    /// The scales for a world with these parameters.
+    pub fn from_params(p: &WorldParams) -> Self {
+        Self {
+            pos: POS_SCALE,
+            d_in: p.open.d_in,
+            v_max: p.physics.v_max,
+            d_o_max: p.open.d_o_max,
+        }
+    }
+
+    /// Every scale finite and > 0.
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("scale_pos", self.pos),
+            ("scale_d_in", self.d_in),
+            ("scale_v_max", self.v_max),
+            ("scale_d_o_max", self.d_o_max),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{name} must be a finite number > 0, got {v}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Own features of `obs` into `out` (length [`N_OWN`]).
+    #[inline]
+    pub fn own(&self, obs: &Observation, out: &mut [f32]) {
+        let dp = (obs.p - obs.target_p) / self.pos;
+        let v = obs.v / self.v_max;
+        let vc = obs.target_v / self.v_max;
+        out[0] = dp.x;
+        out[1] = dp.y;
+        out[2] = v.x;
+        out[3] = v.y;
+        out[4] = vc.x;
+        out[5] = vc.y;
+        out[6] = if obs.stopped { 1.0 } else { 0.0 };
+        let inv = 1.0 / self.d_o_max;
+        for (o, &d) in out[7..N_OWN].iter_mut().zip(&obs.lidar) {
+            *o = 1.0 - (d * inv).clamp(0.0, 1.0);
+        }
+    }
+
+    /// Features of one neighbour into `out` (length [`N_NBR`]).
+    #[inline]
+    pub fn neighbor(&self, n: &Neighbor, out: &mut [f32]) {
+        let p = n.rel_p / self.d_in;
+        let v = n.rel_v / self.v_max;
+        out[0] = p.x;
+        out[1] = p.y;
+        out[2] = v.x;
+        out[3] = v.y;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use murmur_world::Vec2;
+
+    #[test]
+    fn features_are_relative_and_scaled() {
+        let s = FeatureScales::from_params(&WorldParams::default());
+        let mut obs = Observation {
+            p: Vec2::new(101.0, 100.0),
+            v: Vec2::new(0.4, 0.0),
+            target_p: Vec2::new(100.0, 100.0),
+            target_v: Vec2::new(0.0, -0.8),
+            lidar: [2.0; N_SECTORS],
+            ..Default::default()
+        };
+        obs.lidar[5] = 0.5;
+        let mut f = [0.0; N_OWN];
+        s.own(&obs, &mut f);
+        assert_eq!(&f[..7], &[0.2, 0.0, 0.5, 0.0, 0.0, -1.0, 0.0]);
+        assert_eq!(f[7 + 5], 0.75);
+        assert_eq!(f[7], 0.0);
+        // Translation invariance.
+        let mut moved = obs.clone();
+        moved.p -= Vec2::splat(100.0);
+        moved.target_p -= Vec2::splat(100.0);
+        let mut g = [0.0; N_OWN];
+        s.own(&moved, &mut g);
+        assert_eq!(f, g);
+        let n = Neighbor {
+            id: 3,
+            rel_p: Vec2::new(0.6, -1.2),
+            rel_v: Vec2::new(0.8, 0.0),
+        };
+        let mut h = [0.0; N_NBR];
+        s.neighbor(&n, &mut h);
+        assert!((h[0] - 0.5).abs() < 1e-6 && (h[1] + 1.0).abs() < 1e-6);
+        assert_eq!(&h[2..], &[1.0, 0.0]);
+    }
+}

@@ -1,0 +1,568 @@
+//! Weights files: safetensors with a metadata header that names the observation/action
+//! layout and the network's shape.
+//!
+//! Metadata of an actor file (all values are strings, as safetensors requires):
+//!
+//! | key | example |
+//! |-----|---------|
+//! | `format` | `murmur-weights-v1` |
+//! | `net` | `actor` (or `critic`) |
+//! | `obs_layout` | [`OBS_LAYOUT_DESCRIPTION`] (starts with `murmur-v1`) |
+//! | `n_actions`, `n_sectors`, `n_own`, `n_nbr` | `130`, `32`, `39`, `4` |
+//! | `variant` | `ppo-aa` or `ppo` (actor only) |
+//! | `nbr_embed`, `value_dim` (actor), `own_embed`, `hidden` | `64`, `64`, `64`, `128,128` |
+//! | `scale_pos`, `scale_d_in`, `scale_v_max`, `scale_d_o_max` | the [`FeatureScales`] |
+//! | `checksum` | FNV-1a 64 of every tensor's little-endian bytes, in layout order |
+//!
+//! Tensors are F32, named as the layers register them (`nbr_embed.weight` `[64, 4]`,
+//! `attn.query.weight` `[130, 64]`, `head.2.bias` `[130]`, ...).
+//!
+//! Loading never panics: an unreadable, truncated or corrupt file, a missing or mismatching
+//! metadata field, a missing/extra/misshapen tensor, a non-finite value or a checksum
+//! mismatch is an `Err` that names the file and the field.
+
+use super::features::{FeatureScales, N_NBR, N_OWN, OBS_LAYOUT, OBS_LAYOUT_DESCRIPTION};
+use super::net::{ActorConfig, ActorNet, CriticConfig, CriticNet, Variant};
+use super::param::ParamLayout;
+use murmur_world::{N_ACTIONS, N_SECTORS};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+/// `format` of every murmur weights file.
+pub const FORMAT: &str = "murmur-weights-v1";
+
+/// Metadata of a tensor file.
+pub type Meta = BTreeMap<String, String>;
+
+/// A tensor file read into memory: metadata and named f32 tensors.
+#[derive(Clone, Debug, Default)]
+pub struct TensorFile {
+    pub metadata: Meta,
+    pub tensors: HashMap<String, (Vec<usize>, Vec<f32>)>,
+}
+
+/// FNV-1a, 64 bit, over the little-endian bytes of `values`, continuing from `h`.
+pub fn fnv1a(mut h: u64, values: &[f32]) -> u64 {
+    for v in values {
+        for b in v.to_le_bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    h
+}
+
+/// FNV-1a offset basis.
+pub const FNV_START: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// Write named f32 tensors and metadata to `path` (through a temporary file and a rename, so
+/// a reader never sees half a file).
+pub fn write_tensors(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, &[f32])],
+    metadata: &Meta,
+) -> Result<(), String> {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, d)| d.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .collect();
+    let views = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((name, shape, _), b)| {
+            TensorView::new(Dtype::F32, shape.clone(), b)
+                .map(|v| (name.clone(), v))
+                .map_err(|e| format!("weights file `{}`: tensor `{name}`: {e}", path.display()))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let meta: std::collections::HashMap<String, String> = metadata
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    let buf = safetensors::serialize(views, Some(meta))
+        .map_err(|e| format!("weights file `{}`: {e}", path.display()))?;
+    let tmp = path.with_extension("safetensors.tmp");
+    std::fs::write(&tmp, &buf)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| format!("weights file `{}`: cannot write: {e}", path.display()))
+}
+
+/// Read every tensor (F32 only) and the metadata of `path`.
+pub fn read_tensors(path: &Path) -> Result<TensorFile, String> {
+    let buf = std::fs::read(path)
+        .map_err(|e| format!("weights file `{}`: cannot read: {e}", path.display()))?;
+    read_tensors_from(path, &buf)
+}
+
+/// Parse the bytes of a weights file; `path` only names it in errors.
+pub fn read_tensors_from(path: &Path, buf: &[u8]) -> Result<TensorFile, String> {
+    let err = |m: String| format!("weights file `{}`: {m}", path.display());
+    let st = SafeTensors::deserialize(buf).map_err(|e| {
+        err(format!(
+            "not a valid safetensors file (truncated or corrupt?): {e}"
+        ))
+    })?;
+    let (_, header) = SafeTensors::read_metadata(buf)
+        .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
+    let metadata: Meta = header
+        .metadata()
+        .as_ref()
+        .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+        .unwrap_or_default();
+    let mut tensors = HashMap::new();
+    for (name, view) in st.iter() {
+        if view.dtype() != Dtype::F32 {
+            return Err(err(format!(
+                "tensor `{name}` has dtype {:?}, expected F32",
+                view.dtype()
+            )));
+        }
+        let data: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        tensors.insert(name.to_string(), (view.shape().to_vec(), data));
+    }
+    Ok(TensorFile { metadata, tensors })
+}
+
+/// The metadata fields every weights file shares.
+fn common_meta(net: &str, scales: &FeatureScales, hidden: &[usize]) -> Meta {
+    let mut m = Meta::new();
+    let mut put = |k: &str, v: String| {
+        m.insert(k.to_string(), v);
+    };
+    put("format", FORMAT.into());
+    put("net", net.into());
+    put("obs_layout", OBS_LAYOUT_DESCRIPTION.into());
+    put("n_actions", N_ACTIONS.to_string());
+    put("n_sectors", N_SECTORS.to_string());
+    put("n_own", N_OWN.to_string());
+    put("n_nbr", N_NBR.to_string());
+    put("scale_pos", scales.pos.to_string());
+    put("scale_d_in", scales.d_in.to_string());
+    put("scale_v_max", scales.v_max.to_string());
+    put("scale_d_o_max", scales.d_o_max.to_string());
+    put(
+        "hidden",
+        hidden
+            .iter()
+            .map(|h| h.to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+    );
+    m
+}
+
+/// Reads and checks metadata fields of one file.
+struct MetaReader<'a> {
+    path: &'a Path,
+    meta: &'a Meta,
+}
+
+impl MetaReader<'_> {
+    fn err(&self, m: String) -> String {
+        format!("weights file `{}`: {m}", self.path.display())
+    }
+    fn get(&self, key: &str) -> Result<&str, String> {
+        self.meta
+            .get(key)
+            .map(|s| s.as_str())
+            .ok_or_else(|| self.err(format!("metadata field `{key}` is missing")))
+    }
+    fn expect(&self, key: &str, want: &str) -> Result<(), String> {
+        let got = self.get(key)?;
+        if got == want {
+            Ok(())
+        } else {
+            Err(self.err(format!(
+                "metadata field `{key}` is `{got}` but this build expects `{want}`"
+            )))
+        }
+    }
+    fn usize(&self, key: &str) -> Result<usize, String> {
+        let s = self.get(key)?;
+        s.parse()
+            .map_err(|_| self.err(format!("metadata field `{key}` = `{s}` is not a count")))
+    }
+    fn f32(&self, key: &str) -> Result<f32, String> {
+        let s = self.get(key)?;
+        s.parse()
+            .map_err(|_| self.err(format!("metadata field `{key}` = `{s}` is not a number")))
+    }
+    fn list(&self, key: &str) -> Result<Vec<usize>, String> {
+        let s = self.get(key)?;
+        if s.is_empty() {
+            return Ok(Vec::new());
+        }
+        s.split(',')
+            .map(|x| x.trim().parse())
+            .collect::<Result<_, _>>()
+            .map_err(|_| {
+                self.err(format!(
+                    "metadata field `{key}` = `{s}` is not a comma-separated list of counts"
+                ))
+            })
+    }
+
+    /// Check the layout fields shared by every file and read the feature scales.
+    fn common(&self, net: &str) -> Result<FeatureScales, String> {
+        self.expect("format", FORMAT)?;
+        self.expect("net", net)?;
+        let layout = self.get("obs_layout")?;
+        if layout != OBS_LAYOUT_DESCRIPTION {
+            return Err(self.err(format!(
+                "metadata field `obs_layout` is `{layout}` but this build reads `{OBS_LAYOUT}` \
+                 (`{OBS_LAYOUT_DESCRIPTION}`)"
+            )));
+        }
+        self.expect("n_actions", &N_ACTIONS.to_string())?;
+        self.expect("n_sectors", &N_SECTORS.to_string())?;
+        self.expect("n_own", &N_OWN.to_string())?;
+        self.expect("n_nbr", &N_NBR.to_string())?;
+        let scales = FeatureScales {
+            pos: self.f32("scale_pos")?,
+            d_in: self.f32("scale_d_in")?,
+            v_max: self.f32("scale_v_max")?,
+            d_o_max: self.f32("scale_d_o_max")?,
+        };
+        scales.validate().map_err(|e| self.err(e))?;
+        Ok(scales)
+    }
+}
+
+/// Tensors of `params` by the names of `layout`.
+fn named<'a>(layout: &ParamLayout, params: &'a [f32]) -> Vec<(String, Vec<usize>, &'a [f32])> {
+    layout
+        .specs()
+        .iter()
+        .map(|s| (s.name.clone(), s.shape.clone(), &params[s.range()]))
+        .collect()
+}
+
+fn checksum(layout: &ParamLayout, params: &[f32]) -> String {
+    let h = layout
+        .specs()
+        .iter()
+        .fold(FNV_START, |h, s| fnv1a(h, &params[s.range()]));
+    format!("{h:016x}")
+}
+
+/// Fill a flat parameter vector from the file's tensors, checking names, shapes, values and
+/// the checksum.
+fn params_from(path: &Path, file: &TensorFile, layout: &ParamLayout) -> Result<Vec<f32>, String> {
+    let err = |m: String| format!("weights file `{}`: {m}", path.display());
+    let mut p = vec![0.0f32; layout.len()];
+    for spec in layout.specs() {
+        let (shape, data) = file
+            .tensors
+            .get(&spec.name)
+            .ok_or_else(|| err(format!("tensor `{}` is missing", spec.name)))?;
+        if *shape != spec.shape {
+            return Err(err(format!(
+                "tensor `{}` has shape {shape:?} but the metadata's sizes give {:?}",
+                spec.name, spec.shape
+            )));
+        }
+        if let Some(k) = data.iter().position(|v| !v.is_finite()) {
+            return Err(err(format!(
+                "tensor `{}` element {k} is {}",
+                spec.name, data[k]
+            )));
+        }
+        p[spec.range()].copy_from_slice(data);
+    }
+    if let Some(extra) = file
+        .tensors
+        .keys()
+        .filter(|k| layout.get(k).is_none())
+        .min()
+    {
+        return Err(err(format!(
+            "unexpected tensor `{extra}` (not part of the network the metadata describes)"
+        )));
+    }
+    let want = checksum(layout, &p);
+    match file.metadata.get("checksum") {
+        Some(c) if *c == want => Ok(p),
+        Some(c) => Err(err(format!(
+            "metadata field `checksum` is {c} but the tensors hash to {want} (corrupt file)"
+        ))),
+        None => Err(err("metadata field `checksum` is missing".into())),
+    }
+}
+
+/// Save an actor: its weights, shape, variant and feature scales. `extra` metadata (e.g.
+/// training counters) is added under its own keys.
+pub fn save_actor(
+    path: &Path,
+    net: &ActorNet,
+    params: &[f32],
+    scales: &FeatureScales,
+    extra: &Meta,
+) -> Result<(), String> {
+    let mut m = extra.clone();
+    m.extend(common_meta("actor", scales, &net.cfg.hidden));
+    m.insert("variant".into(), net.cfg.variant.name().into());
+    m.insert("nbr_embed".into(), net.cfg.nbr_embed.to_string());
+    m.insert("value_dim".into(), net.cfg.value_dim.to_string());
+    m.insert("own_embed".into(), net.cfg.own_embed.to_string());
+    m.insert("checksum".into(), checksum(&net.layout, params));
+    write_tensors(path, &named(&net.layout, params), &m)
+}
+
+/// A loaded actor.
+#[derive(Clone, Debug)]
+pub struct LoadedActor {
+    pub net: ActorNet,
+    pub params: Vec<f32>,
+    pub scales: FeatureScales,
+    pub metadata: Meta,
+}
+
+/// Load and check an actor file.
+pub fn load_actor(path: &Path) -> Result<LoadedActor, String> {
+    load_actor_from(path, read_tensors(path)?)
+}
+
+/// Check an actor from bytes already in memory (e.g. weights embedded in the binary).
+pub fn load_actor_bytes(path: &Path, bytes: &[u8]) -> Result<LoadedActor, String> {
+    load_actor_from(path, read_tensors_from(path, bytes)?)
+}
+
+fn load_actor_from(path: &Path, file: TensorFile) -> Result<LoadedActor, String> {
+    let r = MetaReader {
+        path,
+        meta: &file.metadata,
+    };
+    let scales = r.common("actor")?;
+    let v = r.get("variant")?;
+    let variant = Variant::parse(v).ok_or_else(|| {
+        r.err(format!(
+            "metadata field `variant` is `{v}` (known: ppo-aa, ppo)"
+        ))
+    })?;
+    let cfg = ActorConfig {
+        variant,
+        nbr_embed: r.usize("nbr_embed")?,
+        value_dim: r.usize("value_dim")?,
+        own_embed: r.usize("own_embed")?,
+        hidden: r.list("hidden")?,
+    };
+    let net = ActorNet::new(&cfg).map_err(|e| r.err(format!("metadata: {e}")))?;
+    let params = params_from(path, &file, &net.layout)?;
+    Ok(LoadedActor {
+        net,
+        params,
+        scales,
+        metadata: file.metadata,
+    })
+}
+
+/// Save a critic.
+pub fn save_critic(
+    path: &Path,
+    net: &CriticNet,
+    params: &[f32],
+    scales: &FeatureScales,
+    extra: &Meta,
+) -> Result<(), String> {
+    let mut m = extra.clone();
+    m.extend(common_meta("critic", scales, &net.cfg.hidden));
+    m.insert("nbr_embed".into(), net.cfg.nbr_embed.to_string());
+    m.insert("own_embed".into(), net.cfg.own_embed.to_string());
+    m.insert("checksum".into(), checksum(&net.layout, params));
+    write_tensors(path, &named(&net.layout, params), &m)
+}
+
+/// A loaded critic.
+#[derive(Clone, Debug)]
+pub struct LoadedCritic {
+    pub net: CriticNet,
+    pub params: Vec<f32>,
+    pub scales: FeatureScales,
+    pub metadata: Meta,
+}
+
+/// Load and check a critic file.
+pub fn load_critic(path: &Path) -> Result<LoadedCritic, String> {
+    let file = read_tensors(path)?;
+    let r = MetaReader {
+        path,
+        meta: &file.metadata,
+    };
+    let scales = r.common("critic")?;
+    let cfg = CriticConfig {
+        nbr_embed: r.usize("nbr_embed")?,
+        own_embed: r.usize("own_embed")?,
+        hidden: r.list("hidden")?,
+    };
+    let net = CriticNet::new(&cfg).map_err(|e| r.err(format!("metadata: {e}")))?;
+    let params = params_from(path, &file, &net.layout)?;
+    Ok(LoadedCritic {
+        net,
+        params,
+        scales,
+        metadata: file.metadata,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use murmur_world::WorldParams;
+    use std::path::PathBuf;
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("murmur-nn-io-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d.join(name)
+    }
+
+    fn small_cfg() -> ActorConfig {
+        ActorConfig {
+            nbr_embed: 8,
+            value_dim: 6,
+            own_embed: 7,
+            hidden: vec![9],
+            ..Default::default()
+        }
+    }
+
+    fn saved(name: &str) -> (PathBuf, ActorNet, Vec<f32>) {
+        let net = ActorNet::new(&small_cfg()).unwrap();
+        let p = net.init(5);
+        let path = tmp(name);
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        let mut extra = Meta::new();
+        extra.insert("episodes".into(), "12".into());
+        save_actor(&path, &net, &p, &scales, &extra).unwrap();
+        (path, net, p)
+    }
+
+    #[test]
+    fn actor_round_trips_bit_exactly() {
+        let (path, net, p) = saved("roundtrip.safetensors");
+        let l = load_actor(&path).unwrap();
+        assert_eq!(l.net, net);
+        assert_eq!(l.params, p);
+        assert_eq!(
+            l.scales,
+            FeatureScales::from_params(&WorldParams::default())
+        );
+        assert_eq!(l.metadata["episodes"], "12");
+        assert_eq!(l.metadata["n_actions"], "130");
+        assert!(l.metadata["obs_layout"].starts_with("murmur-v1 "));
+    }
+
+    #[test]
+    fn critic_round_trips_and_is_not_an_actor() {
+        let net = CriticNet::new(&CriticConfig {
+            nbr_embed: 4,
+            own_embed: 5,
+            hidden: vec![6, 3],
+        })
+        .unwrap();
+        let p = net.init(9);
+        let path = tmp("critic.safetensors");
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        save_critic(&path, &net, &p, &scales, &Meta::new()).unwrap();
+        let l = load_critic(&path).unwrap();
+        assert_eq!((l.net, l.params), (net, p));
+        let e = load_actor(&path).unwrap_err();
+        assert!(
+            e.contains("`net`") && e.contains("critic.safetensors"),
+            "{e}"
+        );
+    }
+
+    /// Rewrite a saved file with one metadata field changed (checksum kept valid).
+    fn with_meta(src: &Path, dst: &Path, key: &str, value: &str) {
+        let f = read_tensors(src).unwrap();
+        let mut m = f.metadata.clone();
+        m.insert(key.into(), value.into());
+        let mut names: Vec<_> = f.tensors.keys().cloned().collect();
+        names.sort();
+        let t: Vec<(String, Vec<usize>, &[f32])> = names
+            .iter()
+            .map(|n| (n.clone(), f.tensors[n].0.clone(), f.tensors[n].1.as_slice()))
+            .collect();
+        write_tensors(dst, &t, &m).unwrap();
+    }
+
+    #[test]
+    fn layout_and_shape_mismatches_are_clear_errors() {
+        let (path, _, _) = saved("mismatch-src.safetensors");
+        let cases = [
+            ("n_actions", "128", "`n_actions` is `128`"),
+            ("n_sectors", "16", "`n_sectors`"),
+            ("obs_layout", "murmur-v0 something", "`obs_layout`"),
+            ("variant", "sac", "`variant`"),
+            ("hidden", "9,9", "shape"),
+            ("nbr_embed", "9", "shape"),
+            ("value_dim", "x", "`value_dim`"),
+            ("scale_d_in", "-1", "scale_d_in"),
+            ("format", "other", "`format`"),
+        ];
+        for (key, value, want) in cases {
+            let dst = tmp(&format!("mismatch-{key}.safetensors"));
+            with_meta(&path, &dst, key, value);
+            let e = load_actor(&dst).unwrap_err();
+            assert!(
+                e.contains(want) && e.contains(&format!("mismatch-{key}.safetensors")),
+                "{key}: {e}"
+            );
+        }
+        // Switching the variant drops the query layer: an unexpected tensor.
+        let dst = tmp("mismatch-variant-ppo.safetensors");
+        with_meta(&path, &dst, "variant", "ppo");
+        let e = load_actor(&dst).unwrap_err();
+        assert!(e.contains("unexpected tensor `attn.query.bias`"), "{e}");
+    }
+
+    #[test]
+    fn truncated_and_corrupt_files_are_errors_not_panics() {
+        let (path, _, _) = saved("corrupt-src.safetensors");
+        let bytes = std::fs::read(&path).unwrap();
+        let dst = tmp("corrupt.safetensors");
+        // Every truncation length near the start, then a spread over the whole file.
+        let lens: Vec<usize> = (0..64)
+            .chain((64..bytes.len()).step_by(97))
+            .chain([bytes.len() - 1])
+            .collect();
+        for n in lens {
+            std::fs::write(&dst, &bytes[..n]).unwrap();
+            let e = load_actor(&dst).unwrap_err();
+            assert!(e.contains("corrupt.safetensors"), "len {n}: {e}");
+        }
+        // Flip one byte anywhere: header or data. Either the header no longer parses or
+        // checks out, or the checksum catches the changed weights.
+        let mut rng_state = 99u64;
+        for _ in 0..300 {
+            rng_state = rng_state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let k = (rng_state >> 33) as usize % bytes.len();
+            let mut b = bytes.clone();
+            b[k] ^= 0x5a;
+            std::fs::write(&dst, &b).unwrap();
+            if let Ok(l) = load_actor(&dst) {
+                // Only a flip that changes nothing the loader reads (header padding, say)
+                // can load, and then it loads the same network.
+                let orig = load_actor(&path).unwrap();
+                assert_eq!(
+                    l.params, orig.params,
+                    "flip at byte {k} loaded other weights"
+                );
+            }
+        }
+        let e = load_actor(&tmp("does-not-exist.safetensors")).unwrap_err();
+        assert!(e.contains("does-not-exist.safetensors") && e.contains("cannot read"));
+        std::fs::write(&dst, b"not a weights file at all").unwrap();
+        assert!(load_actor(&dst)
+            .unwrap_err()
+            .contains("not a valid safetensors"));
+    }
+}

@@ -1,0 +1,227 @@
+//! Checkpoints: everything needed to continue a run bit-identically.
+//!
+//! A checkpoint is a directory:
+//! - `actor.safetensors`, `critic.safetensors`: weights files as [`crate::nn::io`] writes them
+//!   (the actor file is a usable policy on its own);
+//! - `optim.safetensors`: the Adam moments, tensors `actor.m`, `actor.v`, `critic.m`,
+//!   `critic.v` (flat, in parameter-layout order), stored binary so they round-trip exactly;
+//! - `state.json`: counters, Adam step counts, the return normaliser, elapsed wall time;
+//! - `curve.csv`, `updates.csv`: the learning curve up to this point (a resumed run starts
+//!   its CSVs from these).
+//!
+//! It is written to `NAME.tmp` and renamed, so a checkpoint directory is always complete.
+
+use super::update::ValueNorm;
+use crate::nn::io::{read_tensors, write_tensors, Meta};
+use crate::nn::{load_actor, load_critic, save_actor, save_critic};
+use crate::nn::{ActorNet, Adam, AdamConfig, CriticNet, FeatureScales};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Version of `state.json`.
+const STATE_VERSION: u32 = 1;
+
+/// The contents of `state.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Counters {
+    pub version: u32,
+    pub seed: u64,
+    pub batches: u64,
+    pub episodes: u64,
+    pub world_steps: u64,
+    pub wall_secs: f64,
+    pub actor_adam_t: u64,
+    pub critic_adam_t: u64,
+    pub value_norm: ValueNorm,
+}
+
+/// The mutable state of a training run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainState {
+    pub actor_params: Vec<f32>,
+    pub critic_params: Vec<f32>,
+    pub actor_adam: Adam,
+    pub critic_adam: Adam,
+    pub value_norm: ValueNorm,
+    pub seed: u64,
+    pub batches: u64,
+    pub episodes: u64,
+    pub world_steps: u64,
+    pub wall_secs: f64,
+}
+
+/// Metadata naming the training progress, added to the weights files.
+pub fn progress_meta(s: &TrainState) -> Meta {
+    let mut m = Meta::new();
+    m.insert("trained_batches".into(), s.batches.to_string());
+    m.insert("trained_episodes".into(), s.episodes.to_string());
+    m.insert("trained_world_steps".into(), s.world_steps.to_string());
+    m.insert("train_seed".into(), s.seed.to_string());
+    m
+}
+
+impl TrainState {
+    /// Write the checkpoint into `dir` (replacing it if it exists). `curve` and `updates`
+    /// are the CSV files to snapshot.
+    pub fn save(
+        &self,
+        dir: &Path,
+        actor: &ActorNet,
+        critic: &CriticNet,
+        scales: &FeatureScales,
+        curve: &Path,
+        updates: &Path,
+    ) -> Result<(), String> {
+        let name = dir
+            .file_name()
+            .ok_or_else(|| format!("checkpoint path `{}` has no name", dir.display()))?;
+        let tmp = dir.with_file_name(format!("{}.tmp", name.to_string_lossy()));
+        let err = |e: std::io::Error| format!("checkpoint `{}`: {e}", tmp.display());
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(err)?;
+        }
+        std::fs::create_dir_all(&tmp).map_err(err)?;
+        let meta = progress_meta(self);
+        save_actor(
+            &tmp.join("actor.safetensors"),
+            actor,
+            &self.actor_params,
+            scales,
+            &meta,
+        )?;
+        save_critic(
+            &tmp.join("critic.safetensors"),
+            critic,
+            &self.critic_params,
+            scales,
+            &meta,
+        )?;
+        let mut om = Meta::new();
+        om.insert("format".into(), "murmur-optim-v1".into());
+        write_tensors(
+            &tmp.join("optim.safetensors"),
+            &[
+                (
+                    "actor.m".into(),
+                    vec![self.actor_adam.m.len()],
+                    &self.actor_adam.m,
+                ),
+                (
+                    "actor.v".into(),
+                    vec![self.actor_adam.v.len()],
+                    &self.actor_adam.v,
+                ),
+                (
+                    "critic.m".into(),
+                    vec![self.critic_adam.m.len()],
+                    &self.critic_adam.m,
+                ),
+                (
+                    "critic.v".into(),
+                    vec![self.critic_adam.v.len()],
+                    &self.critic_adam.v,
+                ),
+            ],
+            &om,
+        )?;
+        let counters = Counters {
+            version: STATE_VERSION,
+            seed: self.seed,
+            batches: self.batches,
+            episodes: self.episodes,
+            world_steps: self.world_steps,
+            wall_secs: self.wall_secs,
+            actor_adam_t: self.actor_adam.t,
+            critic_adam_t: self.critic_adam.t,
+            value_norm: self.value_norm,
+        };
+        let json = serde_json::to_string_pretty(&counters).expect("counters serialise");
+        std::fs::write(tmp.join("state.json"), json).map_err(err)?;
+        std::fs::copy(curve, tmp.join("curve.csv")).map_err(err)?;
+        std::fs::copy(updates, tmp.join("updates.csv")).map_err(err)?;
+        if dir.exists() {
+            std::fs::remove_dir_all(dir).map_err(err)?;
+        }
+        std::fs::rename(&tmp, dir).map_err(err)
+    }
+
+    /// Read a checkpoint for networks `actor` / `critic` (their shapes must match the
+    /// checkpoint's) and feature scales `scales`.
+    pub fn load(
+        dir: &Path,
+        actor: &ActorNet,
+        critic: &CriticNet,
+        scales: &FeatureScales,
+        adam: AdamConfig,
+    ) -> Result<Self, String> {
+        let err = |m: String| format!("checkpoint `{}`: {m}", dir.display());
+        let state_path = dir.join("state.json");
+        let text = std::fs::read_to_string(&state_path)
+            .map_err(|e| err(format!("cannot read state.json: {e}")))?;
+        let c: Counters = serde_json::from_str(&text)
+            .map_err(|e| err(format!("state.json is malformed: {e}")))?;
+        if c.version != STATE_VERSION {
+            return Err(err(format!(
+                "state.json version {} (this build reads {STATE_VERSION})",
+                c.version
+            )));
+        }
+        let a = load_actor(&dir.join("actor.safetensors"))?;
+        if a.net.cfg != actor.cfg {
+            return Err(err(format!(
+                "actor shape {:?} differs from the config's {:?}",
+                a.net.cfg, actor.cfg
+            )));
+        }
+        let k = load_critic(&dir.join("critic.safetensors"))?;
+        if k.net.cfg != critic.cfg {
+            return Err(err(format!(
+                "critic shape {:?} differs from the config's {:?}",
+                k.net.cfg, critic.cfg
+            )));
+        }
+        if a.scales != *scales {
+            return Err(err(format!(
+                "feature scales {:?} differ from this scenario's {:?}",
+                a.scales, scales
+            )));
+        }
+        let o = read_tensors(&dir.join("optim.safetensors"))?;
+        let moment = |name: &str, n: usize| -> Result<Vec<f32>, String> {
+            match o.tensors.get(name) {
+                Some((_, d)) if d.len() == n => Ok(d.clone()),
+                Some((_, d)) => Err(err(format!(
+                    "optim.safetensors: `{name}` has {} values, expected {n}",
+                    d.len()
+                ))),
+                None => Err(err(format!("optim.safetensors: `{name}` is missing"))),
+            }
+        };
+        let (na, nc) = (actor.n_params(), critic.n_params());
+        let actor_adam = Adam {
+            cfg: adam,
+            m: moment("actor.m", na)?,
+            v: moment("actor.v", na)?,
+            t: c.actor_adam_t,
+        };
+        let critic_adam = Adam {
+            cfg: adam,
+            m: moment("critic.m", nc)?,
+            v: moment("critic.v", nc)?,
+            t: c.critic_adam_t,
+        };
+        Ok(Self {
+            actor_params: a.params,
+            critic_params: k.params,
+            actor_adam,
+            critic_adam,
+            value_norm: c.value_norm,
+            seed: c.seed,
+            batches: c.batches,
+            episodes: c.episodes,
+            world_steps: c.world_steps,
+            wall_secs: c.wall_secs,
+        })
+    }
+}

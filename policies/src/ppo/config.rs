@@ -1,0 +1,225 @@
+//! The training configuration, loadable from TOML.
+//!
+//! Paper values (§V-A): γ 0.99, learning rate β 5e-4, c_e 0.001, n_b 5 episodes per batch,
+//! minibatch n_m 256, 500 steps per episode, the `train` scenario with 30 robots, 50 000
+//! episodes. What the paper leaves open, with our defaults:
+//!
+//! | field | default | why |
+//! |-------|---------|-----|
+//! | `epochs` (n_p) | 1 | a batch is 5 × 500 × 30 = 75 000 samples, ≈ 293 minibatches of 256 per epoch: one pass already takes many small steps, and more passes cost wall time linearly |
+//! | `clip` ε | 0.2 | Schulman et al. 2017 |
+//! | `gae_lambda` λ | 0.95 | Schulman et al. 2016 |
+//! | `max_grad_norm` | 0.5 | per network, global norm; the common PPO default |
+//! | `value_coef` | 0.5 | scales the critic gradient before its clipping |
+//! | `adam` | β1 0.9, β2 0.999, ε 1e-5 | |
+//! | `value_norm_beta` | 0.95 | return-normaliser EMA weight per batch (≈ last 20 batches) |
+//! | `grad_shards` | 2 | minibatch split for 2 cores; results do not depend on the thread count |
+
+use super::rollout::RewardMode;
+use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Seeds the initial weights, every episode's world and policy streams, and the
+    /// minibatch order: the whole run is a function of the config.
+    pub seed: u64,
+    /// Built-in scenario name or path to a scenario TOML.
+    pub scenario: String,
+    /// Override the scenario's robots per flock (None: the scenario's, 30 for `train`).
+    pub robots: Option<usize>,
+    /// Override the number of random obstacles (None: the scenario's draw, ≤ 50).
+    pub obstacles: Option<usize>,
+    /// Override the steps per episode (None: the scenario's, 500 for `train`).
+    pub steps: Option<u64>,
+    /// Training stops after this many episodes in all (the paper: 50 000).
+    pub episodes: u64,
+    /// n_b
+    pub episodes_per_batch: usize,
+    /// n_m
+    pub minibatch: usize,
+    /// n_p
+    pub epochs: usize,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    /// β
+    pub lr: f64,
+    pub clip: f64,
+    /// c_e
+    pub entropy_coef: f64,
+    pub value_coef: f64,
+    pub max_grad_norm: f64,
+    pub adam: AdamConfig,
+    pub value_norm_beta: f64,
+    /// `local` (r_i, DTDE, the paper's) or `global` (exp(-H) for all, the ablation).
+    pub reward: RewardMode,
+    pub actor: ActorConfig,
+    pub critic: CriticConfig,
+    pub grad_shards: usize,
+    /// Write a checkpoint every this many batches (and after the last).
+    pub checkpoint_every: u64,
+    /// Checkpoints kept on disk (older ones are deleted).
+    pub keep_checkpoints: usize,
+    /// Worker threads (0: rayon's default pool). Results do not depend on it.
+    pub threads: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            scenario: "train".into(),
+            robots: None,
+            obstacles: None,
+            steps: None,
+            episodes: 50_000,
+            episodes_per_batch: 5,
+            minibatch: 256,
+            epochs: 1,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            lr: 5e-4,
+            clip: 0.2,
+            entropy_coef: 0.001,
+            value_coef: 0.5,
+            max_grad_norm: 0.5,
+            adam: AdamConfig::default(),
+            value_norm_beta: 0.95,
+            reward: RewardMode::Local,
+            actor: ActorConfig::default(),
+            critic: CriticConfig::default(),
+            grad_shards: 2,
+            checkpoint_every: 20,
+            keep_checkpoints: 3,
+            threads: 0,
+        }
+    }
+}
+
+fn in_range(name: &str, v: f64, lo: f64, hi: f64, hi_open: bool) -> Result<(), String> {
+    let ok = v.is_finite() && v >= lo && if hi_open { v < hi } else { v <= hi };
+    if ok {
+        Ok(())
+    } else {
+        let close = if hi_open { ")" } else { "]" };
+        Err(format!("{name} must be in [{lo}, {hi}{close}, got {v}"))
+    }
+}
+
+fn at_least(name: &str, v: u64, lo: u64) -> Result<(), String> {
+    if v >= lo {
+        Ok(())
+    } else {
+        Err(format!("{name} must be ≥ {lo}, got {v}"))
+    }
+}
+
+impl TrainConfig {
+    /// Check every field; the message names it.
+    pub fn validate(&self) -> Result<(), String> {
+        at_least("episodes", self.episodes, 1)?;
+        at_least("episodes_per_batch", self.episodes_per_batch as u64, 1)?;
+        at_least("minibatch", self.minibatch as u64, 1)?;
+        at_least("epochs", self.epochs as u64, 1)?;
+        at_least("checkpoint_every", self.checkpoint_every, 1)?;
+        at_least("keep_checkpoints", self.keep_checkpoints as u64, 1)?;
+        if !(1..=64).contains(&self.grad_shards) {
+            return Err(format!(
+                "grad_shards must be in 1..=64, got {}",
+                self.grad_shards
+            ));
+        }
+        if self.threads > 1024 {
+            return Err(format!("threads must be ≤ 1024, got {}", self.threads));
+        }
+        in_range("gamma", self.gamma, 0.0, 1.0, true)?;
+        in_range("gae_lambda", self.gae_lambda, 0.0, 1.0, false)?;
+        in_range("lr", self.lr, 1e-12, 1.0, false)?;
+        in_range("clip", self.clip, 1e-6, 10.0, false)?;
+        in_range("entropy_coef", self.entropy_coef, 0.0, 100.0, false)?;
+        in_range("value_coef", self.value_coef, 0.0, 100.0, false)?;
+        in_range("max_grad_norm", self.max_grad_norm, 1e-9, 1e9, false)?;
+        in_range("adam.beta1", self.adam.beta1, 0.0, 1.0, true)?;
+        in_range("adam.beta2", self.adam.beta2, 0.0, 1.0, true)?;
+        in_range("adam.eps", self.adam.eps, 1e-20, 1.0, false)?;
+        in_range("value_norm_beta", self.value_norm_beta, 0.0, 1.0, true)?;
+        self.actor.validate()?;
+        self.critic.validate()?;
+        Ok(())
+    }
+
+    /// Parse TOML text; `source_name` is what errors call it. Unknown fields are errors.
+    pub fn from_toml(source_name: &str, text: &str) -> Result<Self, String> {
+        let c: TrainConfig = toml::from_str(text).map_err(|e| {
+            format!(
+                "train config `{source_name}`: {}",
+                e.to_string().trim().replace('\n', " ")
+            )
+        })?;
+        c.validate()
+            .map_err(|e| format!("train config `{source_name}`: {e}"))?;
+        Ok(c)
+    }
+
+    /// Read and parse a TOML file.
+    pub fn load(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("train config `{}`: cannot read: {e}", path.display()))?;
+        Self::from_toml(&path.display().to_string(), &text)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a TrainConfig always serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::Variant;
+
+    #[test]
+    fn defaults_are_the_papers_where_it_gives_them() {
+        let c = TrainConfig::default();
+        assert_eq!(
+            (
+                c.gamma,
+                c.lr,
+                c.entropy_coef,
+                c.episodes_per_batch,
+                c.minibatch
+            ),
+            (0.99, 5e-4, 0.001, 5, 256)
+        );
+        assert_eq!(c.scenario, "train");
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn toml_round_trip_and_errors_name_the_field() {
+        let text = r#"
+            seed = 7
+            episodes = 100
+            reward = "global"
+            [actor]
+            variant = "ppo"
+            hidden = [64]
+        "#;
+        let c = TrainConfig::from_toml("t.toml", text).unwrap();
+        assert_eq!(c.seed, 7);
+        assert_eq!(c.reward, RewardMode::Global);
+        assert_eq!(c.actor.variant, Variant::Ppo);
+        assert_eq!(c.actor.hidden, vec![64]);
+        assert_eq!(TrainConfig::from_toml("again", &c.to_toml()).unwrap(), c);
+        let e = TrainConfig::from_toml("t.toml", "gamma = 1.5").unwrap_err();
+        assert!(e.contains("t.toml") && e.contains("gamma"), "{e}");
+        let e = TrainConfig::from_toml("t.toml", "epochz = 3").unwrap_err();
+        assert!(e.contains("epochz"), "{e}");
+        let e = TrainConfig::from_toml("t.toml", "[actor]\nnbr_embed = 0").unwrap_err();
+        assert!(e.contains("actor.nbr_embed"), "{e}");
+        let e = TrainConfig::load(Path::new("/nonexistent/x.toml")).unwrap_err();
+        assert!(e.contains("cannot read"), "{e}");
+    }
+}

@@ -1,0 +1,195 @@
+//! The PPO losses of §IV-D, with their gradients.
+//!
+//! Policy (to be minimised, the negated surrogate objective L_a = E[L_cl + c_e S[π]]):
+//!
+//!   L_π = -(1/N) Σ_b w_b [ min(ρ_b Â_b, clip(ρ_b, 1-ε, 1+ε) Â_b) + c_e S_b ],
+//!   ρ_b = exp(log π(a_b|o_b) - log π_old(a_b|o_b)),  S_b = -Σ_k π_k log π_k,
+//!
+//! with w_b = 0 for robots that were stopped (their command had no effect) and N the number of
+//! active samples of the whole minibatch (so that minibatch shards add up). Gradient wrt
+//! log π_b: -(w_b/N) ρ_b Â_b at the taken action when the unclipped term is the minimum,
+//! plus the entropy part (w_b/N) c_e π_k (log π_k + 1) for every k.
+//!
+//! Value (critic, L_c = E[(G - V)²] on normalised returns):
+//!
+//!   L_V = (1/B) Σ_b ½ (V_b - G_b)²,   dL_V/dV_b = (V_b - G_b) / B.
+
+use crate::nn::Real;
+use murmur_world::N_ACTIONS;
+
+/// Per-sample inputs of the policy loss.
+#[derive(Clone, Copy, Debug)]
+pub struct PolicyTarget<T> {
+    pub action: usize,
+    pub old_logp: T,
+    pub advantage: T,
+    /// 1 for an active robot, 0 for a stopped one.
+    pub weight: T,
+}
+
+/// Sums over the samples of one call (divide by the count for means).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PolicyStats {
+    pub loss: f64,
+    pub entropy: f64,
+    /// Σ (ρ - 1) - ln ρ, an unbiased, non-negative estimator of KL(π_old ‖ π).
+    pub approx_kl: f64,
+    /// Number of samples whose ratio was outside [1-ε, 1+ε].
+    pub clipped: f64,
+    /// Number of active samples.
+    pub active: f64,
+}
+
+impl PolicyStats {
+    pub fn add(&mut self, o: &PolicyStats) {
+        self.loss += o.loss;
+        self.entropy += o.entropy;
+        self.approx_kl += o.approx_kl;
+        self.clipped += o.clipped;
+        self.active += o.active;
+    }
+}
+
+/// L_π and dL_π/dlogπ (B × 130, into `dlogp`) for log-probabilities `logp` (B × 130).
+/// `norm` is N, the active-sample count of the whole minibatch.
+pub fn policy_loss<T: Real>(
+    logp: &[T],
+    targets: &[PolicyTarget<T>],
+    clip: f64,
+    entropy_coef: f64,
+    norm: f64,
+    dlogp: &mut Vec<T>,
+) -> PolicyStats {
+    dlogp.clear();
+    dlogp.resize(logp.len(), T::ZERO);
+    let mut st = PolicyStats::default();
+    let inv_n = 1.0 / norm.max(1.0);
+    let ce = T::from_f64(entropy_coef);
+    for ((lp, d), t) in logp
+        .chunks_exact(N_ACTIONS)
+        .zip(dlogp.chunks_exact_mut(N_ACTIONS))
+        .zip(targets)
+    {
+        let w = t.weight.to_f64();
+        if w == 0.0 {
+            continue;
+        }
+        let scale = w * inv_n;
+        let log_ratio = (lp[t.action] - t.old_logp).to_f64();
+        let ratio = log_ratio.exp();
+        let adv = t.advantage.to_f64();
+        let unclipped = ratio * adv;
+        let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
+        let surrogate = unclipped.min(clipped);
+        let mut entropy = 0.0;
+        for (dk, &l) in d.iter_mut().zip(lp) {
+            let pk = l.exp();
+            entropy -= (pk * l).to_f64();
+            *dk = T::from_f64(scale) * ce * pk * (l + T::ONE);
+        }
+        if unclipped <= clipped {
+            d[t.action] -= T::from_f64(scale * unclipped);
+        }
+        st.loss -= scale * (surrogate + entropy_coef * entropy);
+        st.entropy += w * entropy;
+        st.approx_kl += w * ((ratio - 1.0) - log_ratio);
+        st.clipped += w * f64::from(u8::from((ratio - 1.0).abs() > clip));
+        st.active += w;
+    }
+    st
+}
+
+/// L_V (returned, summed then divided by `norm` = B of the whole minibatch) and dL_V/dV.
+pub fn value_loss<T: Real>(values: &[T], returns: &[T], norm: f64, dv: &mut Vec<T>) -> f64 {
+    dv.clear();
+    let inv = 1.0 / norm.max(1.0);
+    let mut loss = 0.0;
+    for (&v, &g) in values.iter().zip(returns) {
+        let e = (v - g).to_f64();
+        loss += 0.5 * e * e * inv;
+        dv.push(T::from_f64(e * inv));
+    }
+    loss
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::softmax::log_softmax_rows;
+    use crate::nn::testutil::{assert_grad_close, fd_grad, rand_vec};
+
+    #[test]
+    fn clipped_surrogate_by_hand() {
+        // Uniform policy; old log-prob makes ρ = 1.5 with Â = 2 (clipped at 1.2) and ρ = 0.5
+        // with Â = 2 (unclipped, the minimum).
+        let lp = vec![-(N_ACTIONS as f64).ln(); 2 * N_ACTIONS];
+        let t = [
+            PolicyTarget {
+                action: 3,
+                old_logp: lp[0] - 1.5f64.ln(),
+                advantage: 2.0,
+                weight: 1.0,
+            },
+            PolicyTarget {
+                action: 4,
+                old_logp: lp[0] - 0.5f64.ln(),
+                advantage: 2.0,
+                weight: 1.0,
+            },
+        ];
+        let mut d = Vec::new();
+        let st = policy_loss(&lp, &t, 0.2, 0.0, 2.0, &mut d);
+        assert!((st.loss - -(1.2 * 2.0 + 0.5 * 2.0) / 2.0).abs() < 1e-12);
+        assert_eq!(st.clipped, 2.0);
+        // The clipped sample has no gradient; the other -ρÂ/N at its action.
+        assert_eq!(d[3], 0.0);
+        assert!((d[N_ACTIONS + 4] - -0.5).abs() < 1e-12);
+        assert!((st.entropy - 2.0 * (N_ACTIONS as f64).ln()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn stopped_robots_do_not_count() {
+        let lp = vec![-(N_ACTIONS as f64).ln(); N_ACTIONS];
+        let t = [PolicyTarget {
+            action: 0,
+            old_logp: 0.0,
+            advantage: 5.0,
+            weight: 0.0,
+        }];
+        let mut d = Vec::new();
+        let st = policy_loss(&lp, &t, 0.2, 0.01, 1.0, &mut d);
+        assert_eq!(st, PolicyStats::default());
+        assert!(d.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn policy_loss_gradient_matches_finite_differences() {
+        let b = 4;
+        let z: Vec<f64> = rand_vec(b * N_ACTIONS, 41)
+            .iter()
+            .map(|v| 2.0 * v)
+            .collect();
+        let mut lp = vec![0.0; z.len()];
+        log_softmax_rows(&z, N_ACTIONS, &mut lp);
+        let noise = rand_vec(b, 42);
+        let t: Vec<PolicyTarget<f64>> = (0..b)
+            .map(|i| {
+                let a = (i * 37) % N_ACTIONS;
+                PolicyTarget {
+                    action: a,
+                    // log-ratios in ±0.4: both clipped and unclipped samples.
+                    old_logp: lp[i * N_ACTIONS + a] - 0.4 * noise[i],
+                    advantage: if i % 2 == 0 { 1.3 } else { -0.7 },
+                    weight: 1.0,
+                }
+            })
+            .collect();
+        let f = |q: &[f64]| {
+            let mut d = Vec::new();
+            policy_loss(q, &t, 0.2, 0.05, b as f64, &mut d).loss
+        };
+        let mut d = Vec::new();
+        policy_loss(&lp, &t, 0.2, 0.05, b as f64, &mut d);
+        assert_grad_close("policy loss dlogp", &d, &fd_grad(&lp, f));
+    }
+}

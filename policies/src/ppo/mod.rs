@@ -1,0 +1,491 @@
+//! Decentralised PPO (§IV-D) on the in-process simulator.
+//!
+//! - Parameter sharing: one actor and one critic for all robots; every robot is its own
+//!   sample stream. DTDE: the critic values robot i's local observation only, and robot i
+//!   learns from its credit-assigned local reward r_i (eq. local_reward,
+//!   `World::energies().local_rewards` after each step), or — the ablation — from the global
+//!   reward exp(-H) ([`RewardMode`]).
+//! - A batch is n_b episodes (5) of the `train` scenario (30 robots, 500 steps), collected in
+//!   parallel (each episode its own world, seed and thread). Then GAE ([`rollout`]), and the
+//!   clipped-surrogate + entropy + value losses ([`loss`]) minimised by Adam over shuffled
+//!   minibatches of 256 for n_p epochs ([`update`]).
+//! - The run is a function of its [`TrainConfig`] (seeded); it writes checkpoints
+//!   ([`checkpoint`]) and resumes from one bit-identically.
+//!
+//! Output directory `out`:
+//!
+//! | file | contents |
+//! |------|----------|
+//! | `config.toml` | the configuration of the run |
+//! | `curve.csv` | one row per episode: [`CURVE_HEADER`] |
+//! | `updates.csv` | one row per batch: [`UPDATES_HEADER`] |
+//! | `policy.safetensors` | the actor (a [`crate::LearnedPolicy`] weights file), at every checkpoint and at the end |
+//! | `critic.safetensors` | the critic |
+//! | `checkpoints/batch-NNNNNN/` | the last `keep_checkpoints` checkpoints |
+//!
+//! Seeds: episode e (counted over the whole run) builds its world with
+//! `mix(seed, 2e)` and seeds its robots' policy streams with `mix(seed, 2e + 1)`; batch k
+//! shuffles with `mix(seed ^ SHUFFLE, k)`; the initial weights use `mix(seed, INIT_*)`.
+
+pub mod checkpoint;
+pub mod config;
+pub mod loss;
+pub mod rollout;
+pub mod update;
+
+pub use checkpoint::TrainState;
+pub use config::TrainConfig;
+pub use rollout::{Episode, RewardMode};
+pub use update::{UpdateStats, ValueNorm};
+
+use crate::nn::{ActorNet, Adam, CriticCache, CriticNet, FeatureScales};
+use murmur_world::{Overrides, Scenario};
+use rayon::prelude::*;
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Columns of `curve.csv`. `mean_reward` is the mean over robots and steps of the reward the
+/// robots learned from; `mean_local_reward` the mean of r_i and `global_reward` the mean of
+/// exp(-H) (both whatever the reward mode, to compare ablations); `success_rate`, `order`,
+/// `tracking` and `collisions` are the episode's Φ_s, Φ_o, Φ_t (m) and contact onsets;
+/// `wall_s` the training wall time when the row was written.
+pub const CURVE_HEADER: &str = "episode,batch,world_steps,mean_reward,mean_local_reward,\
+global_reward,success_rate,order,tracking,collisions,wall_s";
+/// Columns of `updates.csv` (averages over the batch's minibatches; value_mean/std are the
+/// return normaliser's μ and σ after the batch).
+pub const UPDATES_HEADER: &str = "batch,episodes,world_steps,mean_reward,success_rate,\
+policy_loss,value_loss,entropy,approx_kl,clip_frac,grad_norm_actor,grad_norm_critic,\
+value_mean,value_std,rollout_s,update_s,wall_s";
+
+const SHUFFLE: u64 = 0x5348_5546_464c_4521;
+const INIT_ACTOR: u64 = u64::MAX;
+const INIT_CRITIC: u64 = u64::MAX - 1;
+
+/// SplitMix64 finaliser.
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// A well-mixed seed from a run seed and an index.
+pub fn mix(seed: u64, k: u64) -> u64 {
+    splitmix(seed ^ splitmix(k))
+}
+
+/// Reported after every batch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainProgress {
+    pub batch: u64,
+    pub episodes: u64,
+    pub episodes_total: u64,
+    pub world_steps: u64,
+    /// Means over the batch's episodes.
+    pub mean_reward: f64,
+    pub success_rate: f64,
+    pub order: f64,
+    pub tracking: f64,
+    pub update: UpdateStats,
+    pub rollout_secs: f64,
+    pub update_secs: f64,
+    /// Wall time of the whole run so far (resumed runs include the time before).
+    pub wall_secs: f64,
+    /// World steps per hour of this process so far.
+    pub world_steps_per_hour: f64,
+    /// The checkpoint written after this batch, if any.
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// What [`train`] returns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainSummary {
+    pub batches: u64,
+    pub episodes: u64,
+    pub world_steps: u64,
+    pub wall_secs: f64,
+    /// World steps per hour of this call.
+    pub world_steps_per_hour: f64,
+    /// `out/policy.safetensors`: the trained actor.
+    pub weights: PathBuf,
+    pub critic: PathBuf,
+    pub curve: PathBuf,
+    pub last_checkpoint: Option<PathBuf>,
+    /// The last batch's means (None if the call trained nothing).
+    pub last_mean_reward: Option<f64>,
+    pub last_success_rate: Option<f64>,
+}
+
+/// Append-only CSV with a header.
+struct Csv {
+    path: PathBuf,
+    w: BufWriter<File>,
+}
+
+impl Csv {
+    /// Start `path` afresh with `header`, or continue from the snapshot `from`.
+    fn open(path: PathBuf, header: &str, from: Option<&Path>) -> Result<Self, String> {
+        let err = |e: std::io::Error| format!("`{}`: {e}", path.display());
+        match from {
+            Some(src) => {
+                if src != path {
+                    std::fs::copy(src, &path).map_err(|e| format!("`{}`: {e}", src.display()))?;
+                }
+            }
+            None => std::fs::write(&path, format!("{header}\n")).map_err(err)?,
+        }
+        let f = OpenOptions::new().append(true).open(&path).map_err(err)?;
+        Ok(Self {
+            w: BufWriter::new(f),
+            path,
+        })
+    }
+
+    fn row(&mut self, line: &str) -> Result<(), String> {
+        writeln!(self.w, "{line}")
+            .and_then(|_| self.w.flush())
+            .map_err(|e| format!("`{}`: {e}", self.path.display()))
+    }
+}
+
+/// Everything fixed for a run.
+struct Setup {
+    scenario: Scenario,
+    steps: usize,
+    scales: FeatureScales,
+    actor: ActorNet,
+    critic: CriticNet,
+}
+
+fn setup(config: &TrainConfig) -> Result<Setup, String> {
+    config.validate()?;
+    let mut scenario = Scenario::load(&config.scenario).map_err(|e| e.to_string())?;
+    scenario
+        .apply(&Overrides {
+            robots: config.robots,
+            obstacles: config.obstacles,
+            steps: config.steps,
+        })
+        .map_err(|e| format!("train config: {e}"))?;
+    let steps = scenario.steps as usize;
+    let scales = FeatureScales::from_params(&scenario.params);
+    let actor = ActorNet::new(&config.actor)?;
+    let critic = CriticNet::new(&config.critic)?;
+    Ok(Setup {
+        scenario,
+        steps,
+        scales,
+        actor,
+        critic,
+    })
+}
+
+/// The initial state of a run.
+pub fn initial_state(config: &TrainConfig, actor: &ActorNet, critic: &CriticNet) -> TrainState {
+    TrainState {
+        actor_params: actor.init(mix(config.seed, INIT_ACTOR)),
+        critic_params: critic.init(mix(config.seed, INIT_CRITIC)),
+        actor_adam: Adam::new(actor.n_params(), config.adam),
+        critic_adam: Adam::new(critic.n_params(), config.adam),
+        value_norm: ValueNorm::new(config.value_norm_beta),
+        seed: config.seed,
+        batches: 0,
+        episodes: 0,
+        world_steps: 0,
+        wall_secs: 0.0,
+    }
+}
+
+/// Train a policy with `config`, writing into the directory `out` (created if needed).
+/// With `resume`, continue from that checkpoint directory (its CSVs are copied into `out`
+/// and continued). `progress` is called after every batch.
+pub fn train(
+    config: &TrainConfig,
+    out: &Path,
+    resume: Option<&Path>,
+    progress: &dyn Fn(&TrainProgress),
+) -> Result<TrainSummary, String> {
+    let pool = if config.threads > 0 {
+        Some(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(config.threads)
+                .build()
+                .map_err(|e| format!("cannot start {} threads: {e}", config.threads))?,
+        )
+    } else {
+        None
+    };
+    // The parallel sections run on `pool` if the config asks for a thread count; the
+    // progress callback is always called on this thread.
+    let par = Par(pool.as_ref());
+    train_inner(config, out, resume, progress, par)
+}
+
+/// Runs closures on an optional dedicated pool.
+#[derive(Clone, Copy)]
+struct Par<'a>(Option<&'a rayon::ThreadPool>);
+
+impl Par<'_> {
+    fn run<R: Send>(self, f: impl FnOnce() -> R + Send) -> R {
+        match self.0 {
+            Some(p) => p.install(f),
+            None => f(),
+        }
+    }
+}
+
+fn train_inner(
+    config: &TrainConfig,
+    out: &Path,
+    resume: Option<&Path>,
+    progress: &dyn Fn(&TrainProgress),
+    par: Par,
+) -> Result<TrainSummary, String> {
+    let s = setup(config)?;
+    let io = |e: std::io::Error| format!("output directory `{}`: {e}", out.display());
+    std::fs::create_dir_all(out.join("checkpoints")).map_err(io)?;
+    let mut state = match resume {
+        Some(dir) => {
+            let mut st = TrainState::load(dir, &s.actor, &s.critic, &s.scales, config.adam)?;
+            st.value_norm.beta = config.value_norm_beta;
+            if st.seed != config.seed {
+                return Err(format!(
+                    "checkpoint `{}` was trained with seed {} but the config says {}",
+                    dir.display(),
+                    st.seed,
+                    config.seed
+                ));
+            }
+            st
+        }
+        None => initial_state(config, &s.actor, &s.critic),
+    };
+    std::fs::write(out.join("config.toml"), config.to_toml()).map_err(io)?;
+    let curve_path = out.join("curve.csv");
+    let updates_path = out.join("updates.csv");
+    let snap = |name: &str| resume.map(|d| d.join(name));
+    let mut curve = Csv::open(
+        curve_path.clone(),
+        CURVE_HEADER,
+        snap("curve.csv").as_deref(),
+    )?;
+    let mut updates = Csv::open(
+        updates_path.clone(),
+        UPDATES_HEADER,
+        snap("updates.csv").as_deref(),
+    )?;
+    let up = update::UpdateParams {
+        epochs: config.epochs,
+        minibatch: config.minibatch,
+        shards: config.grad_shards,
+        clip: config.clip,
+        entropy_coef: config.entropy_coef,
+        value_coef: config.value_coef,
+        max_grad_norm: config.max_grad_norm,
+        lr: config.lr,
+    };
+    let start = Instant::now();
+    let wall_before = state.wall_secs;
+    let steps_before = state.world_steps;
+    let mut last_checkpoint = None;
+    let mut last = None;
+    while state.episodes < config.episodes {
+        let n_eps = (config.episodes - state.episodes).min(config.episodes_per_batch as u64);
+        let t0 = Instant::now();
+        let mut episodes: Vec<Episode> = par.run(|| {
+            (0..n_eps)
+                .into_par_iter()
+                .map(|k| {
+                    let e = state.episodes + k;
+                    let world = s
+                        .scenario
+                        .build(mix(config.seed, 2 * e))
+                        .map_err(|err| err.to_string())?;
+                    Ok(rollout::collect(
+                        world,
+                        s.steps,
+                        &s.actor,
+                        &state.actor_params,
+                        &s.scales,
+                        config.reward,
+                        mix(config.seed, 2 * e + 1),
+                    ))
+                })
+                .collect::<Result<_, String>>()
+        })?;
+        let norm = state.value_norm.stats();
+        par.run(|| {
+            episodes.par_iter_mut().for_each(|ep| {
+                let mut cache = CriticCache::default();
+                ep.evaluate(&s.critic, &state.critic_params, norm, &mut cache);
+                ep.gae(config.gamma, config.gae_lambda);
+            })
+        });
+        let rollout_secs = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        state
+            .value_norm
+            .update(episodes.iter().flat_map(|e| e.returns.iter().copied()));
+        let new_norm = state.value_norm.stats();
+        update::popart_rescale(&s.critic, &mut state.critic_params, norm, new_norm);
+        let shuffle_seed = mix(config.seed ^ SHUFFLE, state.batches);
+        let learner = update::Learner {
+            actor: &s.actor,
+            actor_params: &mut state.actor_params,
+            actor_adam: &mut state.actor_adam,
+            critic: &s.critic,
+            critic_params: &mut state.critic_params,
+            critic_adam: &mut state.critic_adam,
+        };
+        let stats = par.run(|| update::update(learner, &episodes, new_norm, &up, shuffle_seed));
+        let update_secs = t1.elapsed().as_secs_f64();
+        state.batches += 1;
+        let wall = wall_before + start.elapsed().as_secs_f64();
+        state.wall_secs = wall;
+        for ep in &episodes {
+            state.episodes += 1;
+            state.world_steps += ep.steps as u64;
+            let m = &ep.metrics;
+            curve.row(&format!(
+                "{},{},{},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{},{:.1}",
+                state.episodes,
+                state.batches,
+                state.world_steps,
+                ep.mean_reward,
+                ep.mean_local_reward,
+                ep.mean_global_reward,
+                m.success_rate,
+                m.order,
+                m.tracking,
+                m.collisions,
+                wall
+            ))?;
+        }
+        let k = episodes.len() as f64;
+        let mean = |f: &dyn Fn(&Episode) -> f64| episodes.iter().map(f).sum::<f64>() / k;
+        let mean_reward = mean(&|e| e.mean_reward);
+        let success_rate = mean(&|e| e.metrics.success_rate);
+        updates.row(&format!(
+            "{},{},{},{:.6},{:.4},{:.6},{:.6},{:.4},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4},{:.2},{:.2},{:.1}",
+            state.batches,
+            state.episodes,
+            state.world_steps,
+            mean_reward,
+            success_rate,
+            stats.policy_loss,
+            stats.value_loss,
+            stats.entropy,
+            stats.approx_kl,
+            stats.clip_frac,
+            stats.grad_norm_actor,
+            stats.grad_norm_critic,
+            new_norm.0,
+            new_norm.1,
+            rollout_secs,
+            update_secs,
+            wall
+        ))?;
+        let done = state.episodes >= config.episodes;
+        let checkpoint = if done || state.batches % config.checkpoint_every == 0 {
+            let dir = out
+                .join("checkpoints")
+                .join(format!("batch-{:06}", state.batches));
+            state.save(
+                &dir,
+                &s.actor,
+                &s.critic,
+                &s.scales,
+                &curve_path,
+                &updates_path,
+            )?;
+            save_final(out, &s, &state)?;
+            prune_checkpoints(&out.join("checkpoints"), config.keep_checkpoints)?;
+            last_checkpoint = Some(dir.clone());
+            Some(dir)
+        } else {
+            None
+        };
+        let elapsed = start.elapsed().as_secs_f64().max(1e-9);
+        progress(&TrainProgress {
+            batch: state.batches,
+            episodes: state.episodes,
+            episodes_total: config.episodes,
+            world_steps: state.world_steps,
+            mean_reward,
+            success_rate,
+            order: mean(&|e| e.metrics.order),
+            tracking: mean(&|e| e.metrics.tracking),
+            update: stats,
+            rollout_secs,
+            update_secs,
+            wall_secs: wall,
+            world_steps_per_hour: (state.world_steps - steps_before) as f64 / elapsed * 3600.0,
+            checkpoint,
+        });
+        last = Some((mean_reward, success_rate));
+    }
+    if last.is_none() {
+        // Nothing left to train (a resumed run that was already complete): still leave the
+        // weights in `out`.
+        save_final(out, &s, &state)?;
+    }
+    let elapsed = start.elapsed().as_secs_f64().max(1e-9);
+    Ok(TrainSummary {
+        batches: state.batches,
+        episodes: state.episodes,
+        world_steps: state.world_steps,
+        wall_secs: state.wall_secs,
+        world_steps_per_hour: (state.world_steps - steps_before) as f64 / elapsed * 3600.0,
+        weights: out.join("policy.safetensors"),
+        critic: out.join("critic.safetensors"),
+        curve: curve_path,
+        last_checkpoint,
+        last_mean_reward: last.map(|l| l.0),
+        last_success_rate: last.map(|l| l.1),
+    })
+}
+
+/// `out/policy.safetensors` and `out/critic.safetensors` from the current state.
+fn save_final(out: &Path, s: &Setup, state: &TrainState) -> Result<(), String> {
+    let meta = checkpoint::progress_meta(state);
+    crate::nn::save_actor(
+        &out.join("policy.safetensors"),
+        &s.actor,
+        &state.actor_params,
+        &s.scales,
+        &meta,
+    )?;
+    crate::nn::save_critic(
+        &out.join("critic.safetensors"),
+        &s.critic,
+        &state.critic_params,
+        &s.scales,
+        &meta,
+    )
+}
+
+/// Delete all but the newest `keep` `batch-*` checkpoint directories.
+fn prune_checkpoints(dir: &Path, keep: usize) -> Result<(), String> {
+    let err = |e: std::io::Error| format!("checkpoints `{}`: {e}", dir.display());
+    let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(err)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("batch-") && !n.ends_with(".tmp"))
+        })
+        .collect();
+    names.sort();
+    let n = names.len();
+    for p in names.into_iter().take(n.saturating_sub(keep)) {
+        std::fs::remove_dir_all(&p).map_err(err)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests;

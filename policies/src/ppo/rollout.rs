@@ -1,0 +1,391 @@
+//! Collecting one training episode on the in-process simulator.
+//!
+//! The loop is the one [`crate::Rollout`] and the agents run: at step k every robot observes,
+//! reads its neighbours' distributions of step k-1 (uniform at k = 0) as the attention keys
+//! A_j, and the policy samples an action from π(·|o_i, {A_j}) with the robot's own policy
+//! rng ([`crate::policy_rng`]). The only difference is that the 30 decisions of one step are
+//! computed as one batch.
+//!
+//! Every sample is stored packed: own features, the real neighbours' features (no padding)
+//! and, per neighbour, the row of the key table that holds A_j — the table keeps each
+//! robot's distribution once per step instead of once per neighbour that reads it.
+//!
+//! After the episode the critic values every stored observation and the final one
+//! (bootstrapping the 500-step time limit, which is a truncation, not a terminal state),
+//! and [`Episode::gae`] computes the advantages.
+
+use crate::learned::sample_index;
+use crate::nn::{ActorCache, ActorNet, Batch, CriticCache, CriticNet, FeatureScales, N_NBR, N_OWN};
+use crate::policy::policy_rng;
+use murmur_world::action::{self, ActionDist};
+use murmur_world::{Metrics, Observation, Vec2, World, N_ACTIONS};
+
+/// Which reward a robot learns from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardMode {
+    /// The credit-assigned local reward r_i of eq. (local_reward), DTDE (the paper's).
+    Local,
+    /// The global reward exp(-H) for every robot (the ablation).
+    Global,
+}
+
+/// One episode's transitions, sample s = t · n + i for step t and robot i.
+#[derive(Clone, Debug, Default)]
+pub struct Episode {
+    pub robots: usize,
+    pub steps: usize,
+    /// Samples × [`N_OWN`].
+    pub own: Vec<f32>,
+    /// Neighbour rows × [`N_NBR`], packed.
+    pub nbr: Vec<f32>,
+    /// Per neighbour row: the key-table row holding A_j.
+    pub key_rows: Vec<u32>,
+    /// Samples + 1 offsets into the neighbour rows.
+    pub offsets: Vec<u32>,
+    /// Key table, (t · n + j) × 130: robot j's distribution published at step t - 1 (uniform
+    /// for t = 0), i.e. what its neighbours read at step t.
+    pub dists: Vec<f32>,
+    pub actions: Vec<u8>,
+    /// log π_old(a|o) at sampling time.
+    pub logp: Vec<f32>,
+    pub rewards: Vec<f32>,
+    /// The robot was not stopped (its command took effect).
+    pub active: Vec<bool>,
+    /// The observation after the last step (n samples, for bootstrapping).
+    pub last: Batch<f32>,
+    /// Critic values V(o) in return units, samples; then V of `last`.
+    pub values: Vec<f32>,
+    pub last_values: Vec<f32>,
+    pub advantages: Vec<f32>,
+    pub returns: Vec<f32>,
+    pub metrics: Metrics,
+    /// Mean over robots and steps of r_i.
+    pub mean_local_reward: f64,
+    /// Mean over steps of exp(-H).
+    pub mean_global_reward: f64,
+    /// Mean of the reward the robots learned from.
+    pub mean_reward: f64,
+}
+
+impl Episode {
+    pub fn samples(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// The neighbour rows of sample s.
+    pub fn nbr_range(&self, s: usize) -> std::ops::Range<usize> {
+        self.offsets[s] as usize..self.offsets[s + 1] as usize
+    }
+
+    /// Append samples `range` to `batch` (keys gathered from the table if `keys`).
+    pub fn push_samples(&self, range: std::ops::Range<usize>, keys: bool, batch: &mut Batch<f32>) {
+        for s in range {
+            let r = self.nbr_range(s);
+            for m in r {
+                let key = keys.then(|| {
+                    let row = self.key_rows[m] as usize;
+                    &self.dists[row * N_ACTIONS..(row + 1) * N_ACTIONS]
+                });
+                batch.push_neighbor(&self.nbr[m * N_NBR..(m + 1) * N_NBR], key);
+            }
+            batch.end_sample(&self.own[s * N_OWN..(s + 1) * N_OWN]);
+        }
+    }
+
+    /// Critic values of every sample and of the final observation, in return units
+    /// (V = mean + std · critic output).
+    pub fn evaluate(
+        &mut self,
+        critic: &CriticNet,
+        params: &[f32],
+        norm: (f64, f64),
+        cache: &mut CriticCache<f32>,
+    ) {
+        const CHUNK: usize = 512;
+        let denorm = |v: f32| (norm.0 + norm.1 * v as f64) as f32;
+        let mut batch = Batch::default();
+        self.values.clear();
+        let n = self.samples();
+        let mut start = 0;
+        while start < n {
+            let end = (start + CHUNK).min(n);
+            batch.clear();
+            self.push_samples(start..end, false, &mut batch);
+            critic.forward(params, &batch, cache);
+            self.values
+                .extend(cache.values().iter().map(|&v| denorm(v)));
+            start = end;
+        }
+        critic.forward(params, &self.last, cache);
+        self.last_values = cache.values().iter().map(|&v| denorm(v)).collect();
+    }
+
+    /// Generalised advantage estimation per robot (Schulman et al. 2016):
+    /// δ_t = r_t + γ V(o_{t+1}) - V(o_t),  Â_t = δ_t + γλ Â_{t+1},  G_t = Â_t + V(o_t),
+    /// with V(o_T) from the critic (the episode is cut by the time limit).
+    pub fn gae(&mut self, gamma: f64, lambda: f64) {
+        let (n, t_max) = (self.robots, self.steps);
+        self.advantages = vec![0.0; n * t_max];
+        self.returns = vec![0.0; n * t_max];
+        for i in 0..n {
+            let mut adv = 0.0f64;
+            let mut next_v = self.last_values[i] as f64;
+            for t in (0..t_max).rev() {
+                let s = t * n + i;
+                let v = self.values[s] as f64;
+                let delta = self.rewards[s] as f64 + gamma * next_v - v;
+                adv = delta + gamma * lambda * adv;
+                self.advantages[s] = adv as f32;
+                self.returns[s] = (adv + v) as f32;
+                next_v = v;
+            }
+        }
+    }
+}
+
+/// Run one episode of `world` with the actor `params`, sampling with policy streams seeded by
+/// `policy_seed`.
+// Robot-indexed parallel arrays (rngs, kin, accels, prev) read better indexed by robot id.
+#[allow(clippy::needless_range_loop)]
+pub fn collect(
+    mut world: World,
+    steps: usize,
+    actor: &ActorNet,
+    params: &[f32],
+    scales: &FeatureScales,
+    reward: RewardMode,
+    policy_seed: u64,
+) -> Episode {
+    world.set_parallel(false);
+    let n = world.len();
+    assert!(n > 0, "an episode needs robots");
+    let a_max = world.params().physics.a_max;
+    let mut rngs: Vec<_> = (0..n as u32).map(|i| policy_rng(policy_seed, i)).collect();
+    let mut ep = Episode {
+        robots: n,
+        steps,
+        offsets: vec![0],
+        ..Default::default()
+    };
+    let samples = n * steps;
+    ep.own.reserve(samples * N_OWN);
+    ep.dists.reserve(samples * N_ACTIONS);
+    ep.actions.reserve(samples);
+    ep.logp.reserve(samples);
+    ep.rewards.reserve(samples);
+    ep.active.reserve(samples);
+    let uniform = action::uniform();
+    let mut prev: Vec<ActionDist> = vec![uniform; n];
+    let mut obs = Observation::default();
+    let mut batch = Batch::default();
+    let mut cache = ActorCache::default();
+    let mut own = [0.0f32; N_OWN];
+    let mut feat = [0.0f32; N_NBR];
+    let mut kin: Vec<(Vec2, Vec2)> = vec![(Vec2::ZERO, Vec2::ZERO); n];
+    let mut accels = vec![Vec2::ZERO; n];
+    let mut probs = [0.0f32; N_ACTIONS];
+    let (mut local_sum, mut global_sum, mut reward_sum) = (0.0f64, 0.0f64, 0.0f64);
+    let keys = actor.uses_keys();
+    for t in 0..steps {
+        batch.clear();
+        for d in &prev {
+            ep.dists.extend_from_slice(d);
+        }
+        for i in 0..n {
+            world.observe(i, &mut obs);
+            for nb in &obs.neighbors {
+                scales.neighbor(nb, &mut feat);
+                let j = nb.id as usize;
+                batch.push_neighbor(&feat, keys.then_some(&prev[j][..]));
+                ep.nbr.extend_from_slice(&feat);
+                ep.key_rows.push((t * n + j) as u32);
+            }
+            scales.own(&obs, &mut own);
+            batch.end_sample(&own);
+            ep.own.extend_from_slice(&own);
+            ep.offsets.push((ep.nbr.len() / N_NBR) as u32);
+            ep.active.push(!obs.stopped);
+            kin[i] = (obs.v, obs.target_v);
+        }
+        actor.forward(params, &batch, &mut cache);
+        for i in 0..n {
+            let lp = &cache.logp[i * N_ACTIONS..(i + 1) * N_ACTIONS];
+            for (p, &l) in probs.iter_mut().zip(lp) {
+                *p = l.exp();
+            }
+            let k = sample_index(&probs, &mut rngs[i]);
+            ep.actions.push(k as u8);
+            ep.logp.push(lp[k]);
+            accels[i] = action::decode(k, kin[i].0, kin[i].1).clamp_length_max(a_max);
+            prev[i] = probs;
+        }
+        world.step(&accels);
+        let e = world.energies();
+        global_sum += e.global_reward as f64;
+        for i in 0..n {
+            let r_local = e.local_rewards[i];
+            let r = match reward {
+                RewardMode::Local => r_local,
+                RewardMode::Global => e.global_reward,
+            };
+            local_sum += r_local as f64;
+            reward_sum += r as f64;
+            ep.rewards.push(r);
+        }
+    }
+    // The final observation (keys are unused by the critic).
+    for i in 0..n {
+        world.observe(i, &mut obs);
+        for nb in &obs.neighbors {
+            scales.neighbor(nb, &mut feat);
+            ep.last.push_neighbor(&feat, None);
+        }
+        scales.own(&obs, &mut own);
+        ep.last.end_sample(&own);
+    }
+    let count = samples.max(1) as f64;
+    ep.mean_local_reward = local_sum / count;
+    ep.mean_reward = reward_sum / count;
+    ep.mean_global_reward = global_sum / steps.max(1) as f64;
+    ep.metrics = world.metrics();
+    ep
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{ActorConfig, CriticConfig};
+    use murmur_world::{Overrides, Scenario, WorldParams};
+
+    fn world(robots: usize, seed: u64) -> World {
+        let mut s = Scenario::load("train").unwrap();
+        s.apply(&Overrides {
+            robots: Some(robots),
+            obstacles: Some(5),
+            steps: None,
+        })
+        .unwrap();
+        s.build(seed).unwrap()
+    }
+
+    #[test]
+    fn episode_is_deterministic_and_keys_are_previous_distributions() {
+        let actor = ActorNet::new(&ActorConfig::default()).unwrap();
+        let params = actor.init(1);
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        let a = collect(
+            world(6, 3),
+            12,
+            &actor,
+            &params,
+            &scales,
+            RewardMode::Local,
+            9,
+        );
+        let b = collect(
+            world(6, 3),
+            12,
+            &actor,
+            &params,
+            &scales,
+            RewardMode::Local,
+            9,
+        );
+        assert_eq!(a.actions, b.actions);
+        assert_eq!(a.rewards, b.rewards);
+        assert_eq!(a.samples(), 72);
+        assert_eq!(a.offsets.len(), 73);
+        // Key rows of step t point at step t's table rows, which hold step t-1's decisions.
+        let n = 6;
+        for t in 0..12 {
+            for i in 0..n {
+                let s = t * n + i;
+                for m in a.nbr_range(s) {
+                    let row = a.key_rows[m] as usize;
+                    assert_eq!(row / n, t);
+                }
+            }
+        }
+        let uni = action::uniform();
+        assert_eq!(&a.dists[..N_ACTIONS], &uni[..]);
+        // Row (1, i) is the distribution robot i sampled from at step 0.
+        let lp0 = a.logp[0];
+        assert!((a.dists[n * N_ACTIONS + a.actions[0] as usize].ln() - lp0).abs() < 1e-5);
+        // A different policy seed samples differently.
+        let c = collect(
+            world(6, 3),
+            12,
+            &actor,
+            &params,
+            &scales,
+            RewardMode::Local,
+            10,
+        );
+        assert_ne!(a.actions, c.actions);
+        // Global reward mode: every robot gets the same reward at a step.
+        let g = collect(
+            world(6, 3),
+            12,
+            &actor,
+            &params,
+            &scales,
+            RewardMode::Global,
+            9,
+        );
+        assert_eq!(g.actions, a.actions);
+        assert!(g.rewards[..n].iter().all(|&r| r == g.rewards[0]));
+        assert!((g.mean_local_reward - a.mean_local_reward).abs() < 1e-12);
+    }
+
+    #[test]
+    fn gae_by_hand() {
+        // One robot, three steps, constant values.
+        let mut ep = Episode {
+            robots: 1,
+            steps: 3,
+            rewards: vec![1.0, 0.0, 2.0],
+            values: vec![0.5, 0.5, 0.5],
+            last_values: vec![1.0],
+            ..Default::default()
+        };
+        let (g, l) = (0.9, 0.8);
+        ep.gae(g, l);
+        let d2 = 2.0 + g * 1.0 - 0.5;
+        let d1 = 0.0 + g * 0.5 - 0.5;
+        let d0 = 1.0 + g * 0.5 - 0.5;
+        let a2 = d2;
+        let a1 = d1 + g * l * a2;
+        let a0 = d0 + g * l * a1;
+        for (got, want) in ep.advantages.iter().zip([a0, a1, a2]) {
+            assert!((*got as f64 - want).abs() < 1e-6);
+        }
+        assert!((ep.returns[0] as f64 - (a0 + 0.5)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn evaluate_values_every_sample() {
+        let actor = ActorNet::new(&ActorConfig::default()).unwrap();
+        let critic = CriticNet::new(&CriticConfig::default()).unwrap();
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        let mut ep = collect(
+            world(5, 1),
+            8,
+            &actor,
+            &actor.init(2),
+            &scales,
+            RewardMode::Local,
+            1,
+        );
+        let cp = critic.init(3);
+        let mut cache = CriticCache::default();
+        ep.evaluate(&critic, &cp, (10.0, 2.0), &mut cache);
+        assert_eq!(ep.values.len(), 40);
+        assert_eq!(ep.last_values.len(), 5);
+        // Same as valuing sample by sample.
+        let mut one = Batch::default();
+        ep.push_samples(17..18, false, &mut one);
+        critic.forward(&cp, &one, &mut cache);
+        assert!((10.0 + 2.0 * cache.values()[0] - ep.values[17]).abs() < 1e-4);
+    }
+}

@@ -1,0 +1,239 @@
+//! Tiny end-to-end training runs.
+
+use super::*;
+use crate::nn::{load_actor, load_critic, ActorConfig, CriticConfig, Variant};
+use crate::{ActionSelection, LearnedPolicy};
+use std::cell::RefCell;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("murmur-ppo-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// 4 robots, 30 steps, 2 episodes per batch, 1 epoch, small networks.
+fn tiny() -> TrainConfig {
+    TrainConfig {
+        seed: 11,
+        robots: Some(4),
+        obstacles: Some(4),
+        steps: Some(30),
+        episodes: 4,
+        episodes_per_batch: 2,
+        minibatch: 32,
+        epochs: 1,
+        checkpoint_every: 1,
+        actor: ActorConfig {
+            nbr_embed: 16,
+            value_dim: 16,
+            own_embed: 16,
+            hidden: vec![32],
+            ..Default::default()
+        },
+        critic: CriticConfig {
+            nbr_embed: 8,
+            own_embed: 16,
+            hidden: vec![32],
+        },
+        ..Default::default()
+    }
+}
+
+fn rows(path: &Path) -> Vec<String> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(String::from)
+        .collect()
+}
+
+/// A CSV row without its last column (the wall time).
+fn without_wall(row: &str) -> &str {
+    &row[..row.rfind(',').unwrap()]
+}
+
+#[test]
+fn tiny_run_learns_writes_its_curve_and_a_loadable_policy() {
+    let cfg = tiny();
+    let out = tmp("tiny");
+    let seen = RefCell::new(Vec::new());
+    let summary = train(&cfg, &out, None, &|p| seen.borrow_mut().push(p.clone())).unwrap();
+    let seen = seen.into_inner();
+    assert_eq!(seen.len(), 2);
+    for p in &seen {
+        let u = &p.update;
+        for (name, v) in [
+            ("policy_loss", u.policy_loss),
+            ("value_loss", u.value_loss),
+            ("entropy", u.entropy),
+            ("approx_kl", u.approx_kl),
+            ("grad_norm_actor", u.grad_norm_actor),
+        ] {
+            assert!(v.is_finite(), "{name} = {v}");
+        }
+        assert!(u.minibatches >= 7, "240 samples in minibatches of 32");
+        assert!(
+            u.entropy > 4.0,
+            "a fresh policy is nearly uniform: {}",
+            u.entropy
+        );
+        assert!(u.grad_norm_actor > 0.0 && u.grad_norm_critic > 0.0);
+        assert!(p.mean_reward > 0.0 && p.mean_reward.is_finite());
+    }
+    assert_eq!(summary.episodes, 4);
+    assert_eq!(summary.batches, 2);
+    assert_eq!(summary.world_steps, 120);
+    // The weights moved away from the initialisation.
+    let s = setup(&cfg).unwrap();
+    let init = initial_state(&cfg, &s.actor, &s.critic);
+    let trained = load_actor(&summary.weights).unwrap();
+    let critic = load_critic(&summary.critic).unwrap();
+    let moved = |a: &[f32], b: &[f32]| a.iter().zip(b).filter(|(x, y)| x != y).count();
+    assert!(moved(&trained.params, &init.actor_params) > trained.params.len() / 2);
+    assert!(moved(&critic.params, &init.critic_params) > critic.params.len() / 2);
+    assert_eq!(trained.metadata["trained_episodes"], "4");
+    // Curve: header + one row per episode with increasing world steps.
+    let curve = rows(&out.join("curve.csv"));
+    assert_eq!(curve[0], CURVE_HEADER);
+    assert_eq!(curve.len(), 5);
+    for (k, row) in curve[1..].iter().enumerate() {
+        let f: Vec<&str> = row.split(',').collect();
+        assert_eq!(f.len(), CURVE_HEADER.split(',').count());
+        assert_eq!(f[0], (k + 1).to_string());
+        assert_eq!(f[2], (30 * (k + 1)).to_string());
+        let r: f64 = f[3].parse().unwrap();
+        assert!(r > 0.0 && r < 10.0, "reward {r}");
+    }
+    let updates = rows(&out.join("updates.csv"));
+    assert_eq!(updates.len(), 3);
+    assert_eq!(updates[0], UPDATES_HEADER);
+    // The written policy plays.
+    let mut pol = LearnedPolicy::load(&summary.weights, ActionSelection::Greedy).unwrap();
+    let mut world = s.scenario.build(5).unwrap();
+    let mut obs = murmur_world::Observation::default();
+    world.observe(0, &mut obs);
+    let dists = vec![murmur_world::action::uniform(); obs.neighbors.len()];
+    let refs: Vec<_> = dists.iter().collect();
+    let d = crate::decide(&mut pol, &obs, &refs, &mut crate::policy_rng(0, 0), 1.0);
+    assert!((d.dist.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+    world.step(&vec![d.accel; world.len()]);
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn resuming_continues_bit_identically_whatever_the_thread_count() {
+    let cfg = TrainConfig {
+        threads: 2,
+        ..tiny()
+    };
+    let a = tmp("resume-a");
+    let sa = train(&cfg, &a, None, &|_| {}).unwrap();
+    let ckpt = a.join("checkpoints").join("batch-000001");
+    assert!(ckpt.join("state.json").exists());
+    // Resume from the first checkpoint into another directory, on one thread.
+    let b = tmp("resume-b");
+    let cfg_b = TrainConfig { threads: 1, ..cfg };
+    let batches = RefCell::new(Vec::new());
+    let sb = train(&cfg_b, &b, Some(&ckpt), &|p| {
+        batches.borrow_mut().push(p.batch)
+    })
+    .unwrap();
+    assert_eq!(
+        batches.into_inner(),
+        vec![2],
+        "only the second batch is trained"
+    );
+    assert_eq!((sb.episodes, sb.world_steps), (sa.episodes, sa.world_steps));
+    assert_eq!(
+        load_actor(&sa.weights).unwrap().params,
+        load_actor(&sb.weights).unwrap().params,
+        "actor weights differ after resuming"
+    );
+    assert_eq!(
+        load_critic(&sa.critic).unwrap().params,
+        load_critic(&sb.critic).unwrap().params
+    );
+    // Optimiser state and counters agree too.
+    let s = setup(&cfg_b).unwrap();
+    let load = |d: &Path| {
+        let mut st = TrainState::load(
+            &d.join("checkpoints").join("batch-000002"),
+            &s.actor,
+            &s.critic,
+            &s.scales,
+            cfg_b.adam,
+        )
+        .unwrap();
+        st.wall_secs = 0.0;
+        st
+    };
+    assert_eq!(load(&a), load(&b));
+    let (ca, cb) = (rows(&a.join("curve.csv")), rows(&b.join("curve.csv")));
+    assert_eq!(ca.len(), 5);
+    assert_eq!(
+        ca.iter().map(|r| without_wall(r)).collect::<Vec<_>>(),
+        cb.iter().map(|r| without_wall(r)).collect::<Vec<_>>()
+    );
+    // Resuming a finished run trains nothing.
+    let done = a.join("checkpoints").join("batch-000002");
+    let c = tmp("resume-c");
+    let sc = train(&cfg_b, &c, Some(&done), &|_| panic!("nothing to train")).unwrap();
+    assert_eq!(sc.episodes, 4);
+    assert_eq!(rows(&c.join("curve.csv")).len(), 5);
+    // A checkpoint of other networks is refused with a clear error.
+    let mut other = cfg_b.clone();
+    other.actor.hidden = vec![16];
+    let e = train(&other, &tmp("resume-d"), Some(&ckpt), &|_| {}).unwrap_err();
+    assert!(
+        e.contains("actor shape") && e.contains("batch-000001"),
+        "{e}"
+    );
+    for d in [a, b, c, tmp("resume-d")] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
+
+#[test]
+fn ablations_train_too() {
+    let mut cfg = tiny();
+    cfg.episodes = 2;
+    cfg.reward = RewardMode::Global;
+    cfg.actor.variant = Variant::Ppo;
+    let out = tmp("ablation");
+    let s = train(&cfg, &out, None, &|p| {
+        assert!(p.update.policy_loss.is_finite() && p.update.value_loss.is_finite())
+    })
+    .unwrap();
+    let l = load_actor(&s.weights).unwrap();
+    assert_eq!(l.net.cfg.variant, Variant::Ppo);
+    assert!(l.net.attn.query.is_none());
+    // Global reward: every robot of a step got exp(-H), so mean_reward = global_reward.
+    let curve = rows(&out.join("curve.csv"));
+    for row in &curve[1..] {
+        let f: Vec<f64> = row.split(',').map(|x| x.parse().unwrap()).collect();
+        assert!((f[3] - f[5]).abs() < 1e-5, "{row}");
+    }
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn bad_configs_are_errors() {
+    let mut cfg = tiny();
+    cfg.scenario = "no-such-scenario".into();
+    let e = train(&cfg, &tmp("bad"), None, &|_| {}).unwrap_err();
+    assert!(e.contains("no-such-scenario"), "{e}");
+    let mut cfg = tiny();
+    cfg.robots = Some(0);
+    assert!(train(&cfg, &tmp("bad"), None, &|_| {})
+        .unwrap_err()
+        .contains("--robots"));
+    let e = train(
+        &tiny(),
+        &tmp("bad"),
+        Some(Path::new("/nonexistent/ckpt")),
+        &|_| {},
+    )
+    .unwrap_err();
+    assert!(e.contains("/nonexistent/ckpt"), "{e}");
+    std::fs::remove_dir_all(tmp("bad")).ok();
+}

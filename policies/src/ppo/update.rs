@@ -1,0 +1,373 @@
+//! One PPO update: epochs × shuffled minibatches of the batch's samples, each minibatch's
+//! gradient computed in a fixed number of shards in parallel and summed in shard order
+//! (so the result does not depend on the thread count), clipped by global norm, then one
+//! Adam step for the actor and one for the critic.
+//!
+//! The critic learns normalised returns (G - μ)/σ; μ and σ are exponential moving averages
+//! of the batches' return mean and second moment ([`ValueNorm`], debiased), and every time
+//! they move the critic's output layer is rescaled so that its outputs in return units are
+//! unchanged (PopArt, van Hasselt et al. 2016, "preserving outputs precisely"). The local
+//! rewards r_i ≈ exp(-ψ) are ≈ 1 with small variations, so returns are ≈ 1/(1-γ) = 100
+//! with spreads of a few units: without normalisation the critic would spend its capacity on
+//! the constant.
+
+use super::loss::{policy_loss, value_loss, PolicyStats, PolicyTarget};
+use super::rollout::Episode;
+use crate::nn::param::clip_global_norm;
+use crate::nn::{ActorCache, ActorNet, Adam, Batch, CriticCache, CriticNet};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Running return statistics (EMA with debiasing).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ValueNorm {
+    pub beta: f64,
+    pub mean_acc: f64,
+    pub sq_acc: f64,
+    pub weight: f64,
+}
+
+/// Smallest σ the normaliser reports.
+const MIN_STD: f64 = 1e-3;
+
+impl ValueNorm {
+    pub fn new(beta: f64) -> Self {
+        Self {
+            beta,
+            mean_acc: 0.0,
+            sq_acc: 0.0,
+            weight: 0.0,
+        }
+    }
+
+    /// (μ, σ); (0, 1) before the first update.
+    pub fn stats(&self) -> (f64, f64) {
+        if self.weight <= 0.0 {
+            return (0.0, 1.0);
+        }
+        let mean = self.mean_acc / self.weight;
+        let var = self.sq_acc / self.weight - mean * mean;
+        (mean, var.max(MIN_STD * MIN_STD).sqrt())
+    }
+
+    /// Fold in one batch of returns.
+    pub fn update(&mut self, returns: impl Iterator<Item = f32>) {
+        let (mut n, mut s, mut s2) = (0.0f64, 0.0f64, 0.0f64);
+        for r in returns {
+            let r = r as f64;
+            n += 1.0;
+            s += r;
+            s2 += r * r;
+        }
+        if n == 0.0 {
+            return;
+        }
+        let b = self.beta;
+        self.mean_acc = b * self.mean_acc + (1.0 - b) * s / n;
+        self.sq_acc = b * self.sq_acc + (1.0 - b) * s2 / n;
+        self.weight = b * self.weight + (1.0 - b);
+    }
+}
+
+/// Rescale the critic's output layer from normaliser `old` to `new` so that
+/// μ_new + σ_new V'_norm = μ_old + σ_old V_norm for every input.
+pub fn popart_rescale(critic: &CriticNet, params: &mut [f32], old: (f64, f64), new: (f64, f64)) {
+    let l = critic.out_layer();
+    let r = old.1 / new.1;
+    for w in &mut params[l.w.clone()] {
+        *w = (*w as f64 * r) as f32;
+    }
+    for b in &mut params[l.b.clone()] {
+        *b = ((old.1 * *b as f64 + old.0 - new.0) / new.1) as f32;
+    }
+}
+
+/// Hyper-parameters of one update (from the training config).
+#[derive(Clone, Copy, Debug)]
+pub struct UpdateParams {
+    pub epochs: usize,
+    pub minibatch: usize,
+    pub shards: usize,
+    pub clip: f64,
+    pub entropy_coef: f64,
+    pub value_coef: f64,
+    pub max_grad_norm: f64,
+    pub lr: f64,
+}
+
+/// Averages over the update's minibatches.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub entropy: f64,
+    pub approx_kl: f64,
+    pub clip_frac: f64,
+    pub grad_norm_actor: f64,
+    pub grad_norm_critic: f64,
+    pub minibatches: u64,
+}
+
+/// One shard's buffers, kept across minibatches.
+#[derive(Default)]
+struct Shard {
+    batch: Batch<f32>,
+    targets: Vec<PolicyTarget<f32>>,
+    returns: Vec<f32>,
+    actor_cache: ActorCache<f32>,
+    critic_cache: CriticCache<f32>,
+    dlogp: Vec<f32>,
+    dv: Vec<f32>,
+    g_actor: Vec<f32>,
+    g_critic: Vec<f32>,
+    stats: PolicyStats,
+    value_loss: f64,
+}
+
+/// The sample reference (episode, sample).
+pub type SampleRef = (u32, u32);
+
+/// Everything a shard reads.
+struct Ctx<'a> {
+    episodes: &'a [Episode],
+    actor: &'a ActorNet,
+    actor_params: &'a [f32],
+    critic: &'a CriticNet,
+    critic_params: &'a [f32],
+    adv_norm: (f64, f64),
+    value_norm: (f64, f64),
+    up: UpdateParams,
+    /// Active samples and all samples of the whole minibatch.
+    n_active: f64,
+    n_total: f64,
+}
+
+impl Shard {
+    fn run(&mut self, idx: &[SampleRef], c: &Ctx) {
+        let keys = c.actor.uses_keys();
+        self.batch.clear();
+        self.targets.clear();
+        self.returns.clear();
+        for &(e, s) in idx {
+            let ep = &c.episodes[e as usize];
+            let s = s as usize;
+            ep.push_samples(s..s + 1, keys, &mut self.batch);
+            self.targets.push(PolicyTarget {
+                action: ep.actions[s] as usize,
+                old_logp: ep.logp[s],
+                advantage: ((ep.advantages[s] as f64 - c.adv_norm.0) / c.adv_norm.1) as f32,
+                weight: if ep.active[s] { 1.0 } else { 0.0 },
+            });
+            self.returns
+                .push(((ep.returns[s] as f64 - c.value_norm.0) / c.value_norm.1) as f32);
+        }
+        self.g_actor.clear();
+        self.g_actor.resize(c.actor.n_params(), 0.0);
+        self.g_critic.clear();
+        self.g_critic.resize(c.critic.n_params(), 0.0);
+        c.actor
+            .forward(c.actor_params, &self.batch, &mut self.actor_cache);
+        self.stats = policy_loss(
+            &self.actor_cache.logp,
+            &self.targets,
+            c.up.clip,
+            c.up.entropy_coef,
+            c.n_active,
+            &mut self.dlogp,
+        );
+        c.actor.backward(
+            c.actor_params,
+            &self.batch,
+            &mut self.actor_cache,
+            &self.dlogp,
+            &mut self.g_actor,
+        );
+        c.critic
+            .forward(c.critic_params, &self.batch, &mut self.critic_cache);
+        self.value_loss = value_loss(
+            self.critic_cache.values(),
+            &self.returns,
+            c.n_total,
+            &mut self.dv,
+        );
+        let vc = c.up.value_coef as f32;
+        self.dv.iter_mut().for_each(|d| *d *= vc);
+        c.critic.backward(
+            c.critic_params,
+            &self.batch,
+            &mut self.critic_cache,
+            &self.dv,
+            &mut self.g_critic,
+        );
+    }
+}
+
+/// Fisher–Yates shuffle with `rng`.
+fn shuffle<T>(v: &mut [T], rng: &mut ChaCha8Rng) {
+    for i in (1..v.len()).rev() {
+        let j = rng.random_range(0..=i);
+        v.swap(i, j);
+    }
+}
+
+/// The trainable state an update changes.
+pub struct Learner<'a> {
+    pub actor: &'a ActorNet,
+    pub actor_params: &'a mut Vec<f32>,
+    pub actor_adam: &'a mut Adam,
+    pub critic: &'a CriticNet,
+    pub critic_params: &'a mut Vec<f32>,
+    pub critic_adam: &'a mut Adam,
+}
+
+/// Run the PPO update on `episodes` (advantages and returns filled in). `shuffle_seed`
+/// fixes the minibatch order.
+pub fn update(
+    l: Learner,
+    episodes: &[Episode],
+    value_norm: (f64, f64),
+    up: &UpdateParams,
+    shuffle_seed: u64,
+) -> UpdateStats {
+    let mut refs: Vec<SampleRef> = Vec::new();
+    for (e, ep) in episodes.iter().enumerate() {
+        refs.extend((0..ep.samples() as u32).map(|s| (e as u32, s)));
+    }
+    // Advantage normalisation over the batch's active samples.
+    let (mut n, mut s, mut s2) = (0.0f64, 0.0f64, 0.0f64);
+    for ep in episodes {
+        for (a, &act) in ep.advantages.iter().zip(&ep.active) {
+            if act {
+                let a = *a as f64;
+                n += 1.0;
+                s += a;
+                s2 += a * a;
+            }
+        }
+    }
+    let adv_mean = if n > 0.0 { s / n } else { 0.0 };
+    let adv_std = if n > 1.0 {
+        (s2 / n - adv_mean * adv_mean).max(0.0).sqrt().max(1e-8)
+    } else {
+        1.0
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(shuffle_seed);
+    let mut shards: Vec<Shard> = (0..up.shards).map(|_| Shard::default()).collect();
+    let mut g_actor = vec![0.0f32; l.actor.n_params()];
+    let mut g_critic = vec![0.0f32; l.critic.n_params()];
+    let mut st = UpdateStats::default();
+    for _ in 0..up.epochs {
+        shuffle(&mut refs, &mut rng);
+        for mb in refs.chunks(up.minibatch) {
+            let n_active = mb
+                .iter()
+                .filter(|&&(e, s)| episodes[e as usize].active[s as usize])
+                .count() as f64;
+            let per = mb.len().div_ceil(up.shards);
+            let ctx = Ctx {
+                episodes,
+                actor: l.actor,
+                actor_params: l.actor_params,
+                critic: l.critic,
+                critic_params: l.critic_params,
+                adv_norm: (adv_mean, adv_std),
+                value_norm,
+                up: *up,
+                n_active,
+                n_total: mb.len() as f64,
+            };
+            let used = mb.chunks(per).len();
+            shards[..used]
+                .par_iter_mut()
+                .zip(mb.par_chunks(per))
+                .for_each(|(sh, idx)| sh.run(idx, &ctx));
+            g_actor.fill(0.0);
+            g_critic.fill(0.0);
+            let mut ps = PolicyStats::default();
+            let mut vl = 0.0;
+            for sh in &shards[..used] {
+                for (a, &b) in g_actor.iter_mut().zip(&sh.g_actor) {
+                    *a += b;
+                }
+                for (a, &b) in g_critic.iter_mut().zip(&sh.g_critic) {
+                    *a += b;
+                }
+                ps.add(&sh.stats);
+                vl += sh.value_loss;
+            }
+            let na = clip_global_norm(&mut g_actor, up.max_grad_norm);
+            let nc = clip_global_norm(&mut g_critic, up.max_grad_norm);
+            // A non-finite gradient would destroy the weights: skip that step.
+            if na.is_finite() && nc.is_finite() {
+                l.actor_adam.step(l.actor_params, &g_actor, up.lr);
+                l.critic_adam.step(l.critic_params, &g_critic, up.lr);
+            }
+            st.policy_loss += ps.loss;
+            st.value_loss += vl;
+            let act = ps.active.max(1.0);
+            st.entropy += ps.entropy / act;
+            st.approx_kl += ps.approx_kl / act;
+            st.clip_frac += ps.clipped / act;
+            st.grad_norm_actor += na;
+            st.grad_norm_critic += nc;
+            st.minibatches += 1;
+        }
+    }
+    let k = st.minibatches.max(1) as f64;
+    st.policy_loss /= k;
+    st.value_loss /= k;
+    st.entropy /= k;
+    st.approx_kl /= k;
+    st.clip_frac /= k;
+    st.grad_norm_actor /= k;
+    st.grad_norm_critic /= k;
+    st
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::CriticConfig;
+
+    #[test]
+    fn value_norm_tracks_mean_and_std() {
+        let mut v = ValueNorm::new(0.9);
+        assert_eq!(v.stats(), (0.0, 1.0));
+        v.update([98.0f32, 102.0].into_iter());
+        let (m, s) = v.stats();
+        assert!(
+            (m - 100.0).abs() < 1e-9 && (s - 2.0).abs() < 1e-6,
+            "{m} {s}"
+        );
+    }
+
+    #[test]
+    fn popart_preserves_outputs() {
+        let critic = CriticNet::new(&CriticConfig {
+            nbr_embed: 3,
+            own_embed: 4,
+            hidden: vec![5],
+        })
+        .unwrap();
+        let mut p = critic.init(1);
+        let mut b = Batch::default();
+        b.push_neighbor(&[0.1, 0.2, -0.3, 0.4], None);
+        b.end_sample(&[0.3; crate::nn::N_OWN]);
+        b.end_sample(&[-0.2; crate::nn::N_OWN]);
+        let mut c = CriticCache::default();
+        critic.forward(&p, &b, &mut c);
+        let (old, new) = ((100.0, 2.0), (97.0, 5.0));
+        let before: Vec<f64> = c
+            .values()
+            .iter()
+            .map(|&v| old.0 + old.1 * v as f64)
+            .collect();
+        popart_rescale(&critic, &mut p, old, new);
+        critic.forward(&p, &b, &mut c);
+        for (k, &v) in c.values().iter().enumerate() {
+            assert!((new.0 + new.1 * v as f64 - before[k]).abs() < 1e-4);
+        }
+    }
+}

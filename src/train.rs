@@ -1,0 +1,85 @@
+//! `murmur train`: decentralized PPO (PPO-AA by default) on the in-process simulator.
+
+use anyhow::{anyhow, bail, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use murmur_policies::ppo::{train, TrainConfig};
+use std::path::PathBuf;
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Training configuration (TOML; every field optional, paper defaults).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Output directory: policy.safetensors, critic.safetensors, curve.csv, checkpoints/.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue from a checkpoint directory (out/checkpoints/batch-NNNNNN).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Stop after this many episodes in all (overrides the config).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Seed (overrides the config).
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+pub fn run(args: TrainArgs) -> Result<()> {
+    let mut cfg = match &args.config {
+        Some(p) => TrainConfig::load(p).map_err(|e| anyhow!(e))?,
+        None => TrainConfig::default(),
+    };
+    if let Some(e) = args.episodes {
+        if e == 0 || e > 100_000_000 {
+            bail!("--episodes must be in 1..=100000000, got {e}");
+        }
+        cfg.episodes = e;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    let bar = ProgressBar::new(cfg.episodes).with_style(
+        ProgressStyle::with_template(
+            "{spinner} train {pos}/{len} episodes [{elapsed_precise}] {wide_bar} {eta} {msg}",
+        )
+        .expect("static template"),
+    );
+    let summary = train(&cfg, &args.out, args.resume.as_deref(), &|p| {
+        bar.set_position(p.episodes);
+        bar.set_message(format!(
+            "reward {:.4} success {:.2} order {:.2} tracking {:.2} m",
+            p.mean_reward, p.success_rate, p.order, p.tracking
+        ));
+        tracing::info!(
+            batch = p.batch,
+            episodes = p.episodes,
+            world_steps = p.world_steps,
+            reward = p.mean_reward,
+            success = p.success_rate,
+            order = p.order,
+            tracking = p.tracking,
+            steps_per_hour = p.world_steps_per_hour,
+            "batch"
+        );
+    })
+    .map_err(|e| anyhow!(e))?;
+    bar.finish_and_clear();
+    println!(
+        "murmur train: {} episodes, {} world-steps in {:.0} s ({:.2} M world-steps/h)",
+        summary.episodes,
+        summary.world_steps,
+        summary.wall_secs,
+        summary.world_steps_per_hour / 1e6
+    );
+    println!("  weights   {}", summary.weights.display());
+    println!("  curve     {}", summary.curve.display());
+    if let Some(c) = &summary.last_checkpoint {
+        println!(
+            "  resume    murmur train --out {} --resume {}",
+            args.out.display(),
+            c.display()
+        );
+    }
+    Ok(())
+}
