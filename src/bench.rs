@@ -3,7 +3,7 @@
 //! measured in the same run.
 
 use crate::run::ScenarioArgs;
-use crate::swarm::{launch_processes, launch_report, SwarmArgs, WaitArg};
+use crate::swarm::{launch_processes, launch_report, Mode, SwarmArgs, WaitArg};
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -116,6 +116,10 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 transport: t,
                 wait: a.wait,
                 latency_warmup: a.warmup,
+                mode: Mode::Lockstep,
+                rate_hz: 120.0,
+                control_hz: 10.0,
+                max_command_age: 3.0,
             };
             bar.set_message(format!("{t} N={n}"));
             let r = launch_report(&swarm, None)?;

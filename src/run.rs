@@ -120,6 +120,9 @@ pub struct RunReport {
     pub startup_s: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub latency_us: Option<serde_json::Value>,
+    /// Real-time runs: tick jitter, deadline misses, command age, failsafe braking.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub realtime: Option<serde_json::Value>,
 }
 
 impl RunReport {
@@ -149,6 +152,7 @@ impl RunReport {
             mode: None,
             startup_s: None,
             latency_us: None,
+            realtime: None,
         }
     }
 
@@ -232,6 +236,28 @@ fn print_summary(r: &RunReport) {
                 f("p99"),
                 f("p999"),
                 f("max")
+            );
+        }
+    }
+    if let Some(rt) = &r.realtime {
+        let p = |k: &str, q: &str| rt[k][q].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "  real time         {} ticks at {} Hz, {} deadline misses, {} commands, {} failsafe robot-ticks",
+            rt["ticks"], rt["rate_hz"], rt["deadline_misses"], rt["commands"], rt["failsafe_robot_ticks"]
+        );
+        println!("    (µs)              p50      p99      max");
+        for (k, label) in [
+            ("tick_jitter_us", "tick jitter"),
+            ("tick_work_us", "tick work"),
+            ("command_age_us", "command age"),
+            ("to_world_us", "to world"),
+            ("command_interval_us", "cmd interval"),
+        ] {
+            println!(
+                "    {label:<14}{:>9.1}{:>9.1}{:>9.1}",
+                p(k, "p50"),
+                p(k, "p99"),
+                p(k, "max")
             );
         }
     }

@@ -5,6 +5,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, ValueEnum};
 use murmur_agents::{run_agent, AgentOptions};
 use murmur_runtime::floor;
+use murmur_runtime::realtime::{run_realtime, RealtimeOptions};
 use murmur_runtime::supervise::{self, Supervisor};
 use murmur_runtime::transport::{ipc, threads, uds};
 use murmur_runtime::world_node::{run_lockstep, LockstepOptions, LockstepReport};
@@ -14,8 +15,12 @@ use std::time::{Duration, Instant};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Mode {
-    /// The world waits for every command of a step before it integrates.
+    /// The world waits for every command of a step before it integrates (deterministic).
     Lockstep,
+    /// Hardware-in-the-loop stand-in: the world runs at --rate-hz on its own clock, agents
+    /// decide at --control-hz on theirs, the world holds the last command and brakes a
+    /// robot whose command is older than --max-command-age control periods.
+    Realtime,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -42,6 +47,83 @@ pub struct SwarmArgs {
     /// Leave the first K steps out of the latency percentiles (connection set-up).
     #[arg(long, default_value_t = 0)]
     pub latency_warmup: u64,
+    #[arg(long, value_enum, default_value_t = Mode::Lockstep)]
+    pub mode: Mode,
+    /// Real-time mode: world integration and frame rate (motion capture: 120 Hz).
+    #[arg(long, default_value_t = 120.0)]
+    pub rate_hz: f64,
+    /// Real-time mode: agents' decision rate (the paper's drones: 10 Hz).
+    #[arg(long, default_value_t = 10.0)]
+    pub control_hz: f64,
+    /// Real-time mode: a held command older than this many control periods means braking.
+    #[arg(long, default_value_t = 3.0)]
+    pub max_command_age: f64,
+}
+
+impl SwarmArgs {
+    fn check_realtime(&self) -> Result<()> {
+        if !(self.rate_hz.is_finite() && (1.0..=2000.0).contains(&self.rate_hz)) {
+            bail!("--rate-hz must be in 1..=2000, got {}", self.rate_hz);
+        }
+        if !(self.control_hz.is_finite()
+            && self.control_hz > 0.0
+            && self.control_hz <= self.rate_hz)
+        {
+            bail!(
+                "--control-hz must be > 0 and ≤ --rate-hz ({}), got {}",
+                self.rate_hz,
+                self.control_hz
+            );
+        }
+        if !(self.max_command_age.is_finite()
+            && self.max_command_age > 0.0
+            && self.max_command_age <= 1000.0)
+        {
+            bail!(
+                "--max-command-age must be in (0, 1000] control periods, got {}",
+                self.max_command_age
+            );
+        }
+        Ok(())
+    }
+
+    fn control_period(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / self.control_hz)
+    }
+
+    fn name_of<T: ValueEnum>(v: &T) -> String {
+        v.to_possible_value()
+            .expect("no skipped variants")
+            .get_name()
+            .to_string()
+    }
+
+    /// The flags to hand to the world and agent processes of this run.
+    fn child_args(&self, run: &str) -> Vec<String> {
+        let mut v = self.scenario.to_args();
+        v.extend(
+            [
+                "--transport",
+                self.transport.name(),
+                "--run",
+                run,
+                "--wait",
+                &Self::name_of(&self.wait),
+                "--latency-warmup",
+                &self.latency_warmup.to_string(),
+                "--mode",
+                &Self::name_of(&self.mode),
+                "--rate-hz",
+                &self.rate_hz.to_string(),
+                "--control-hz",
+                &self.control_hz.to_string(),
+                "--max-command-age",
+                &self.max_command_age.to_string(),
+            ]
+            .map(String::from),
+        );
+        v
+    }
 }
 
 fn parse_transport(s: &str) -> Result<TransportKind, String> {
@@ -97,8 +179,6 @@ pub struct AgentArgs {
 pub struct LaunchArgs {
     #[command(flatten)]
     pub swarm: SwarmArgs,
-    #[arg(long, value_enum, default_value_t = Mode::Lockstep)]
-    pub mode: Mode,
     /// Run id (default: a fresh one).
     #[arg(long)]
     pub run: Option<String>,
@@ -164,6 +244,7 @@ fn agent_options(a: &SwarmArgs, id: u32, frame_timeout: Duration) -> Result<Agen
         seed: a.scenario.seed,
         frame_timeout,
         push_peers: a.transport != TransportKind::Iceoryx2,
+        realtime_period: (a.mode == Mode::Realtime).then(|| a.control_period()),
     })
 }
 
@@ -184,7 +265,9 @@ pub fn world(args: WorldArgs) -> Result<()> {
             ipc::IpcWorld::new(&args.run, n, layout.words(), wait).map_err(|e| anyhow!(e))?,
         ),
         TransportKind::Uds => {
-            Box::new(uds::UdsWorld::new(&args.run, n, wait).map_err(|e| anyhow!(e))?)
+            let mut w = uds::UdsWorld::new(&args.run, n, wait).map_err(|e| anyhow!(e))?;
+            w.drop_frames_when_full(a.mode == Mode::Realtime);
+            Box::new(w)
         }
         TransportKind::Threads => bail!("--transport threads runs inside `murmur launch` only"),
     };
@@ -202,12 +285,52 @@ pub fn world(args: WorldArgs) -> Result<()> {
         println!("{}", serde_json::json!({ "floor_us": stage.percentiles() }));
         return Ok(());
     }
+    if a.mode == Mode::Realtime {
+        let r = world_realtime(a, &scenario, port.as_mut(), startup)?;
+        return r.print(args.json);
+    }
     let opts = lockstep_options(a, scenario.steps, startup)?;
     let bar = step_bar("world", scenario.steps);
     let ls = run_lockstep(&mut world, port.as_mut(), &opts, &mut |_| bar.inc(1))
         .map_err(|e| anyhow!(e))?;
     bar.finish_and_clear();
     report(a, &scenario, &world, &ls).print(args.json)
+}
+
+/// The world of a real-time run: integration at --rate-hz for the scenario's steps worth
+/// of control periods.
+fn world_realtime(
+    a: &SwarmArgs,
+    scenario: &murmur_world::Scenario,
+    port: &mut dyn WorldPort,
+    startup: Duration,
+) -> Result<RunReport> {
+    a.check_realtime()?;
+    let mut s = scenario.clone();
+    s.params.physics.dt = (1.0 / a.rate_hz) as f32;
+    let mut world = s.build(a.scenario.seed)?;
+    let ticks = (scenario.steps as f64 * a.rate_hz / a.control_hz).round() as u64;
+    let opts = RealtimeOptions {
+        ticks,
+        rate_hz: a.rate_hz,
+        max_command_age: a.control_period().mul_f64(a.max_command_age),
+        config_hash: a.scenario.config_hash()?,
+        startup_timeout: startup,
+    };
+    let bar = step_bar("world (real time)", ticks);
+    let rt = run_realtime(&mut world, port, &opts, &mut |_| bar.inc(1)).map_err(|e| anyhow!(e))?;
+    bar.finish_and_clear();
+    let mut r = RunReport::from_world(
+        scenario,
+        &a.scenario,
+        &world,
+        Duration::from_secs_f64(rt.wall_s),
+    );
+    r.transport = Some(a.transport.to_string());
+    r.mode = Some("realtime".into());
+    r.startup_s = Some(rt.startup_s);
+    r.realtime = Some(serde_json::to_value(&rt).expect("plain numbers"));
+    Ok(r)
 }
 
 /// `murmur agent`: one robot's process.
@@ -253,7 +376,9 @@ impl Drop for RunFiles {
 
 /// `murmur launch`: the world and one process per robot, supervised.
 pub fn launch(args: LaunchArgs) -> Result<()> {
-    let _ = args.mode; // lock-step is the only mode so far
+    if args.swarm.mode == Mode::Realtime {
+        args.swarm.check_realtime()?;
+    }
     let report = launch_report(&args.swarm, args.run.clone())?;
     report.print(args.json)
 }
@@ -288,16 +413,9 @@ pub fn launch_processes(a: &SwarmArgs, run: Option<String>, floor: Option<u64>) 
     let _files = RunFiles(run.clone());
     supervise::catch_interrupts();
     let exe = std::env::current_exe().context("cannot find the murmur executable")?;
+    let child_args = a.child_args(&run);
     let common = |cmd: &mut Command| {
-        cmd.args(a.scenario.to_args())
-            .args(["--transport", a.transport.name(), "--run", &run])
-            .args([
-                "--wait",
-                a.wait
-                    .to_possible_value()
-                    .expect("no skipped variants")
-                    .get_name(),
-            ]);
+        cmd.args(&child_args);
     };
     let mut sup = Supervisor::default();
     let mut w = Command::new(&exe);
@@ -378,6 +496,16 @@ fn launch_threads(a: &SwarmArgs, scenario: &murmur_world::Scenario) -> Result<Ru
                 .map_err(|e| anyhow!("cannot start agent thread {i}: {e}"))
         })
         .collect::<Result<_>>()?;
+    if a.mode == Mode::Realtime {
+        let r = world_realtime(a, scenario, &mut wport, Duration::from_secs(30));
+        drop(wport);
+        for (i, h) in handles.into_iter().enumerate() {
+            h.join()
+                .map_err(|_| anyhow!("agent thread {i} panicked"))?
+                .map_err(|e| anyhow!("agent {i}: {e}"))?;
+        }
+        return r;
+    }
     let bar = step_bar("launch", scenario.steps);
     let ls = run_lockstep(&mut world, &mut wport, &opts, &mut |_| bar.inc(1));
     bar.finish_and_clear();

@@ -229,3 +229,79 @@ fn launch_rejects_what_the_runtime_cannot_hold() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--run `bad/id`"));
 }
+
+fn realtime(run: &str, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "launch",
+        "--json",
+        "--mode",
+        "realtime",
+        "--run",
+        run,
+        "--robots",
+        "6",
+        "--obstacles",
+        "4",
+    ];
+    args.extend(extra);
+    let out = murmur(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("one JSON object")
+}
+
+#[test]
+fn realtime_mode_holds_commands_and_brakes_robots_whose_commands_are_stale() {
+    // 15 control periods at 10 Hz: 1.5 s of wall time at 120 Hz.
+    let run = run_id("rt");
+    let _guard = Guard(run.clone());
+    let v = realtime(&run, &["--steps", "15"]);
+    assert_eq!(v["mode"], "realtime");
+    let rt = &v["realtime"];
+    assert_eq!(rt["ticks"], 180);
+    let commands = rt["commands"].as_u64().unwrap();
+    assert!(
+        (60..=120).contains(&commands),
+        "6 agents at 10 Hz for 1.5 s sent {commands}: {rt}"
+    );
+    // Held commands are fresh: only the ticks before the first commands brake.
+    assert!(
+        rt["failsafe_robot_ticks"].as_u64().unwrap() < 6 * 180 / 4,
+        "{rt}"
+    );
+    for k in [
+        "tick_jitter_us",
+        "command_age_us",
+        "to_world_us",
+        "command_interval_us",
+    ] {
+        assert!(rt[k]["p50"].as_f64().is_some(), "{k}: {rt}");
+    }
+    assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
+
+    // Agents at 2 Hz with commands valid for a tenth of a period: the world brakes most of
+    // the time.
+    let run = run_id("rt-stale");
+    let _guard = Guard(run.clone());
+    let v = realtime(
+        &run,
+        &[
+            "--steps",
+            "3",
+            "--control-hz",
+            "2",
+            "--max-command-age",
+            "0.1",
+        ],
+    );
+    let rt = &v["realtime"];
+    let ticks = rt["ticks"].as_u64().unwrap();
+    assert_eq!(ticks, 180);
+    assert!(
+        rt["failsafe_robot_ticks"].as_u64().unwrap() > 6 * ticks / 2,
+        "{rt}"
+    );
+}

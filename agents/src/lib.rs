@@ -31,6 +31,9 @@ pub struct AgentOptions {
     pub frame_timeout: Duration,
     /// The transport delivers distributions by push (uds, threads): tell it the peers.
     pub push_peers: bool,
+    /// Real-time mode: decide on this period on the agent's own clock from the newest frame
+    /// and the neighbours' newest distributions. None: lock-step, one decision per frame.
+    pub realtime_period: Option<Duration>,
 }
 
 /// What an agent did.
@@ -75,7 +78,18 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     // (messages sent before its subscriber exists are not kept).
     let mut first = true;
     let mut waited = Duration::ZERO;
+    let mut next_tick = std::time::Instant::now();
     loop {
+        if let (Some(period), false) = (opts.realtime_period, first) {
+            // The agent's own 10 Hz clock; a late tick is taken at once, not made up.
+            next_tick += period;
+            let now = std::time::Instant::now();
+            if next_tick > now {
+                std::thread::sleep(next_tick - now);
+            } else {
+                next_tick = now;
+            }
+        }
         let mut step = 0u64;
         let mut shutdown = false;
         let mut frame_stamp = 0u64;
@@ -135,10 +149,13 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         if shutdown {
             return Ok(summary);
         }
-        // Neighbours' distributions of the previous step (uniform before the first).
+        // Neighbours' distributions of the previous step (uniform before the first); in
+        // real time, their newest.
         dists.clear();
         for nb in &obs.neighbors {
-            let d = if step == 0 {
+            let d = if opts.realtime_period.is_some() {
+                port.read_latest_dist(nb.id)?
+            } else if step == 0 {
                 None
             } else {
                 port.read_dist(nb.id, step - 1)?
@@ -165,7 +182,13 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         let msg = DistMsg {
             version: MSG_VERSION,
             robot: opts.id,
-            step,
+            // Lock-step: the frame's step. Real time: this agent's decision count, so that
+            // the newest of its two slots is the one with the larger step.
+            step: if opts.realtime_period.is_some() {
+                summary.steps
+            } else {
+                step
+            },
             stamp_ns: decided_ns,
             probs: d.dist,
         };

@@ -437,6 +437,14 @@ impl AgentPort for IpcAgent {
         Ok((m.step == step && m.version != 0).then_some(m))
     }
 
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
+        self.ensure_reader(peer)?;
+        let r = self.readers.get(&peer).expect("ensured above");
+        let (a, b) = (*r.slots[0].get(), *r.slots[1].get());
+        let newest = if a.step >= b.step { a } else { b };
+        Ok((newest.version != 0).then_some(newest))
+    }
+
     fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), String> {
         for &p in peers.iter().take(DIST_CACHE) {
             self.ensure_reader(p)?;

@@ -92,6 +92,8 @@ pub trait AgentPort {
     fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String>;
     /// Robot `peer`'s distribution of step `step`, if it is there.
     fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String>;
+    /// Robot `peer`'s newest distribution, whatever its step (real-time mode).
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String>;
     fn send_command(&mut self, cmd: &Command) -> Result<(), String>;
     /// Off the critical path (after the command is sent): get ready to read these peers'
     /// distributions next step. iceoryx2 opens their readers now, so that opening one
@@ -122,26 +124,41 @@ impl Wait {
     }
 }
 
-/// Received distributions of the push transports, two steps deep (step parity), by peer.
+/// Received distributions of the push transports, two deep (by step parity), per peer.
 #[derive(Default)]
 pub(crate) struct DistCache {
-    slots: HashMap<u32, [Option<DistMsg>; 2]>,
+    slots: HashMap<u32, ([Option<DistMsg>; 2], u64)>,
+    /// Frames seen; an entry remembers the frame count when it was last written.
+    frames: u64,
 }
 
 impl DistCache {
     pub(crate) fn insert(&mut self, m: DistMsg) {
-        self.slots.entry(m.robot).or_default()[(m.step % 2) as usize] = Some(m);
+        let e = self.slots.entry(m.robot).or_default();
+        e.0[(m.step % 2) as usize] = Some(m);
+        e.1 = self.frames;
+    }
+
+    pub(crate) fn latest(&self, peer: u32) -> Option<DistMsg> {
+        self.slots
+            .get(&peer)?
+            .0
+            .iter()
+            .flatten()
+            .max_by_key(|m| m.step)
+            .copied()
     }
 
     pub(crate) fn get(&self, peer: u32, step: u64) -> Option<DistMsg> {
-        self.slots.get(&peer)?[(step % 2) as usize].filter(|m| m.step == step)
+        self.slots.get(&peer)?.0[(step % 2) as usize].filter(|m| m.step == step)
     }
 
-    /// Forget peers not heard from since `step - 2`.
-    pub(crate) fn prune(&mut self, step: u64) {
+    /// Called once per frame: forget peers not heard from for a while (bounded memory).
+    pub(crate) fn prune(&mut self) {
+        self.frames += 1;
         if self.slots.len() > 256 {
-            self.slots
-                .retain(|_, s| s.iter().flatten().any(|m| m.step + 2 >= step));
+            let now = self.frames;
+            self.slots.retain(|_, (_, seen)| *seen + 64 >= now);
         }
     }
 }

@@ -12,7 +12,9 @@ use std::time::Duration;
 type Frame = Arc<(FrameHeader, Vec<u32>)>;
 
 pub struct ThreadsWorld {
-    frames: Vec<Sender<Frame>>,
+    /// Each agent's frame queue; the world keeps a receiver too, to drop the oldest frame
+    /// when a queue is full (real time: agents want the newest frames).
+    frames: Vec<(Sender<Frame>, Receiver<Frame>)>,
     commands: Receiver<Command>,
     pending: Option<Command>,
 }
@@ -37,7 +39,7 @@ pub fn wire(n_robots: usize) -> (ThreadsWorld, Vec<ThreadsAgent>) {
         .into_iter()
         .map(|inbox| {
             let (ftx, frx) = channel::bounded(4);
-            frames.push(ftx);
+            frames.push((ftx, frx.clone()));
             ThreadsAgent {
                 frames: frx,
                 commands: cmd_tx.clone(),
@@ -72,9 +74,13 @@ impl WorldPort for ThreadsWorld {
         let mut h = *header;
         h.stamp_ns = crate::clock::monotonic_ns();
         let frame = Arc::new((h, buf));
-        for tx in &self.frames {
-            // An agent thread that has ended is not an error for the world.
-            let _ = tx.send(Arc::clone(&frame));
+        for (tx, rx) in &self.frames {
+            // Never block on a slow agent (real-time mode publishes faster than agents read):
+            // drop its oldest frame instead. An agent that has ended is no error.
+            if let Err(channel::TrySendError::Full(f)) = tx.try_send(Arc::clone(&frame)) {
+                let _ = rx.try_recv();
+                let _ = tx.try_send(f);
+            }
         }
         Ok(())
     }
@@ -122,16 +128,28 @@ impl AgentPort for ThreadsAgent {
         let deadline = std::time::Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(std::time::Instant::now());
-            let frame = match self.frames.recv_timeout(left) {
+            let mut frame = match self.frames.recv_timeout(left) {
                 Ok(fr) => fr,
                 Err(RecvTimeoutError::Timeout) => return Ok(false),
-                Err(RecvTimeoutError::Disconnected) => return Err(GONE.into()),
+                Err(RecvTimeoutError::Disconnected) => {
+                    // The world thread has finished and dropped its end: the run is over.
+                    let h = FrameHeader {
+                        shutdown: 1,
+                        ..Default::default()
+                    };
+                    f(&h, &[]);
+                    return Ok(true);
+                }
             };
+            // The newest frame only.
+            while let Ok(newer) = self.frames.try_recv() {
+                frame = newer;
+            }
             let (h, words) = &*frame;
             if self.last_step.is_none_or(|s| h.step > s) || h.shutdown != 0 {
                 self.last_step = Some(h.step);
                 self.drain_inbox();
-                self.cache.prune(h.step);
+                self.cache.prune();
                 f(h, words);
                 return Ok(true);
             }
@@ -148,6 +166,11 @@ impl AgentPort for ThreadsAgent {
     fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
         self.drain_inbox();
         Ok(self.cache.get(peer, step))
+    }
+
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
+        self.drain_inbox();
+        Ok(self.cache.latest(peer))
     }
 
     fn send_command(&mut self, cmd: &Command) -> Result<(), String> {

@@ -114,11 +114,18 @@ impl Socket {
     }
 
     /// Send, draining our own socket into `stash` while the peer's queue is full.
-    fn send(&mut self, bytes: &[u8], to: &Path, stash: &mut dyn FnMut(Wire)) -> Result<(), String> {
+    fn send(
+        &mut self,
+        bytes: &[u8],
+        to: &Path,
+        drop_if_full: bool,
+        stash: &mut dyn FnMut(Wire),
+    ) -> Result<(), String> {
         let give_up = Instant::now() + Duration::from_secs(10);
         loop {
             match self.sock.send_to(bytes, to) {
                 Ok(_) => return Ok(()),
+                Err(e) if e.kind() == ErrorKind::WouldBlock && drop_if_full => return Ok(()),
                 Err(e) if e.kind() == ErrorKind::WouldBlock => {
                     while let Some(w) = self.try_recv()? {
                         stash(w);
@@ -149,9 +156,18 @@ pub struct UdsWorld {
     commands: VecDeque<Command>,
     frame_buf: Vec<u32>,
     wait: Wait,
+    drop_frames: bool,
 }
 
 impl UdsWorld {
+    /// Real time: a frame for an agent whose queue is full is dropped rather than waited
+    /// for. Linux queues only `net.unix.max_dgram_qlen` datagrams per socket (often 10), so
+    /// at 120 Hz an agent reading at 10 Hz sees frames up to ~80 ms old: a limit of this
+    /// transport, not of the runtime.
+    pub fn drop_frames_when_full(&mut self, drop: bool) {
+        self.drop_frames = drop;
+    }
+
     pub fn new(run_id: &str, n_robots: usize, wait: Wait) -> Result<Self, String> {
         let d = dir(run_id);
         let socket = Socket::new(bind(&world_path(&d))?);
@@ -162,6 +178,7 @@ impl UdsWorld {
             commands: VecDeque::new(),
             frame_buf: Vec::new(),
             wait,
+            drop_frames: false,
         })
     }
 }
@@ -187,7 +204,8 @@ impl WorldPort for UdsWorld {
             }
         };
         for path in &self.agents {
-            self.socket.send(&bytes, path, &mut stash)?;
+            self.socket
+                .send(&bytes, path, self.drop_frames, &mut stash)?;
         }
         Ok(())
     }
@@ -260,7 +278,7 @@ impl UdsAgent {
 
     fn send(&mut self, bytes: &[u8], to: &Path) -> Result<(), String> {
         let mut stashed = Vec::new();
-        let r = self.socket.send(bytes, to, &mut |w| stashed.push(w));
+        let r = self.socket.send(bytes, to, false, &mut |w| stashed.push(w));
         for w in stashed {
             self.absorb(w);
         }
@@ -286,7 +304,7 @@ impl AgentPort for UdsAgent {
             if let Some((h, words)) = self.pending_frame.take() {
                 if self.last_step.is_none_or(|s| h.step > s) || h.shutdown != 0 {
                     self.last_step = Some(h.step);
-                    self.cache.prune(h.step);
+                    self.cache.prune();
                     f(&h, &words);
                     return Ok(true);
                 }
@@ -316,6 +334,13 @@ impl AgentPort for UdsAgent {
             self.absorb(w);
         }
         Ok(self.cache.get(peer, step))
+    }
+
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
+        while let Some(w) = self.socket.try_recv()? {
+            self.absorb(w);
+        }
+        Ok(self.cache.latest(peer))
     }
 
     fn send_command(&mut self, cmd: &Command) -> Result<(), String> {

@@ -1,0 +1,158 @@
+//! Real-time mode, the hardware-in-the-loop stand-in: the world integrates and publishes at
+//! the motion-capture rate (120 Hz by default) on its own clock, agents decide at 10 Hz on
+//! theirs from the newest frame, and the world holds each robot's last command (zero-order
+//! hold). A command older than `max_command_age` (default 3 control periods) means failsafe
+//! braking (a = -v) for that robot, as a drone firmware would do when its link drops.
+//! Not deterministic: the point is to measure timing as it happens.
+
+use crate::clock::monotonic_ns;
+use crate::latency::{Percentiles, Stage};
+use crate::msg::{FrameHeader, FrameLayout, MSG_VERSION};
+use crate::transport::WorldPort;
+use crate::world_node::wait_for_agents;
+use murmur_world::{Vec2, World};
+use serde::Serialize;
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Copy, Debug)]
+pub struct RealtimeOptions {
+    /// World ticks to run (integration and frame rate `rate_hz`).
+    pub ticks: u64,
+    pub rate_hz: f64,
+    /// Commands older than this make the world brake the robot.
+    pub max_command_age: Duration,
+    pub config_hash: u32,
+    pub startup_timeout: Duration,
+}
+
+/// Timing of a real-time run.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RealtimeReport {
+    pub ticks: u64,
+    pub rate_hz: f64,
+    /// Ticks that started later than one period after their schedule.
+    pub deadline_misses: u64,
+    /// |actual − scheduled| start of each tick (µs).
+    pub tick_jitter_us: Percentiles,
+    /// Work per tick: integrate, publish, drain commands (µs).
+    pub tick_work_us: Percentiles,
+    /// Age of each robot's held command when a tick used it (µs).
+    pub command_age_us: Percentiles,
+    /// Command sent by the agent → received by the world (µs).
+    pub to_world_us: Percentiles,
+    /// Interval between consecutive commands of one robot (µs): the agents' 10 Hz clocks.
+    pub command_interval_us: Percentiles,
+    pub commands: u64,
+    /// Robot-ticks spent braking because the held command was too old (or never came).
+    pub failsafe_robot_ticks: u64,
+    pub startup_s: f64,
+    pub wall_s: f64,
+}
+
+/// Run the world on its own clock for `opts.ticks` ticks.
+pub fn run_realtime(
+    world: &mut World,
+    port: &mut dyn WorldPort,
+    opts: &RealtimeOptions,
+    progress: &mut dyn FnMut(u64),
+) -> Result<RealtimeReport, String> {
+    let n = world.len();
+    let layout = FrameLayout::new(n, world.num_flocks());
+    let startup = wait_for_agents(port, n, opts.startup_timeout)?;
+    let period = Duration::from_secs_f64(1.0 / opts.rate_hz);
+    let max_age_ns = opts.max_command_age.as_nanos() as u64;
+    // Held command and when it arrived, per robot (none yet: brake).
+    let mut held: Vec<Option<(Vec2, u64)>> = vec![None; n];
+    let mut last_sent: Vec<Option<u64>> = vec![None; n];
+    let mut accels = vec![Vec2::ZERO; n];
+    let (mut jitter, mut work, mut age, mut to_world, mut interval) = (
+        Stage::default(),
+        Stage::default(),
+        Stage::default(),
+        Stage::default(),
+        Stage::default(),
+    );
+    let mut r = RealtimeReport {
+        rate_hz: opts.rate_hz,
+        startup_s: startup.as_secs_f64(),
+        ..Default::default()
+    };
+    let start = Instant::now();
+    let result = (|| {
+        for tick in 0..opts.ticks {
+            let scheduled = start + period * tick as u32;
+            let now = Instant::now();
+            if now < scheduled {
+                std::thread::sleep(scheduled - now);
+            }
+            let began = Instant::now();
+            let late = began.saturating_duration_since(scheduled);
+            jitter.record_ns(late.as_nanos() as u64);
+            if late > period {
+                r.deadline_misses += 1;
+            }
+            // Commands that came since the last tick.
+            while let Some(c) = port.try_recv_command()? {
+                let i = c.robot as usize;
+                if i >= n || c.step == crate::world_node::HELLO_STEP {
+                    continue;
+                }
+                let t = monotonic_ns();
+                to_world.record_span(c.sent_ns, t);
+                if let Some(prev) = last_sent[i] {
+                    interval.record_span(prev, c.sent_ns);
+                }
+                last_sent[i] = Some(c.sent_ns);
+                held[i] = Some((Vec2::from(c.accel), t));
+                r.commands += 1;
+            }
+            // Zero-order hold, or failsafe braking.
+            let t = monotonic_ns();
+            for i in 0..n {
+                accels[i] = match held[i] {
+                    Some((a, at)) if t.saturating_sub(at) <= max_age_ns => {
+                        age.record_span(at, t);
+                        a
+                    }
+                    _ => {
+                        r.failsafe_robot_ticks += 1;
+                        -world.velocities()[i]
+                    }
+                };
+            }
+            world.step(&accels);
+            let h = FrameHeader {
+                version: MSG_VERSION,
+                n_robots: n as u32,
+                n_flocks: world.num_flocks() as u32,
+                config_hash: opts.config_hash,
+                step: world.step_index(),
+                sim_time: world.time() as f64,
+                stamp_ns: 0,
+                shutdown: 0,
+            };
+            port.publish_frame(&h, layout.words(), &mut |w| layout.write(&world.view(), w))?;
+            work.record_ns(began.elapsed().as_nanos() as u64);
+            r.ticks = tick + 1;
+            progress(tick + 1);
+        }
+        Ok(())
+    })();
+    r.wall_s = start.elapsed().as_secs_f64();
+    let h = FrameHeader {
+        version: MSG_VERSION,
+        n_robots: n as u32,
+        n_flocks: world.num_flocks() as u32,
+        config_hash: opts.config_hash,
+        step: world.step_index() + 1,
+        shutdown: 1,
+        ..Default::default()
+    };
+    let _ = port.publish_frame(&h, layout.words(), &mut |w| layout.write(&world.view(), w));
+    r.tick_jitter_us = jitter.percentiles();
+    r.tick_work_us = work.percentiles();
+    r.command_age_us = age.percentiles();
+    r.to_world_us = to_world.percentiles();
+    r.command_interval_us = interval.percentiles();
+    result.map(|()| r)
+}
