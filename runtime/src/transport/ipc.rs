@@ -431,14 +431,19 @@ impl AgentPort for IpcAgent {
     }
 
     fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
-        self.ensure_reader(peer)?;
+        // A peer whose service is gone (it exited or died) has no distribution to give.
+        if self.ensure_reader(peer).is_err() {
+            return Ok(None);
+        }
         let r = self.readers.get(&peer).expect("ensured above");
         let m = *r.slots[(step % 2) as usize].get();
         Ok((m.step == step && m.version != 0).then_some(m))
     }
 
     fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
-        self.ensure_reader(peer)?;
+        if self.ensure_reader(peer).is_err() {
+            return Ok(None);
+        }
         let r = self.readers.get(&peer).expect("ensured above");
         let (a, b) = (*r.slots[0].get(), *r.slots[1].get());
         let newest = if a.step >= b.step { a } else { b };
@@ -446,8 +451,11 @@ impl AgentPort for IpcAgent {
     }
 
     fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), String> {
+        // Best effort: a peer may be exiting (the run's last step) or not exist any more.
         for &p in peers.iter().take(DIST_CACHE) {
-            self.ensure_reader(p)?;
+            if let Err(e) = self.ensure_reader(p) {
+                tracing::debug!(peer = p, error = %e, "cannot open a neighbour's distribution yet");
+            }
         }
         Ok(())
     }
