@@ -120,6 +120,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 rate_hz: 120.0,
                 control_hz: 10.0,
                 max_command_age: 3.0,
+                agent_timeout: 5.0,
             };
             bar.set_message(format!("{t} N={n}"));
             let r = launch_report(&swarm, None)?;

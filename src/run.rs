@@ -120,6 +120,9 @@ pub struct RunReport {
     pub startup_s: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub latency_us: Option<serde_json::Value>,
+    /// Swarm runs: robots whose agent stopped answering (`[{"robot":..,"step":..}]`).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub failed_robots: Option<serde_json::Value>,
     /// Real-time runs: tick jitter, deadline misses, command age, failsafe braking.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub realtime: Option<serde_json::Value>,
@@ -153,6 +156,7 @@ impl RunReport {
             startup_s: None,
             latency_us: None,
             realtime: None,
+            failed_robots: None,
         }
     }
 
@@ -260,6 +264,21 @@ fn print_summary(r: &RunReport) {
                 p(k, "max")
             );
         }
+    }
+    if let Some(f) = r
+        .failed_robots
+        .as_ref()
+        .and_then(|f| f.as_array())
+        .filter(|f| !f.is_empty())
+    {
+        let list: Vec<String> = f
+            .iter()
+            .map(|x| format!("robot {} at step {}", x["robot"], x["step"]))
+            .collect();
+        println!(
+            "  failed            {} (braked from then on)",
+            list.join(", ")
+        );
     }
     if let Some(s) = r.startup_s {
         println!("  startup           {s:.3} s");

@@ -58,9 +58,21 @@ pub struct SwarmArgs {
     /// Real-time mode: a held command older than this many control periods means braking.
     #[arg(long, default_value_t = 3.0)]
     pub max_command_age: f64,
+    /// Lock-step: an agent silent this long (s) in one step is marked failed; its robot brakes
+    /// and the run goes on.
+    #[arg(long, default_value_t = 5.0)]
+    pub agent_timeout: f64,
 }
 
 impl SwarmArgs {
+    fn check(&self) -> Result<()> {
+        seconds("--agent-timeout", self.agent_timeout)?;
+        if self.mode == Mode::Realtime {
+            self.check_realtime()?;
+        }
+        Ok(())
+    }
+
     fn check_realtime(&self) -> Result<()> {
         if !(self.rate_hz.is_finite() && (1.0..=2000.0).contains(&self.rate_hz)) {
             bail!("--rate-hz must be in 1..=2000, got {}", self.rate_hz);
@@ -119,6 +131,8 @@ impl SwarmArgs {
                 &self.control_hz.to_string(),
                 "--max-command-age",
                 &self.max_command_age.to_string(),
+                "--agent-timeout",
+                &self.agent_timeout.to_string(),
             ]
             .map(String::from),
         );
@@ -173,12 +187,21 @@ pub struct AgentArgs {
     /// Reply to frames at once without deciding (the benchmark's latency floor).
     #[arg(long, hide = true)]
     pub floor: bool,
+    /// Fault injection: crash (abort, no clean-up) on receiving this step's frame.
+    #[arg(long, hide = true)]
+    pub fault_exit_at_step: Option<u64>,
 }
 
 #[derive(Args, Debug)]
 pub struct LaunchArgs {
     #[command(flatten)]
     pub swarm: SwarmArgs,
+    /// Fault injection: these agents (comma-separated ids) crash at --kill-at-step.
+    #[arg(long, value_delimiter = ',')]
+    pub kill_agents: Vec<u32>,
+    /// Fault injection: the step at which the --kill-agents crash.
+    #[arg(long, default_value_t = 0)]
+    pub kill_at_step: u64,
     /// Run id (default: a fresh one).
     #[arg(long)]
     pub run: Option<String>,
@@ -208,7 +231,8 @@ fn lockstep_options(a: &SwarmArgs, steps: u64, startup: Duration) -> Result<Lock
         steps,
         config_hash: a.scenario.config_hash()?,
         startup_timeout: startup,
-        step_timeout: Duration::from_secs(10),
+        step_timeout: Duration::from_secs_f64(a.agent_timeout),
+        tolerate_failures: true,
         warmup_steps: a.latency_warmup,
     })
 }
@@ -224,6 +248,7 @@ fn report(
     r.mode = Some("lockstep".into());
     r.startup_s = Some(ls.startup.as_secs_f64());
     r.latency_us = Some(serde_json::to_value(ls.latency.report()).expect("plain numbers"));
+    r.failed_robots = Some(serde_json::to_value(&ls.failed).expect("plain numbers"));
     r
 }
 
@@ -245,6 +270,7 @@ fn agent_options(a: &SwarmArgs, id: u32, frame_timeout: Duration) -> Result<Agen
         frame_timeout,
         push_peers: a.transport != TransportKind::Iceoryx2,
         realtime_period: (a.mode == Mode::Realtime).then(|| a.control_period()),
+        fault_exit_at_step: None,
     })
 }
 
@@ -253,6 +279,7 @@ pub fn world(args: WorldArgs) -> Result<()> {
     check_run_id(&args.run)?;
     supervise::raise_fd_limit();
     let a = &args.swarm;
+    a.check()?;
     let scenario = a.scenario.scenario()?;
     let mut world = scenario.build(a.scenario.seed)?;
     murmur_policies::make(&a.scenario.policy, world.params())
@@ -338,7 +365,9 @@ pub fn agent(args: AgentArgs) -> Result<()> {
     check_run_id(&args.run)?;
     supervise::raise_fd_limit();
     let a = &args.swarm;
-    let opts = agent_options(a, args.id, seconds("--frame-timeout", args.frame_timeout)?)?;
+    a.check()?;
+    let mut opts = agent_options(a, args.id, seconds("--frame-timeout", args.frame_timeout)?)?;
+    opts.fault_exit_at_step = args.fault_exit_at_step;
     let wait = a.wait(opts.n_robots + 1);
     let mut port: Box<dyn AgentPort> = match a.transport {
         TransportKind::Iceoryx2 => Box::new(
@@ -376,22 +405,45 @@ impl Drop for RunFiles {
 
 /// `murmur launch`: the world and one process per robot, supervised.
 pub fn launch(args: LaunchArgs) -> Result<()> {
-    if args.swarm.mode == Mode::Realtime {
-        args.swarm.check_realtime()?;
-    }
-    let report = launch_report(&args.swarm, args.run.clone())?;
+    args.swarm.check()?;
+    let faults = Faults {
+        agents: args.kill_agents.clone(),
+        step: args.kill_at_step,
+    };
+    let report = launch_report_with(&args.swarm, args.run.clone(), &faults)?;
     report.print(args.json)
 }
 
-/// Launch a lock-step run and return its report.
+/// Agents to crash on purpose, and when (fault injection for tests and demos).
+#[derive(Clone, Debug, Default)]
+pub struct Faults {
+    pub agents: Vec<u32>,
+    pub step: u64,
+}
+
+/// Launch a run and return its report.
 pub fn launch_report(a: &SwarmArgs, run: Option<String>) -> Result<RunReport> {
+    launch_report_with(a, run, &Faults::default())
+}
+
+fn launch_report_with(a: &SwarmArgs, run: Option<String>, faults: &Faults) -> Result<RunReport> {
     let scenario = a.scenario.scenario()?;
     murmur_policies::make(&a.scenario.policy, &scenario.params)
         .map_err(|e| anyhow!("--policy: {e}"))?;
     if a.transport == TransportKind::Threads {
         return launch_threads(a, &scenario);
     }
-    let out = launch_processes(a, run, None)?;
+    if let Some(&bad) = faults
+        .agents
+        .iter()
+        .find(|&&i| i as usize >= scenario.robots())
+    {
+        bail!(
+            "--kill-agents: robot {bad} does not exist (the run has {} robots)",
+            scenario.robots()
+        );
+    }
+    let out = launch_processes_with(a, run, None, faults)?;
     serde_json::from_str(out.trim())
         .with_context(|| format!("unreadable world report: {}", out.trim()))
 }
@@ -399,6 +451,15 @@ pub fn launch_report(a: &SwarmArgs, run: Option<String>) -> Result<RunReport> {
 /// Start the world (`--json`, or `--floor ROUNDS`) and one agent process per robot, supervise
 /// them to the end, clean up the run, and return what the world printed.
 pub fn launch_processes(a: &SwarmArgs, run: Option<String>, floor: Option<u64>) -> Result<String> {
+    launch_processes_with(a, run, floor, &Faults::default())
+}
+
+fn launch_processes_with(
+    a: &SwarmArgs,
+    run: Option<String>,
+    floor: Option<u64>,
+    faults: &Faults,
+) -> Result<String> {
     let run = run.unwrap_or_else(fresh_run_id);
     check_run_id(&run)?;
     supervise::raise_fd_limit();
@@ -441,6 +502,9 @@ pub fn launch_processes(a: &SwarmArgs, run: Option<String>, floor: Option<u64>) 
         if floor.is_some() {
             c.arg("--floor");
         }
+        if faults.agents.contains(&(i as u32)) {
+            c.args(["--fault-exit-at-step", &faults.step.to_string()]);
+        }
         common(&mut c);
         c.stdout(Stdio::null()).stdin(Stdio::null());
         sup.spawn(&format!("agent {i}"), c)
@@ -455,9 +519,10 @@ pub fn launch_processes(a: &SwarmArgs, run: Option<String>, floor: Option<u64>) 
         }
         match sup.poll_exited().map_err(|e| anyhow!(e))? {
             Some((name, status)) if name == "world" => break status,
+            // An agent that dies is the world's to handle (it marks the robot failed, brakes
+            // it and goes on); the launcher only reports it.
             Some((name, status)) if !status.success() => {
-                sup.kill_all();
-                bail!("{name} failed ({status}); the run was stopped");
+                tracing::warn!(%name, %status, "agent exited");
             }
             _ => std::thread::sleep(Duration::from_millis(2)),
         }

@@ -305,3 +305,53 @@ fn realtime_mode_holds_commands_and_brakes_robots_whose_commands_are_stale() {
         "{rt}"
     );
 }
+
+#[test]
+fn dead_agents_in_lockstep_are_marked_failed_and_the_run_completes() {
+    for transport in ["iceoryx2", "uds"] {
+        let run = run_id(&format!("dead-{transport}"));
+        let _guard = Guard(run.clone());
+        let out = murmur(&[
+            "launch",
+            "--json",
+            "--run",
+            &run,
+            "--transport",
+            transport,
+            "--robots",
+            "8",
+            "--obstacles",
+            "8",
+            "--steps",
+            "120",
+            "--kill-agents",
+            "2,5",
+            "--kill-at-step",
+            "40",
+            "--agent-timeout",
+            "0.5",
+        ]);
+        assert!(
+            out.status.success(),
+            "{transport}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["steps"], 120, "{transport}: {v}");
+        assert_eq!(
+            v["failed_robots"],
+            serde_json::json!([{"robot": 2, "step": 40}, {"robot": 5, "step": 40}]),
+            "{transport}"
+        );
+        assert!(
+            processes_of(&run).is_empty(),
+            "{transport}: left {:?}",
+            processes_of(&run)
+        );
+        assert!(
+            files_of(&run).is_empty(),
+            "{transport}: left {:?}",
+            files_of(&run)
+        );
+    }
+}

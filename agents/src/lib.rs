@@ -34,6 +34,8 @@ pub struct AgentOptions {
     /// Real-time mode: decide on this period on the agent's own clock from the newest frame
     /// and the neighbours' newest distributions. None: lock-step, one decision per frame.
     pub realtime_period: Option<Duration>,
+    /// Fault injection: crash (abort, no clean-up, like a SIGKILL) on this step's frame.
+    pub fault_exit_at_step: Option<u64>,
 }
 
 /// What an agent did.
@@ -148,6 +150,9 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         }
         if shutdown {
             return Ok(summary);
+        }
+        if opts.fault_exit_at_step == Some(step) {
+            std::process::abort();
         }
         // Neighbours' distributions of the previous step (uniform before the first); in
         // real time, their newest.

@@ -20,6 +20,9 @@ pub struct LockstepOptions {
     pub startup_timeout: Duration,
     /// How long one step may wait for its commands.
     pub step_timeout: Duration,
+    /// When a step's wait runs out: mark the silent robots failed, brake them and go on
+    /// (true), or end the run with an error naming them (false).
+    pub tolerate_failures: bool,
     /// Leave the first steps out of the latency histograms (connection set-up: agents open
     /// their neighbours' distribution readers during the first steps).
     pub warmup_steps: u64,
@@ -34,6 +37,15 @@ pub struct LockstepReport {
     pub wall: Duration,
     /// Time until every agent had said hello.
     pub startup: Duration,
+    /// Robots whose agent stopped answering, and the step it was noticed at.
+    pub failed: Vec<FailedRobot>,
+}
+
+/// A robot whose agent stopped answering.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct FailedRobot {
+    pub robot: u32,
+    pub step: u64,
 }
 
 fn list_ids(ids: impl Iterator<Item = usize>) -> String {
@@ -105,6 +117,7 @@ pub fn run_lockstep(
         ..Default::default()
     };
     let mut got: Vec<Option<Command>> = vec![None; n];
+    let mut failed = vec![false; n];
     let mut accels = vec![Vec2::ZERO; n];
     let start = Instant::now();
     let result = (|| {
@@ -115,46 +128,70 @@ pub fn run_lockstep(
                 layout.write(&world.view(), words)
             })?;
             got.iter_mut().for_each(|g| *g = None);
+            let expected = failed.iter().filter(|f| !**f).count();
             let mut count = 0;
             let deadline = Instant::now() + opts.step_timeout;
             let mut frame_stamp = 0;
             let mut last = 0;
-            while count < n {
+            while count < expected {
                 while let Some(c) = port.try_recv_command()? {
                     let now = monotonic_ns();
                     let i = c.robot as usize;
-                    if c.step != step || i >= n || got[i].is_some() {
-                        continue; // a hello, or a stale or duplicate command
+                    if c.step != step || i >= n || got[i].is_some() || failed[i] {
+                        continue; // a hello, a stale or duplicate command, or a failed robot
                     }
-                    report
-                        .latency
-                        .to_agent
-                        .record_span(c.frame_stamp_ns, c.recv_ns);
-                    report.latency.decide.record_span(c.recv_ns, c.decided_ns);
-                    report.latency.to_world.record_span(c.sent_ns, now);
+                    if k >= opts.warmup_steps {
+                        report
+                            .latency
+                            .to_agent
+                            .record_span(c.frame_stamp_ns, c.recv_ns);
+                        report.latency.decide.record_span(c.recv_ns, c.decided_ns);
+                        report.latency.to_world.record_span(c.sent_ns, now);
+                    }
                     frame_stamp = c.frame_stamp_ns;
                     last = now;
                     got[i] = Some(c);
                     count += 1;
                 }
-                if count < n {
+                if count < expected {
                     let now = Instant::now();
                     if now >= deadline {
-                        return Err(format!(
-                            "step {step}: no command within {:.1} s from robot(s) {}",
-                            opts.step_timeout.as_secs_f64(),
-                            list_ids((0..n).filter(|&i| got[i].is_none()))
-                        ));
+                        let missing: Vec<usize> =
+                            (0..n).filter(|&i| !failed[i] && got[i].is_none()).collect();
+                        if !opts.tolerate_failures {
+                            return Err(format!(
+                                "step {step}: no command within {:.1} s from robot(s) {}",
+                                opts.step_timeout.as_secs_f64(),
+                                list_ids(missing.into_iter())
+                            ));
+                        }
+                        // The agent is gone: its robot brakes from now on, the run goes on.
+                        for i in missing {
+                            failed[i] = true;
+                            world.mark_failed(i);
+                            report.failed.push(FailedRobot {
+                                robot: i as u32,
+                                step,
+                            });
+                            tracing::warn!(
+                                robot = i,
+                                step,
+                                "no command: robot marked failed and braked"
+                            );
+                        }
+                        break;
                     }
                     port.wait_command(deadline - now)?;
                 }
             }
-            if k >= opts.warmup_steps {
+            if k >= opts.warmup_steps && count > 0 {
                 report.latency.step.record_span(frame_stamp, last);
             }
-            for (a, c) in accels.iter_mut().zip(&got) {
-                let c = c.expect("all commands arrived");
-                *a = Vec2::from(c.accel);
+            for (i, (a, c)) in accels.iter_mut().zip(&got).enumerate() {
+                *a = match c {
+                    Some(c) => Vec2::from(c.accel),
+                    None => -world.velocities()[i], // failsafe braking, as a = -v
+                };
             }
             world.step(&accels);
             report.steps = k + 1;

@@ -183,6 +183,10 @@ impl World {
     pub fn is_stopped(&self, i: usize) -> bool {
         self.status[i] & STATUS_STOPPED != 0
     }
+    /// Mark robot i's controller as gone (the swarm runtime does this; it stays set).
+    pub fn mark_failed(&mut self, i: usize) {
+        self.status[i] |= crate::observation::STATUS_FAILED;
+    }
     /// `STATUS_*` bits of every robot.
     pub fn status(&self) -> &[u8] {
         &self.status
