@@ -471,6 +471,10 @@ fn launch_processes_with(
             ipc::MAX_AGENTS
         );
     }
+    let stale = ipc::cleanup_stale_runs();
+    if !stale.is_empty() {
+        tracing::info!(runs = ?stale, "removed the shared memory and sockets of dead runs");
+    }
     let _files = RunFiles(run.clone());
     supervise::catch_interrupts();
     let exe = std::env::current_exe().context("cannot find the murmur executable")?;

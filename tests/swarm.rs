@@ -355,3 +355,66 @@ fn dead_agents_in_lockstep_are_marked_failed_and_the_run_completes() {
         );
     }
 }
+
+#[test]
+fn stale_files_of_a_killed_run_are_cleaned_at_the_next_start_but_a_live_run_is_left_alone() {
+    let (stale, live) = (run_id("stale"), run_id("live"));
+    let _guards = (Guard(stale.clone()), Guard(live.clone()));
+    let agent = |run: &str| {
+        Command::new(env!("CARGO_BIN_EXE_murmur"))
+            .args([
+                "agent",
+                "--run",
+                run,
+                "--id",
+                "0",
+                "--robots",
+                "2",
+                "--frame-timeout",
+                "60",
+            ])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    // An agent waiting for a world that never comes, killed with SIGKILL: its files stay.
+    let mut killed = agent(&stale);
+    let mut alive = agent(&live);
+    let until = Instant::now() + Duration::from_secs(10);
+    while (files_of(&stale).is_empty() || files_of(&live).is_empty()) && Instant::now() < until {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    killed.kill().unwrap();
+    killed.wait().unwrap();
+    assert!(
+        !files_of(&stale).is_empty(),
+        "the killed agent left nothing to clean"
+    );
+    // Any launch cleans dead runs first.
+    let out = murmur(&[
+        "launch",
+        "--robots",
+        "2",
+        "--obstacles",
+        "1",
+        "--steps",
+        "5",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        files_of(&stale).is_empty(),
+        "stale files left: {:?}",
+        files_of(&stale)
+    );
+    assert!(
+        !files_of(&live).is_empty(),
+        "a live run's files were removed"
+    );
+    alive.kill().unwrap();
+    alive.wait().unwrap();
+}

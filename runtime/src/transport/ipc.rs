@@ -502,3 +502,79 @@ pub fn cleanup(run_id: &str) {
         }
     }
 }
+
+/// Is any process of run `run_id` alive? A run is alive while any of its iceoryx2 nodes is
+/// (checked through iceoryx2's node monitoring), or while any process has `--run <run_id>`
+/// on its command line (covers the uds transport and a run that is just starting).
+pub fn run_is_alive(run_id: &str) -> bool {
+    let mut alive = false;
+    if let Ok(cfg) = config(run_id) {
+        let _ = Node::<Svc>::list(&cfg, |state| {
+            if matches!(state, NodeState::Alive(_)) {
+                alive = true;
+                CallbackProgression::Stop
+            } else {
+                CallbackProgression::Continue
+            }
+        });
+    }
+    alive || process_with_run(run_id)
+}
+
+fn process_with_run(run_id: &str) -> bool {
+    let needle = format!("--run\0{run_id}\0");
+    let me = std::process::id().to_string();
+    std::fs::read_dir("/proc")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|e| {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            name.bytes().all(|b| b.is_ascii_digit())
+                && name != me
+                && std::fs::read(e.path().join("cmdline"))
+                    .map(|c| String::from_utf8_lossy(&c).contains(&needle))
+                    .unwrap_or(false)
+        })
+}
+
+/// Run ids that left files behind (shared memory, iceoryx2 service/node files, uds sockets).
+pub fn runs_with_files() -> Vec<String> {
+    let mut runs = std::collections::BTreeSet::new();
+    let mut scan = |dir: &std::path::Path, lead: &str| {
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if let Some(rest) = name.strip_prefix(lead) {
+                // Run ids are letters, digits and '-', so the id ends at the first '_'.
+                let id: String = rest
+                    .chars()
+                    .take_while(|c| c.is_ascii_alphanumeric() || *c == '-')
+                    .collect();
+                if !id.is_empty() {
+                    runs.insert(id);
+                }
+            }
+        }
+    };
+    scan(std::path::Path::new("/dev/shm"), "murmur_");
+    for sub in ["", "services", "nodes"] {
+        scan(&std::path::Path::new("/tmp/iceoryx2").join(sub), "murmur_");
+    }
+    scan(&std::env::temp_dir(), "murmur-uds-");
+    runs.into_iter().collect()
+}
+
+/// Remove the files of every run none of whose processes is alive (a run killed with
+/// SIGKILL leaves them); never touches a live run. Returns the runs cleaned.
+pub fn cleanup_stale_runs() -> Vec<String> {
+    let stale: Vec<String> = runs_with_files()
+        .into_iter()
+        .filter(|r| !run_is_alive(r))
+        .collect();
+    for r in &stale {
+        cleanup(r);
+        super::uds::cleanup(r);
+    }
+    stale
+}
