@@ -163,32 +163,44 @@ impl RunReport {
     }
 }
 
-/// A progress bar on stderr (hidden when stderr is not a terminal).
-pub fn step_bar(what: &str, steps: u64) -> ProgressBar {
-    ProgressBar::new(steps).with_style(
+/// A progress bar on stderr counting `unit`s (hidden when stderr is not a terminal).
+pub fn progress_bar(what: &str, unit: &str, len: u64) -> ProgressBar {
+    ProgressBar::new(len).with_style(
         ProgressStyle::with_template(&format!(
-            "{{spinner}} {what} {{pos}}/{{len}} steps [{{elapsed_precise}}] {{wide_bar}} {{eta}}"
+            "{{spinner}} {what} {{pos}}/{{len}} {unit} [{{elapsed_precise}}] {{wide_bar}} {{eta}}"
         ))
         .expect("static template"),
     )
 }
 
-pub fn run(args: RunArgs) -> Result<()> {
-    let a = &args.scenario;
+/// A progress bar on stderr counting control steps.
+pub fn step_bar(what: &str, steps: u64) -> ProgressBar {
+    progress_bar(what, "steps", steps)
+}
+
+/// One in-process episode of `a`, calling `on_step` after every control step. Errors name
+/// the scenario file/field or the `--policy`.
+pub fn run_episode(a: &ScenarioArgs, on_step: &dyn Fn()) -> Result<RunReport> {
     let scenario = a.scenario()?;
     let world = scenario.build(a.seed)?;
     let mut rollout =
         Rollout::new(world, &a.policy, a.seed).map_err(|e| anyhow!("--policy: {e}"))?;
-    tracing::info!(scenario = %scenario.name, robots = scenario.robots(), "run");
-    let bar = step_bar("run", scenario.steps);
+    tracing::info!(scenario = %scenario.name, robots = scenario.robots(), seed = a.seed, "episode");
     let start = Instant::now();
     for _ in 0..scenario.steps {
         rollout.step();
-        bar.inc(1);
+        on_step();
     }
-    bar.finish_and_clear();
     let mut report = RunReport::from_world(&scenario, a, rollout.world(), start.elapsed());
     report.decide_us_per_robot = Some(rollout.mean_decide_time().as_secs_f64() * 1e6);
+    Ok(report)
+}
+
+pub fn run(args: RunArgs) -> Result<()> {
+    let a = &args.scenario;
+    let bar = step_bar("run", a.scenario()?.steps);
+    let report = run_episode(a, &|| bar.inc(1))?;
+    bar.finish_and_clear();
     report.print(args.json)
 }
 
