@@ -1,6 +1,8 @@
 //! `murmur`: the command-line front end. Thin: parse, wire, print.
 
 mod bench;
+mod eval;
+mod plot;
 mod run;
 mod swarm;
 mod train;
@@ -31,6 +33,8 @@ enum Command {
     Agent(swarm::AgentArgs),
     /// Train a learned policy (PPO-AA by default) in-process.
     Train(train::TrainArgs),
+    /// The paper's evaluation: every policy over a grid of scenarios and seeds; CSV, summary, plots.
+    Eval(eval::EvalArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -66,6 +70,7 @@ fn main() -> ExitCode {
         Command::Agent(args) => swarm::agent(args),
         Command::Bench(cmd) => bench::bench(cmd),
         Command::Train(args) => train::run(args),
+        Command::Eval(args) => eval::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -11,7 +11,7 @@ pub struct TrainArgs {
     /// Training configuration (TOML; every field optional, paper defaults).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Output directory: policy.safetensors, critic.safetensors, curve.csv, checkpoints/.
+    /// Output directory: policy.safetensors, critic.safetensors, curve.csv, curve.png, checkpoints/.
     #[arg(long)]
     pub out: PathBuf,
     /// Continue from a checkpoint directory (out/checkpoints/batch-NNNNNN).
@@ -74,6 +74,10 @@ pub fn run(args: TrainArgs) -> Result<()> {
     );
     println!("  weights   {}", summary.weights.display());
     println!("  curve     {}", summary.curve.display());
+    let png = args.out.join("curve.png");
+    let label = crate::plot::Curve::load("train", &summary.curve)?;
+    crate::plot::learning_curves(&png, &[label])?;
+    println!("  plot      {}", png.display());
     if let Some(c) = &summary.last_checkpoint {
         println!(
             "  resume    murmur train --out {} --resume {}",

@@ -1,41 +1,7 @@
 //! The `murmur` binary as a user runs it: output, determinism, behaviour, bad input.
 
-use std::process::{Command, Output};
-
-fn murmur(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_murmur"))
-        .args(args)
-        .output()
-        .expect("murmur runs")
-}
-
-fn json(args: &[&str]) -> serde_json::Value {
-    let out = murmur(args);
-    assert!(
-        out.status.success(),
-        "murmur {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("stdout is one JSON object")
-}
-
-/// A failing invocation: non-zero exit, exactly one line on stderr that contains `needle`,
-/// and no panic.
-fn fails_with(args: &[&str], needle: &str) {
-    let out = murmur(args);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "murmur {args:?} should fail");
-    assert_eq!(
-        err.trim_end().lines().count(),
-        1,
-        "one line expected, got:\n{err}"
-    );
-    assert!(err.contains(needle), "`{needle}` not in: {err}");
-    assert!(
-        !err.contains("panicked") && !err.contains("internal error"),
-        "{err}"
-    );
-}
+mod common;
+use common::{fails_with, json, murmur};
 
 #[test]
 fn run_json_has_the_promised_fields_and_is_deterministic() {
@@ -233,6 +199,8 @@ fn train_writes_a_curve_and_weights_that_run_and_resume() {
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let curve = std::fs::read_to_string(out.join("curve.csv")).unwrap();
     assert_eq!(curve.lines().count(), 1 + 4, "{curve}");
+    let png = std::fs::read(out.join("curve.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG\r\n\x1a\n") && png.len() > 10_000);
     // The trained weights are a policy `run` accepts.
     let w = out.join("policy.safetensors");
     let run = json(&[
