@@ -139,11 +139,10 @@ fn weights_label(path: &str) -> String {
 }
 
 fn parse_policies(list: &str, suite: Suite) -> Result<Vec<PolicySpec>> {
-    let params = ScenarioArgs::for_cell(suite.scenario(), None, None, 1, Some(1), "")
+    let params = *ScenarioArgs::for_cell(suite.scenario(), None, None, 1, Some(1), "")
         .scenario()?
         .build(1)?
-        .params()
-        .clone();
+        .params();
     let mut out: Vec<PolicySpec> = Vec::new();
     for item in list.split(',').map(str::trim) {
         if item.is_empty() {
