@@ -106,8 +106,13 @@ fn bar_panel(
         .map(|(m, s)| m + s.max(0.0))
         .filter(|v| v.is_finite())
         .fold(0.0f64, f64::max);
-    // Head room for the legend.
-    let y_max = if top > 0.0 { top * 1.3 } else { 1.0 };
+    // Head room above the bars for the legend (one row per series) in the panel that has it.
+    let room = if legend {
+        1.3 + 0.08 * series.len() as f64
+    } else {
+        1.15
+    };
+    let y_max = if top > 0.0 { top * room } else { 1.0 };
     let n = groups.len();
     let mut chart = ChartBuilder::on(area)
         .caption(p.title, (FAMILY, 22))
