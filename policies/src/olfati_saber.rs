@@ -11,8 +11,8 @@
 //! normal is the sector direction.
 
 use crate::policy::{Decision, Policy, PolicyRng};
-use murmur_world::action::ActionDist;
-use murmur_world::{Observation, Vec2, WorldParams, N_SECTORS};
+use murmur_world::action::{self, ActionDist};
+use murmur_world::{Observation, Vec2, WorldParams};
 use std::f32::consts::PI;
 
 /// Parameters in the paper's units (d = 7).
@@ -66,7 +66,6 @@ pub struct OlfatiSaber {
     r_alpha: f32,
     d_alpha: f32,
     d_beta: f32,
-    sector_dirs: [Vec2; N_SECTORS],
 }
 
 /// σ1(s) = s / sqrt(1 + s²).
@@ -105,10 +104,6 @@ impl OlfatiSaber {
             r_alpha: 0.0,
             d_alpha: 0.0,
             d_beta: 0.0,
-            sector_dirs: std::array::from_fn(|k| {
-                let a = k as f32 * 2.0 * PI / N_SECTORS as f32;
-                Vec2::new(a.cos(), a.sin())
-            }),
         };
         s.r_alpha = s.sigma_norm_s(p.r);
         s.d_alpha = s.sigma_norm_s(p.d);
@@ -173,7 +168,7 @@ impl OlfatiSaber {
             if zl >= p.r_obs {
                 continue;
             }
-            let n = self.sector_dirs[k];
+            let n = action::direction(k); // sector k is centred on the action direction kπ/16
             let z = n * zl; // q̂ - q
             let p_hat = v - n * n.dot(v); // P v: the wall's tangential velocity
             let zs = self.sigma_norm(z);
@@ -206,7 +201,7 @@ impl Policy for OlfatiSaber {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use murmur_world::Neighbor;
+    use murmur_world::{Neighbor, N_SECTORS};
 
     fn obs() -> Observation {
         Observation {

@@ -7,9 +7,9 @@
 
 use crate::clock::monotonic_ns;
 use crate::latency::{Percentiles, Stage};
-use crate::msg::{FrameHeader, FrameLayout, MSG_VERSION};
+use crate::msg::FrameLayout;
 use crate::transport::WorldPort;
-use crate::world_node::wait_for_agents;
+use crate::world_node::{header, wait_for_agents};
 use murmur_world::{Vec2, World};
 use serde::Serialize;
 use std::time::{Duration, Instant};
@@ -121,16 +121,7 @@ pub fn run_realtime(
                 };
             }
             world.step(&accels);
-            let h = FrameHeader {
-                version: MSG_VERSION,
-                n_robots: n as u32,
-                n_flocks: world.num_flocks() as u32,
-                config_hash: opts.config_hash,
-                step: world.step_index(),
-                sim_time: world.time() as f64,
-                stamp_ns: 0,
-                shutdown: 0,
-            };
+            let h = header(world, world.step_index(), opts.config_hash, false);
             port.publish_frame(&h, layout.words(), &mut |w| layout.write(&world.view(), w))?;
             work.record_ns(began.elapsed().as_nanos() as u64);
             r.ticks = tick + 1;
@@ -139,15 +130,7 @@ pub fn run_realtime(
         Ok(())
     })();
     r.wall_s = start.elapsed().as_secs_f64();
-    let h = FrameHeader {
-        version: MSG_VERSION,
-        n_robots: n as u32,
-        n_flocks: world.num_flocks() as u32,
-        config_hash: opts.config_hash,
-        step: world.step_index() + 1,
-        shutdown: 1,
-        ..Default::default()
-    };
+    let h = header(world, world.step_index() + 1, opts.config_hash, true);
     let _ = port.publish_frame(&h, layout.words(), &mut |w| layout.write(&world.view(), w));
     r.tick_jitter_us = jitter.percentiles();
     r.tick_work_us = work.percentiles();

@@ -89,7 +89,8 @@ pub fn wait_for_agents(
     Ok(start.elapsed())
 }
 
-fn header(world: &World, step: u64, config_hash: u32, shutdown: bool) -> FrameHeader {
+/// The header of a frame of `world`'s current state.
+pub(crate) fn header(world: &World, step: u64, config_hash: u32, shutdown: bool) -> FrameHeader {
     FrameHeader {
         version: MSG_VERSION,
         n_robots: world.len() as u32,
