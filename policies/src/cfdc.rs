@@ -38,8 +38,7 @@
 //! HPFC ([`crate::hpfc`]): [`GrfEnergy`] is that one implementation.
 
 use crate::local_model::{lidar_walls, Wall};
-use crate::policy::{Decision, Policy, PolicyRng};
-use murmur_world::action::ActionDist;
+use crate::policy::RuleBased;
 use murmur_world::{Observation, Vec2, WorldParams};
 use std::f32::consts::{FRAC_PI_2, TAU};
 
@@ -392,24 +391,17 @@ impl Cfdc {
     }
 }
 
-impl Policy for Cfdc {
-    fn name(&self) -> &'static str {
-        "cfdc"
-    }
+impl RuleBased for Cfdc {
+    const NAME: &'static str = "cfdc";
 
-    fn act(
-        &mut self,
-        obs: &Observation,
-        _neighbor_dists: &[&ActionDist],
-        _rng: &mut PolicyRng,
-    ) -> Decision {
+    fn accelerate(&mut self, obs: &Observation) -> Vec2 {
         let accel = if obs.stopped {
             Vec2::ZERO
         } else {
             self.select(obs)
         };
         self.a_prev = accel;
-        Decision::from_accel(accel, obs)
+        accel
     }
 }
 

@@ -32,10 +32,9 @@
 //! - If Clarabel reports anything but (almost) solved, the robot brakes and forgets its plan.
 
 use crate::local_model::{lidar_walls, Wall};
-use crate::policy::{Decision, Policy, PolicyRng};
+use crate::policy::RuleBased;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
-use murmur_world::action::ActionDist;
 use murmur_world::{Neighbor, Observation, Vec2, WorldParams};
 use std::f64::consts::{FRAC_PI_4, FRAC_PI_8};
 
@@ -470,19 +469,11 @@ fn normal_away(d: Vec2, nb: &Neighbor) -> Vec2 {
     }
 }
 
-impl Policy for Dmpc {
-    fn name(&self) -> &'static str {
-        "dmpc"
-    }
+impl RuleBased for Dmpc {
+    const NAME: &'static str = "dmpc";
 
-    fn act(
-        &mut self,
-        obs: &Observation,
-        _neighbor_dists: &[&ActionDist],
-        _rng: &mut PolicyRng,
-    ) -> Decision {
-        let accel = self.control(obs);
-        Decision::from_accel(accel, obs)
+    fn accelerate(&mut self, obs: &Observation) -> Vec2 {
+        self.control(obs)
     }
 }
 

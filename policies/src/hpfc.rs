@@ -31,8 +31,7 @@
 
 use crate::cfdc::{CfdcParams, GrfEnergy, Hardness, Level, Local};
 use crate::local_model::{lidar_walls, Wall};
-use crate::policy::{Decision, Policy, PolicyRng};
-use murmur_world::action::ActionDist;
+use crate::policy::RuleBased;
 use murmur_world::{Observation, Vec2, WorldParams};
 
 /// Below this length a vector has no direction.
@@ -294,24 +293,17 @@ impl Hpfc {
     }
 }
 
-impl Policy for Hpfc {
-    fn name(&self) -> &'static str {
-        "hpfc"
-    }
+impl RuleBased for Hpfc {
+    const NAME: &'static str = "hpfc";
 
-    fn act(
-        &mut self,
-        obs: &Observation,
-        _neighbor_dists: &[&ActionDist],
-        _rng: &mut PolicyRng,
-    ) -> Decision {
+    fn accelerate(&mut self, obs: &Observation) -> Vec2 {
         let accel = if obs.stopped {
             Vec2::ZERO
         } else {
             self.control(obs).0
         };
         self.a_prev = accel;
-        Decision::from_accel(accel, obs)
+        accel
     }
 }
 

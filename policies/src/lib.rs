@@ -18,7 +18,7 @@ pub use dmpc::Dmpc;
 pub use hpfc::Hpfc;
 pub use olfati_saber::OlfatiSaber;
 pub use policy::{
-    decide, make, policy_rng, Decision, Policy, PolicyRng, DEFAULT_POLICY, POLICY_NAMES,
+    decide, make, policy_rng, Decision, Policy, PolicyRng, RuleBased, DEFAULT_POLICY, POLICY_NAMES,
 };
 pub use vasarhelyi::Vasarhelyi;
 pub mod rollout;

@@ -10,8 +10,8 @@
 //! learned policy): every sector closer than r' is a local wall through its hit point whose
 //! normal is the sector direction.
 
-use crate::policy::{Decision, Policy, PolicyRng};
-use murmur_world::action::{self, ActionDist};
+use crate::policy::RuleBased;
+use murmur_world::action;
 use murmur_world::{Observation, Vec2, WorldParams};
 use std::f32::consts::PI;
 
@@ -182,19 +182,11 @@ impl OlfatiSaber {
     }
 }
 
-impl Policy for OlfatiSaber {
-    fn name(&self) -> &'static str {
-        "olfati-saber"
-    }
+impl RuleBased for OlfatiSaber {
+    const NAME: &'static str = "olfati-saber";
 
-    fn act(
-        &mut self,
-        obs: &Observation,
-        _neighbor_dists: &[&ActionDist],
-        _rng: &mut PolicyRng,
-    ) -> Decision {
-        let accel = self.acceleration(obs);
-        Decision::from_accel(accel, obs)
+    fn accelerate(&mut self, obs: &Observation) -> Vec2 {
+        self.acceleration(obs)
     }
 }
 

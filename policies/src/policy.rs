@@ -54,6 +54,29 @@ pub trait Policy: Send {
     ) -> Decision;
 }
 
+/// A rule-based controller: an acceleration from the observation alone. Each one is a
+/// [`Policy`] that ignores the neighbours' distributions and the rng and reports its
+/// acceleration as a one-hot distribution ([`Decision::from_accel`]).
+pub trait RuleBased: Send {
+    const NAME: &'static str;
+    fn accelerate(&mut self, obs: &Observation) -> Vec2;
+}
+
+impl<T: RuleBased> Policy for T {
+    fn name(&self) -> &'static str {
+        T::NAME
+    }
+
+    fn act(
+        &mut self,
+        obs: &Observation,
+        _neighbor_dists: &[&ActionDist],
+        _rng: &mut PolicyRng,
+    ) -> Decision {
+        Decision::from_accel(self.accelerate(obs), obs)
+    }
+}
+
 /// The decision function shared by the simulator and the agent node: runs the policy and
 /// enforces the contract on its output (finite acceleration within a_max, a finite
 /// distribution).

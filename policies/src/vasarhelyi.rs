@@ -33,8 +33,7 @@
 //!   speed cap v_max bounds the sum.
 
 use crate::local_model::{lidar_walls, Wall};
-use crate::policy::{Decision, Policy, PolicyRng};
-use murmur_world::action::ActionDist;
+use crate::policy::RuleBased;
 use murmur_world::{Observation, Vec2, WorldParams};
 
 /// Below this norm a vector has no direction (m or m/s).
@@ -207,19 +206,11 @@ impl Vasarhelyi {
     }
 }
 
-impl Policy for Vasarhelyi {
-    fn name(&self) -> &'static str {
-        "vasarhelyi"
-    }
+impl RuleBased for Vasarhelyi {
+    const NAME: &'static str = "vasarhelyi";
 
-    fn act(
-        &mut self,
-        obs: &Observation,
-        _neighbor_dists: &[&ActionDist],
-        _rng: &mut PolicyRng,
-    ) -> Decision {
-        let accel = self.acceleration(obs);
-        Decision::from_accel(accel, obs)
+    fn accelerate(&mut self, obs: &Observation) -> Vec2 {
+        self.acceleration(obs)
     }
 }
 
