@@ -197,13 +197,13 @@ struct Job {
 
 /// Columns of `episodes.csv`; `decide_us_per_robot` is the only timing column.
 pub const EPISODES_HEADER: &str = "policy,robots,obstacles,seed,steps,success_rate,order,\
-tracking,final_order,final_tracking,collisions,min_distance,clusters,control_effort,\
-decide_us_per_robot,trajectory_hash";
+tracking,final_order,final_tracking,collisions,obstacle_collisions,robot_collisions,\
+min_distance,clusters,control_effort,decide_us_per_robot,trajectory_hash";
 
 fn csv_row(r: &RunReport) -> String {
     let opt = |v: Option<f64>| v.map(|x| x.to_string()).unwrap_or_default();
     format!(
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         r.policy,
         r.robots,
         r.obstacles,
@@ -215,6 +215,8 @@ fn csv_row(r: &RunReport) -> String {
         r.final_order,
         r.final_tracking,
         r.collisions,
+        r.obstacle_collisions,
+        r.robot_collisions,
         opt(r.min_distance),
         r.clusters,
         r.control_effort,

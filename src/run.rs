@@ -103,6 +103,10 @@ pub struct RunReport {
     pub final_order: f64,
     pub final_tracking: f64,
     pub collisions: u64,
+    #[serde(default)]
+    pub obstacle_collisions: u64,
+    #[serde(default)]
+    pub robot_collisions: u64,
     pub min_distance: Option<f64>,
     pub clusters: usize,
     pub control_effort: f64,
@@ -145,6 +149,8 @@ impl RunReport {
             final_order: m.final_order,
             final_tracking: m.final_tracking,
             collisions: m.collisions,
+            obstacle_collisions: m.obstacle_collisions,
+            robot_collisions: m.robot_collisions,
             min_distance: m.min_distance,
             clusters: m.clusters,
             control_effort: m.control_effort,
@@ -230,7 +236,10 @@ fn print_summary(r: &RunReport) {
         "  tracking Φt       {:.3} m (final {:.3} m)",
         r.tracking, r.final_tracking
     );
-    println!("  collisions        {}", r.collisions);
+    println!(
+        "  collisions        {} ({} with obstacles, {} robot-robot)",
+        r.collisions, r.obstacle_collisions, r.robot_collisions
+    );
     match r.min_distance {
         Some(d) => println!("  min distance      {d:.3} m"),
         None => println!("  min distance      - (no two robots came within sensing range)"),

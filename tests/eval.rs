@@ -44,7 +44,7 @@ fn assert_png(path: &Path) {
     assert!(w >= 500 && h >= 300, "{}: {w}×{h}", path.display());
 }
 
-const COLUMNS: [&str; 16] = [
+const COLUMNS: [&str; 18] = [
     "policy",
     "robots",
     "obstacles",
@@ -56,6 +56,8 @@ const COLUMNS: [&str; 16] = [
     "final_order",
     "final_tracking",
     "collisions",
+    "obstacle_collisions",
+    "robot_collisions",
     "min_distance",
     "clusters",
     "control_effort",

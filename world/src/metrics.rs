@@ -43,6 +43,10 @@ pub struct Metrics {
     pub final_tracking: f64,
     /// Contact onsets: robot–obstacle events plus robot–robot pair events.
     pub collisions: u64,
+    /// Robot–obstacle contact onsets (part of `collisions`).
+    pub obstacle_collisions: u64,
+    /// Robot–robot pair contact onsets (part of `collisions`).
+    pub robot_collisions: u64,
     /// Smallest centre-to-centre distance between any two robots seen in the episode
     /// (pairs closer than the sensing radius; None if no two robots ever came that close).
     pub min_distance: Option<f64>,
@@ -58,7 +62,8 @@ pub struct Metrics {
 pub struct MetricsAccumulator {
     robots: Vec<RobotSums>,
     steps: u64,
-    collisions: u64,
+    obstacle_collisions: u64,
+    robot_collisions: u64,
     min_distance: f32,
     effort_sum: f64,
     effort_n: u64,
@@ -111,8 +116,10 @@ impl MetricsAccumulator {
         self.robots[i].collided = true;
     }
 
-    pub fn collision_events(&mut self, n: u64) {
-        self.collisions += n;
+    /// Contact onsets of one step: robot–obstacle events and robot–robot pair events.
+    pub fn collision_events(&mut self, obstacle: u64, robot: u64) {
+        self.obstacle_collisions += obstacle;
+        self.robot_collisions += robot;
     }
 
     pub fn pair_distance(&mut self, d: f32) {
@@ -158,7 +165,9 @@ impl MetricsAccumulator {
             tracking,
             final_order,
             final_tracking,
-            collisions: self.collisions,
+            collisions: self.obstacle_collisions + self.robot_collisions,
+            obstacle_collisions: self.obstacle_collisions,
+            robot_collisions: self.robot_collisions,
             min_distance: self
                 .min_distance
                 .is_finite()
@@ -210,7 +219,7 @@ mod tests {
             m.end_step();
         }
         m.collided(2);
-        m.collision_events(1);
+        m.collision_events(1, 0);
         let r = m.finish();
         assert_eq!(r.order, 1.0);
         assert!((r.tracking - 0.5).abs() < 1e-9);

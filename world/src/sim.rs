@@ -199,6 +199,16 @@ impl World {
     pub fn neighbors(&self, i: usize) -> &[u32] {
         &self.nbr_ids[self.nbr_offsets[i] as usize..self.nbr_offsets[i + 1] as usize]
     }
+    /// Robot–robot pairs `(i, j)`, `i < j`, in contact (closer than 2r) in the current state.
+    pub fn robot_contacts(&self) -> &[(u32, u32)] {
+        &self.contacts
+    }
+
+    /// Whether each robot touches an obstacle in the current state.
+    pub fn obstacle_contacts(&self) -> &[bool] {
+        &self.in_obstacle_contact
+    }
+
     pub fn energies(&self) -> &Energies {
         &self.energies
     }
@@ -351,11 +361,11 @@ impl World {
 
         // Contact onsets. A robot touching an obstacle (nearest point closer than its radius)
         // stops for t_c; robot–robot contact marks both collided.
-        let mut events = 0u64;
+        let (mut obstacle_events, mut robot_events) = (0u64, 0u64);
         for i in 0..n {
             let touching = self.nearest[i].is_some_and(|o| o.dist < r);
             if touching && !self.in_obstacle_contact[i] {
-                events += 1;
+                obstacle_events += 1;
                 self.metrics.collided(i);
                 self.status[i] |= STATUS_COLLIDED;
                 self.stop_left[i] = ph.stop_steps();
@@ -366,14 +376,14 @@ impl World {
         self.contacts.sort_unstable();
         for &(i, j) in &self.contacts {
             if self.prev_contacts.binary_search(&(i, j)).is_err() {
-                events += 1;
+                robot_events += 1;
             }
             self.metrics.collided(i as usize);
             self.metrics.collided(j as usize);
             self.status[i as usize] |= STATUS_COLLIDED;
             self.status[j as usize] |= STATUS_COLLIDED;
         }
-        self.metrics.collision_events(events);
+        self.metrics.collision_events(obstacle_events, robot_events);
         for i in 0..n {
             self.status[i] = (self.status[i] & !STATUS_STOPPED)
                 | if self.stop_left[i] > 0 {

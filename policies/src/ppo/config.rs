@@ -14,11 +14,39 @@
 //! | `adam` | β1 0.9, β2 0.999, ε 1e-5 | |
 //! | `value_norm_beta` | 0.95 | return-normaliser EMA weight per batch (≈ last 20 batches) |
 //! | `grad_shards` | 2 | minibatch split for 2 cores; results do not depend on the thread count |
+//!
+//! Beyond the paper (both off by default, so the defaults train the paper's setup):
+//! - `collision_penalty` c: a robot's reward is r_i − c at every step it touches another robot
+//!   and at the step it first touches an obstacle. The paper's r_i averages the pair energy
+//!   over a robot's neighbours, so one neighbour in contact among six costs it ≈ 2 % of its
+//!   reward and robot–robot contact goes almost unpunished.
+//! - `[[mix]]`: episodes drawn from several scenarios (each with robot and obstacle count
+//!   ranges and a weight) instead of the single `scenario`.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// One entry of the episode mixture: episodes of `scenario` with robot and obstacle counts
+/// drawn uniformly from the inclusive ranges, picked with probability ∝ `weight`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MixEntry {
+    pub scenario: String,
+    #[serde(default = "one")]
+    pub weight: u32,
+    /// `[lo, hi]` robots per flock (None: the scenario's).
+    #[serde(default)]
+    pub robots: Option<[usize; 2]>,
+    /// `[lo, hi]` random obstacles (None: the scenario's draw).
+    #[serde(default)]
+    pub obstacles: Option<[usize; 2]>,
+}
+
+fn one() -> u32 {
+    1
+}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -55,6 +83,11 @@ pub struct TrainConfig {
     pub value_norm_beta: f64,
     /// `local` (r_i, DTDE, the paper's) or `global` (exp(-H) for all, the ablation).
     pub reward: RewardMode,
+    /// Subtracted from a robot's reward at each step it touches a robot, and at an obstacle
+    /// contact onset (0: the paper's reward).
+    pub collision_penalty: f64,
+    /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
+    pub mix: Vec<MixEntry>,
     pub actor: ActorConfig,
     pub critic: CriticConfig,
     pub grad_shards: usize,
@@ -88,6 +121,8 @@ impl Default for TrainConfig {
             adam: AdamConfig::default(),
             value_norm_beta: 0.95,
             reward: RewardMode::Local,
+            collision_penalty: 0.0,
+            mix: Vec::new(),
             actor: ActorConfig::default(),
             critic: CriticConfig::default(),
             grad_shards: 2,
@@ -145,6 +180,28 @@ impl TrainConfig {
         in_range("adam.beta2", self.adam.beta2, 0.0, 1.0, true)?;
         in_range("adam.eps", self.adam.eps, 1e-20, 1.0, false)?;
         in_range("value_norm_beta", self.value_norm_beta, 0.0, 1.0, true)?;
+        in_range(
+            "collision_penalty",
+            self.collision_penalty,
+            0.0,
+            100.0,
+            false,
+        )?;
+        for (k, m) in self.mix.iter().enumerate() {
+            if m.weight == 0 {
+                return Err(format!("mix[{k}].weight must be ≥ 1, got 0"));
+            }
+            for (field, r) in [("robots", m.robots), ("obstacles", m.obstacles)] {
+                if let Some([lo, hi]) = r {
+                    if lo > hi {
+                        return Err(format!("mix[{k}].{field}: [{lo}, {hi}] is empty"));
+                    }
+                }
+            }
+            if m.robots.is_some_and(|[lo, _]| lo == 0) {
+                return Err(format!("mix[{k}].robots must start at ≥ 1"));
+            }
+        }
         self.actor.validate()?;
         self.critic.validate()?;
         Ok(())

@@ -152,30 +152,93 @@ impl Csv {
 
 /// Everything fixed for a run.
 struct Setup {
-    scenario: Scenario,
-    steps: usize,
+    /// The episode mixture (one entry built from `config` when `config.mix` is empty).
+    mix: Vec<(Scenario, config::MixEntry)>,
     scales: FeatureScales,
     actor: ActorNet,
     critic: CriticNet,
 }
 
-fn setup(config: &TrainConfig) -> Result<Setup, String> {
-    config.validate()?;
-    let mut scenario = Scenario::load(&config.scenario).map_err(|e| e.to_string())?;
-    scenario
-        .apply(&Overrides {
-            robots: config.robots,
-            obstacles: config.obstacles,
+impl Setup {
+    /// The world of episode `e` (and its step count): the mixture entry and the robot and
+    /// obstacle counts are drawn from `seed`, the world is built from it.
+    fn episode(
+        &self,
+        config: &TrainConfig,
+        seed: u64,
+    ) -> Result<(murmur_world::World, usize), String> {
+        let total: u64 = self.mix.iter().map(|(_, m)| m.weight as u64).sum();
+        let mut pick = mix(seed, 1) % total;
+        let (base, entry) = self
+            .mix
+            .iter()
+            .find(|(_, m)| {
+                let hit = pick < m.weight as u64;
+                pick = pick.wrapping_sub(m.weight as u64);
+                hit
+            })
+            .expect("weights sum to total");
+        let draw = |r: Option<[usize; 2]>, k: u64| {
+            r.map(|[lo, hi]| lo + (mix(seed, k) % (hi - lo + 1) as u64) as usize)
+        };
+        let mut sc = base.clone();
+        sc.apply(&Overrides {
+            robots: draw(entry.robots, 2).or(config.robots),
+            obstacles: draw(entry.obstacles, 3).or(config.obstacles),
             steps: config.steps,
         })
-        .map_err(|e| format!("train config: {e}"))?;
-    let steps = scenario.steps as usize;
+        .map_err(|e| format!("train config: scenario `{}`: {e}", entry.scenario))?;
+        let world = sc.build(seed).map_err(|e| e.to_string())?;
+        Ok((world, sc.steps as usize))
+    }
+}
+
+fn setup(config: &TrainConfig) -> Result<Setup, String> {
+    config.validate()?;
+    let entries = if config.mix.is_empty() {
+        vec![config::MixEntry {
+            scenario: config.scenario.clone(),
+            weight: 1,
+            robots: None,
+            obstacles: None,
+        }]
+    } else {
+        config.mix.clone()
+    };
+    let mut mixed = Vec::with_capacity(entries.len());
+    for entry in entries {
+        let sc = Scenario::load(&entry.scenario).map_err(|e| e.to_string())?;
+        // Validate the overrides once, with the range ends.
+        for (r, o) in [
+            (entry.robots.map(|r| r[0]), entry.obstacles.map(|o| o[0])),
+            (entry.robots.map(|r| r[1]), entry.obstacles.map(|o| o[1])),
+        ] {
+            sc.clone()
+                .apply(&Overrides {
+                    robots: r.or(config.robots),
+                    obstacles: o.or(config.obstacles),
+                    steps: config.steps,
+                })
+                .map_err(|e| format!("train config: scenario `{}`: {e}", entry.scenario))?;
+        }
+        mixed.push((sc, entry));
+    }
+    let scenario = &mixed[0].0;
     let scales = FeatureScales::from_params(&scenario.params);
+    if let Some((sc, e)) = mixed
+        .iter()
+        .find(|(sc, _)| FeatureScales::from_params(&sc.params) != scales)
+    {
+        return Err(format!(
+            "train config: scenario `{}` has other world parameters than `{}` ({} vs {}); \
+             one policy needs one observation scaling",
+            e.scenario, mixed[0].1.scenario, sc.name, scenario.name
+        ));
+    }
     let actor = ActorNet::new(&config.actor)?;
     let critic = CriticNet::new(&config.critic)?;
     Ok(Setup {
-        scenario,
-        steps,
+        mix: mixed,
         scales,
         actor,
         critic,
@@ -299,17 +362,17 @@ fn train_inner(
                 .into_par_iter()
                 .map(|k| {
                     let e = state.episodes + k;
-                    let world = s
-                        .scenario
-                        .build(mix(config.seed, 2 * e))
-                        .map_err(|err| err.to_string())?;
+                    let (world, steps) = s.episode(config, mix(config.seed, 2 * e))?;
                     Ok(rollout::collect(
                         world,
-                        s.steps,
+                        steps,
                         &s.actor,
                         &state.actor_params,
                         &s.scales,
-                        config.reward,
+                        rollout::RewardSpec {
+                            mode: config.reward,
+                            collision_penalty: config.collision_penalty as f32,
+                        },
                         mix(config.seed, 2 * e + 1),
                     ))
                 })

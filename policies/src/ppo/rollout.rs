@@ -30,6 +30,23 @@ pub enum RewardMode {
     Global,
 }
 
+/// The reward a robot learns from: the mode and the collision penalty (see
+/// [`super::TrainConfig::collision_penalty`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RewardSpec {
+    pub mode: RewardMode,
+    pub collision_penalty: f32,
+}
+
+impl From<RewardMode> for RewardSpec {
+    fn from(mode: RewardMode) -> Self {
+        RewardSpec {
+            mode,
+            collision_penalty: 0.0,
+        }
+    }
+}
+
 /// One episode's transitions, sample s = t · n + i for step t and robot i.
 #[derive(Clone, Debug, Default)]
 pub struct Episode {
@@ -154,9 +171,10 @@ pub fn collect(
     actor: &ActorNet,
     params: &[f32],
     scales: &FeatureScales,
-    reward: RewardMode,
+    reward: impl Into<RewardSpec>,
     policy_seed: u64,
 ) -> Episode {
+    let reward = reward.into();
     world.set_parallel(false);
     let n = world.len();
     assert!(n > 0, "an episode needs robots");
@@ -187,6 +205,10 @@ pub fn collect(
     let mut probs = [0.0f32; N_ACTIONS];
     let (mut local_sum, mut global_sum, mut reward_sum) = (0.0f64, 0.0f64, 0.0f64);
     let keys = actor.uses_keys();
+    // Per robot: touching a robot now or an obstacle for the first time (penalised), and
+    // whether it touched an obstacle after the previous step (for the onset).
+    let mut hit = vec![false; n];
+    let mut on_obstacle = vec![false; n];
     for t in 0..steps {
         batch.clear();
         for d in &prev {
@@ -221,13 +243,33 @@ pub fn collect(
             prev[i] = probs;
         }
         world.step(&accels);
+        if reward.collision_penalty > 0.0 {
+            hit.fill(false);
+            for (i, (&now, before)) in world
+                .obstacle_contacts()
+                .iter()
+                .zip(on_obstacle.iter_mut())
+                .enumerate()
+            {
+                hit[i] = now && !*before;
+                *before = now;
+            }
+            for &(i, j) in world.robot_contacts() {
+                hit[i as usize] = true;
+                hit[j as usize] = true;
+            }
+        }
         let e = world.energies();
         global_sum += e.global_reward as f64;
         for i in 0..n {
             let r_local = e.local_rewards[i];
-            let r = match reward {
+            let r = match reward.mode {
                 RewardMode::Local => r_local,
                 RewardMode::Global => e.global_reward,
+            } - if hit[i] {
+                reward.collision_penalty
+            } else {
+                0.0
             };
             local_sum += r_local as f64;
             reward_sum += r as f64;

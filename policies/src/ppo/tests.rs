@@ -3,6 +3,7 @@
 use super::*;
 use crate::nn::{load_actor, load_critic, ActorConfig, CriticConfig, Variant};
 use crate::{ActionSelection, LearnedPolicy};
+use murmur_world::{RobotInit, Vec2, World, WorldParams};
 use std::cell::RefCell;
 
 fn tmp(name: &str) -> PathBuf {
@@ -109,7 +110,7 @@ fn tiny_run_learns_writes_its_curve_and_a_loadable_policy() {
     assert_eq!(updates[0], UPDATES_HEADER);
     // The written policy plays.
     let mut pol = LearnedPolicy::load(&summary.weights, ActionSelection::Greedy).unwrap();
-    let mut world = s.scenario.build(5).unwrap();
+    let mut world = s.mix[0].0.build(5).unwrap();
     let mut obs = murmur_world::Observation::default();
     world.observe(0, &mut obs);
     let dists = vec![murmur_world::action::uniform(); obs.neighbors.len()];
@@ -236,4 +237,137 @@ fn bad_configs_are_errors() {
     .unwrap_err();
     assert!(e.contains("/nonexistent/ckpt"), "{e}");
     std::fs::remove_dir_all(tmp("bad")).ok();
+}
+
+#[test]
+fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
+    let mut cfg = tiny();
+    cfg.robots = None;
+    cfg.obstacles = None;
+    cfg.mix = vec![
+        config::MixEntry {
+            scenario: "train".into(),
+            weight: 1,
+            robots: Some([3, 5]),
+            obstacles: Some([0, 2]),
+        },
+        config::MixEntry {
+            scenario: "paper-grid".into(),
+            weight: 3,
+            robots: Some([6, 6]),
+            obstacles: Some([4, 4]),
+        },
+    ];
+    let s = setup(&cfg).unwrap();
+    let (mut train_eps, mut grid_eps) = (0, 0);
+    for e in 0..40u64 {
+        let (w, steps) = s.episode(&cfg, mix(cfg.seed, 2 * e)).unwrap();
+        assert_eq!(steps, 30);
+        if w.len() == 6 && w.scene().obstacles.len() == 4 {
+            grid_eps += 1;
+        } else {
+            assert!((3..=5).contains(&w.len()), "{} robots", w.len());
+            assert!(w.scene().obstacles.len() <= 2);
+            train_eps += 1;
+        }
+    }
+    assert!(train_eps >= 3 && grid_eps >= 20, "{train_eps} / {grid_eps}");
+    // The same episode seed gives the same world.
+    let a = s.episode(&cfg, 77).unwrap().0;
+    let b = s.episode(&cfg, 77).unwrap().0;
+    assert_eq!(a.positions(), b.positions());
+    // Bad mixtures are errors naming the entry.
+    cfg.mix[1].robots = Some([5, 2]);
+    let e = setup(&cfg).err().unwrap();
+    assert!(e.contains("mix[1].robots"), "{e}");
+    cfg.mix[1].robots = Some([2, 2]);
+    cfg.mix[1].scenario = "no-such-scenario".into();
+    assert!(setup(&cfg).is_err());
+}
+
+#[test]
+fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
+    // Six robots on a line 0.25 m apart (closer than 2r = 0.3) and one obstacle at its end:
+    // contacts certainly happen, with robots and with the obstacle.
+    let cfg = tiny();
+    let s = setup(&cfg).unwrap();
+    let world = || {
+        use murmur_world::obstacle::{Obstacle, ObstacleSpec, StaticScene};
+        use murmur_world::target::{Target, TargetSpec};
+        let robots: Vec<RobotInit> = (0..6)
+            .map(|k| RobotInit {
+                p: Vec2::new(0.25 * k as f32, 0.0),
+                v: Vec2::ZERO,
+                flock: 0,
+            })
+            .collect();
+        let ball = Obstacle::new(ObstacleSpec::Circle {
+            center: [1.55, 0.0],
+            radius: 0.2,
+        })
+        .unwrap();
+        let scene = StaticScene::new(vec![ball], None);
+        let target = Target::new(&TargetSpec::Line {
+            start: [0.6, 0.0],
+            velocity: [0.0, 0.0],
+        })
+        .unwrap();
+        World::new(WorldParams::default(), scene, None, vec![target], &robots).unwrap()
+    };
+    let params = s.actor.init(1);
+    let run = |penalty: f32| {
+        rollout::collect(
+            world(),
+            30,
+            &s.actor,
+            &params,
+            &s.scales,
+            rollout::RewardSpec {
+                mode: RewardMode::Local,
+                collision_penalty: penalty,
+            },
+            9,
+        )
+    };
+    let (plain, penalised) = (run(0.0), run(0.5));
+    // Same trajectory (the penalty only changes what is learned), same local rewards.
+    assert_eq!(plain.actions, penalised.actions);
+    assert_eq!(plain.mean_local_reward, penalised.mean_local_reward);
+    // Re-derive the touching robots step by step and check every reward.
+    let mut w = world();
+    let n = w.len();
+    let mut before = vec![false; n];
+    let mut hits = 0;
+    for t in 0..30 {
+        let accels: Vec<Vec2> = (0..n)
+            .map(|i| {
+                let k = plain.actions[t * n + i] as usize;
+                let (v, tv) = {
+                    let mut o = murmur_world::Observation::default();
+                    w.observe(i, &mut o);
+                    (o.v, o.target_v)
+                };
+                murmur_world::action::decode(k, v, tv).clamp_length_max(1.0)
+            })
+            .collect();
+        w.step(&accels);
+        let mut hit: Vec<bool> = w
+            .obstacle_contacts()
+            .iter()
+            .zip(&before)
+            .map(|(&now, &b)| now && !b)
+            .collect();
+        before.copy_from_slice(w.obstacle_contacts());
+        for &(i, j) in w.robot_contacts() {
+            hit[i as usize] = true;
+            hit[j as usize] = true;
+        }
+        hits += hit.iter().filter(|&&h| h).count();
+        for (i, &h) in hit.iter().enumerate() {
+            let d = plain.rewards[t * n + i] - penalised.rewards[t * n + i];
+            let want = if h { 0.5 } else { 0.0 };
+            assert!((d - want).abs() < 1e-6, "step {t} robot {i}: {d}");
+        }
+    }
+    assert!(hits > 0, "the test scene must produce contacts");
 }
