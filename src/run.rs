@@ -130,6 +130,12 @@ pub struct RunReport {
     /// Real-time runs: tick jitter, deadline misses, command age, failsafe braking.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub realtime: Option<serde_json::Value>,
+    /// Swarm runs ended early by SIGINT/SIGTERM (at a step boundary).
+    #[serde(skip_serializing_if = "std::ops::Not::not", default)]
+    pub interrupted: bool,
+    /// `launch`: agents restarted after they died (`[{"robot":..,"after_s":..,"status":..}]`).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub restarts: Option<serde_json::Value>,
 }
 
 impl RunReport {
@@ -163,6 +169,8 @@ impl RunReport {
             latency_us: None,
             realtime: None,
             failed_robots: None,
+            interrupted: false,
+            restarts: None,
         }
     }
 
@@ -294,11 +302,53 @@ fn print_summary(r: &RunReport) {
     {
         let list: Vec<String> = f
             .iter()
-            .map(|x| format!("robot {} at step {}", x["robot"], x["step"]))
+            .map(|x| {
+                let mut s = format!(
+                    "robot {} at step {} ({} after {:.0} ms",
+                    x["robot"],
+                    x["step"],
+                    x["detected_by"].as_str().unwrap_or("?"),
+                    x["detected_ms"].as_f64().unwrap_or(f64::NAN)
+                );
+                match x["rejoined_step"].as_u64() {
+                    Some(k) => {
+                        s += &format!(
+                            "; rejoined at step {k}, {:.0} ms later)",
+                            x["rejoin_ms"].as_f64().unwrap_or(f64::NAN)
+                        )
+                    }
+                    None => s += "; braked to the end)",
+                }
+                s
+            })
             .collect();
         println!(
-            "  failed            {} (braked from then on)",
-            list.join(", ")
+            "  failed            {}",
+            list.join("\n                    ")
+        );
+    }
+    if let Some(r) = r
+        .restarts
+        .as_ref()
+        .and_then(|r| r.as_array())
+        .filter(|r| !r.is_empty())
+    {
+        let list: Vec<String> = r
+            .iter()
+            .map(|x| {
+                format!(
+                    "robot {} at {:.2} s",
+                    x["robot"],
+                    x["after_s"].as_f64().unwrap_or(f64::NAN)
+                )
+            })
+            .collect();
+        println!("  restarted         {}", list.join(", "));
+    }
+    if r.interrupted {
+        println!(
+            "  interrupted       ended early at step {} (SIGINT/SIGTERM)",
+            r.steps
         );
     }
     if let Some(s) = r.startup_s {

@@ -202,6 +202,13 @@ pub struct LaunchArgs {
     /// Fault injection: the step at which the --kill-agents crash.
     #[arg(long, default_value_t = 0)]
     pub kill_at_step: u64,
+    /// Restart an agent that dies, at most this many times per robot (0: never); the
+    /// restarted agent rejoins and drives its robot again.
+    #[arg(long, default_value_t = 3)]
+    pub restarts: u32,
+    /// First restart delay (s); it doubles with every restart of the same robot, up to 2 s.
+    #[arg(long, default_value_t = 0.1)]
+    pub restart_backoff: f64,
     /// Run id (default: a fresh one).
     #[arg(long)]
     pub run: Option<String>,
@@ -234,6 +241,7 @@ fn lockstep_options(a: &SwarmArgs, steps: u64, startup: Duration) -> Result<Lock
         step_timeout: Duration::from_secs_f64(a.agent_timeout),
         tolerate_failures: true,
         warmup_steps: a.latency_warmup,
+        probe_after: Duration::from_millis(50),
     })
 }
 
@@ -249,6 +257,7 @@ fn report(
     r.startup_s = Some(ls.startup.as_secs_f64());
     r.latency_us = Some(serde_json::to_value(ls.latency.report()).expect("plain numbers"));
     r.failed_robots = Some(serde_json::to_value(&ls.failed).expect("plain numbers"));
+    r.interrupted = ls.interrupted;
     r
 }
 
@@ -278,6 +287,8 @@ fn agent_options(a: &SwarmArgs, id: u32, frame_timeout: Duration) -> Result<Agen
 pub fn world(args: WorldArgs) -> Result<()> {
     check_run_id(&args.run)?;
     supervise::raise_fd_limit();
+    // SIGINT/SIGTERM end the run at the next step boundary, with its report.
+    supervise::catch_interrupts();
     let a = &args.swarm;
     a.check()?;
     let scenario = a.scenario.scenario()?;
@@ -356,6 +367,7 @@ fn world_realtime(
     r.transport = Some(a.transport.to_string());
     r.mode = Some("realtime".into());
     r.startup_s = Some(rt.startup_s);
+    r.interrupted = rt.interrupted;
     r.realtime = Some(serde_json::to_value(&rt).expect("plain numbers"));
     Ok(r)
 }
@@ -406,19 +418,60 @@ impl Drop for RunFiles {
 /// `murmur launch`: the world and one process per robot, supervised.
 pub fn launch(args: LaunchArgs) -> Result<()> {
     args.swarm.check()?;
+    if !(args.restart_backoff.is_finite() && (0.0..=60.0).contains(&args.restart_backoff)) {
+        bail!(
+            "--restart-backoff must be in [0, 60] s, got {}",
+            args.restart_backoff
+        );
+    }
     let faults = Faults {
         agents: args.kill_agents.clone(),
         step: args.kill_at_step,
+        restarts: args.restarts,
+        backoff: Duration::from_secs_f64(args.restart_backoff),
     };
     let report = launch_report_with(&args.swarm, args.run.clone(), &faults)?;
-    report.print(args.json)
+    report.print(args.json)?;
+    if report.interrupted {
+        bail!(
+            "interrupted: the run ended early at step {} (summary above)",
+            report.steps
+        );
+    }
+    Ok(())
 }
 
-/// Agents to crash on purpose, and when (fault injection for tests and demos).
-#[derive(Clone, Debug, Default)]
+/// Agents to crash on purpose, and when (fault injection for tests and demos), and how
+/// dead agents are restarted.
+#[derive(Clone, Debug)]
 pub struct Faults {
     pub agents: Vec<u32>,
     pub step: u64,
+    /// Restarts allowed per robot.
+    pub restarts: u32,
+    /// First restart delay; doubles per restart of the same robot, capped at 2 s.
+    pub backoff: Duration,
+}
+
+impl Default for Faults {
+    fn default() -> Self {
+        Faults {
+            agents: Vec::new(),
+            step: 0,
+            restarts: 3,
+            backoff: Duration::from_millis(100),
+        }
+    }
+}
+
+/// An agent `launch` restarted.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Restart {
+    pub robot: u32,
+    /// When it was started again (s since launch).
+    pub after_s: f64,
+    /// How its predecessor ended.
+    pub status: String,
 }
 
 /// Launch a run and return its report.
@@ -443,15 +496,17 @@ fn launch_report_with(a: &SwarmArgs, run: Option<String>, faults: &Faults) -> Re
             scenario.robots()
         );
     }
-    let out = launch_processes_with(a, run, None, faults)?;
-    serde_json::from_str(out.trim())
-        .with_context(|| format!("unreadable world report: {}", out.trim()))
+    let (out, restarts) = launch_processes_with(a, run, None, faults)?;
+    let mut r: RunReport = serde_json::from_str(out.trim())
+        .with_context(|| format!("unreadable world report: {}", out.trim()))?;
+    r.restarts = Some(serde_json::to_value(&restarts).expect("plain values"));
+    Ok(r)
 }
 
 /// Start the world (`--json`, or `--floor ROUNDS`) and one agent process per robot, supervise
 /// them to the end, clean up the run, and return what the world printed.
 pub fn launch_processes(a: &SwarmArgs, run: Option<String>, floor: Option<u64>) -> Result<String> {
-    launch_processes_with(a, run, floor, &Faults::default())
+    launch_processes_with(a, run, floor, &Faults::default()).map(|(out, _)| out)
 }
 
 fn launch_processes_with(
@@ -459,7 +514,7 @@ fn launch_processes_with(
     run: Option<String>,
     floor: Option<u64>,
     faults: &Faults,
-) -> Result<String> {
+) -> Result<(String, Vec<Restart>)> {
     let run = run.unwrap_or_else(fresh_run_id);
     check_run_id(&run)?;
     supervise::raise_fd_limit();
@@ -500,35 +555,76 @@ fn launch_processes_with(
         let mut s = String::new();
         std::io::Read::read_to_string(&mut { world_stdout }, &mut s).map(|_| s)
     });
-    for i in 0..n {
+    let agent = |i: usize, first: bool| {
         let mut c = Command::new(&exe);
         c.arg("agent").args(["--id", &i.to_string()]);
         if floor.is_some() {
             c.arg("--floor");
         }
-        if faults.agents.contains(&(i as u32)) {
+        if first && faults.agents.contains(&(i as u32)) {
             c.args(["--fault-exit-at-step", &faults.step.to_string()]);
         }
         common(&mut c);
         c.stdout(Stdio::null()).stdin(Stdio::null());
-        sup.spawn(&format!("agent {i}"), c)
+        c
+    };
+    for i in 0..n {
+        sup.spawn(&format!("agent {i}"), agent(i, true))
             .map_err(|e| anyhow!(e))?;
     }
     tracing::info!(run = %run, robots = n, transport = %a.transport, "launched");
     let started = Instant::now();
+    // Dead agents wait here for their restart time.
+    let mut due: Vec<(Instant, usize, String)> = Vec::new();
+    let mut restarts_left = vec![if floor.is_some() { 0 } else { faults.restarts }; n];
+    let mut backoff = vec![faults.backoff; n];
+    let mut restarts = Vec::new();
+    // On SIGINT/SIGTERM the world is asked to stop at its next step boundary; it then
+    // sends the agents away and prints its report. If it does not, it is killed.
+    let mut stopping: Option<Instant> = None;
+    let grace = Duration::from_secs_f64(a.agent_timeout + 5.0);
     let world_status = loop {
-        if supervise::interrupted() {
+        if supervise::interrupted() && stopping.is_none() {
+            tracing::warn!("interrupted: asking the world to stop at the next step");
+            sup.terminate("world");
+            stopping = Some(Instant::now());
+            due.clear();
+        }
+        if stopping.is_some_and(|t| t.elapsed() > grace) {
             sup.kill_all();
-            bail!("interrupted: run {run} stopped, {} processes reaped", n + 1);
+            bail!(
+                "interrupted: the world did not stop within {:.0} s; run {run} killed, {} processes reaped",
+                grace.as_secs_f64(),
+                n + 1
+            );
+        }
+        let now = Instant::now();
+        if let Some(k) = due.iter().position(|(t, _, _)| *t <= now) {
+            let (_, i, status) = due.swap_remove(k);
+            tracing::warn!(robot = i, "restarting agent");
+            sup.spawn(&format!("agent {i}"), agent(i, false))
+                .map_err(|e| anyhow!(e))?;
+            restarts.push(Restart {
+                robot: i as u32,
+                after_s: started.elapsed().as_secs_f64(),
+                status,
+            });
         }
         match sup.poll_exited().map_err(|e| anyhow!(e))? {
             Some((name, status)) if name == "world" => break status,
             // An agent that dies is the world's to handle (it marks the robot failed, brakes
-            // it and goes on); the launcher only reports it.
+            // it and goes on); the launcher restarts it with backoff.
             Some((name, status)) if !status.success() => {
                 tracing::warn!(%name, %status, "agent exited");
+                let i: Option<usize> = name.strip_prefix("agent ").and_then(|s| s.parse().ok());
+                if let Some(i) = i.filter(|&i| restarts_left[i] > 0 && stopping.is_none()) {
+                    restarts_left[i] -= 1;
+                    due.push((Instant::now() + backoff[i], i, status.to_string()));
+                    backoff[i] = (backoff[i] * 2).min(Duration::from_secs(2));
+                }
             }
-            _ => std::thread::sleep(Duration::from_millis(2)),
+            Some(_) => {}
+            None => std::thread::sleep(Duration::from_millis(2)),
         }
     };
     // The agents leave on the world's shutdown frame; give them a moment, then reap.
@@ -542,7 +638,7 @@ fn launch_processes_with(
             started.elapsed().as_secs_f64()
         );
     }
-    Ok(out)
+    Ok((out, restarts))
 }
 
 /// All nodes as threads of this process.

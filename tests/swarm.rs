@@ -329,7 +329,9 @@ fn dead_agents_in_lockstep_are_marked_failed_and_the_run_completes() {
             "--kill-at-step",
             "40",
             "--agent-timeout",
-            "0.5",
+            "5",
+            "--restarts",
+            "0",
         ]);
         assert!(
             out.status.success(),
@@ -338,11 +340,22 @@ fn dead_agents_in_lockstep_are_marked_failed_and_the_run_completes() {
         );
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["steps"], 120, "{transport}: {v}");
-        assert_eq!(
-            v["failed_robots"],
-            serde_json::json!([{"robot": 2, "step": 40}, {"robot": 5, "step": 40}]),
-            "{transport}"
-        );
+        let failed = v["failed_robots"].as_array().unwrap();
+        let robots: Vec<(u64, u64)> = failed
+            .iter()
+            .map(|f| (f["robot"].as_u64().unwrap(), f["step"].as_u64().unwrap()))
+            .collect();
+        assert_eq!(robots, [(2, 40), (5, 40)], "{transport}: {v}");
+        for f in failed {
+            // Noticed through the transport (dead process), far sooner than the 5 s timeout.
+            assert_eq!(f["detected_by"], "dead", "{transport}: {f}");
+            assert!(
+                f["detected_ms"].as_f64().unwrap() < 4000.0,
+                "{transport}: {f}"
+            );
+            assert!(f["rejoined_step"].is_null(), "{transport}: {f}");
+        }
+        assert_eq!(v["restarts"], serde_json::json!([]), "{transport}");
         assert!(
             processes_of(&run).is_empty(),
             "{transport}: left {:?}",
@@ -417,4 +430,163 @@ fn stale_files_of_a_killed_run_are_cleaned_at_the_next_start_but_a_live_run_is_l
     );
     alive.kill().unwrap();
     alive.wait().unwrap();
+}
+
+/// Start `murmur` with `args` (and RUST_LOG=info), wait until its stderr shows `needle`
+/// (panics after `limit`), then SIGINT it. Returns its stdout and whole stderr. The child is
+/// killed if the test panics.
+fn interrupt_when(args: &[&str], needle: &str, limit: Duration) -> (String, String) {
+    use std::io::{BufRead, BufReader, Read};
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_murmur"))
+        .args(args)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("murmur starts");
+    struct Kill(i32);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            // SAFETY: plain kill(2); harmless if the process is gone.
+            unsafe { libc::kill(self.0, libc::SIGKILL) };
+        }
+    }
+    let pid = child.id() as i32;
+    let _kill = Kill(pid);
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    let mut err = String::new();
+    let until = Instant::now() + limit;
+    loop {
+        let left = until.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
+            Ok(line) => {
+                err.push_str(&line);
+                err.push('\n');
+                if line.contains(needle) {
+                    break;
+                }
+            }
+            Err(_) => panic!("no `{needle}` within {limit:?}; stderr so far:\n{err}"),
+        }
+    }
+    // SAFETY: plain kill(2) on our child.
+    unsafe { libc::kill(pid, libc::SIGINT) };
+    let mut out = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    child.wait().unwrap();
+    for line in rx.iter() {
+        err.push_str(&line);
+        err.push('\n');
+    }
+    (out, err)
+}
+
+#[test]
+fn killed_agents_are_restarted_and_rejoin_and_sigint_ends_the_run_with_its_report() {
+    for transport in ["iceoryx2", "uds"] {
+        let run = run_id(&format!("rejoin-{transport}"));
+        let _guard = Guard(run.clone());
+        // A run far longer than the test: it ends by SIGINT once both robots rejoined.
+        let (out, err) = interrupt_when(
+            &[
+                "launch",
+                "--json",
+                "--run",
+                &run,
+                "--transport",
+                transport,
+                "--robots",
+                "8",
+                "--obstacles",
+                "8",
+                "--steps",
+                "1000000",
+                "--kill-agents",
+                "2,5",
+                "--kill-at-step",
+                "30",
+            ],
+            "agent rejoined",
+            Duration::from_secs(60),
+        );
+        let v: serde_json::Value = serde_json::from_str(out.trim())
+            .unwrap_or_else(|e| panic!("{transport}: {e}: `{out}`\n{err}"));
+        assert_eq!(v["interrupted"], true, "{transport}: {v}");
+        let steps = v["steps"].as_u64().unwrap();
+        assert!(steps > 30 && steps < 1_000_000, "{transport}: {v}");
+        let failed = v["failed_robots"].as_array().unwrap();
+        let restarts = v["restarts"].as_array().unwrap();
+        assert_eq!(restarts.len(), 2, "{transport}: {v}");
+        assert!(failed.len() >= 2, "{transport}: {v}");
+        for f in failed {
+            assert_eq!(f["step"].as_u64().unwrap(), 30, "{transport}: {f}");
+            assert!(
+                f["detected_ms"].as_f64().unwrap() < 4000.0,
+                "{transport}: {f}"
+            );
+        }
+        // At least one has rejoined (the needle); by the end of the run both usually have.
+        assert!(
+            failed
+                .iter()
+                .any(|f| f["rejoined_step"].as_u64().is_some_and(|k| k > 30)),
+            "{transport}: {v}"
+        );
+        assert!(err.contains("interrupted"), "{transport}: {err}");
+        assert!(
+            processes_of(&run).is_empty(),
+            "{transport}: left {:?}",
+            processes_of(&run)
+        );
+        assert!(
+            files_of(&run).is_empty(),
+            "{transport}: left {:?}",
+            files_of(&run)
+        );
+    }
+}
+
+#[test]
+fn realtime_agents_that_die_are_restarted_and_drive_again() {
+    let run = run_id("restart-realtime");
+    let _guard = Guard(run.clone());
+    // 2 s of real time; robots 1 and 4 die 0.5 s in (tick 60 of 120 Hz).
+    let v = realtime(
+        &run,
+        &[
+            "--steps",
+            "20",
+            "--kill-agents",
+            "1,4",
+            "--kill-at-step",
+            "60",
+        ],
+    );
+    let restarts = v["restarts"].as_array().unwrap();
+    let robots: Vec<u64> = restarts
+        .iter()
+        .map(|r| r["robot"].as_u64().unwrap())
+        .collect();
+    assert_eq!(robots, [1, 4], "{v}");
+    // Commands keep coming after the restart: 6 agents at 10 Hz for 2 s, minus the gap.
+    let commands = v["realtime"]["commands"].as_u64().unwrap();
+    assert!(commands > 80, "{v}");
+    for o in v["realtime"]["outages"].as_array().unwrap() {
+        assert!(o["to_s"].as_f64().is_some(), "an outage never ended: {v}");
+    }
+    assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
 }

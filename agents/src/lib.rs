@@ -9,7 +9,7 @@
 use murmur_policies::{decide, make, policy_rng, Policy, PolicyRng};
 use murmur_runtime::clock::monotonic_ns;
 use murmur_runtime::msg::{Command, DistMsg, FrameLayout, MSG_VERSION};
-use murmur_runtime::world_node::HELLO_STEP;
+use murmur_runtime::world_node::hello;
 use murmur_runtime::AgentPort;
 use murmur_world::action::{self, ActionDist};
 use murmur_world::observation::{is_neighbor, neighbors_into};
@@ -34,7 +34,8 @@ pub struct AgentOptions {
     /// Real-time mode: decide on this period on the agent's own clock from the newest frame
     /// and the neighbours' newest distributions. None: lock-step, one decision per frame.
     pub realtime_period: Option<Duration>,
-    /// Fault injection: crash (abort, no clean-up, like a SIGKILL) on this step's frame.
+    /// Fault injection: crash (abort, no clean-up, like a SIGKILL) on the first frame of this
+    /// step or later.
     pub fault_exit_at_step: Option<u64>,
 }
 
@@ -70,12 +71,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     let mut dists: Vec<ActionDist> = Vec::new();
     let mut summary = AgentSummary::default();
 
-    let hello = Command {
-        version: MSG_VERSION,
-        robot: opts.id,
-        step: HELLO_STEP,
-        ..Default::default()
-    };
+    let hello = hello(opts.id);
     // Until the first frame comes, say hello every 50 ms: the world may not be listening yet
     // (messages sent before its subscriber exists are not kept).
     let mut first = true;
@@ -151,7 +147,8 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         if shutdown {
             return Ok(summary);
         }
-        if opts.fault_exit_at_step == Some(step) {
+        // The first frame at or after the step (real-time agents do not see every frame).
+        if opts.fault_exit_at_step.is_some_and(|k| step >= k) {
             std::process::abort();
         }
         // Neighbours' distributions of the previous step (uniform before the first); in

@@ -6,7 +6,7 @@ use crate::clock::monotonic_ns;
 use crate::latency::Stage;
 use crate::msg::{Command, FrameHeader, MSG_VERSION};
 use crate::transport::{AgentPort, WorldPort};
-use crate::world_node::{wait_for_agents, HELLO_STEP};
+use crate::world_node::{hello, wait_for_agents};
 use std::time::Duration;
 
 /// Send `warmup + rounds` frames of `words` words to `n` agents and time each full round
@@ -70,12 +70,7 @@ pub fn floor_world(
 
 /// Reply to every frame at once until the world says stop.
 pub fn floor_agent(port: &mut dyn AgentPort, id: u32, timeout: Duration) -> Result<(), String> {
-    let hello = Command {
-        version: MSG_VERSION,
-        robot: id,
-        step: HELLO_STEP,
-        ..Default::default()
-    };
+    let hello = hello(id);
     let mut first = true;
     let mut waited = Duration::ZERO;
     loop {

@@ -47,6 +47,19 @@ pub struct RealtimeReport {
     pub failsafe_robot_ticks: u64,
     pub startup_s: f64,
     pub wall_s: f64,
+    /// Robots whose held command went stale after they had driven (agent dead or late),
+    /// and when commands came back.
+    pub outages: Vec<Outage>,
+    /// Ended early on SIGINT/SIGTERM (at a tick boundary).
+    pub interrupted: bool,
+}
+
+/// A robot braking on a stale command, from `from_s` (run time) to `to_s` (None: the end).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Outage {
+    pub robot: u32,
+    pub from_s: f64,
+    pub to_s: Option<f64>,
 }
 
 /// Run the world on its own clock for `opts.ticks` ticks.
@@ -58,13 +71,15 @@ pub fn run_realtime(
 ) -> Result<RealtimeReport, String> {
     let n = world.len();
     let layout = FrameLayout::new(n, world.num_flocks());
-    let startup = wait_for_agents(port, n, opts.startup_timeout)?;
+    let startup = wait_for_agents(port, n, opts.startup_timeout)?.took;
     let period = Duration::from_secs_f64(1.0 / opts.rate_hz);
     let max_age_ns = opts.max_command_age.as_nanos() as u64;
     // Held command and when it arrived, per robot (none yet: brake).
     let mut held: Vec<Option<(Vec2, u64)>> = vec![None; n];
     let mut last_sent: Vec<Option<u64>> = vec![None; n];
     let mut accels = vec![Vec2::ZERO; n];
+    // Index into r.outages of a robot's open outage.
+    let mut out_idx: Vec<Option<usize>> = vec![None; n];
     let (mut jitter, mut work, mut age, mut to_world, mut interval) = (
         Stage::default(),
         Stage::default(),
@@ -80,6 +95,11 @@ pub fn run_realtime(
     let start = Instant::now();
     let result = (|| {
         for tick in 0..opts.ticks {
+            if crate::supervise::interrupted() {
+                r.interrupted = true;
+                tracing::warn!(tick, "interrupted: ending the run at this tick");
+                break;
+            }
             let scheduled = start + period * tick as u32;
             let now = Instant::now();
             if now < scheduled {
@@ -105,6 +125,10 @@ pub fn run_realtime(
                 last_sent[i] = Some(c.sent_ns);
                 held[i] = Some((Vec2::from(c.accel), t));
                 r.commands += 1;
+                if let Some(k) = out_idx[i].take() {
+                    r.outages[k].to_s = Some(start.elapsed().as_secs_f64());
+                    tracing::info!(robot = i, "commands are back");
+                }
             }
             // Zero-order hold, or failsafe braking.
             let t = monotonic_ns();
@@ -114,7 +138,16 @@ pub fn run_realtime(
                         age.record_span(at, t);
                         a
                     }
-                    _ => {
+                    stale => {
+                        if stale.is_some() && out_idx[i].is_none() {
+                            out_idx[i] = Some(r.outages.len());
+                            r.outages.push(Outage {
+                                robot: i as u32,
+                                from_s: start.elapsed().as_secs_f64(),
+                                to_s: None,
+                            });
+                            tracing::warn!(robot = i, "stale command: failsafe braking");
+                        }
                         r.failsafe_robot_ticks += 1;
                         -world.velocities()[i]
                     }

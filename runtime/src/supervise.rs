@@ -48,12 +48,15 @@ pub struct Supervisor {
 
 impl Supervisor {
     /// Spawn `cmd` as child `name`. The kernel kills it if this process dies (PDEATHSIG), so
-    /// not even a SIGKILL of the launcher leaves orphans.
+    /// not even a SIGKILL of the launcher leaves orphans. The child gets its own process
+    /// group, so a Ctrl-C in the terminal reaches only the supervisor, which decides how
+    /// the children end.
     pub fn spawn(&mut self, name: &str, mut cmd: Command) -> Result<&mut Child, String> {
-        // SAFETY: prctl is async-signal-safe and touches no memory of the parent.
+        // SAFETY: prctl and setpgid are async-signal-safe and touch no memory of the parent.
         unsafe {
             cmd.pre_exec(|| {
                 libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                libc::setpgid(0, 0);
                 Ok(())
             });
         }
@@ -77,6 +80,14 @@ impl Supervisor {
             }
         }
         Ok(None)
+    }
+
+    /// Ask child `name` to stop (SIGTERM), if it is still there.
+    pub fn terminate(&self, name: &str) {
+        if let Some((_, c)) = self.children.iter().find(|(n, _)| n == name) {
+            // SAFETY: kill on the pid of a child we have not reaped (so not reused).
+            unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGTERM) };
+        }
     }
 
     /// Wait up to `grace` for every child to exit by itself, then kill the rest; reap all.

@@ -187,6 +187,11 @@ impl World {
     pub fn mark_failed(&mut self, i: usize) {
         self.status[i] |= crate::observation::STATUS_FAILED;
     }
+    /// Robot `i`'s agent is back (restarted): clear its failed mark.
+    pub fn clear_failed(&mut self, i: usize) {
+        self.status[i] &= !crate::observation::STATUS_FAILED;
+    }
+
     /// `STATUS_*` bits of every robot.
     pub fn status(&self) -> &[u8] {
         &self.status

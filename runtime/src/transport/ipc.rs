@@ -7,13 +7,18 @@
 //! - `frame_ready` (event): wakes the agents.
 //! - `cmd` (publish-subscribe, [`Command`]): every agent publishes, the world subscribes.
 //! - `cmd_ready` (event): wakes the world.
-//! - `agent/{i}/dist` (blackboard, keys 0 and 1 = step parity, value [`DistMsg`]): agent i writes
-//!   its distribution of step k under key k mod 2; a neighbour reads key (k-1) mod 2 at step k
-//!   straight from i's shared memory, no event, no syscall. Lock-step makes this race-free: i
-//!   cannot write step k+1 (the same key) before the world has every command of step k.
+//! - `agent/{i}/dist/{g}` (blackboard, keys 0 and 1 = step parity, value [`DistMsg`]): agent i
+//!   writes its distribution of step k under key k mod 2; a neighbour reads key (k-1) mod 2 at
+//!   step k straight from i's shared memory, no event, no syscall. Lock-step makes this
+//!   race-free: i cannot write step k+1 (the same key) before the world has every command of
+//!   step k. `g` is the agent's generation: a restarted agent cannot write its predecessor's
+//!   blackboard while neighbours keep it open (iceoryx2 0.10 does not release a dead writer's
+//!   entries, eclipse-iceoryx/iceoryx2#2008), so it creates the next generation, and a reader
+//!   whose peer has gone stale looks for a newer one.
 
 use super::{AgentPort, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -21,6 +26,7 @@ use iceoryx2::port::reader::{EntryHandle, Reader};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::writer::EntryHandleMut;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::blackboard::BlackboardCreateError;
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
@@ -32,6 +38,14 @@ pub const MAX_AGENTS: usize = 1024;
 const MAX_DIST_READERS: usize = 64;
 /// Distribution readers an agent keeps open (least recently used are dropped).
 const DIST_CACHE: usize = 48;
+/// Generations of one robot's distribution service (restarts of its agent, plus one).
+const MAX_GENERATIONS: u32 = 16;
+/// A reader whose peer looks stale checks for a newer generation at most this often.
+const GENERATION_PROBE: Duration = Duration::from_millis(200);
+
+fn dist_service(peer: u32, generation: u32) -> Result<ServiceName, String> {
+    service_name(&format!("agent/{peer}/dist/{generation}"))
+}
 
 fn err(what: &str) -> impl Fn(&dyn std::fmt::Debug) -> String + '_ {
     move |e| format!("iceoryx2: {what}: {e:?}")
@@ -142,6 +156,7 @@ impl Shared {
 
 /// The world's end.
 pub struct IpcWorld {
+    run_id: String,
     _node: Node<Svc>,
     publisher: Publisher<Svc, [u32], FrameHeader>,
     notifier: Notifier<Svc>,
@@ -184,6 +199,7 @@ impl IpcWorld {
             .create()
             .map_err(|e| err("cmd listener")(&e))?;
         Ok(Self {
+            run_id: run_id.to_string(),
             _node: node,
             publisher,
             notifier,
@@ -242,6 +258,37 @@ impl WorldPort for IpcWorld {
             .map_err(|e| err("wait commands")(&e))?;
         Ok(())
     }
+
+    /// Dead agents from iceoryx2's node monitoring (a file-lock check: a killed process
+    /// shows as dead at once). Their stale ports are removed on the way, so that a restarted
+    /// agent can take its robot's services again.
+    fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), String> {
+        dead_agent_nodes(&self.run_id, out)
+    }
+}
+
+/// Append the ids of run `run_id`'s agents whose node is dead, and remove their stale
+/// resources (best effort: another process may be cleaning them already).
+pub fn dead_agent_nodes(run_id: &str, out: &mut Vec<u32>) -> Result<(), String> {
+    let cfg = config(run_id)?;
+    Node::<Svc>::list(&cfg, |state| {
+        if let NodeState::Dead(view) = state {
+            let id = view
+                .details()
+                .as_ref()
+                .and_then(|d| d.name().as_str().strip_prefix("agent-"))
+                .and_then(|s| s.parse::<u32>().ok());
+            if let Err(e) = view.try_remove_stale_resources() {
+                tracing::warn!(node = ?id, error = ?e, "cannot remove a dead node's resources");
+            }
+            if let Some(id) = id {
+                out.push(id);
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("list nodes")(&e))?;
+    Ok(())
 }
 
 /// One neighbour's distribution, opened once and kept while it stays useful.
@@ -249,7 +296,10 @@ struct DistReader {
     _service: iceoryx2::service::port_factory::blackboard::PortFactory<Svc, u32>,
     _reader: Reader<Svc, u32>,
     slots: [EntryHandle<Svc, u32, DistMsg>; 2],
+    generation: u32,
     last_used: u64,
+    /// When this reader last looked for a newer generation.
+    probed: Option<Instant>,
 }
 
 /// An agent's end.
@@ -269,7 +319,25 @@ pub struct IpcAgent {
 }
 
 impl IpcAgent {
+    /// Join run `run_id` as robot `id`. A restarted agent (its predecessor was killed)
+    /// finds that one's ports still registered: it removes the dead nodes' stale resources
+    /// and tries once more.
     pub fn new(run_id: &str, id: u32, n_robots: usize, wait: Wait) -> Result<Self, String> {
+        match Self::open(run_id, id, n_robots, wait) {
+            Ok(a) => Ok(a),
+            Err(first) => {
+                let mut dead = Vec::new();
+                dead_agent_nodes(run_id, &mut dead)?;
+                if dead.is_empty() {
+                    return Err(first);
+                }
+                tracing::info!(robot = id, dead = ?dead, "removed dead agents' ports, retrying");
+                Self::open(run_id, id, n_robots, wait)
+            }
+        }
+    }
+
+    fn open(run_id: &str, id: u32, n_robots: usize, wait: Wait) -> Result<Self, String> {
         let node = node(run_id, &format!("agent-{id}"))?;
         let s = Shared::open(&node, n_robots)?;
         let subscriber = s
@@ -295,15 +363,25 @@ impl IpcAgent {
             .notifier_builder()
             .create()
             .map_err(|e| err("cmd notifier")(&e))?;
-        let dist_service = node
-            .service_builder(&service_name(&format!("agent/{id}/dist"))?)
-            .blackboard_creator::<u32>()
-            .max_readers(MAX_DIST_READERS)
-            .max_nodes(MAX_DIST_READERS + 1)
-            .add::<DistMsg>(0, DistMsg::default())
-            .add::<DistMsg>(1, DistMsg::default())
-            .create()
-            .map_err(|e| err("distribution blackboard")(&e))?;
+        // A restarted agent finds its predecessor's generation still open by neighbours.
+        let mut generation = 0;
+        let dist_service = loop {
+            match node
+                .service_builder(&dist_service(id, generation)?)
+                .blackboard_creator::<u32>()
+                .max_readers(MAX_DIST_READERS)
+                .max_nodes(MAX_DIST_READERS + 1)
+                .add::<DistMsg>(0, DistMsg::default())
+                .add::<DistMsg>(1, DistMsg::default())
+                .create()
+            {
+                Ok(s) => break s,
+                Err(BlackboardCreateError::AlreadyExists) if generation + 1 < MAX_GENERATIONS => {
+                    generation += 1
+                }
+                Err(e) => return Err(err("distribution blackboard")(&e)),
+            }
+        };
         let writer = dist_service
             .writer_builder()
             .create()
@@ -332,10 +410,11 @@ impl IpcAgent {
         })
     }
 
-    fn open_reader(&self, peer: u32) -> Result<DistReader, String> {
+    /// Open `peer`'s distribution of generation `generation`.
+    fn open_generation(&self, peer: u32, generation: u32) -> Result<DistReader, String> {
         let service = self
             .node
-            .service_builder(&service_name(&format!("agent/{peer}/dist"))?)
+            .service_builder(&dist_service(peer, generation)?)
             .blackboard_opener::<u32>()
             .open()
             .map_err(|e| err(&format!("open agent {peer}'s distribution"))(&e))?;
@@ -355,8 +434,40 @@ impl IpcAgent {
             _service: service,
             _reader: reader,
             slots,
+            generation,
             last_used: 0,
+            probed: None,
         })
+    }
+
+    /// The newest generation of `peer`'s distribution from `from` on.
+    fn open_reader(&self, peer: u32, from: u32) -> Result<DistReader, String> {
+        let mut best = self.open_generation(peer, from)?;
+        for g in from + 1..MAX_GENERATIONS {
+            match self.open_generation(peer, g) {
+                Ok(r) => best = r,
+                Err(_) => break,
+            }
+        }
+        Ok(best)
+    }
+
+    /// `peer` looks stale (dead, or restarted under a newer generation): at most every
+    /// [`GENERATION_PROBE`], switch to a newer generation if there is one.
+    fn probe_newer(&mut self, peer: u32) {
+        let Some(r) = self.readers.get_mut(&peer) else {
+            return;
+        };
+        if r.probed.is_some_and(|t| t.elapsed() < GENERATION_PROBE) {
+            return;
+        }
+        r.probed = Some(Instant::now());
+        let (g, used) = (r.generation, r.last_used);
+        if let Ok(mut newer) = self.open_reader(peer, g + 1) {
+            tracing::info!(peer, generation = newer.generation, "neighbour restarted");
+            newer.last_used = used;
+            self.readers.insert(peer, newer);
+        }
     }
 
     /// Open peer's reader if it is not cached (dropping the least recently used one if the
@@ -374,7 +485,7 @@ impl IpcAgent {
                     self.readers.remove(&k);
                 }
             }
-            let r = self.open_reader(peer)?;
+            let r = self.open_reader(peer, 0)?;
             self.readers.insert(peer, r);
         }
         self.readers.get_mut(&peer).expect("present").last_used = self.uses;
@@ -435,8 +546,12 @@ impl AgentPort for IpcAgent {
         if self.ensure_reader(peer).is_err() {
             return Ok(None);
         }
-        let r = self.readers.get(&peer).expect("ensured above");
-        let m = *r.slots[(step % 2) as usize].get();
+        let read = |r: &DistReader| *r.slots[(step % 2) as usize].get();
+        let mut m = read(self.readers.get(&peer).expect("ensured above"));
+        if m.step != step || m.version == 0 {
+            self.probe_newer(peer);
+            m = read(self.readers.get(&peer).expect("still there"));
+        }
         Ok((m.step == step && m.version != 0).then_some(m))
     }
 
@@ -444,10 +559,21 @@ impl AgentPort for IpcAgent {
         if self.ensure_reader(peer).is_err() {
             return Ok(None);
         }
-        let r = self.readers.get(&peer).expect("ensured above");
-        let (a, b) = (*r.slots[0].get(), *r.slots[1].get());
-        let newest = if a.step >= b.step { a } else { b };
-        Ok((newest.version != 0).then_some(newest))
+        let newest = |r: &DistReader| {
+            let (a, b) = (*r.slots[0].get(), *r.slots[1].get());
+            if a.step >= b.step {
+                a
+            } else {
+                b
+            }
+        };
+        let mut m = newest(self.readers.get(&peer).expect("ensured above"));
+        // Real time: a distribution older than 5 control periods of 10 Hz is stale.
+        if m.version == 0 || crate::clock::monotonic_ns().saturating_sub(m.stamp_ns) > 500_000_000 {
+            self.probe_newer(peer);
+            m = newest(self.readers.get(&peer).expect("still there"));
+        }
+        Ok((m.version != 0).then_some(m))
     }
 
     fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), String> {

@@ -76,6 +76,12 @@ pub trait WorldPort {
     fn try_recv_command(&mut self) -> Result<Option<Command>, String>;
     /// Block until a command may have arrived or `timeout` passed.
     fn wait_command(&mut self, timeout: Duration) -> Result<(), String>;
+    /// Append the robots whose agent process is known to have died. The world asks only
+    /// when a step is late. Transports that cannot tell report none (the step timeout
+    /// catches those agents).
+    fn dead_agents(&mut self, _out: &mut Vec<u32>) -> Result<(), String> {
+        Ok(())
+    }
 }
 
 /// An agent's end of a transport.

@@ -27,6 +27,8 @@ enum Wire {
     Frame(FrameHeader, Vec<u32>),
     Dist(DistMsg),
     Cmd(Command),
+    /// The world checking that an agent's socket is still bound (ignored by agents).
+    Ping,
 }
 
 fn cfg() -> impl bincode::config::Config {
@@ -113,19 +115,21 @@ impl Socket {
         }
     }
 
-    /// Send, draining our own socket into `stash` while the peer's queue is full.
+    /// Send, draining our own socket into `stash` while the peer's queue is full. Returns
+    /// false if the socket file is there but nobody is bound to it any more (its process
+    /// died).
     fn send(
         &mut self,
         bytes: &[u8],
         to: &Path,
         drop_if_full: bool,
         stash: &mut dyn FnMut(Wire),
-    ) -> Result<(), String> {
+    ) -> Result<bool, String> {
         let give_up = Instant::now() + Duration::from_secs(10);
         loop {
             match self.sock.send_to(bytes, to) {
-                Ok(_) => return Ok(()),
-                Err(e) if e.kind() == ErrorKind::WouldBlock && drop_if_full => return Ok(()),
+                Ok(_) => return Ok(true),
+                Err(e) if e.kind() == ErrorKind::WouldBlock && drop_if_full => return Ok(true),
                 Err(e) if e.kind() == ErrorKind::WouldBlock => {
                     while let Some(w) = self.try_recv()? {
                         stash(w);
@@ -138,11 +142,8 @@ impl Socket {
                 // Nobody bound there (yet, or any more): like a publisher without
                 // subscribers, the datagram is lost. Hellos are repeated, and a missing
                 // world shows up as the agent's frame timeout.
-                Err(e)
-                    if matches!(e.kind(), ErrorKind::NotFound | ErrorKind::ConnectionRefused) =>
-                {
-                    return Ok(())
-                }
+                Err(e) if e.kind() == ErrorKind::NotFound => return Ok(true),
+                Err(e) if e.kind() == ErrorKind::ConnectionRefused => return Ok(false),
                 Err(e) => return Err(format!("uds: send to {}: {e}", to.display())),
             }
         }
@@ -210,6 +211,25 @@ impl WorldPort for UdsWorld {
         Ok(())
     }
 
+    /// Agents whose socket refuses a ping: the file is there, the process is not.
+    fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), String> {
+        let ping = bincode::encode_to_vec(Wire::Ping, cfg())
+            .map_err(|e| format!("uds: encode ping: {e}"))?;
+        let commands = &mut self.commands;
+        let mut stash = |w: Wire| {
+            if let Wire::Cmd(c) = w {
+                commands.push_back(c);
+            }
+        };
+        for (i, path) in self.agents.iter().enumerate() {
+            // A full queue means a live (if slow) agent: do not wait on it.
+            if !self.socket.send(&ping, path, true, &mut stash)? {
+                out.push(i as u32);
+            }
+        }
+        Ok(())
+    }
+
     fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
         if let Some(c) = self.commands.pop_front() {
             return Ok(Some(c));
@@ -272,7 +292,7 @@ impl UdsAgent {
         match w {
             Wire::Frame(h, words) => self.pending_frame = Some((h, words)),
             Wire::Dist(d) => self.cache.insert(d),
-            Wire::Cmd(_) => {}
+            Wire::Cmd(_) | Wire::Ping => {}
         }
     }
 
@@ -282,7 +302,7 @@ impl UdsAgent {
         for w in stashed {
             self.absorb(w);
         }
-        r
+        r.map(|_| ())
     }
 }
 
