@@ -105,14 +105,14 @@ fn latency(a: LatencyArgs) -> Result<()> {
     for &n in &a.robots {
         for &t in &a.transport {
             let swarm = SwarmArgs {
-                scenario: ScenarioArgs {
-                    scenario: a.scenario.clone(),
-                    robots: Some(n),
-                    obstacles: None,
-                    seed: 1,
-                    steps: Some(a.steps + a.warmup),
-                    policy: a.policy.clone(),
-                },
+                scenario: ScenarioArgs::new(
+                    &a.scenario,
+                    Some(n),
+                    None,
+                    1,
+                    Some(a.steps + a.warmup),
+                    &a.policy,
+                ),
                 transport: t,
                 wait: a.wait,
                 latency_warmup: a.warmup,

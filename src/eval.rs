@@ -139,7 +139,7 @@ fn weights_label(path: &str) -> String {
 }
 
 fn parse_policies(list: &str, suite: Suite) -> Result<Vec<PolicySpec>> {
-    let params = *ScenarioArgs::for_cell(suite.scenario(), None, None, 1, Some(1), "")
+    let params = *ScenarioArgs::new(suite.scenario(), None, None, 1, Some(1), "")
         .scenario()?
         .build(1)?
         .params();
@@ -167,26 +167,6 @@ fn parse_policies(list: &str, suite: Suite) -> Result<Vec<PolicySpec>> {
         out.push(PolicySpec { label, spec });
     }
     Ok(out)
-}
-
-impl ScenarioArgs {
-    fn for_cell(
-        scenario: &str,
-        robots: Option<usize>,
-        obstacles: Option<usize>,
-        seed: u64,
-        steps: Option<u64>,
-        policy: &str,
-    ) -> Self {
-        ScenarioArgs {
-            scenario: scenario.into(),
-            robots,
-            obstacles,
-            seed,
-            steps,
-            policy: policy.into(),
-        }
-    }
 }
 
 /// One episode to run.
@@ -323,7 +303,7 @@ fn calibrate(suite: Suite, policies: &[PolicySpec], steps: Option<u64>) -> Resul
     policies
         .iter()
         .map(|p| {
-            let a = ScenarioArgs::for_cell(suite.scenario(), robots, obstacles, 0, steps, &p.spec);
+            let a = ScenarioArgs::new(suite.scenario(), robots, obstacles, 0, steps, &p.spec);
             let r = run_episode(&a, &|| {})?;
             Ok(r.wall_s / (r.steps.max(1) * r.robots as u64) as f64)
         })
@@ -373,7 +353,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             cells.iter().flat_map(move |&(r, o)| {
                 (args.first_seed..args.first_seed + seeds).map(move |seed| Job {
                     policy: k,
-                    args: ScenarioArgs::for_cell(suite.scenario(), r, o, seed, steps, &p.spec),
+                    args: ScenarioArgs::new(suite.scenario(), r, o, seed, steps, &p.spec),
                 })
             })
         })

@@ -29,16 +29,64 @@ pub struct ScenarioArgs {
     /// Policy of every robot.
     #[arg(long, default_value = DEFAULT_POLICY)]
     pub policy: String,
+    /// Fault: probability that a robot's control cycle is lost (sets faults.drop).
+    #[arg(long)]
+    pub drop: Option<f32>,
+    /// Fault: mean length of a burst of lost cycles (faults.drop_burst; 1 = independent).
+    #[arg(long)]
+    pub drop_burst: Option<f32>,
+    /// Fault: added command latency in ms (faults.command_latency_ms).
+    #[arg(long)]
+    pub latency_ms: Option<f32>,
+    /// Fault: uniform command jitter in ms (faults.command_jitter_ms).
+    #[arg(long)]
+    pub jitter_ms: Option<f32>,
+    /// Fault: σ of the position noise in m (faults.position_noise).
+    #[arg(long)]
+    pub position_noise: Option<f32>,
+    /// Fault: σ of the LiDAR noise in m (faults.lidar_noise).
+    #[arg(long)]
+    pub lidar_noise: Option<f32>,
 }
 
 impl ScenarioArgs {
+    /// Flags for one run without faults.
+    pub fn new(
+        scenario: &str,
+        robots: Option<usize>,
+        obstacles: Option<usize>,
+        seed: u64,
+        steps: Option<u64>,
+        policy: &str,
+    ) -> Self {
+        ScenarioArgs {
+            scenario: scenario.into(),
+            robots,
+            obstacles,
+            seed,
+            steps,
+            policy: policy.into(),
+            drop: None,
+            drop_burst: None,
+            latency_ms: None,
+            jitter_ms: None,
+            position_noise: None,
+            lidar_noise: None,
+        }
+    }
+
     /// Fingerprint of everything that determines a run's trajectory, so an agent started
     /// with other settings than its world refuses to run instead of silently diverging.
     pub fn config_hash(&self) -> Result<u32> {
         let text = Scenario::load(&self.scenario).map(|s| format!("{s:?}"))?;
         let key = format!(
-            "{text}|{:?}|{:?}|{}|{:?}|{}",
-            self.robots, self.obstacles, self.seed, self.steps, self.policy
+            "{text}|{:?}|{:?}|{}|{:?}|{}|{:?}",
+            self.robots,
+            self.obstacles,
+            self.seed,
+            self.steps,
+            self.policy,
+            self.fault_flags()
         );
         // FNV-1a 32.
         Ok(key.bytes().fold(0x811c_9dc5u32, |h, b| {
@@ -63,7 +111,23 @@ impl ScenarioArgs {
         if let Some(s) = self.steps {
             a.extend(["--steps".into(), s.to_string()]);
         }
+        for (flag, v) in self.fault_flags() {
+            if let Some(v) = v {
+                a.extend([flag.to_string(), v.to_string()]);
+            }
+        }
         a
+    }
+
+    fn fault_flags(&self) -> [(&'static str, Option<f32>); 6] {
+        [
+            ("--drop", self.drop),
+            ("--drop-burst", self.drop_burst),
+            ("--latency-ms", self.latency_ms),
+            ("--jitter-ms", self.jitter_ms),
+            ("--position-noise", self.position_noise),
+            ("--lidar-noise", self.lidar_noise),
+        ]
     }
 
     /// The scenario with the overrides applied; errors name the file, field or flag.
@@ -75,6 +139,32 @@ impl ScenarioArgs {
             steps: self.steps,
         })
         .map_err(|e| anyhow!(e))?;
+        let f = &mut s.faults;
+        for (v, field) in [
+            (self.drop, &mut f.drop),
+            (self.drop_burst, &mut f.drop_burst),
+            (self.latency_ms, &mut f.command_latency_ms),
+            (self.jitter_ms, &mut f.command_jitter_ms),
+            (self.position_noise, &mut f.position_noise),
+            (self.lidar_noise, &mut f.lidar_noise),
+        ] {
+            if let Some(v) = v {
+                *field = v;
+            }
+        }
+        let robots = s.robots();
+        s.faults.validate(robots).map_err(|e| {
+            // Name the flag where one set the field.
+            let flag = self
+                .fault_flags()
+                .iter()
+                .find(|(flag, v)| v.is_some() && e.contains(&flag[2..].replace('-', "_")))
+                .map(|(flag, _)| *flag);
+            match flag {
+                Some(flag) => anyhow!("{flag}: {e}"),
+                None => anyhow!("{}: {e}", self.scenario),
+            }
+        })?;
         Ok(s)
     }
 }
@@ -205,8 +295,8 @@ pub fn step_bar(what: &str, steps: u64) -> ProgressBar {
 pub fn run_episode(a: &ScenarioArgs, on_step: &dyn Fn()) -> Result<RunReport> {
     let scenario = a.scenario()?;
     let world = scenario.build(a.seed)?;
-    let mut rollout =
-        Rollout::new(world, &a.policy, a.seed).map_err(|e| anyhow!("--policy: {e}"))?;
+    let mut rollout = Rollout::with_faults(world, &a.policy, a.seed, &scenario.faults)
+        .map_err(|e| anyhow!("--policy: {e}"))?;
     tracing::info!(scenario = %scenario.name, robots = scenario.robots(), seed = a.seed, "episode");
     let start = Instant::now();
     for _ in 0..scenario.steps {

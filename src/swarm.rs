@@ -280,6 +280,7 @@ fn agent_options(a: &SwarmArgs, id: u32, frame_timeout: Duration) -> Result<Agen
         push_peers: a.transport != TransportKind::Iceoryx2,
         realtime_period: (a.mode == Mode::Realtime).then(|| a.control_period()),
         fault_exit_at_step: None,
+        faults: s.faults.clone(),
     })
 }
 
@@ -425,8 +426,15 @@ pub fn launch(args: LaunchArgs) -> Result<()> {
         );
     }
     let faults = Faults {
-        agents: args.kill_agents.clone(),
-        step: args.kill_at_step,
+        kills: args
+            .kill_agents
+            .iter()
+            .map(|&robot| KillAt {
+                robot,
+                step: args.kill_at_step,
+                restart_after: None,
+            })
+            .collect(),
         restarts: args.restarts,
         backoff: Duration::from_secs_f64(args.restart_backoff),
     };
@@ -445,19 +453,27 @@ pub fn launch(args: LaunchArgs) -> Result<()> {
 /// dead agents are restarted.
 #[derive(Clone, Debug)]
 pub struct Faults {
-    pub agents: Vec<u32>,
-    pub step: u64,
+    pub kills: Vec<KillAt>,
     /// Restarts allowed per robot.
     pub restarts: u32,
     /// First restart delay; doubles per restart of the same robot, capped at 2 s.
     pub backoff: Duration,
 }
 
+/// Robot `robot`'s agent crashes on the first frame at or after `step`.
+#[derive(Clone, Copy, Debug)]
+pub struct KillAt {
+    pub robot: u32,
+    pub step: u64,
+    /// `Some(None)`: never restart it; `Some(Some(d))`: restart it after `d`; None: as any
+    /// dead agent (`restarts`, `backoff`).
+    pub restart_after: Option<Option<Duration>>,
+}
+
 impl Default for Faults {
     fn default() -> Self {
         Faults {
-            agents: Vec::new(),
-            step: 0,
+            kills: Vec::new(),
             restarts: 3,
             backoff: Duration::from_millis(100),
         }
@@ -486,17 +502,31 @@ fn launch_report_with(a: &SwarmArgs, run: Option<String>, faults: &Faults) -> Re
     if a.transport == TransportKind::Threads {
         return launch_threads(a, &scenario);
     }
-    if let Some(&bad) = faults
-        .agents
+    if let Some(bad) = faults
+        .kills
         .iter()
-        .find(|&&i| i as usize >= scenario.robots())
+        .find(|k| k.robot as usize >= scenario.robots())
     {
         bail!(
-            "--kill-agents: robot {bad} does not exist (the run has {} robots)",
+            "--kill-agents: robot {} does not exist (the run has {} robots)",
+            bad.robot,
             scenario.robots()
         );
     }
-    let (out, restarts) = launch_processes_with(a, run, None, faults)?;
+    // The scenario's [[faults.kill]] entries, in frame steps of this mode.
+    let mut faults = faults.clone();
+    let frame_dt = match a.mode {
+        Mode::Lockstep => scenario.params.physics.dt as f64,
+        Mode::Realtime => 1.0 / a.rate_hz,
+    };
+    faults
+        .kills
+        .extend(scenario.faults.kill.iter().map(|k| KillAt {
+            robot: k.robot,
+            step: (k.at_s as f64 / frame_dt).round() as u64,
+            restart_after: Some(k.restart_after_s.map(|d| Duration::from_secs_f64(d as f64))),
+        }));
+    let (out, restarts) = launch_processes_with(a, run, None, &faults)?;
     let mut r: RunReport = serde_json::from_str(out.trim())
         .with_context(|| format!("unreadable world report: {}", out.trim()))?;
     r.restarts = Some(serde_json::to_value(&restarts).expect("plain values"));
@@ -561,8 +591,8 @@ fn launch_processes_with(
         if floor.is_some() {
             c.arg("--floor");
         }
-        if first && faults.agents.contains(&(i as u32)) {
-            c.args(["--fault-exit-at-step", &faults.step.to_string()]);
+        if let Some(k) = faults.kills.iter().find(|k| first && k.robot as usize == i) {
+            c.args(["--fault-exit-at-step", &k.step.to_string()]);
         }
         common(&mut c);
         c.stdout(Stdio::null()).stdin(Stdio::null());
@@ -578,6 +608,7 @@ fn launch_processes_with(
     let mut due: Vec<(Instant, usize, String)> = Vec::new();
     let mut restarts_left = vec![if floor.is_some() { 0 } else { faults.restarts }; n];
     let mut backoff = vec![faults.backoff; n];
+    let mut planned_done = vec![false; faults.kills.len()];
     let mut restarts = Vec::new();
     // On SIGINT/SIGTERM the world is asked to stop at its next step boundary; it then
     // sends the agents away and prints its report. If it does not, it is killed.
@@ -617,10 +648,28 @@ fn launch_processes_with(
             Some((name, status)) if !status.success() => {
                 tracing::warn!(%name, %status, "agent exited");
                 let i: Option<usize> = name.strip_prefix("agent ").and_then(|s| s.parse().ok());
-                if let Some(i) = i.filter(|&i| restarts_left[i] > 0 && stopping.is_none()) {
-                    restarts_left[i] -= 1;
-                    due.push((Instant::now() + backoff[i], i, status.to_string()));
-                    backoff[i] = (backoff[i] * 2).min(Duration::from_secs(2));
+                // A scenario kill says when (or whether) its agent comes back, once.
+                let planned = i.and_then(|i| {
+                    let k = faults
+                        .kills
+                        .iter()
+                        .position(|k| k.robot as usize == i && k.restart_after.is_some())?;
+                    (!planned_done[k]).then(|| {
+                        planned_done[k] = true;
+                        faults.kills[k].restart_after.expect("some")
+                    })
+                });
+                match (i, planned) {
+                    (Some(i), Some(Some(after))) if stopping.is_none() => {
+                        due.push((Instant::now() + after, i, status.to_string()));
+                    }
+                    (Some(_), Some(None)) => {}
+                    (Some(i), _) if restarts_left[i] > 0 && stopping.is_none() => {
+                        restarts_left[i] -= 1;
+                        due.push((Instant::now() + backoff[i], i, status.to_string()));
+                        backoff[i] = (backoff[i] * 2).min(Duration::from_secs(2));
+                    }
+                    _ => {}
                 }
             }
             Some(_) => {}

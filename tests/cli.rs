@@ -115,6 +115,8 @@ fn bad_input_is_one_line_and_non_zero() {
         "--obstacles must be in 0..=",
     );
     fails_with(&["run", "--steps", "0"], "--steps must be in 1..=");
+    fails_with(&["run", "--drop", "1.5"], "--drop: faults.drop must be in");
+    fails_with(&["run", "--latency-ms", "nan"], "--latency-ms");
     fails_with(
         &["run", "--scenario", "course", "--obstacles", "3"],
         "no random obstacles",
@@ -169,6 +171,16 @@ fn bad_scenario_files_name_file_line_and_field() {
             "radius.toml",
             good.replacen("radius = [0.2, 0.5]", "radius = [0.5, 0.2]", 1),
             "obstacles.random.radius",
+        ),
+        (
+            "faults.toml",
+            format!("{good}\n[faults]\ndrop = 2.0\n"),
+            "faults.drop",
+        ),
+        (
+            "kill.toml",
+            format!("{good}\n[[faults.kill]]\nrobot = 99\nat_s = 1.0\n"),
+            "faults.kill[0].robot",
         ),
     ];
     for (name, text, needle) in cases {

@@ -84,6 +84,41 @@ const SCENARIO: [&str; 8] = [
 ];
 
 #[test]
+fn seeded_faults_give_the_in_process_trajectory_in_lockstep_too() {
+    // Lost cycles in bursts, latency with jitter, sensor noise: the same seeded streams in
+    // the simulator and in every agent process.
+    let faults = [
+        "--drop",
+        "0.2",
+        "--drop-burst",
+        "3",
+        "--latency-ms",
+        "150",
+        "--jitter-ms",
+        "100",
+        "--position-noise",
+        "0.05",
+        "--lidar-noise",
+        "0.05",
+    ];
+    let mut args = vec!["run", "--json"];
+    args.extend(SCENARIO);
+    let clean = hash_of(&murmur(&args));
+    args.extend(faults);
+    let reference = hash_of(&murmur(&args));
+    assert_ne!(clean, reference, "the faults must change the run");
+    for transport in ["iceoryx2", "threads"] {
+        let run = run_id(&format!("faults-{transport}"));
+        let _guard = Guard(run.clone());
+        let mut args = vec!["launch", "--json", "--transport", transport, "--run", &run];
+        args.extend(SCENARIO);
+        args.extend(faults);
+        assert_eq!(hash_of(&murmur(&args)), reference, "transport {transport}");
+        assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
+    }
+}
+
+#[test]
 fn lockstep_is_bit_identical_to_the_in_process_run_on_every_transport() {
     let mut args = vec!["run", "--json"];
     args.extend(SCENARIO);
@@ -432,10 +467,10 @@ fn stale_files_of_a_killed_run_are_cleaned_at_the_next_start_but_a_live_run_is_l
     alive.wait().unwrap();
 }
 
-/// Start `murmur` with `args` (and RUST_LOG=info), wait until its stderr shows `needle`
-/// (panics after `limit`), then SIGINT it. Returns its stdout and whole stderr. The child is
+/// Start `murmur` with `args` (and RUST_LOG=info), wait until its stderr has shown `needle`
+/// `times` times (panics after `limit`), then SIGINT it. Returns its stdout and whole stderr. The child is
 /// killed if the test panics.
-fn interrupt_when(args: &[&str], needle: &str, limit: Duration) -> (String, String) {
+fn interrupt_when(args: &[&str], needle: &str, times: usize, limit: Duration) -> (String, String) {
     use std::io::{BufRead, BufReader, Read};
     use std::process::Stdio;
     let mut child = Command::new(env!("CARGO_BIN_EXE_murmur"))
@@ -464,6 +499,7 @@ fn interrupt_when(args: &[&str], needle: &str, limit: Duration) -> (String, Stri
         }
     });
     let mut err = String::new();
+    let mut seen = 0;
     let until = Instant::now() + limit;
     loop {
         let left = until.saturating_duration_since(Instant::now());
@@ -471,7 +507,8 @@ fn interrupt_when(args: &[&str], needle: &str, limit: Duration) -> (String, Stri
             Ok(line) => {
                 err.push_str(&line);
                 err.push('\n');
-                if line.contains(needle) {
+                seen += line.contains(needle) as usize;
+                if seen >= times {
                     break;
                 }
             }
@@ -521,6 +558,7 @@ fn killed_agents_are_restarted_and_rejoin_and_sigint_ends_the_run_with_its_repor
                 "30",
             ],
             "agent rejoined",
+            2,
             Duration::from_secs(60),
         );
         let v: serde_json::Value = serde_json::from_str(out.trim())
@@ -577,10 +615,11 @@ fn realtime_agents_that_die_are_restarted_and_drive_again() {
         ],
     );
     let restarts = v["restarts"].as_array().unwrap();
-    let robots: Vec<u64> = restarts
+    let mut robots: Vec<u64> = restarts
         .iter()
         .map(|r| r["robot"].as_u64().unwrap())
         .collect();
+    robots.sort_unstable();
     assert_eq!(robots, [1, 4], "{v}");
     // Commands keep coming after the restart: 6 agents at 10 Hz for 2 s, minus the gap.
     let commands = v["realtime"]["commands"].as_u64().unwrap();

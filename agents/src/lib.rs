@@ -13,8 +13,9 @@ use murmur_runtime::world_node::hello;
 use murmur_runtime::AgentPort;
 use murmur_world::action::{self, ActionDist};
 use murmur_world::observation::{is_neighbor, neighbors_into};
-use murmur_world::{Observation, WorldParams};
-use std::time::Duration;
+use murmur_world::{FaultSpec, FaultStream, Observation, WorldParams};
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
 
 /// What an agent needs to know about its run.
 #[derive(Clone, Debug)]
@@ -37,6 +38,62 @@ pub struct AgentOptions {
     /// Fault injection: crash (abort, no clean-up, like a SIGKILL) on the first frame of this
     /// step or later.
     pub fault_exit_at_step: Option<u64>,
+    /// The scenario's seeded faults (lost cycles, latency, sensor noise), applied as the
+    /// in-process simulator applies them (see `murmur_world::faults`); in real time, lost
+    /// cycles send no command and latency holds the command back on the agent's clock.
+    pub faults: FaultSpec,
+}
+
+/// The agent's share of the faults.
+struct AgentFaults {
+    stream: FaultStream,
+    /// Recent observations, newest first (lock-step latency).
+    history: VecDeque<Observation>,
+    depth: usize,
+    /// Real time: commands held back by the latency, with when they are due.
+    queue: VecDeque<(Instant, Command)>,
+}
+
+impl AgentFaults {
+    fn new(opts: &AgentOptions) -> Option<Self> {
+        let dt = match opts.realtime_period {
+            Some(p) => p.as_secs_f32(),
+            None => opts.params.physics.dt,
+        };
+        opts.faults.any().then(|| {
+            let depth = opts.faults.max_delay_steps(dt) + 1;
+            AgentFaults {
+                stream: FaultStream::new(&opts.faults, opts.seed, opts.id, dt),
+                history: VecDeque::with_capacity(depth),
+                depth,
+                queue: VecDeque::new(),
+            }
+        })
+    }
+
+    /// Keep `obs` as the newest observation.
+    fn remember(&mut self, obs: &Observation) {
+        let mut slot = if self.history.len() == self.depth {
+            self.history.pop_back().expect("full")
+        } else {
+            Observation::default()
+        };
+        slot.clone_from(obs);
+        self.history.push_front(slot);
+    }
+
+    /// Send the held-back commands that are due.
+    fn send_due(&mut self, port: &mut dyn AgentPort) -> Result<(), String> {
+        while self
+            .queue
+            .front()
+            .is_some_and(|(due, _)| *due <= Instant::now())
+        {
+            let (_, c) = self.queue.pop_front().expect("front");
+            port.send_command(&c)?;
+        }
+        Ok(())
+    }
 }
 
 /// What an agent did.
@@ -76,15 +133,32 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     // (messages sent before its subscriber exists are not kept).
     let mut first = true;
     let mut waited = Duration::ZERO;
-    let mut next_tick = std::time::Instant::now();
+    let mut next_tick = Instant::now();
+    let mut faults = AgentFaults::new(opts);
+    // The last command and distribution (a lost lock-step cycle repeats them).
+    let mut last_accel = murmur_world::Vec2::ZERO;
+    let mut last_dist: ActionDist = action::uniform();
     loop {
         if let (Some(period), false) = (opts.realtime_period, first) {
             // The agent's own 10 Hz clock; a late tick is taken at once, not made up.
             next_tick += period;
-            let now = std::time::Instant::now();
-            if next_tick > now {
-                std::thread::sleep(next_tick - now);
-            } else {
+            loop {
+                if let Some(f) = faults.as_mut() {
+                    f.send_due(port)?;
+                }
+                let now = Instant::now();
+                if next_tick <= now {
+                    break;
+                }
+                let due = faults
+                    .as_ref()
+                    .and_then(|f| f.queue.front().map(|(d, _)| *d))
+                    .unwrap_or(next_tick)
+                    .min(next_tick);
+                std::thread::sleep(due.saturating_duration_since(now));
+            }
+            let now = Instant::now();
+            if next_tick + period < now {
                 next_tick = now;
             }
         }
@@ -151,6 +225,50 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         if opts.fault_exit_at_step.is_some_and(|k| step >= k) {
             std::process::abort();
         }
+        // Faults: a lost cycle, or a decision on a delayed, noisy observation.
+        let mut delay_ms = 0.0;
+        if let Some(f) = faults.as_mut() {
+            let cycle = f.stream.cycle();
+            delay_ms = cycle.delay_ms;
+            if opts.realtime_period.is_none() {
+                f.remember(&obs);
+            }
+            if cycle.dropped {
+                if opts.realtime_period.is_none() {
+                    // Lock-step: the world holds our last command; neighbours see our last
+                    // distribution (republished under this step).
+                    let now = monotonic_ns();
+                    port.publish_dist(
+                        &DistMsg {
+                            version: MSG_VERSION,
+                            robot: opts.id,
+                            step,
+                            stamp_ns: now,
+                            probs: last_dist,
+                        },
+                        if opts.push_peers { &peers } else { &[] },
+                    )?;
+                    port.send_command(&Command {
+                        version: MSG_VERSION,
+                        robot: opts.id,
+                        step,
+                        accel: last_accel.into(),
+                        frame_stamp_ns: frame_stamp,
+                        recv_ns,
+                        decided_ns: now,
+                        sent_ns: 0,
+                    })?;
+                    port.prepare_peers(&peers)?;
+                }
+                summary.steps += 1;
+                continue;
+            }
+            if opts.realtime_period.is_none() {
+                let seen = &f.history[cycle.delay_steps.min(f.history.len() - 1)];
+                obs.clone_from(seen);
+            }
+            f.stream.perturb(&mut obs, opts.params.open.d_o_max);
+        }
         // Neighbours' distributions of the previous step (uniform before the first); in
         // real time, their newest.
         dists.clear();
@@ -195,7 +313,9 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             probs: d.dist,
         };
         port.publish_dist(&msg, if opts.push_peers { &peers } else { &[] })?;
-        port.send_command(&Command {
+        last_accel = d.accel;
+        last_dist = d.dist;
+        let cmd = Command {
             version: MSG_VERSION,
             robot: opts.id,
             step,
@@ -204,7 +324,15 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             recv_ns,
             decided_ns,
             sent_ns: 0,
-        })?;
+        };
+        match faults.as_mut() {
+            // Real time: the latency holds the command back on this agent's clock.
+            Some(f) if opts.realtime_period.is_some() && delay_ms > 0.0 => {
+                let due = Instant::now() + Duration::from_secs_f32(delay_ms / 1000.0);
+                f.queue.push_back((due, cmd));
+            }
+            _ => port.send_command(&cmd)?,
+        }
         port.prepare_peers(&peers)?;
         summary.steps += 1;
     }

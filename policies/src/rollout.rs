@@ -4,8 +4,19 @@
 
 use crate::policy::{decide, make, policy_rng, Decision, Policy, PolicyRng};
 use murmur_world::action::{self, ActionDist};
-use murmur_world::{Observation, Vec2, World};
+use murmur_world::{FaultSpec, FaultStream, Observation, Vec2, World};
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
+
+/// The faults of a rollout (see `murmur_world::faults`): one stream per robot, and each
+/// robot's recent observations for the latency.
+struct Faulty {
+    spec: FaultSpec,
+    streams: Vec<FaultStream>,
+    history: Vec<VecDeque<Observation>>,
+    depth: usize,
+    killed: Vec<bool>,
+}
 
 pub struct Rollout {
     world: World,
@@ -18,6 +29,7 @@ pub struct Rollout {
     obs: Observation,
     decide_time: Duration,
     decisions: u64,
+    faults: Option<Faulty>,
 }
 
 impl Rollout {
@@ -37,8 +49,35 @@ impl Rollout {
             obs: Observation::default(),
             decide_time: Duration::ZERO,
             decisions: 0,
+            faults: None,
             world,
         })
+    }
+
+    /// The same, with the seeded faults of `spec` (nothing changes if it has none).
+    pub fn with_faults(
+        world: World,
+        policy: &str,
+        seed: u64,
+        spec: &FaultSpec,
+    ) -> Result<Self, String> {
+        let n = world.len();
+        spec.validate(n)?;
+        let dt = world.params().physics.dt;
+        let mut r = Self::new(world, policy, seed)?;
+        if spec.any() {
+            let depth = spec.max_delay_steps(dt) + 1;
+            r.faults = Some(Faulty {
+                spec: spec.clone(),
+                streams: (0..n as u32)
+                    .map(|i| FaultStream::new(spec, seed, i, dt))
+                    .collect(),
+                history: vec![VecDeque::with_capacity(depth); n],
+                depth,
+                killed: vec![false; n],
+            });
+        }
+        Ok(r)
     }
 
     pub fn world(&self) -> &World {
@@ -62,6 +101,10 @@ impl Rollout {
     /// One robot's decision on the current state (what an agent process computes).
     pub fn decide_one(&mut self, i: usize) -> Decision {
         self.world.observe(i, &mut self.obs);
+        self.decide_on_obs(i)
+    }
+
+    fn decide_on_obs(&mut self, i: usize) -> Decision {
         let nd: Vec<&ActionDist> = self
             .obs
             .neighbors
@@ -82,6 +125,10 @@ impl Rollout {
     pub fn step(&mut self) {
         let start = Instant::now();
         for i in 0..self.world.len() {
+            if self.faults.is_some() {
+                self.faulty_decision(i);
+                continue;
+            }
             let d = self.decide_one(i);
             self.next[i] = d.dist;
             self.accels[i] = d.accel;
@@ -90,5 +137,47 @@ impl Rollout {
         self.decisions += self.world.len() as u64;
         std::mem::swap(&mut self.dists, &mut self.next);
         self.world.step(&self.accels);
+    }
+
+    /// Robot i's step under faults: killed (brakes, marked failed), lost cycle (holds its
+    /// last command and distribution), or a decision on a delayed, noisy observation.
+    fn faulty_decision(&mut self, i: usize) {
+        let t = self.world.time();
+        let d_o_max = self.world.params().open.d_o_max;
+        let f = self.faults.as_mut().expect("faulty");
+        let killed = f.spec.killed(i, t);
+        if killed != f.killed[i] {
+            f.killed[i] = killed;
+            if killed {
+                self.world.mark_failed(i);
+            } else {
+                self.world.clear_failed(i);
+            }
+        }
+        if killed {
+            self.accels[i] = -self.world.velocities()[i];
+            self.next[i] = self.dists[i];
+            return;
+        }
+        let cycle = f.streams[i].cycle();
+        let h = &mut f.history[i];
+        // Recycle the oldest observation's buffers for the newest.
+        let mut obs = if h.len() == f.depth {
+            h.pop_back().expect("full")
+        } else {
+            Observation::default()
+        };
+        self.world.observe(i, &mut obs);
+        h.push_front(obs);
+        if cycle.dropped {
+            self.next[i] = self.dists[i];
+            return;
+        }
+        let seen = &h[cycle.delay_steps.min(h.len() - 1)];
+        self.obs.clone_from(seen);
+        f.streams[i].perturb(&mut self.obs, d_o_max);
+        let d = self.decide_on_obs(i);
+        self.next[i] = d.dist;
+        self.accels[i] = d.accel;
     }
 }

@@ -11,6 +11,7 @@
 
 pub mod action;
 pub mod energy;
+pub mod faults;
 pub mod grid;
 pub mod hash;
 pub mod lidar;
@@ -23,6 +24,7 @@ pub mod sim;
 pub mod target;
 
 pub use action::{ActionDist, N_ACTIONS};
+pub use faults::{FaultSpec, FaultStream};
 pub use glam::Vec2;
 pub use lidar::N_SECTORS;
 pub use metrics::Metrics;

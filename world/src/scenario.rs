@@ -134,6 +134,9 @@ pub struct Scenario {
     pub flocks: Vec<FlockSpec>,
     #[serde(default)]
     pub obstacles: ObstaclesSpec,
+    /// Seeded faults (none by default): see [`crate::faults`].
+    #[serde(default)]
+    pub faults: crate::faults::FaultSpec,
     #[serde(skip)]
     pub source_name: String,
 }
@@ -333,6 +336,7 @@ impl Scenario {
             }
             non_negative("obstacles.random.clearance", r.clearance)?;
         }
+        self.faults.validate(self.robots())?;
         Ok(())
     }
 
@@ -380,6 +384,7 @@ impl Scenario {
                 "{total} robots in all exceed the limit of {MAX_ROBOTS}"
             ));
         }
+        self.faults.validate(total)?;
         Ok(())
     }
 

@@ -19,7 +19,7 @@
 use super::{AgentPort, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use iceoryx2::node::NodeView;
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::reader::{EntryHandle, Reader};
@@ -253,10 +253,11 @@ impl WorldPort for IpcWorld {
                 std::hint::spin_loop();
             }
         }
-        self.listener
-            .timed_wait(|_| {}, timeout)
-            .map_err(|e| err("wait commands")(&e))?;
-        Ok(())
+        match self.listener.timed_wait(|_| {}, timeout) {
+            // A signal (SIGTERM to stop the run) is a wake-up like any other.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(err("wait commands")(&e)),
+        }
     }
 
     /// Dead agents from iceoryx2's node monitoring (a file-lock check: a killed process
@@ -530,9 +531,10 @@ impl AgentPort for IpcAgent {
                 std::hint::spin_loop();
                 continue;
             }
-            self.listener
-                .timed_wait(|_| {}, deadline - now)
-                .map_err(|e| err("wait frame")(&e))?;
+            match self.listener.timed_wait(|_| {}, deadline - now) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(err("wait frame")(&e)),
+            }
         }
     }
 
