@@ -21,10 +21,12 @@ use std::time::Instant;
 pub struct EvalArgs {
     /// paper (robots {10,30,50} × obstacles {10,30,50} on paper-grid), crossing (two flocks
     /// of 100), course (the real-world course), ablation (paper grid, learned policies, and
-    /// learning curves from --curves).
+    /// learning curves from --curves), faults (paper-grid 30×30 against lost cycles and
+    /// added latency).
     #[arg(long, default_value = "paper")]
     pub suite: String,
-    /// Seeds per cell (default 10 for paper and ablation, 3 for crossing and course, 2 with --quick).
+    /// Seeds per cell (default 10 for paper and ablation, 5 for faults, 3 for crossing and
+    /// course, 2 with --quick).
     #[arg(long)]
     pub seeds: Option<u64>,
     /// The first episode seed; a cell runs seeds first..first+K. Training uses the `train`
@@ -58,9 +60,10 @@ enum Suite {
     Crossing,
     Course,
     Ablation,
+    Faults,
 }
 
-const SUITES: &str = "paper, crossing, course, ablation";
+const SUITES: &str = "paper, crossing, course, ablation, faults";
 const GRID: [usize; 3] = [10, 30, 50];
 
 impl Suite {
@@ -70,6 +73,7 @@ impl Suite {
             "crossing" => Suite::Crossing,
             "course" => Suite::Course,
             "ablation" => Suite::Ablation,
+            "faults" => Suite::Faults,
             other => bail!("--suite: unknown suite `{other}` (known: {SUITES})"),
         })
     }
@@ -80,12 +84,13 @@ impl Suite {
             Suite::Crossing => "crossing",
             Suite::Course => "course",
             Suite::Ablation => "ablation",
+            Suite::Faults => "faults",
         }
     }
 
     fn scenario(self) -> &'static str {
         match self {
-            Suite::Paper | Suite::Ablation => "paper-grid",
+            Suite::Paper | Suite::Ablation | Suite::Faults => "paper-grid",
             Suite::Crossing => "crossing",
             Suite::Course => "course",
         }
@@ -98,7 +103,7 @@ impl Suite {
                 .iter()
                 .flat_map(|&r| GRID.iter().map(move |&o| (Some(r), Some(o))))
                 .collect(),
-            Suite::Crossing | Suite::Course => vec![(None, None)],
+            Suite::Crossing | Suite::Course | Suite::Faults => vec![(None, None)],
         }
     }
 
@@ -106,6 +111,7 @@ impl Suite {
         match self {
             Suite::Paper | Suite::Ablation => 10,
             Suite::Crossing | Suite::Course => 3,
+            Suite::Faults => 5,
         }
     }
 
@@ -119,9 +125,9 @@ impl Suite {
 
 /// A policy under evaluation: the name it is reported under and what [`make`] builds.
 #[derive(Clone, Debug)]
-struct PolicySpec {
-    label: String,
-    spec: String,
+pub(crate) struct PolicySpec {
+    pub label: String,
+    pub spec: String,
 }
 
 /// The label of a weights path: its file stem, or the run directory for `…/policy.safetensors`.
@@ -139,7 +145,12 @@ fn weights_label(path: &str) -> String {
 }
 
 fn parse_policies(list: &str, suite: Suite) -> Result<Vec<PolicySpec>> {
-    let params = *ScenarioArgs::new(suite.scenario(), None, None, 1, Some(1), "")
+    parse_policy_list(list, suite.scenario())
+}
+
+/// `--policies` of an evaluation on `scenario`: labels and specs, each checked to build.
+pub(crate) fn parse_policy_list(list: &str, scenario: &str) -> Result<Vec<PolicySpec>> {
+    let params = *ScenarioArgs::new(scenario, None, None, 1, Some(1), "")
         .scenario()?
         .build(1)?
         .params();
@@ -328,6 +339,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let steps = args.steps.or(args.quick.then_some(60));
     if steps == Some(0) {
         bail!("--steps must be at least 1, got 0");
+    }
+    if suite == Suite::Faults {
+        return crate::eval_faults::run(&args, seeds, steps);
     }
     if args.curves.is_some() && suite != Suite::Ablation {
         bail!("--curves is only for --suite ablation");

@@ -2,6 +2,7 @@
 
 mod bench;
 mod eval;
+mod eval_faults;
 mod plot;
 mod run;
 mod swarm;

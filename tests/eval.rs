@@ -6,12 +6,33 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-/// A fresh temporary directory for one test.
-fn tmp(tag: &str) -> PathBuf {
+/// A fresh temporary directory for one test, removed when dropped (also when it fails).
+struct TmpDir(PathBuf);
+
+impl std::ops::Deref for TmpDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for TmpDir {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TmpDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn tmp(tag: &str) -> TmpDir {
     let d = std::env::temp_dir().join(format!("murmur-eval-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
-    d
+    TmpDir(d)
 }
 
 /// `episodes.csv` as (header, rows of fields).
@@ -332,4 +353,51 @@ fn bad_eval_input_is_one_line_and_non_zero() {
         "no column `success_rate`",
     );
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn quick_faults_suite_writes_curves_per_policy_and_level() {
+    let dir = tmp("faults");
+    let out = dir.to_str().unwrap();
+    let s = json(&[
+        "eval",
+        "--suite",
+        "faults",
+        "--quick",
+        "--seeds",
+        "1",
+        "--policies",
+        "olfati-saber,hpfc",
+        "--out",
+        out,
+        "--json",
+    ]);
+    assert_eq!(s["suite"], "faults");
+    let points = s["points"].as_array().unwrap();
+    // 2 policies × (2 drop levels + 2 latency levels) with --quick.
+    assert_eq!(points.len(), 8, "{s}");
+    for p in points {
+        assert!(
+            p["success_rate"]
+                .as_f64()
+                .is_some_and(|x| (0.0..=1.0).contains(&x)),
+            "{p}"
+        );
+        assert!(p["min_distance"].as_f64().is_some(), "{p}");
+    }
+    // A lost cycle or a late command changes what olfati-saber does.
+    let at = |fault: &str, level: f64| {
+        points
+            .iter()
+            .find(|p| p["policy"] == "olfati-saber" && p["fault"] == fault && p["level"] == level)
+            .unwrap_or_else(|| panic!("no {fault} {level}: {s}"))["order"]
+            .as_f64()
+            .unwrap()
+    };
+    assert_ne!(at("latency", 0.0), at("latency", 100.0), "{s}");
+    assert_ne!(at("drop", 0.0), at("drop", 0.1), "{s}");
+    let csv = std::fs::read_to_string(dir.join("faults.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 8, "{csv}");
+    assert_png(&dir.join("faults-drop.png"));
+    assert_png(&dir.join("faults-latency.png"));
 }

@@ -415,10 +415,36 @@ mod tests {
     use murmur_world::WorldParams;
     use std::path::PathBuf;
 
-    fn tmp(name: &str) -> PathBuf {
+    /// A file in this process's temporary directory, removed with the directory (once
+    /// empty) when dropped, also when the test fails.
+    struct Tmp(PathBuf);
+
+    impl std::ops::Deref for Tmp {
+        type Target = PathBuf;
+        fn deref(&self) -> &PathBuf {
+            &self.0
+        }
+    }
+
+    impl AsRef<std::path::Path> for Tmp {
+        fn as_ref(&self) -> &std::path::Path {
+            &self.0
+        }
+    }
+
+    impl Drop for Tmp {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+            if let Some(d) = self.0.parent() {
+                let _ = std::fs::remove_dir(d);
+            }
+        }
+    }
+
+    fn tmp(name: &str) -> Tmp {
         let d = std::env::temp_dir().join(format!("murmur-nn-io-{}", std::process::id()));
         std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
+        Tmp(d.join(name))
     }
 
     fn small_cfg() -> ActorConfig {
@@ -431,7 +457,7 @@ mod tests {
         }
     }
 
-    fn saved(name: &str) -> (PathBuf, ActorNet, Vec<f32>) {
+    fn saved(name: &str) -> (Tmp, ActorNet, Vec<f32>) {
         let net = ActorNet::new(&small_cfg()).unwrap();
         let p = net.init(5);
         let path = tmp(name);
