@@ -52,6 +52,8 @@ fn olfati_saber_flocks_on_the_small_paper_grid() {
     for seed in ["1", "2"] {
         let r = json(&[
             "run",
+            "--policy",
+            "olfati-saber",
             "--robots",
             "10",
             "--obstacles",
@@ -65,6 +67,31 @@ fn olfati_saber_flocks_on_the_small_paper_grid() {
         assert!(order > 0.8, "seed {seed}: order {order}");
         assert!(tracking < 3.0, "seed {seed}: final tracking {tracking}");
         assert_eq!(r["success_rate"], 1.0, "seed {seed}: {r}");
+    }
+}
+
+#[test]
+fn the_shipped_ppo_aa_policy_is_the_default_and_flocks_safely_through_the_paper_grid() {
+    // Behaviour of the shipped weights on episodes training never saw (seeds 1000..).
+    for (robots, seed) in [("10", "1000"), ("30", "1001")] {
+        let r = json(&[
+            "run",
+            "--robots",
+            robots,
+            "--obstacles",
+            robots,
+            "--seed",
+            seed,
+            "--json",
+        ]);
+        assert_eq!(r["policy"], "ppo-aa");
+        let (success, order) = (
+            r["success_rate"].as_f64().unwrap(),
+            r["order"].as_f64().unwrap(),
+        );
+        assert!(success >= 0.9, "{robots} robots, seed {seed}: {r}");
+        assert!(order > 0.8, "{robots} robots, seed {seed}: {r}");
+        assert!(r["final_tracking"].as_f64().unwrap() < 4.0, "{r}");
     }
 }
 

@@ -111,7 +111,7 @@ pub const POLICY_NAMES: [&str; 6] = [
 ];
 
 /// The policy `run` and `launch` use without `--policy`.
-pub const DEFAULT_POLICY: &str = "olfati-saber";
+pub const DEFAULT_POLICY: &str = "ppo-aa";
 
 /// Learned weights shipped in the repository (`policies/weights/`), embedded in the binary.
 const SHIPPED: [(&str, &[u8]); 1] = [("ppo-aa", include_bytes!("../weights/ppo-aa.safetensors"))];
