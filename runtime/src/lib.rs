@@ -10,5 +10,6 @@ pub mod transport;
 pub use transport::{AgentPort, TransportKind, Wait, WorldPort};
 pub mod floor;
 pub mod realtime;
+pub mod record;
 pub mod supervise;
 pub mod world_node;

@@ -148,6 +148,10 @@ pub struct IpcWorld {
     subscriber: Subscriber<Svc, Command, ()>,
     listener: Listener<Svc>,
     wait: Wait,
+    /// Recording only: every agent's distribution blackboard, opened on first use (or the
+    /// call count at which to try again after a failed open).
+    dist_readers: HashMap<u32, Result<DistReader, u64>>,
+    dist_calls: u64,
 }
 
 impl IpcWorld {
@@ -190,6 +194,8 @@ impl IpcWorld {
             subscriber,
             listener,
             wait,
+            dist_readers: HashMap::new(),
+            dist_calls: 0,
         })
     }
 }
@@ -242,6 +248,62 @@ impl WorldPort for IpcWorld {
             .map_err(|e| err("wait commands")(&e))?;
         Ok(())
     }
+
+    fn read_dist(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+        self.dist_calls += 1;
+        let calls = self.dist_calls;
+        let entry = self.dist_readers.entry(robot).or_insert(Err(0));
+        if matches!(entry, Err(retry) if *retry <= calls) {
+            // A gone agent's service cannot be opened: try again after a while, not every step.
+            *entry = open_dist_reader(&self._node, robot).map_err(|_| calls + 64);
+        }
+        let Ok(r) = entry else {
+            return Ok(None);
+        };
+        Ok(read_slots(&r.slots, step))
+    }
+}
+
+/// The distribution of `step` (None: the newest) from a blackboard's two slots.
+fn read_slots(slots: &[EntryHandle<Svc, u32, DistMsg>; 2], step: Option<u64>) -> Option<DistMsg> {
+    match step {
+        Some(k) => {
+            let m = *slots[(k % 2) as usize].get();
+            (m.step == k && m.version != 0).then_some(m)
+        }
+        None => {
+            let (a, b) = (*slots[0].get(), *slots[1].get());
+            let newest = if a.step >= b.step { a } else { b };
+            (newest.version != 0).then_some(newest)
+        }
+    }
+}
+
+/// Open agent `peer`'s distribution blackboard for reading.
+fn open_dist_reader(node: &Node<Svc>, peer: u32) -> Result<DistReader, String> {
+    let service = node
+        .service_builder(&service_name(&format!("agent/{peer}/dist"))?)
+        .blackboard_opener::<u32>()
+        .open()
+        .map_err(|e| err(&format!("open agent {peer}'s distribution"))(&e))?;
+    let reader = service
+        .reader_builder()
+        .create()
+        .map_err(|e| err("distribution reader")(&e))?;
+    let slots = [
+        reader
+            .entry::<DistMsg>(&0)
+            .map_err(|e| err("distribution slot")(&e))?,
+        reader
+            .entry::<DistMsg>(&1)
+            .map_err(|e| err("distribution slot")(&e))?,
+    ];
+    Ok(DistReader {
+        _service: service,
+        _reader: reader,
+        slots,
+        last_used: 0,
+    })
 }
 
 /// One neighbour's distribution, opened once and kept while it stays useful.
@@ -333,30 +395,7 @@ impl IpcAgent {
     }
 
     fn open_reader(&self, peer: u32) -> Result<DistReader, String> {
-        let service = self
-            .node
-            .service_builder(&service_name(&format!("agent/{peer}/dist"))?)
-            .blackboard_opener::<u32>()
-            .open()
-            .map_err(|e| err(&format!("open agent {peer}'s distribution"))(&e))?;
-        let reader = service
-            .reader_builder()
-            .create()
-            .map_err(|e| err("distribution reader")(&e))?;
-        let slots = [
-            reader
-                .entry::<DistMsg>(&0)
-                .map_err(|e| err("distribution slot")(&e))?,
-            reader
-                .entry::<DistMsg>(&1)
-                .map_err(|e| err("distribution slot")(&e))?,
-        ];
-        Ok(DistReader {
-            _service: service,
-            _reader: reader,
-            slots,
-            last_used: 0,
-        })
+        open_dist_reader(&self.node, peer)
     }
 
     /// Open peer's reader if it is not cached (dropping the least recently used one if the
@@ -436,8 +475,7 @@ impl AgentPort for IpcAgent {
             return Ok(None);
         }
         let r = self.readers.get(&peer).expect("ensured above");
-        let m = *r.slots[(step % 2) as usize].get();
-        Ok((m.step == step && m.version != 0).then_some(m))
+        Ok(read_slots(&r.slots, Some(step)))
     }
 
     fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
@@ -445,9 +483,7 @@ impl AgentPort for IpcAgent {
             return Ok(None);
         }
         let r = self.readers.get(&peer).expect("ensured above");
-        let (a, b) = (*r.slots[0].get(), *r.slots[1].get());
-        let newest = if a.step >= b.step { a } else { b };
-        Ok((newest.version != 0).then_some(newest))
+        Ok(read_slots(&r.slots, None))
     }
 
     fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), String> {

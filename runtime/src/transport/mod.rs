@@ -76,6 +76,19 @@ pub trait WorldPort {
     fn try_recv_command(&mut self) -> Result<Option<Command>, String>;
     /// Block until a command may have arrived or `timeout` passed.
     fn wait_command(&mut self, timeout: Duration) -> Result<(), String>;
+    /// Recording only: robot `robot`'s distribution of step `step` (None: its newest), if
+    /// it is there. Agents exchange distributions among themselves; iceoryx2 lets the world
+    /// read each agent's blackboard (opened on first use), the push transports deliver them
+    /// to the world too once [`Self::want_dists`] was called. Never called by a run that
+    /// does not record.
+    fn read_dist(&mut self, _robot: u32, _step: Option<u64>) -> Result<Option<DistMsg>, String> {
+        Ok(None)
+    }
+    /// Recording only, before the first frame: make the agents' distributions visible to
+    /// [`Self::read_dist`].
+    fn want_dists(&mut self) -> Result<(), String> {
+        Ok(())
+    }
 }
 
 /// An agent's end of a transport.

@@ -6,6 +6,7 @@
 use super::{AgentPort, DistCache, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use crossbeam::channel::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -17,6 +18,10 @@ pub struct ThreadsWorld {
     frames: Vec<(Sender<Frame>, Receiver<Frame>)>,
     commands: Receiver<Command>,
     pending: Option<Command>,
+    /// Recording: the agents send their distributions here too while `want_dists` is set.
+    want_dists: Arc<AtomicBool>,
+    dists: Receiver<DistMsg>,
+    dist_cache: DistCache,
 }
 
 pub struct ThreadsAgent {
@@ -26,6 +31,8 @@ pub struct ThreadsAgent {
     peers: Arc<Vec<Sender<DistMsg>>>,
     cache: DistCache,
     last_step: Option<u64>,
+    want_dists: Arc<AtomicBool>,
+    world_dists: Sender<DistMsg>,
 }
 
 /// The world's end and every agent's end, wired together.
@@ -34,6 +41,8 @@ pub fn wire(n_robots: usize) -> (ThreadsWorld, Vec<ThreadsAgent>) {
     let (inbox_tx, inbox_rx): (Vec<_>, Vec<_>) =
         (0..n_robots).map(|_| channel::unbounded()).unzip();
     let peers = Arc::new(inbox_tx);
+    let want_dists = Arc::new(AtomicBool::new(false));
+    let (world_dists, dists) = channel::unbounded();
     let mut frames = Vec::with_capacity(n_robots);
     let agents = inbox_rx
         .into_iter()
@@ -47,6 +56,8 @@ pub fn wire(n_robots: usize) -> (ThreadsWorld, Vec<ThreadsAgent>) {
                 peers: Arc::clone(&peers),
                 cache: DistCache::default(),
                 last_step: None,
+                want_dists: Arc::clone(&want_dists),
+                world_dists: world_dists.clone(),
             }
         })
         .collect();
@@ -55,6 +66,9 @@ pub fn wire(n_robots: usize) -> (ThreadsWorld, Vec<ThreadsAgent>) {
             frames,
             commands: cmd_rx,
             pending: None,
+            want_dists,
+            dists,
+            dist_cache: DistCache::default(),
         },
         agents,
     )
@@ -109,6 +123,21 @@ impl WorldPort for ThreadsWorld {
             Err(RecvTimeoutError::Disconnected) => Err(GONE.into()),
         }
     }
+
+    fn read_dist(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+        while let Ok(d) = self.dists.try_recv() {
+            self.dist_cache.insert(d);
+        }
+        Ok(match step {
+            Some(k) => self.dist_cache.get(robot, k),
+            None => self.dist_cache.latest(robot),
+        })
+    }
+
+    fn want_dists(&mut self) -> Result<(), String> {
+        self.want_dists.store(true, Ordering::Release);
+        Ok(())
+    }
 }
 
 impl ThreadsAgent {
@@ -159,6 +188,9 @@ impl AgentPort for ThreadsAgent {
     fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String> {
         for &p in peers {
             let _ = self.peers[p as usize].send(*msg);
+        }
+        if self.want_dists.load(Ordering::Acquire) {
+            let _ = self.world_dists.send(*msg);
         }
         Ok(())
     }

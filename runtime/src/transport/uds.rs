@@ -27,6 +27,9 @@ enum Wire {
     Frame(FrameHeader, Vec<u32>),
     Dist(DistMsg),
     Cmd(Command),
+    /// World → agents, once before the first frame of a run that records: send your
+    /// distributions to the world too.
+    WantDists,
 }
 
 fn cfg() -> impl bincode::config::Config {
@@ -157,6 +160,9 @@ pub struct UdsWorld {
     frame_buf: Vec<u32>,
     wait: Wait,
     drop_frames: bool,
+    /// Recording: distributions the agents sent (`Some(announced)` once asked for).
+    want_dists: Option<bool>,
+    dists: DistCache,
 }
 
 impl UdsWorld {
@@ -179,6 +185,8 @@ impl UdsWorld {
             frame_buf: Vec::new(),
             wait,
             drop_frames: false,
+            want_dists: None,
+            dists: DistCache::default(),
         })
     }
 }
@@ -198,11 +206,20 @@ impl WorldPort for UdsWorld {
             bincode::encode_to_vec(Wire::Frame(h, std::mem::take(&mut self.frame_buf)), cfg())
                 .map_err(|e| format!("uds: encode frame: {e}"))?;
         let commands = &mut self.commands;
-        let mut stash = |w: Wire| {
-            if let Wire::Cmd(c) = w {
-                commands.push_back(c);
-            }
+        let dists = &mut self.dists;
+        let mut stash = |w: Wire| match w {
+            Wire::Cmd(c) => commands.push_back(c),
+            Wire::Dist(d) => dists.insert(d),
+            _ => {}
         };
+        if self.want_dists == Some(false) {
+            let ask = bincode::encode_to_vec(Wire::WantDists, cfg())
+                .map_err(|e| format!("uds: encode: {e}"))?;
+            for path in &self.agents {
+                self.socket.send(&ask, path, false, &mut stash)?;
+            }
+            self.want_dists = Some(true);
+        }
         for path in &self.agents {
             self.socket
                 .send(&bytes, path, self.drop_frames, &mut stash)?;
@@ -215,8 +232,10 @@ impl WorldPort for UdsWorld {
             return Ok(Some(c));
         }
         while let Some(w) = self.socket.try_recv()? {
-            if let Wire::Cmd(c) = w {
-                return Ok(Some(c));
+            match w {
+                Wire::Cmd(c) => return Ok(Some(c)),
+                Wire::Dist(d) => self.dists.insert(d),
+                _ => {}
             }
         }
         Ok(None)
@@ -230,14 +249,37 @@ impl WorldPort for UdsWorld {
             let until = Instant::now() + spin.min(timeout);
             while Instant::now() < until {
                 if let Some(w) = self.socket.try_recv()? {
-                    if let Wire::Cmd(c) = w {
-                        self.commands.push_back(c);
+                    match w {
+                        Wire::Cmd(c) => self.commands.push_back(c),
+                        Wire::Dist(d) => self.dists.insert(d),
+                        _ => {}
                     }
                     return Ok(());
                 }
             }
         }
         poll_readable(&self.socket.sock, timeout);
+        Ok(())
+    }
+
+    fn read_dist(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+        // The agent sent its distribution before its command, on the same socket pair:
+        // whatever came with the step's commands is here once they are.
+        while let Some(w) = self.socket.try_recv()? {
+            match w {
+                Wire::Cmd(c) => self.commands.push_back(c),
+                Wire::Dist(d) => self.dists.insert(d),
+                _ => {}
+            }
+        }
+        Ok(match step {
+            Some(k) => self.dists.get(robot, k),
+            None => self.dists.latest(robot),
+        })
+    }
+
+    fn want_dists(&mut self) -> Result<(), String> {
+        self.want_dists.get_or_insert(false);
         Ok(())
     }
 }
@@ -251,6 +293,8 @@ pub struct UdsAgent {
     pending_frame: Option<(FrameHeader, Vec<u32>)>,
     last_step: Option<u64>,
     wait: Wait,
+    /// The world records: send distributions to it too.
+    dists_to_world: bool,
 }
 
 impl UdsAgent {
@@ -265,6 +309,7 @@ impl UdsAgent {
             pending_frame: None,
             last_step: None,
             wait,
+            dists_to_world: false,
         })
     }
 
@@ -273,6 +318,7 @@ impl UdsAgent {
             Wire::Frame(h, words) => self.pending_frame = Some((h, words)),
             Wire::Dist(d) => self.cache.insert(d),
             Wire::Cmd(_) => {}
+            Wire::WantDists => self.dists_to_world = true,
         }
     }
 
@@ -324,6 +370,10 @@ impl AgentPort for UdsAgent {
             .map_err(|e| format!("uds: encode: {e}"))?;
         for &p in peers {
             let to = agent_path(&self.dir, p);
+            self.send(&bytes, &to)?;
+        }
+        if self.dists_to_world {
+            let to = self.world.clone();
             self.send(&bytes, &to)?;
         }
         Ok(())
