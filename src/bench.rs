@@ -121,6 +121,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 control_hz: 10.0,
                 max_command_age: 3.0,
                 agent_timeout: 5.0,
+                record: None,
             };
             bar.set_message(format!("{t} N={n}"));
             let r = launch_report(&swarm, None)?;

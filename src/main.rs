@@ -3,6 +3,7 @@
 mod bench;
 mod eval;
 mod plot;
+mod replay;
 mod run;
 mod swarm;
 mod train;
@@ -38,6 +39,8 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Check a recording (`--record FILE`) against the policies, or summarize its latency.
+    Replay(replay::ReplayArgs),
 }
 
 fn main() -> ExitCode {
@@ -71,6 +74,7 @@ fn main() -> ExitCode {
         Command::Bench(cmd) => bench::bench(cmd),
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Replay(args) => replay::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

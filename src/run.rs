@@ -4,8 +4,13 @@ use anyhow::{anyhow, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use murmur_policies::{Rollout, DEFAULT_POLICY};
+use murmur_runtime::clock::monotonic_ns;
+use murmur_runtime::msg::{Command, DistMsg, MSG_VERSION};
+use murmur_runtime::record::Recorder;
+use murmur_runtime::world_node::header;
 use murmur_world::{Overrides, Scenario, World};
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 /// Scenario selection shared by every command that builds a world.
@@ -86,6 +91,9 @@ pub struct RunArgs {
     /// Print one JSON object on stdout instead of the summary.
     #[arg(long)]
     pub json: bool,
+    /// Record every step (frame, commands, distributions) to this MCAP file.
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<std::path::PathBuf>,
 }
 
 /// The result of a run, in-process or through the swarm runtime.
@@ -195,25 +203,91 @@ pub fn step_bar(what: &str, steps: u64) -> ProgressBar {
 /// One in-process episode of `a`, calling `on_step` after every control step. Errors name
 /// the scenario file/field or the `--policy`.
 pub fn run_episode(a: &ScenarioArgs, on_step: &dyn Fn()) -> Result<RunReport> {
+    run_episode_recorded(a, None, on_step)
+}
+
+/// [`run_episode`], recording every step to `record` if given.
+fn run_episode_recorded(
+    a: &ScenarioArgs,
+    record: Option<&Path>,
+    on_step: &dyn Fn(),
+) -> Result<RunReport> {
     let scenario = a.scenario()?;
     let world = scenario.build(a.seed)?;
     let mut rollout =
         Rollout::new(world, &a.policy, a.seed).map_err(|e| anyhow!("--policy: {e}"))?;
+    let mut rec = match record {
+        Some(p) => Some(crate::replay::recorder(
+            p,
+            a,
+            "run",
+            "in-process",
+            rollout.world(),
+            scenario.steps,
+            None,
+        )?),
+        None => None,
+    };
+    let hash = if rec.is_some() { a.config_hash()? } else { 0 };
     tracing::info!(scenario = %scenario.name, robots = scenario.robots(), seed = a.seed, "episode");
     let start = Instant::now();
     for _ in 0..scenario.steps {
+        if let Some(r) = rec.as_mut() {
+            let w = rollout.world();
+            r.frame(&header(w, w.step_index(), hash, false), &w.view());
+        }
         rollout.step();
+        if let Some(r) = rec.as_mut() {
+            record_decisions(r, &rollout)?;
+        }
         on_step();
+    }
+    if let Some(r) = rec {
+        r.finish().map_err(|e| anyhow!(e))?;
     }
     let mut report = RunReport::from_world(&scenario, a, rollout.world(), start.elapsed());
     report.decide_us_per_robot = Some(rollout.mean_decide_time().as_secs_f64() * 1e6);
     Ok(report)
 }
 
+/// The commands and distributions of the step `rollout` has just made, as agents send them
+/// (no transport, so no stamps).
+fn record_decisions(r: &mut Recorder, rollout: &Rollout) -> Result<()> {
+    let step = rollout.world().step_index() - 1;
+    let now = monotonic_ns();
+    let decided = rollout.accelerations().iter().zip(rollout.distributions());
+    for (i, (a, d)) in decided.enumerate() {
+        let robot = i as u32;
+        let version = MSG_VERSION;
+        let accel = (*a).into();
+        r.command(
+            &Command {
+                version,
+                robot,
+                step,
+                accel,
+                ..Default::default()
+            },
+            now,
+        );
+        r.dist(
+            &DistMsg {
+                version,
+                robot,
+                step,
+                stamp_ns: 0,
+                probs: *d,
+            },
+            now,
+        );
+    }
+    r.end_step().map_err(|e| anyhow!(e))
+}
+
 pub fn run(args: RunArgs) -> Result<()> {
     let a = &args.scenario;
     let bar = step_bar("run", a.scenario()?.steps);
-    let report = run_episode(a, &|| bar.inc(1))?;
+    let report = run_episode_recorded(a, args.record.as_deref(), &|| bar.inc(1))?;
     bar.finish_and_clear();
     report.print(args.json)
 }

@@ -6,6 +6,7 @@ use clap::{Args, ValueEnum};
 use murmur_agents::{run_agent, AgentOptions};
 use murmur_runtime::floor;
 use murmur_runtime::realtime::{run_realtime, RealtimeOptions};
+use murmur_runtime::record::{NoRecord, Recorder, StepSink};
 use murmur_runtime::supervise::{self, Supervisor};
 use murmur_runtime::transport::{ipc, threads, uds};
 use murmur_runtime::world_node::{run_lockstep, LockstepOptions, LockstepReport};
@@ -62,6 +63,10 @@ pub struct SwarmArgs {
     /// and the run goes on.
     #[arg(long, default_value_t = 5.0)]
     pub agent_timeout: f64,
+    /// Record every step (frame, commands, distributions) to this MCAP file; the world
+    /// process writes it.
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<std::path::PathBuf>,
 }
 
 impl SwarmArgs {
@@ -317,10 +322,13 @@ pub fn world(args: WorldArgs) -> Result<()> {
         return r.print(args.json);
     }
     let opts = lockstep_options(a, scenario.steps, startup)?;
+    let mut rec = recorder(a, &world, "lockstep", scenario.steps, port.as_mut())?;
     let bar = step_bar("world", scenario.steps);
-    let ls = run_lockstep(&mut world, port.as_mut(), &opts, &mut |_| bar.inc(1))
+    let s = sink(&mut rec);
+    let ls = run_lockstep(&mut world, port.as_mut(), &opts, s, &mut |_| bar.inc(1))
         .map_err(|e| anyhow!(e))?;
     bar.finish_and_clear();
+    finish(rec)?;
     report(a, &scenario, &world, &ls).print(args.json)
 }
 
@@ -344,9 +352,13 @@ fn world_realtime(
         config_hash: a.scenario.config_hash()?,
         startup_timeout: startup,
     };
+    let mut rec = recorder(a, &world, "realtime", ticks, port)?;
     let bar = step_bar("world (real time)", ticks);
-    let rt = run_realtime(&mut world, port, &opts, &mut |_| bar.inc(1)).map_err(|e| anyhow!(e))?;
+    let s = sink(&mut rec);
+    let rt =
+        run_realtime(&mut world, port, &opts, s, &mut |_| bar.inc(1)).map_err(|e| anyhow!(e))?;
     bar.finish_and_clear();
+    finish(rec)?;
     let mut r = RunReport::from_world(
         scenario,
         &a.scenario,
@@ -360,12 +372,49 @@ fn world_realtime(
     Ok(r)
 }
 
+/// The recording of a world run with `--record`, opened before the first frame; the port
+/// is told to let the world see the agents' distributions.
+fn recorder(
+    a: &SwarmArgs,
+    world: &murmur_world::World,
+    mode: &str,
+    steps: u64,
+    port: &mut dyn WorldPort,
+) -> Result<Option<Recorder>> {
+    let Some(path) = &a.record else {
+        return Ok(None);
+    };
+    let rates = (mode == "realtime").then_some((a.rate_hz, a.control_hz));
+    let t = a.transport.name();
+    let rec = crate::replay::recorder(path, &a.scenario, mode, t, world, steps, rates)?;
+    port.want_dists().map_err(|e| anyhow!(e))?;
+    Ok(Some(rec))
+}
+
+fn sink(rec: &mut Option<Recorder>) -> &mut dyn StepSink {
+    match rec {
+        Some(r) => r,
+        // A unit struct: leaking it allocates nothing.
+        None => Box::leak(Box::new(NoRecord)),
+    }
+}
+
+fn finish(rec: Option<Recorder>) -> Result<()> {
+    if let Some(r) = rec {
+        r.finish().map_err(|e| anyhow!(e))?;
+    }
+    Ok(())
+}
+
 /// `murmur agent`: one robot's process.
 pub fn agent(args: AgentArgs) -> Result<()> {
     check_run_id(&args.run)?;
     supervise::raise_fd_limit();
     let a = &args.swarm;
     a.check()?;
+    if a.record.is_some() {
+        bail!("--record belongs to `murmur world` or `murmur launch` (the world writes the recording)");
+    }
     let mut opts = agent_options(a, args.id, seconds("--frame-timeout", args.frame_timeout)?)?;
     opts.fault_exit_at_step = args.fault_exit_at_step;
     let wait = a.wait(opts.n_robots + 1);
@@ -485,6 +534,10 @@ fn launch_processes_with(
     let mut sup = Supervisor::default();
     let mut w = Command::new(&exe);
     w.arg("world").arg("--json");
+    if let Some(path) = &a.record {
+        w.arg("--record")
+            .arg(std::path::absolute(path).unwrap_or(path.clone()));
+    }
     if let Some(rounds) = floor {
         w.args(["--floor", &rounds.to_string()]);
     }
@@ -551,6 +604,10 @@ fn launch_threads(a: &SwarmArgs, scenario: &murmur_world::Scenario) -> Result<Ru
     let n = world.len();
     let (mut wport, agents) = threads::wire(n);
     let opts = lockstep_options(a, scenario.steps, Duration::from_secs(30))?;
+    let mut rec = match a.mode {
+        Mode::Lockstep => recorder(a, &world, "lockstep", scenario.steps, &mut wport)?,
+        Mode::Realtime => None, // world_realtime opens its own
+    };
     let handles: Vec<_> = agents
         .into_iter()
         .enumerate()
@@ -576,7 +633,8 @@ fn launch_threads(a: &SwarmArgs, scenario: &murmur_world::Scenario) -> Result<Ru
         return r;
     }
     let bar = step_bar("launch", scenario.steps);
-    let ls = run_lockstep(&mut world, &mut wport, &opts, &mut |_| bar.inc(1));
+    let s = sink(&mut rec);
+    let ls = run_lockstep(&mut world, &mut wport, &opts, s, &mut |_| bar.inc(1));
     bar.finish_and_clear();
     drop(wport);
     for (i, h) in handles.into_iter().enumerate() {
@@ -584,6 +642,7 @@ fn launch_threads(a: &SwarmArgs, scenario: &murmur_world::Scenario) -> Result<Ru
             .map_err(|_| anyhow!("agent thread {i} panicked"))?
             .map_err(|e| anyhow!("agent {i}: {e}"))?;
     }
+    finish(rec)?;
     let ls = ls.map_err(|e| anyhow!(e))?;
     Ok(report(a, scenario, &world, &ls))
 }

@@ -50,6 +50,12 @@ impl Rollout {
         &self.dists
     }
 
+    /// The accelerations every robot commanded at the last step (before the world's
+    /// clamping and contact stops).
+    pub fn accelerations(&self) -> &[Vec2] {
+        &self.accels
+    }
+
     /// Mean wall time of one robot's decision so far.
     pub fn mean_decide_time(&self) -> Duration {
         if self.decisions == 0 {

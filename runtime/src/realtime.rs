@@ -8,6 +8,7 @@
 use crate::clock::monotonic_ns;
 use crate::latency::{Percentiles, Stage};
 use crate::msg::FrameLayout;
+use crate::record::StepSink;
 use crate::transport::WorldPort;
 use crate::world_node::{header, wait_for_agents};
 use murmur_world::{Vec2, World};
@@ -49,11 +50,13 @@ pub struct RealtimeReport {
     pub wall_s: f64,
 }
 
-/// Run the world on its own clock for `opts.ticks` ticks.
+/// Run the world on its own clock for `opts.ticks` ticks. `sink` sees every tick (a
+/// recording, or [`crate::record::NoRecord`]).
 pub fn run_realtime(
     world: &mut World,
     port: &mut dyn WorldPort,
     opts: &RealtimeOptions,
+    sink: &mut dyn StepSink,
     progress: &mut dyn FnMut(u64),
 ) -> Result<RealtimeReport, String> {
     let n = world.len();
@@ -103,6 +106,7 @@ pub fn run_realtime(
                     interval.record_span(prev, c.sent_ns);
                 }
                 last_sent[i] = Some(c.sent_ns);
+                sink.command(&c, t);
                 held[i] = Some((Vec2::from(c.accel), t));
                 r.commands += 1;
             }
@@ -123,6 +127,8 @@ pub fn run_realtime(
             world.step(&accels);
             let h = header(world, world.step_index(), opts.config_hash, false);
             port.publish_frame(&h, layout.words(), &mut |w| layout.write(&world.view(), w))?;
+            sink.frame(&h, &world.view())?;
+            sink.end_step(port)?;
             work.record_ns(began.elapsed().as_nanos() as u64);
             r.ticks = tick + 1;
             progress(tick + 1);

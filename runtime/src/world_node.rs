@@ -5,6 +5,7 @@
 use crate::clock::monotonic_ns;
 use crate::latency::StepLatency;
 use crate::msg::{Command, FrameHeader, FrameLayout, MSG_VERSION};
+use crate::record::StepSink;
 use crate::transport::WorldPort;
 use murmur_world::{Vec2, World};
 use std::time::{Duration, Instant};
@@ -90,7 +91,7 @@ pub fn wait_for_agents(
 }
 
 /// The header of a frame of `world`'s current state.
-pub(crate) fn header(world: &World, step: u64, config_hash: u32, shutdown: bool) -> FrameHeader {
+pub fn header(world: &World, step: u64, config_hash: u32, shutdown: bool) -> FrameHeader {
     FrameHeader {
         version: MSG_VERSION,
         n_robots: world.len() as u32,
@@ -104,11 +105,13 @@ pub(crate) fn header(world: &World, step: u64, config_hash: u32, shutdown: bool)
 }
 
 /// Run `opts.steps` lock-step steps of `world` with the agents behind `port`.
-/// `progress` is called after every step.
+/// `sink` sees every step (a recording, or [`crate::record::NoRecord`]); `progress` is
+/// called after every step.
 pub fn run_lockstep(
     world: &mut World,
     port: &mut dyn WorldPort,
     opts: &LockstepOptions,
+    sink: &mut dyn StepSink,
     progress: &mut dyn FnMut(u64),
 ) -> Result<LockstepReport, String> {
     let n = world.len();
@@ -128,6 +131,7 @@ pub fn run_lockstep(
             port.publish_frame(&h, layout.words(), &mut |words| {
                 layout.write(&world.view(), words)
             })?;
+            sink.frame(&h, &world.view())?;
             got.iter_mut().for_each(|g| *g = None);
             let expected = failed.iter().filter(|f| !**f).count();
             let mut count = 0;
@@ -151,6 +155,7 @@ pub fn run_lockstep(
                     }
                     frame_stamp = c.frame_stamp_ns;
                     last = now;
+                    sink.command(&c, now);
                     got[i] = Some(c);
                     count += 1;
                 }
@@ -188,6 +193,7 @@ pub fn run_lockstep(
             if k >= opts.warmup_steps && count > 0 {
                 report.latency.step.record_span(frame_stamp, last);
             }
+            sink.end_step(port)?;
             for (i, (a, c)) in accels.iter_mut().zip(&got).enumerate() {
                 *a = match c {
                     Some(c) => Vec2::from(c.accel),
