@@ -3,6 +3,7 @@
 mod bench;
 mod eval;
 mod plot;
+mod render;
 mod replay;
 mod run;
 mod swarm;
@@ -41,6 +42,8 @@ enum Command {
     Bench(bench::BenchCommand),
     /// Check a recording (`--record FILE`) against the policies, or summarize its latency.
     Replay(replay::ReplayArgs),
+    /// Draw a recording: obstacles, trajectories, collisions, target path (PNG or SVG).
+    Render(render::RenderArgs),
 }
 
 fn main() -> ExitCode {
@@ -75,6 +78,7 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Replay(args) => replay::run(args),
+        Command::Render(args) => render::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

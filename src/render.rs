@@ -1,0 +1,306 @@
+//! `murmur render RECORDING --out FILE.png|svg`: one picture of a recorded run, like the
+//! paper's "cluster crossing" figure: the obstacles (rebuilt from the recorded scenario and
+//! seed), every robot's trajectory in its own colour with its start (hollow) and end (filled)
+//! position, the onset of each robot's first collision (red cross) and failure (black
+//! square), and each flock's target path (black line).
+
+use crate::plot::{register_font, FAMILY};
+use crate::replay;
+use anyhow::{anyhow, bail, Result};
+use clap::Args;
+use murmur_world::observation::{STATUS_COLLIDED, STATUS_FAILED};
+use murmur_world::obstacle::Boundary;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::path::{Path, PathBuf};
+
+#[derive(Args, Debug)]
+pub struct RenderArgs {
+    /// A recording written with `--record` (MCAP).
+    pub file: PathBuf,
+    /// The picture to write: `.png` or `.svg`.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Width of the picture in pixels.
+    #[arg(long, default_value_t = 1400)]
+    pub width: u32,
+}
+
+/// What the picture shows, in metres.
+struct Scene {
+    title: String,
+    obstacles: Vec<Vec<(f64, f64)>>,
+    walls: Vec<[(f64, f64); 2]>,
+    /// Per robot, its positions step by step.
+    paths: Vec<Vec<(f64, f64)>>,
+    /// Per flock, its target's positions step by step.
+    targets: Vec<Vec<(f64, f64)>>,
+    collisions: Vec<(f64, f64)>,
+    failures: Vec<(f64, f64)>,
+}
+
+impl Scene {
+    fn bounds(&self) -> (f64, f64, f64, f64) {
+        let pts = self
+            .paths
+            .iter()
+            .chain(&self.targets)
+            .chain(&self.obstacles)
+            .flatten()
+            .chain(self.walls.iter().flatten());
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        for &(x, y) in pts.filter(|(x, y)| x.is_finite() && y.is_finite()) {
+            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+        }
+        if x0 > x1 {
+            return (-1.0, 1.0, -1.0, 1.0);
+        }
+        let pad = 0.5 + 0.03 * (x1 - x0).max(y1 - y0);
+        (x0 - pad, x1 + pad, y0 - pad, y1 + pad)
+    }
+}
+
+pub fn run(args: RenderArgs) -> Result<()> {
+    let ext = args
+        .out
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    if !matches!(ext.as_deref(), Some("png" | "svg")) {
+        bail!(
+            "--out {}: the picture must end in .png or .svg",
+            args.out.display()
+        );
+    }
+    if !(200..=8000).contains(&args.width) {
+        bail!("--width must be in 200..=8000 pixels, got {}", args.width);
+    }
+    let scene = load(&args.file)?;
+    let (x0, x1, y0, y1) = scene.bounds();
+    // Equal scales on both axes: the height follows from the data's aspect ratio.
+    let plot_w = args.width.saturating_sub(110) as f64;
+    let h = ((plot_w * (y1 - y0) / (x1 - x0)) as u32 + 120).clamp(300, 3 * args.width);
+    let size = (args.width, h);
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| {
+            anyhow!(
+                "--out {}: cannot create {}: {e}",
+                args.out.display(),
+                dir.display()
+            )
+        })?;
+    }
+    register_font();
+    if ext.as_deref() == Some("png") {
+        draw(
+            BitMapBackend::new(&args.out, size).into_drawing_area(),
+            &scene,
+            &args.out,
+        )
+    } else {
+        draw(
+            SVGBackend::new(&args.out, size).into_drawing_area(),
+            &scene,
+            &args.out,
+        )
+    }?;
+    eprintln!(
+        "rendered {} ({} robots, {} steps) to {}",
+        args.file.display(),
+        scene.paths.len(),
+        scene.paths.first().map_or(0, |p| p.len()),
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Read the recording and rebuild its scene.
+fn load(file: &Path) -> Result<Scene> {
+    let (mut reader, args, scenario) = replay::open(file)?;
+    let world = scenario.build(args.seed)?;
+    let n = reader.meta().robots;
+    let mut obstacles: Vec<Vec<(f64, f64)>> = Vec::new();
+    for o in &world.scene().obstacles {
+        obstacles.push(match &o.boundary {
+            Boundary::Circle { center, radius } => (0..48)
+                .map(|k| {
+                    let t = k as f64 / 48.0 * std::f64::consts::TAU;
+                    (
+                        center.x as f64 + *radius as f64 * t.cos(),
+                        center.y as f64 + *radius as f64 * t.sin(),
+                    )
+                })
+                .collect(),
+            Boundary::Polygon { vertices, .. } => {
+                vertices.iter().map(|v| (v.x as f64, v.y as f64)).collect()
+            }
+        });
+    }
+    let walls = world
+        .scene()
+        .walls
+        .iter()
+        .map(|[a, b]| [(a.x as f64, a.y as f64), (b.x as f64, b.y as f64)])
+        .collect();
+    let mut scene = Scene {
+        title: String::new(),
+        obstacles,
+        walls,
+        paths: vec![Vec::new(); n],
+        targets: vec![Vec::new(); world.num_flocks()],
+        collisions: Vec::new(),
+        failures: Vec::new(),
+    };
+    let mut prev_status = vec![0u8; n];
+    let mut first_step = None;
+    while let Some(s) = reader.next_step() {
+        first_step.get_or_insert(s.header.step);
+        let v = s.view();
+        for (i, prev) in prev_status.iter_mut().enumerate().take(v.p.len()) {
+            let p = (v.p[i].x as f64, v.p[i].y as f64);
+            scene.paths[i].push(p);
+            let onset = |bit: u8| v.status[i] & bit != 0 && *prev & bit == 0;
+            if onset(STATUS_COLLIDED) {
+                scene.collisions.push(p);
+            }
+            if onset(STATUS_FAILED) {
+                scene.failures.push(p);
+            }
+            *prev = v.status[i];
+        }
+        for (f, t) in v.targets.iter().enumerate().take(scene.targets.len()) {
+            scene.targets[f].push((t.p.x as f64, t.p.y as f64));
+        }
+    }
+    if reader.steps() == 0 {
+        bail!("{}", reader.ending_message());
+    }
+    if let Some(murmur_runtime::record::Ending::Corrupt { .. }) = reader.ending() {
+        eprintln!(
+            "murmur: warning: {} (drawing the steps before it)",
+            reader.ending_message()
+        );
+    }
+    let m = reader.meta();
+    scene.title = format!(
+        "{} — {} robots, policy {}, seed {}, steps {}–{} ({}), {} collided",
+        m.scenario.scenario,
+        n,
+        m.scenario.policy,
+        m.scenario.seed,
+        first_step.unwrap_or(0),
+        reader.last_step().unwrap_or(0),
+        replay::how(&m.mode, &m.transport),
+        scene.collisions.len()
+    );
+    Ok(scene)
+}
+
+fn robot_colour(i: usize, n: usize) -> HSLColor {
+    HSLColor(0.9 * i as f64 / n.max(1) as f64, 0.8, 0.42)
+}
+
+fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, s: &Scene, out: &Path) -> Result<()> {
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("render {}: {e}", out.display());
+    root.fill(&WHITE).map_err(err)?;
+    let (x0, x1, y0, y1) = s.bounds();
+    let mut chart = ChartBuilder::on(&root)
+        .caption(&s.title, (FAMILY, 20))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(55)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .light_line_style(RGBColor(240, 240, 240))
+        .x_desc("x (m)")
+        .y_desc("y (m)")
+        .label_style((FAMILY, 14))
+        .draw()
+        .map_err(err)?;
+    let grey = RGBColor(150, 150, 150);
+    chart
+        .draw_series(
+            s.obstacles
+                .iter()
+                .map(|o| Polygon::new(o.clone(), grey.mix(0.6).filled())),
+        )
+        .map_err(err)?;
+    chart
+        .draw_series(
+            s.walls
+                .iter()
+                .map(|w| PathElement::new(w.to_vec(), BLACK.stroke_width(3))),
+        )
+        .map_err(err)?;
+    let n = s.paths.len();
+    for (i, p) in s.paths.iter().enumerate() {
+        chart
+            .draw_series(LineSeries::new(
+                p.iter().copied(),
+                robot_colour(i, n).stroke_width(2),
+            ))
+            .map_err(err)?;
+    }
+    for (f, t) in s.targets.iter().enumerate() {
+        let series = chart
+            .draw_series(LineSeries::new(t.iter().copied(), BLACK.stroke_width(2)))
+            .map_err(err)?;
+        if f == 0 {
+            series.label("target path").legend(|(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2))
+            });
+        }
+    }
+    let ends = |first: bool| {
+        s.paths.iter().enumerate().filter_map(move |(i, p)| {
+            let q = if first { p.first() } else { p.last() }?;
+            let c = robot_colour(i, n);
+            Some(if first {
+                Circle::new(*q, 5, c.stroke_width(2))
+            } else {
+                Circle::new(*q, 5, c.filled())
+            })
+        })
+    };
+    chart
+        .draw_series(ends(true))
+        .map_err(err)?
+        .label("start")
+        .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK.stroke_width(2)));
+    chart
+        .draw_series(ends(false))
+        .map_err(err)?
+        .label("end")
+        .legend(|(x, y)| Circle::new((x + 10, y), 5, BLACK.filled()));
+    chart
+        .draw_series(
+            s.collisions
+                .iter()
+                .map(|&p| Cross::new(p, 7, RED.stroke_width(3))),
+        )
+        .map_err(err)?
+        .label("collision")
+        .legend(|(x, y)| Cross::new((x + 10, y), 7, RED.stroke_width(3)));
+    if !s.failures.is_empty() {
+        chart
+            .draw_series(
+                s.failures.iter().map(|&p| {
+                    EmptyElement::at(p) + Rectangle::new([(-6, -6), (6, 6)], BLACK.filled())
+                }),
+            )
+            .map_err(err)?
+            .label("agent failed")
+            .legend(|(x, y)| Rectangle::new([(x + 4, y - 6), (x + 16, y + 6)], BLACK.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font((FAMILY, 15))
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)
+}
