@@ -1,0 +1,400 @@
+//! Recording, replay and render as a user runs them: `--record` on run and launch,
+//! `murmur replay --verify | --stats`, `murmur render`, and recordings that were cut short or
+//! damaged. Small swarms, a few dozen steps; every test removes its files and its processes
+//! (by pid) even when it fails.
+
+mod common;
+use common::{fails_with, json, murmur};
+use murmur_runtime::record::{Ending, RecordingReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A test's own directory and run id; removes both (files, shared memory, sockets) and
+/// kills the processes it started, by pid, when dropped.
+struct Scratch {
+    dir: PathBuf,
+    run: String,
+    children: Vec<Child>,
+}
+
+impl Scratch {
+    fn new(tag: &str) -> Self {
+        let run = format!("r{}-{tag}", std::process::id());
+        let dir = std::env::temp_dir().join(format!("murmur-record-{run}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        Scratch {
+            dir,
+            run,
+            children: Vec::new(),
+        }
+    }
+    fn file(&self, name: &str) -> String {
+        self.dir.join(name).to_string_lossy().into_owned()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        for c in &mut self.children {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        murmur_runtime::transport::ipc::cleanup(&self.run);
+        murmur_runtime::transport::uds::cleanup(&self.run);
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+const SMALL: [&str; 8] = [
+    "--robots",
+    "8",
+    "--obstacles",
+    "6",
+    "--steps",
+    "40",
+    "--seed",
+    "4",
+];
+
+fn with<'a>(head: &[&'a str], tail: &[&'a str]) -> Vec<&'a str> {
+    head.iter().chain(tail).copied().collect()
+}
+
+/// `replay --verify --json` of a recording that must verify.
+fn verified(file: &str) -> serde_json::Value {
+    let v = json(&["replay", file, "--verify", "--json"]);
+    assert_eq!(v["ok"], true, "{v}");
+    assert_eq!(v["mismatches"], 0, "{v}");
+    v
+}
+
+#[test]
+fn run_record_replays_bit_for_bit_and_has_no_transport_stamps() {
+    let s = Scratch::new("run");
+    let f = s.file("run.mcap");
+    let run = json(&with(&["run", "--json", "--record", &f], &SMALL));
+    let v = verified(&f);
+    assert_eq!(v["steps_checked"], 40);
+    assert_eq!(v["decisions_checked"], 320);
+    assert_eq!(v["ending"], "complete");
+    assert_eq!(v["mode"], "run");
+    assert_eq!(v["skipped"], serde_json::json!([]));
+    // The text form says so too.
+    let out = murmur(&["replay", &f, "--verify"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("reproduced bit for bit"), "{text}");
+    // Recording changes nothing: the same trajectory as without.
+    let plain = json(&with(&["run", "--json"], &SMALL));
+    assert_eq!(run["trajectory_hash"], plain["trajectory_hash"]);
+    let st = json(&["replay", &f, "--stats", "--json"]);
+    assert_eq!(st["steps"], 40);
+    assert_eq!(st["commands"], 320);
+    assert!(st["latency_us"].is_null(), "{st}");
+    assert!(
+        st["note"].as_str().unwrap().contains("no transport"),
+        "{st}"
+    );
+    assert!(st["bytes_per_step"].as_f64().unwrap() > 1000.0, "{st}");
+}
+
+#[test]
+fn launch_record_replays_bit_for_bit_on_every_transport() {
+    let reference = json(&with(&["run", "--json"], &SMALL))["trajectory_hash"].clone();
+    for transport in ["iceoryx2", "uds", "threads"] {
+        let s = Scratch::new(&format!("launch-{transport}"));
+        let f = s.file("launch.mcap");
+        let args = [
+            "launch",
+            "--json",
+            "--transport",
+            transport,
+            "--run",
+            &s.run,
+            "--record",
+            &f,
+        ];
+        let r = json(&with(&args, &SMALL));
+        assert_eq!(r["trajectory_hash"], reference, "{transport}");
+        let v = verified(&f);
+        assert_eq!(v["steps_checked"], 40, "{transport}");
+        assert_eq!(v["decisions_checked"], 320, "{transport}");
+        assert_eq!(v["transport"], transport);
+        let st = json(&["replay", &f, "--stats", "--json"]);
+        let lat = &st["latency_us"];
+        for stage in ["to_agent", "decide", "to_world", "step"] {
+            assert!(
+                lat[stage]["p50"].as_f64().is_some_and(|x| x > 0.0),
+                "{transport} {stage}: {st}"
+            );
+        }
+        assert_eq!(lat["step"]["count"], 40, "{transport}");
+        assert_eq!(lat["decide"]["count"], 320, "{transport}");
+        // The text form prints the stage table.
+        let out = murmur(&["replay", &f, "--stats"]);
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.contains("to_world") && text.contains("p99"), "{text}");
+    }
+}
+
+#[test]
+fn killed_agents_are_recorded_and_skipped_from_their_failure_on() {
+    let s = Scratch::new("kill");
+    let f = s.file("kill.mcap");
+    let args = [
+        "launch",
+        "--json",
+        "--run",
+        &s.run,
+        "--record",
+        &f,
+        "--kill-agents",
+        "2,5",
+        "--kill-at-step",
+        "20",
+        "--agent-timeout",
+        "0.5",
+    ];
+    let r = json(&with(&args, &SMALL));
+    assert_eq!(r["steps"], 40);
+    let v = verified(&f);
+    assert_eq!(v["steps_checked"], 40, "{v}");
+    assert_eq!(v["ending"], "complete");
+    assert_eq!(
+        v["skipped"],
+        serde_json::json!([
+            {"robot": 2, "step": 20, "reason": "no command"},
+            {"robot": 5, "step": 20, "reason": "no command"}
+        ]),
+        "{v}"
+    );
+    // 6 robots for all 40 steps, 2 more for the first 20.
+    assert_eq!(v["decisions_checked"], 6 * 40 + 2 * 20, "{v}");
+    let out = murmur(&["replay", &f, "--verify"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("robot 2 from step 20 (no command)"), "{text}");
+}
+
+#[test]
+fn cut_or_damaged_recordings_name_their_last_good_step() {
+    let s = Scratch::new("damage");
+    let f = s.file("good.mcap");
+    json(&with(&["run", "--json", "--record", &f], &SMALL));
+    let bytes = std::fs::read(&f).unwrap();
+    // Where step 10's chunk starts: read the good file.
+    let mut r = RecordingReader::open(Path::new(&f)).unwrap();
+    let mut n = 0;
+    while r.next_step().is_some() {
+        n += 1;
+    }
+    assert_eq!((n, r.ending()), (40, Some(&Ending::Complete)));
+
+    // Cut in the middle of the file: verify what is there, warn where it ends.
+    let cut = s.file("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let out = murmur(&["replay", &cut, "--verify", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let last = v["last_step"].as_u64().unwrap();
+    assert!((10..39).contains(&last), "{v}");
+    assert_eq!(v["steps_checked"], last + 1);
+    assert_eq!(v["ok"], true);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("warning")
+            && err.contains("cut.mcap")
+            && err.contains(&format!("step {last} is the last complete step")),
+        "{err}"
+    );
+
+    // A flipped byte in the middle of the file: an error naming the last good step.
+    let bad = s.file("bad.mcap");
+    let mut b = bytes.clone();
+    let mid = b.len() / 2;
+    b[mid] ^= 0x55;
+    std::fs::write(&bad, &b).unwrap();
+    let out = murmur(&["replay", &bad, "--verify"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("bad.mcap")
+            && err.contains("corrupt")
+            && err.contains("is the last complete step"),
+        "{err}"
+    );
+    fails_with(&["replay", &bad, "--stats"], "is the last complete step");
+
+    // Not a recording at all.
+    fails_with(
+        &["replay", &s.file("missing.mcap"), "--verify"],
+        "missing.mcap: cannot open",
+    );
+    let text = s.file("text.mcap");
+    std::fs::write(&text, "hello").unwrap();
+    fails_with(&["replay", &text, "--stats"], "not an MCAP file");
+    fails_with(
+        &["render", &text, "--out", &s.file("x.png")],
+        "not an MCAP file",
+    );
+    let out = murmur(&["replay", &f]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("<--verify|--stats>"));
+}
+
+#[test]
+fn render_draws_a_recording_as_png_and_svg() {
+    let s = Scratch::new("render");
+    let f = s.file("r.mcap");
+    json(&[
+        "run",
+        "--json",
+        "--record",
+        &f,
+        "--robots",
+        "6",
+        "--obstacles",
+        "5",
+        "--steps",
+        "30",
+    ]);
+    let png_path = s.file("r.png");
+    let out = murmur(&["render", &f, "--out", &png_path]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let decoder = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(&png_path).unwrap(),
+    ));
+    let mut reader = decoder.read_info().expect("a PNG");
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).expect("PNG pixels");
+    assert_eq!(info.width, 1400);
+    assert!(info.height >= 300);
+    // Not a blank page: trajectories and obstacles are drawn.
+    assert!(buf.iter().filter(|&&b| b != 255).count() > 10_000);
+    let svg_path = s.file("sub/r.svg");
+    let out = murmur(&["render", &f, "--out", &svg_path, "--width", "800"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let svg = std::fs::read_to_string(&svg_path).unwrap();
+    assert!(
+        svg.starts_with("<svg") && svg.len() > 5000,
+        "{}",
+        &svg[..100.min(svg.len())]
+    );
+    assert!(svg.contains("target path") && svg.contains("collision"));
+    fails_with(&["render", &f, "--out", &s.file("r.jpg")], ".png or .svg");
+}
+
+/// `murmur world` and its agents started by hand, so the test holds every pid.
+fn spawn(s: &mut Scratch, args: &[&str]) {
+    let c = Command::new(env!("CARGO_BIN_EXE_murmur"))
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("murmur starts");
+    s.children.push(c);
+}
+
+#[test]
+fn a_world_killed_with_sigkill_leaves_a_recording_readable_to_its_last_complete_step() {
+    let mut s = Scratch::new("sigkill");
+    let f = s.file("killed.mcap");
+    let run = s.run.clone();
+    let flags = [
+        "--run",
+        &run,
+        "--robots",
+        "6",
+        "--obstacles",
+        "4",
+        "--steps",
+        "100000",
+        "--seed",
+        "2",
+    ];
+    spawn(
+        &mut s,
+        &with(&["world", "--agent-timeout", "60", "--record", &f], &flags),
+    );
+    for i in 0..6 {
+        let id = i.to_string();
+        spawn(
+            &mut s,
+            &with(&["agent", "--id", &id, "--frame-timeout", "10"], &flags),
+        );
+    }
+    // Let it record 30 steps or more, then freeze agent 0 so the world waits inside a step,
+    // and kill the world there.
+    let until = Instant::now() + Duration::from_secs(60);
+    let steps_in = |f: &str| {
+        RecordingReader::open(Path::new(f)).map_or(0, |mut r| {
+            let mut n = 0;
+            while n < 30 && r.next_step().is_some() {
+                n += 1;
+            }
+            n
+        })
+    };
+    while steps_in(&f) < 30 {
+        assert!(Instant::now() < until, "the world never recorded 30 steps");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let agent0 = s.children[1].id().to_string();
+    assert!(Command::new("kill")
+        .args(["-STOP", &agent0])
+        .status()
+        .unwrap()
+        .success());
+    std::thread::sleep(Duration::from_millis(300));
+    s.children[0].kill().unwrap(); // SIGKILL
+    s.children[0].wait().unwrap();
+    let _ = Command::new("kill").args(["-CONT", &agent0]).status();
+
+    let mut r = RecordingReader::open(Path::new(&f)).unwrap();
+    let mut n = 0u64;
+    while let Some(step) = r.next_step() {
+        assert_eq!(step.header.step, n);
+        n += 1;
+    }
+    assert!(n >= 30, "{}", r.ending_message());
+    assert_eq!(r.last_step(), Some(n - 1));
+    assert!(
+        matches!(
+            r.ending(),
+            Some(Ending::Unfinished { .. } | Ending::Truncated { .. })
+        ),
+        "{}",
+        r.ending_message()
+    );
+    // Every complete step verifies; the end is a warning that names the last one.
+    let out = murmur(&["replay", &f, "--verify", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["ok"], true, "{v}");
+    assert_eq!(v["steps_checked"], n, "{v}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("step {} is the last complete step", n - 1)),
+        "{err}"
+    );
+}
