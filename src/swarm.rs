@@ -479,6 +479,11 @@ fn launch_report_with(a: &SwarmArgs, run: Option<String>, faults: &Faults) -> Re
     let scenario = a.scenario.scenario()?;
     murmur_policies::make(&a.scenario.policy, &scenario.params)
         .map_err(|e| anyhow!("--policy: {e}"))?;
+    if let Some(p) = &a.record {
+        // Fail here, in one line, rather than in the world process after the agents started.
+        std::fs::File::create(p)
+            .with_context(|| format!("--record {}: cannot create", p.display()))?;
+    }
     if a.transport == TransportKind::Threads {
         return launch_threads(a, &scenario);
     }

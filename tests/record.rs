@@ -244,6 +244,13 @@ fn cut_or_damaged_recordings_name_their_last_good_step() {
         &["render", &text, "--out", &s.file("x.png")],
         "not an MCAP file",
     );
+    let nowhere = s.file("no/such/dir/x.mcap");
+    for cmd in ["run", "launch"] {
+        fails_with(
+            &[cmd, "--robots", "4", "--steps", "5", "--record", &nowhere],
+            "cannot create",
+        );
+    }
     let out = murmur(&["replay", &f]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("<--verify|--stats>"));

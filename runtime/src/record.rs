@@ -223,7 +223,6 @@ pub struct Recorder {
     has_frame: bool,
     commands: Vec<(Command, u64)>,
     dists: Vec<(DistMsg, u64)>,
-    scratch: Vec<u8>,
     steps: u64,
     last_step: Option<u64>,
     error: Option<String>,
@@ -319,7 +318,6 @@ impl Recorder {
             has_frame: false,
             commands: Vec::new(),
             dists: Vec::new(),
-            scratch: Vec::new(),
             steps: 0,
             last_step: None,
             error: None,
@@ -445,8 +443,6 @@ impl Recorder {
             .map_err(err("write command"))?;
         }
         for (d, at) in &self.dists {
-            self.scratch.clear();
-            self.scratch.extend_from_slice(bytemuck::bytes_of(d));
             w.write_to_known_channel(
                 &MessageHeader {
                     channel_id: self.ch.dist,
@@ -454,7 +450,7 @@ impl Recorder {
                     log_time: *at,
                     publish_time: if d.stamp_ns != 0 { d.stamp_ns } else { *at },
                 },
-                &self.scratch,
+                bytemuck::bytes_of(d),
             )
             .map_err(err("write distribution"))?;
         }
