@@ -2,7 +2,7 @@
 //! paper's "cluster crossing" figure: the obstacles (rebuilt from the recorded scenario and
 //! seed), every robot's trajectory in its own colour with its start (hollow) and end (filled)
 //! position, the onset of each robot's first collision (red cross) and failure (black
-//! square), and each flock's target path (black line).
+//! square), each flock's target path (black line) and the arena walls (grey).
 
 use crate::plot::{register_font, FAMILY};
 use crate::replay;
@@ -227,13 +227,15 @@ fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, s: &Scene, out: &Path)
                 .map(|o| Polygon::new(o.clone(), grey.mix(0.6).filled())),
         )
         .map_err(err)?;
-    chart
-        .draw_series(
-            s.walls
-                .iter()
-                .map(|w| PathElement::new(w.to_vec(), BLACK.stroke_width(3))),
-        )
+    let wall = RGBColor(110, 110, 110).stroke_width(5);
+    let walls = chart
+        .draw_series(s.walls.iter().map(|w| PathElement::new(w.to_vec(), wall)))
         .map_err(err)?;
+    if !s.walls.is_empty() {
+        walls
+            .label("arena wall")
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], wall));
+    }
     let n = s.paths.len();
     for (i, p) in s.paths.iter().enumerate() {
         chart
