@@ -5,7 +5,7 @@
 
 mod common;
 use common::{fails_with, json, murmur};
-use murmur_runtime::record::{Ending, RecordingReader};
+use murmur_runtime::record::{Ending, Recorder, RecordingReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -254,6 +254,49 @@ fn cut_or_damaged_recordings_name_their_last_good_step() {
     let out = murmur(&["replay", &f]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("<--verify|--stats>"));
+}
+
+#[test]
+fn a_decision_that_differs_from_the_re_run_fails_verify_naming_robot_and_step() {
+    let s = Scratch::new("tamper");
+    let good = s.file("good.mcap");
+    json(&with(&["run", "--json", "--record", &good], &SMALL));
+    // Copy it through the runtime's own writer, with robot 3's command at step 7 nudged by
+    // one bit: the file is sound (CRCs and all), the decision is not the policy's.
+    let bad = s.file("tampered.mcap");
+    let mut r = RecordingReader::open(Path::new(&good)).unwrap();
+    let mut w = Recorder::create(Path::new(&bad), r.meta()).unwrap();
+    while let Some(step) = r.next_step() {
+        let view = step.view();
+        w.frame(&step.header, &view);
+        for c in &step.commands {
+            let mut m = c.msg;
+            if m.step == 7 && m.robot == 3 {
+                m.accel[0] = f32::from_bits(m.accel[0].to_bits() ^ 1);
+            }
+            w.command(&m, c.log_time);
+        }
+        for d in &step.dists {
+            w.dist(&d.msg, d.log_time);
+        }
+        w.end_step().unwrap();
+    }
+    w.finish().unwrap();
+    let out = murmur(&["replay", &bad, "--verify", "--json"]);
+    assert!(!out.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["ok"], false);
+    assert_eq!(v["first_mismatch"]["robot"], 3, "{v}");
+    assert_eq!(v["first_mismatch"]["step"], 7, "{v}");
+    assert_eq!(v["steps_checked"], 40, "{v}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("tampered.mcap")
+            && err.contains("robot 3 at step 7")
+            && err.contains("acceleration"),
+        "{err}"
+    );
 }
 
 #[test]
