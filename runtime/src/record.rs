@@ -17,12 +17,14 @@
 //! `runtime/include/murmur_msgs.h` declares it. Message times: a command's `log_time` is when the
 //! world took it and its `publish_time` its `sent_ns`; a frame's both are its `stamp_ns`; a
 //! distribution's `publish_time` is its `stamp_ns` and `log_time` when the world read it (all
-//! CLOCK_MONOTONIC ns). A step's chunk holds exactly one frame message.
+//! CLOCK_MONOTONIC ns). A step's chunk holds exactly one frame message. The transport stamps
+//! its own copy of a frame as it sends it; the recording takes that stamp from the commands,
+//! which echo it (lock-step), or else the time just after the send (real time, in-process).
 //!
 //! # Crash safety
 //!
 //! The first chunk (schemas, channels, metadata) and then every step's chunk are written to the
-//! file with one `write` each as soon as they are complete (no fsync: the data survives the
+//! file with one `write_all` each as soon as they are complete (no fsync: the data survives the
 //! process, not the machine). A complete file ends with the usual MCAP summary and footer, so
 //! indexed readers work; a file whose writer was killed has no summary, and
 //! [`RecordingReader`] reads it linearly, record by record, checking each chunk's CRC, and says
