@@ -4,6 +4,8 @@ mod bench;
 mod eval;
 mod eval_faults;
 mod plot;
+mod render;
+mod replay;
 mod run;
 mod swarm;
 mod train;
@@ -39,6 +41,10 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Check a recording (`--record FILE`) against the policies, or summarize its latency.
+    Replay(replay::ReplayArgs),
+    /// Draw a recording: obstacles, trajectories, collisions, target path (PNG or SVG).
+    Render(render::RenderArgs),
 }
 
 fn main() -> ExitCode {
@@ -72,6 +78,8 @@ fn main() -> ExitCode {
         Command::Bench(cmd) => bench::bench(cmd),
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Replay(args) => replay::run(args),
+        Command::Render(args) => render::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -537,10 +537,20 @@ fn killed_agents_are_restarted_and_rejoin_and_sigint_ends_the_run_with_its_repor
     for transport in ["iceoryx2", "uds"] {
         let run = run_id(&format!("rejoin-{transport}"));
         let _guard = Guard(run.clone());
+        let rec = std::env::temp_dir().join(format!("{run}.mcap"));
+        struct Rm(std::path::PathBuf);
+        impl Drop for Rm {
+            fn drop(&mut self) {
+                let _ = std::fs::remove_file(&self.0);
+            }
+        }
+        let _rm = Rm(rec.clone());
         // A run far longer than the test: it ends by SIGINT once both robots rejoined.
         let (out, err) = interrupt_when(
             &[
                 "launch",
+                "--record",
+                rec.to_str().unwrap(),
                 "--json",
                 "--run",
                 &run,
@@ -585,6 +595,18 @@ fn killed_agents_are_restarted_and_rejoin_and_sigint_ends_the_run_with_its_repor
             "{transport}: {v}"
         );
         assert!(err.contains("interrupted"), "{transport}: {err}");
+        // The recording holds every step up to the interruption, and every decision in it —
+        // before the crash, and of the neighbours of the restarted agents after it — is
+        // reproduced by re-running the policy.
+        let out = murmur(&["replay", rec.to_str().unwrap(), "--verify", "--json"]);
+        assert!(
+            out.status.success(),
+            "{transport}: {}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(r["steps_checked"], steps, "{transport}: {r}");
         assert!(
             processes_of(&run).is_empty(),
             "{transport}: left {:?}",

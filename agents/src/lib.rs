@@ -12,7 +12,7 @@ use murmur_runtime::msg::{Command, DistMsg, FrameLayout, MSG_VERSION};
 use murmur_runtime::world_node::hello;
 use murmur_runtime::AgentPort;
 use murmur_world::action::{self, ActionDist};
-use murmur_world::observation::{is_neighbor, neighbors_into};
+use murmur_world::observation::{is_neighbor, neighbors_into, STATUS_FAILED};
 use murmur_world::{FaultSpec, FaultStream, Observation, WorldParams};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -138,6 +138,8 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     // The last command and distribution (a lost lock-step cycle repeats them).
     let mut last_accel = murmur_world::Vec2::ZERO;
     let mut last_dist: ActionDist = action::uniform();
+    // Which robots the last two frames marked failed.
+    let (mut failed_before, mut failed_now): (Vec<bool>, Vec<bool>) = (Vec::new(), Vec::new());
     loop {
         if let (Some(period), false) = (opts.realtime_period, first) {
             // The agent's own 10 Hz clock; a late tick is taken at once, not made up.
@@ -202,6 +204,9 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             neighbors_into(&view, None, i, opts.params.open.d_in, &mut nbrs);
             obs.build(&view, i, &nbrs);
             push_peers(&view, i, &opts.params, &mut peers);
+            std::mem::swap(&mut failed_before, &mut failed_now);
+            failed_now.clear();
+            failed_now.extend(view.status.iter().map(|s| s & STATUS_FAILED != 0));
         })?;
         if !got && first && waited < opts.frame_timeout {
             waited += timeout;
@@ -273,9 +278,13 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         // real time, their newest.
         dists.clear();
         for nb in &obs.neighbors {
+            // Lock-step: a robot that was failed at the last frame has no distribution of that
+            // step (its restarted agent may have published one, late, that the world never
+            // waited for): uniform, as the recording says.
+            let was_failed = failed_before.get(nb.id as usize).copied().unwrap_or(false);
             let d = if opts.realtime_period.is_some() {
                 port.read_latest_dist(nb.id)?
-            } else if step == 0 {
+            } else if step == 0 || was_failed {
                 None
             } else {
                 port.read_dist(nb.id, step - 1)?
@@ -283,7 +292,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             match d {
                 Some(m) => dists.push(m.probs),
                 None => {
-                    if step > 0 {
+                    if step > 0 && !was_failed {
                         summary.missing_dists += 1;
                     }
                     dists.push(action::uniform());

@@ -163,6 +163,10 @@ pub struct IpcWorld {
     subscriber: Subscriber<Svc, Command, ()>,
     listener: Listener<Svc>,
     wait: Wait,
+    /// Recording only: every agent's distribution blackboard, opened on first use (or the
+    /// call count at which to try again after a failed open).
+    dist_readers: HashMap<u32, Result<DistReader, u64>>,
+    dist_calls: u64,
 }
 
 impl IpcWorld {
@@ -206,6 +210,8 @@ impl IpcWorld {
             subscriber,
             listener,
             wait,
+            dist_readers: HashMap::new(),
+            dist_calls: 0,
         })
     }
 }
@@ -266,6 +272,10 @@ impl WorldPort for IpcWorld {
     fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), String> {
         dead_agent_nodes(&self.run_id, out)
     }
+
+    fn read_dist(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+        self.read_dist_impl(robot, step)
+    }
 }
 
 /// Append the ids of run `run_id`'s agents whose node is dead, and remove their stale
@@ -290,6 +300,102 @@ pub fn dead_agent_nodes(run_id: &str, out: &mut Vec<u32>) -> Result<(), String> 
     })
     .map_err(|e| err("list nodes")(&e))?;
     Ok(())
+}
+
+impl IpcWorld {
+    /// Recording: robot `robot`'s distribution of `step` (None: its newest), from its
+    /// blackboard, following it to a newer generation when it restarts.
+    fn read_dist_impl(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+        self.dist_calls += 1;
+        let calls = self.dist_calls;
+        let entry = self.dist_readers.entry(robot).or_insert(Err(0));
+        if matches!(entry, Err(retry) if *retry <= calls) {
+            // A gone agent's service cannot be opened: try again after a while, not every step.
+            *entry = open_newest_dist_reader(&self._node, robot, 0).map_err(|_| calls + 64);
+        }
+        let Ok(r) = entry else {
+            return Ok(None);
+        };
+        let mut m = read_slots(&r.slots, step);
+        if m.is_none() {
+            probe_newer(&self._node, robot, r, step.is_none());
+            m = read_slots(&r.slots, step);
+        }
+        Ok(m)
+    }
+}
+
+/// The distribution of `step` (None: the newest) from a blackboard's two slots.
+fn read_slots(slots: &[EntryHandle<Svc, u32, DistMsg>; 2], step: Option<u64>) -> Option<DistMsg> {
+    match step {
+        Some(k) => {
+            let m = *slots[(k % 2) as usize].get();
+            (m.step == k && m.version != 0).then_some(m)
+        }
+        None => {
+            let (a, b) = (*slots[0].get(), *slots[1].get());
+            let newest = if a.step >= b.step { a } else { b };
+            (newest.version != 0).then_some(newest)
+        }
+    }
+}
+
+/// Open generation `generation` of agent `peer`'s distribution blackboard for reading.
+fn open_dist_reader(node: &Node<Svc>, peer: u32, generation: u32) -> Result<DistReader, String> {
+    let service = node
+        .service_builder(&dist_service(peer, generation)?)
+        .blackboard_opener::<u32>()
+        .open()
+        .map_err(|e| err(&format!("open agent {peer}'s distribution"))(&e))?;
+    let reader = service
+        .reader_builder()
+        .create()
+        .map_err(|e| err("distribution reader")(&e))?;
+    let slots = [
+        reader
+            .entry::<DistMsg>(&0)
+            .map_err(|e| err("distribution slot")(&e))?,
+        reader
+            .entry::<DistMsg>(&1)
+            .map_err(|e| err("distribution slot")(&e))?,
+    ];
+    Ok(DistReader {
+        _service: service,
+        _reader: reader,
+        slots,
+        generation,
+        last_used: 0,
+        probed: None,
+    })
+}
+
+/// The newest generation of `peer`'s distribution from `from` on.
+fn open_newest_dist_reader(node: &Node<Svc>, peer: u32, from: u32) -> Result<DistReader, String> {
+    let mut best = open_dist_reader(node, peer, from)?;
+    for g in from + 1..MAX_GENERATIONS {
+        match open_dist_reader(node, peer, g) {
+            Ok(r) => best = r,
+            Err(_) => break,
+        }
+    }
+    Ok(best)
+}
+
+/// `peer` looks stale (dead, or restarted under a newer generation): switch `r` to a newer
+/// generation if there is one. Lock-step readers look at every stale read (one failed open
+/// of a service that does not exist is cheap), so every reader of a restarted agent switches
+/// at the same step; real-time readers (`rate_limited`) look at most every
+/// [`GENERATION_PROBE`].
+fn probe_newer(node: &Node<Svc>, peer: u32, r: &mut DistReader, rate_limited: bool) {
+    if rate_limited && r.probed.is_some_and(|t| t.elapsed() < GENERATION_PROBE) {
+        return;
+    }
+    r.probed = Some(Instant::now());
+    if let Ok(mut newer) = open_newest_dist_reader(node, peer, r.generation + 1) {
+        tracing::info!(peer, generation = newer.generation, "neighbour restarted");
+        newer.last_used = r.last_used;
+        *r = newer;
+    }
 }
 
 /// One neighbour's distribution, opened once and kept while it stays useful.
@@ -411,63 +517,15 @@ impl IpcAgent {
         })
     }
 
-    /// Open `peer`'s distribution of generation `generation`.
-    fn open_generation(&self, peer: u32, generation: u32) -> Result<DistReader, String> {
-        let service = self
-            .node
-            .service_builder(&dist_service(peer, generation)?)
-            .blackboard_opener::<u32>()
-            .open()
-            .map_err(|e| err(&format!("open agent {peer}'s distribution"))(&e))?;
-        let reader = service
-            .reader_builder()
-            .create()
-            .map_err(|e| err("distribution reader")(&e))?;
-        let slots = [
-            reader
-                .entry::<DistMsg>(&0)
-                .map_err(|e| err("distribution slot")(&e))?,
-            reader
-                .entry::<DistMsg>(&1)
-                .map_err(|e| err("distribution slot")(&e))?,
-        ];
-        Ok(DistReader {
-            _service: service,
-            _reader: reader,
-            slots,
-            generation,
-            last_used: 0,
-            probed: None,
-        })
-    }
-
     /// The newest generation of `peer`'s distribution from `from` on.
     fn open_reader(&self, peer: u32, from: u32) -> Result<DistReader, String> {
-        let mut best = self.open_generation(peer, from)?;
-        for g in from + 1..MAX_GENERATIONS {
-            match self.open_generation(peer, g) {
-                Ok(r) => best = r,
-                Err(_) => break,
-            }
-        }
-        Ok(best)
+        open_newest_dist_reader(&self.node, peer, from)
     }
 
-    /// `peer` looks stale (dead, or restarted under a newer generation): at most every
-    /// [`GENERATION_PROBE`], switch to a newer generation if there is one.
-    fn probe_newer(&mut self, peer: u32) {
-        let Some(r) = self.readers.get_mut(&peer) else {
-            return;
-        };
-        if r.probed.is_some_and(|t| t.elapsed() < GENERATION_PROBE) {
-            return;
-        }
-        r.probed = Some(Instant::now());
-        let (g, used) = (r.generation, r.last_used);
-        if let Ok(mut newer) = self.open_reader(peer, g + 1) {
-            tracing::info!(peer, generation = newer.generation, "neighbour restarted");
-            newer.last_used = used;
-            self.readers.insert(peer, newer);
+    /// `peer` looks stale: look for a newer generation (rate-limited).
+    fn probe_newer(&mut self, peer: u32, rate_limited: bool) {
+        if let Some(r) = self.readers.get_mut(&peer) {
+            probe_newer(&self.node, peer, r, rate_limited);
         }
     }
 
@@ -548,34 +606,31 @@ impl AgentPort for IpcAgent {
         if self.ensure_reader(peer).is_err() {
             return Ok(None);
         }
-        let read = |r: &DistReader| *r.slots[(step % 2) as usize].get();
-        let mut m = read(self.readers.get(&peer).expect("ensured above"));
-        if m.step != step || m.version == 0 {
-            self.probe_newer(peer);
-            m = read(self.readers.get(&peer).expect("still there"));
+        let mut m = read_slots(
+            &self.readers.get(&peer).expect("ensured above").slots,
+            Some(step),
+        );
+        if m.is_none() {
+            self.probe_newer(peer, false);
+            m = read_slots(
+                &self.readers.get(&peer).expect("still there").slots,
+                Some(step),
+            );
         }
-        Ok((m.step == step && m.version != 0).then_some(m))
+        Ok(m)
     }
 
     fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
         if self.ensure_reader(peer).is_err() {
             return Ok(None);
         }
-        let newest = |r: &DistReader| {
-            let (a, b) = (*r.slots[0].get(), *r.slots[1].get());
-            if a.step >= b.step {
-                a
-            } else {
-                b
-            }
-        };
-        let mut m = newest(self.readers.get(&peer).expect("ensured above"));
+        let mut m = read_slots(&self.readers.get(&peer).expect("ensured above").slots, None);
         // Real time: a distribution older than 5 control periods of 10 Hz is stale.
-        if m.version == 0 || crate::clock::monotonic_ns().saturating_sub(m.stamp_ns) > 500_000_000 {
-            self.probe_newer(peer);
-            m = newest(self.readers.get(&peer).expect("still there"));
+        if m.is_none_or(|m| crate::clock::monotonic_ns().saturating_sub(m.stamp_ns) > 500_000_000) {
+            self.probe_newer(peer, true);
+            m = read_slots(&self.readers.get(&peer).expect("still there").slots, None);
         }
-        Ok((m.version != 0).then_some(m))
+        Ok(m)
     }
 
     fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), String> {
