@@ -650,4 +650,36 @@ fn realtime_agents_that_die_are_restarted_and_drive_again() {
         assert!(o["to_s"].as_f64().is_some(), "an outage never ended: {v}");
     }
     assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
+
+    // The same with a recording: complete, readable by --stats; --verify says why not.
+    let run = run_id("restart-realtime-rec");
+    let _guard = Guard(run.clone());
+    let rec = std::env::temp_dir().join(format!("{run}.mcap"));
+    let path = rec.to_str().unwrap();
+    let v = realtime(
+        &run,
+        &[
+            "--steps",
+            "10",
+            "--kill-agents",
+            "1",
+            "--kill-at-step",
+            "30",
+            "--record",
+            path,
+        ],
+    );
+    assert_eq!(v["restarts"].as_array().unwrap().len(), 1, "{v}");
+    let stats = murmur(&["replay", path, "--stats", "--json"]);
+    let verify = murmur(&["replay", path, "--verify"]);
+    let _ = std::fs::remove_file(&rec);
+    assert!(
+        stats.status.success(),
+        "{}",
+        String::from_utf8_lossy(&stats.stderr)
+    );
+    let st: serde_json::Value = serde_json::from_slice(&stats.stdout).unwrap();
+    assert_eq!(st["ending"], "complete", "{st}");
+    assert!(!verify.status.success());
+    assert!(String::from_utf8_lossy(&verify.stderr).contains("real-time"));
 }
