@@ -48,6 +48,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    murmur_runtime::supervise::default_sigpipe();
     // A bug must still end in one line, not a backtrace.
     std::panic::set_hook(Box::new(|info| {
         let msg = info

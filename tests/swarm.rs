@@ -12,9 +12,11 @@ fn murmur(args: &[&str]) -> Output {
         .expect("murmur runs")
 }
 
-/// A run id unique to this test process and call site.
+/// A run id unique to this test process and call site. The `-x` end keeps one id from being
+/// a prefix of another (`…-rt-x` is not inside `…-rt-stale-x`), so a test's clean-up, which
+/// matches command lines, never touches another test's run.
 fn run_id(tag: &str) -> String {
-    format!("t{}-{tag}", std::process::id())
+    format!("t{}-{tag}-x", std::process::id())
 }
 
 /// Processes whose command line mentions `run`.

@@ -21,6 +21,15 @@ pub fn catch_interrupts() {
     }
 }
 
+/// Die quietly on a closed pipe (`murmur … | head`), as Unix tools do, instead of failing
+/// the next write to stdout. Rust starts programs with SIGPIPE ignored.
+pub fn default_sigpipe() {
+    // SAFETY: restoring a signal's default disposition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 pub fn interrupted() -> bool {
     INTERRUPTED.load(Ordering::SeqCst)
 }
