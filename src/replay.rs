@@ -12,12 +12,12 @@
 use crate::run::ScenarioArgs;
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{ArgGroup, Args};
-use murmur_policies::{decide, make, policy_rng, Policy, PolicyRng};
+use murmur_policies::{decide, make, policy_rng, Decision, Policy, PolicyRng};
 use murmur_runtime::latency::{LatencyReport, StepLatency};
 use murmur_runtime::record::{Ending, Meta, Recorder, RecordingReader, ScenarioMeta};
 use murmur_world::action::{self, ActionDist};
 use murmur_world::observation::{neighbors_into, STATUS_FAILED};
-use murmur_world::{Observation, World};
+use murmur_world::{FaultySensing, Observation, Vec2, World};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -236,14 +236,30 @@ fn verify(file: &Path, json: bool) -> Result<()> {
              distributions, which cannot be re-run exactly; `murmur replay --stats` reads it"
         );
     }
-    if scenario.faults.any() {
-        bail!(
-            "recording {name}: the run had faults (lost cycles, latency or sensor noise), which --verify does not \
-             re-create yet; `murmur replay --stats` reads it"
-        );
-    }
     let params = scenario.params;
     let n = meta.robots;
+    // The run's seeded faults, re-created as the agents applied them; and each robot's last
+    // decision (a lost cycle repeats it).
+    let mut sensing: Option<Vec<FaultySensing>> = scenario.faults.any().then(|| {
+        (0..n as u32)
+            .map(|i| {
+                FaultySensing::new(
+                    &scenario.faults,
+                    args.seed,
+                    i,
+                    params.physics.dt,
+                    params.open.d_o_max,
+                )
+            })
+            .collect()
+    });
+    let mut last: Vec<Decision> = vec![
+        Decision {
+            dist: action::uniform(),
+            accel: Vec2::ZERO,
+        };
+        n
+    ];
     let mut policies: Vec<Box<dyn Policy>> = (0..n)
         .map(|_| make(&args.policy, &params))
         .collect::<Result<_, _>>()
@@ -308,19 +324,32 @@ fn verify(file: &Path, json: bool) -> Result<()> {
             let c = cmd[i].expect("checked");
             neighbors_into(&view, None, i, params.open.d_in, &mut nbrs);
             obs.build(&view, i, &nbrs);
-            dists.clear();
-            dists.extend(obs.neighbors.iter().map(|nb| match prev[nb.id as usize] {
-                Some(d) if k > 0 => d,
-                _ => action::uniform(),
-            }));
-            let refs: Vec<&ActionDist> = dists.iter().collect();
-            let d = decide(
-                policies[i].as_mut(),
-                &obs,
-                &refs,
-                &mut rngs[i],
-                params.physics.a_max,
-            );
+            let lost = match sensing.as_mut().map(|f| f[i].next(&obs)) {
+                Some(Some(seen)) => {
+                    obs.clone_from(seen);
+                    false
+                }
+                Some(None) => true,
+                None => false,
+            };
+            let d = if lost {
+                last[i].clone()
+            } else {
+                dists.clear();
+                dists.extend(obs.neighbors.iter().map(|nb| match prev[nb.id as usize] {
+                    Some(d) if k > 0 => d,
+                    _ => action::uniform(),
+                }));
+                let refs: Vec<&ActionDist> = dists.iter().collect();
+                decide(
+                    policies[i].as_mut(),
+                    &obs,
+                    &refs,
+                    &mut rngs[i],
+                    params.physics.a_max,
+                )
+            };
+            last[i] = d.clone();
             decisions += 1;
             let a: [f32; 2] = d.accel.into();
             let what = if !bits(&a).eq(bits(&c.accel)) {

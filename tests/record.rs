@@ -101,6 +101,36 @@ fn run_record_replays_bit_for_bit_and_has_no_transport_stamps() {
 }
 
 #[test]
+fn faulty_runs_replay_bit_for_bit_with_their_seeded_faults() {
+    let faults = [
+        "--drop",
+        "0.2",
+        "--drop-burst",
+        "3",
+        "--latency-ms",
+        "150",
+        "--jitter-ms",
+        "100",
+        "--position-noise",
+        "0.05",
+        "--lidar-noise",
+        "0.05",
+    ];
+    let s = Scratch::new("faulty");
+    let run = s.file("run.mcap");
+    let mut args = vec!["run", "--json", "--record", &run];
+    args.extend(faults);
+    json(&with(&args, &SMALL));
+    assert_eq!(verified(&run)["steps_checked"], 40);
+    let launch = s.file("launch.mcap");
+    let mut args = vec!["launch", "--json", "--run", &s.run, "--record", &launch];
+    args.extend(faults);
+    json(&with(&args, &SMALL));
+    let v = verified(&launch);
+    assert_eq!(v["decisions_checked"], 320, "{v}");
+}
+
+#[test]
 fn launch_record_replays_bit_for_bit_on_every_transport() {
     let reference = json(&with(&["run", "--json"], &SMALL))["trajectory_hash"].clone();
     for transport in ["iceoryx2", "uds", "threads"] {

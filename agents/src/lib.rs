@@ -13,7 +13,7 @@ use murmur_runtime::world_node::hello;
 use murmur_runtime::AgentPort;
 use murmur_world::action::{self, ActionDist};
 use murmur_world::observation::{is_neighbor, neighbors_into, STATUS_FAILED};
-use murmur_world::{FaultSpec, FaultStream, Observation, WorldParams};
+use murmur_world::{FaultSpec, FaultySensing, Observation, WorldParams};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
@@ -46,10 +46,7 @@ pub struct AgentOptions {
 
 /// The agent's share of the faults.
 struct AgentFaults {
-    stream: FaultStream,
-    /// Recent observations, newest first (lock-step latency).
-    history: VecDeque<Observation>,
-    depth: usize,
+    sensing: FaultySensing,
     /// Real time: commands held back by the latency, with when they are due.
     queue: VecDeque<(Instant, Command)>,
 }
@@ -60,26 +57,16 @@ impl AgentFaults {
             Some(p) => p.as_secs_f32(),
             None => opts.params.physics.dt,
         };
-        opts.faults.any().then(|| {
-            let depth = opts.faults.max_delay_steps(dt) + 1;
-            AgentFaults {
-                stream: FaultStream::new(&opts.faults, opts.seed, opts.id, dt),
-                history: VecDeque::with_capacity(depth),
-                depth,
-                queue: VecDeque::new(),
-            }
+        opts.faults.any().then(|| AgentFaults {
+            sensing: FaultySensing::new(
+                &opts.faults,
+                opts.seed,
+                opts.id,
+                dt,
+                opts.params.open.d_o_max,
+            ),
+            queue: VecDeque::new(),
         })
-    }
-
-    /// Keep `obs` as the newest observation.
-    fn remember(&mut self, obs: &Observation) {
-        let mut slot = if self.history.len() == self.depth {
-            self.history.pop_back().expect("full")
-        } else {
-            Observation::default()
-        };
-        slot.clone_from(obs);
-        self.history.push_front(slot);
     }
 
     /// Send the held-back commands that are due.
@@ -233,12 +220,20 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         // Faults: a lost cycle, or a decision on a delayed, noisy observation.
         let mut delay_ms = 0.0;
         if let Some(f) = faults.as_mut() {
-            let cycle = f.stream.cycle();
-            delay_ms = cycle.delay_ms;
-            if opts.realtime_period.is_none() {
-                f.remember(&obs);
-            }
-            if cycle.dropped {
+            let dropped = if opts.realtime_period.is_some() {
+                let cycle = f.sensing.next_realtime(&mut obs);
+                delay_ms = cycle.delay_ms;
+                cycle.dropped
+            } else {
+                match f.sensing.next(&obs) {
+                    Some(seen) => {
+                        obs.clone_from(seen);
+                        false
+                    }
+                    None => true,
+                }
+            };
+            if dropped {
                 if opts.realtime_period.is_none() {
                     // Lock-step: the world holds our last command; neighbours see our last
                     // distribution (republished under this step).
@@ -268,11 +263,6 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                 summary.steps += 1;
                 continue;
             }
-            if opts.realtime_period.is_none() {
-                let seen = &f.history[cycle.delay_steps.min(f.history.len() - 1)];
-                obs.clone_from(seen);
-            }
-            f.stream.perturb(&mut obs, opts.params.open.d_o_max);
         }
         // Neighbours' distributions of the previous step (uniform before the first); in
         // real time, their newest.

@@ -4,17 +4,14 @@
 
 use crate::policy::{decide, make, policy_rng, Decision, Policy, PolicyRng};
 use murmur_world::action::{self, ActionDist};
-use murmur_world::{FaultSpec, FaultStream, Observation, Vec2, World};
-use std::collections::VecDeque;
+use murmur_world::{FaultSpec, FaultySensing, Observation, Vec2, World};
 use std::time::{Duration, Instant};
 
-/// The faults of a rollout (see `murmur_world::faults`): one stream per robot, and each
-/// robot's recent observations for the latency.
+/// The faults of a rollout (see `murmur_world::faults`): each robot's faulty sensing, and
+/// which robots are killed.
 struct Faulty {
     spec: FaultSpec,
-    streams: Vec<FaultStream>,
-    history: Vec<VecDeque<Observation>>,
-    depth: usize,
+    sensing: Vec<FaultySensing>,
     killed: Vec<bool>,
 }
 
@@ -64,16 +61,14 @@ impl Rollout {
         let n = world.len();
         spec.validate(n)?;
         let dt = world.params().physics.dt;
+        let d_o_max = world.params().open.d_o_max;
         let mut r = Self::new(world, policy, seed)?;
         if spec.any() {
-            let depth = spec.max_delay_steps(dt) + 1;
             r.faults = Some(Faulty {
                 spec: spec.clone(),
-                streams: (0..n as u32)
-                    .map(|i| FaultStream::new(spec, seed, i, dt))
+                sensing: (0..n as u32)
+                    .map(|i| FaultySensing::new(spec, seed, i, dt, d_o_max))
                     .collect(),
-                history: vec![VecDeque::with_capacity(depth); n],
-                depth,
                 killed: vec![false; n],
             });
         }
@@ -149,7 +144,6 @@ impl Rollout {
     /// last command and distribution), or a decision on a delayed, noisy observation.
     fn faulty_decision(&mut self, i: usize) {
         let t = self.world.time();
-        let d_o_max = self.world.params().open.d_o_max;
         let f = self.faults.as_mut().expect("faulty");
         let killed = f.spec.killed(i, t);
         if killed != f.killed[i] {
@@ -165,23 +159,14 @@ impl Rollout {
             self.next[i] = self.dists[i];
             return;
         }
-        let cycle = f.streams[i].cycle();
-        let h = &mut f.history[i];
-        // Recycle the oldest observation's buffers for the newest.
-        let mut obs = if h.len() == f.depth {
-            h.pop_back().expect("full")
-        } else {
-            Observation::default()
-        };
-        self.world.observe(i, &mut obs);
-        h.push_front(obs);
-        if cycle.dropped {
-            self.next[i] = self.dists[i];
-            return;
+        self.world.observe(i, &mut self.obs);
+        match f.sensing[i].next(&self.obs) {
+            Some(seen) => self.obs.clone_from(seen),
+            None => {
+                self.next[i] = self.dists[i];
+                return;
+            }
         }
-        let seen = &h[cycle.delay_steps.min(h.len() - 1)];
-        self.obs.clone_from(seen);
-        f.streams[i].perturb(&mut self.obs, d_o_max);
         let d = self.decide_on_obs(i);
         self.next[i] = d.dist;
         self.accels[i] = d.accel;

@@ -217,6 +217,63 @@ impl FaultStream {
     }
 }
 
+/// One robot's sensing under the discrete fault model, used alike by the in-process simulator,
+/// lock-step agents and `murmur replay --verify`: feed it the true observation of every step,
+/// get back the observation to decide on (delayed and noisy), or None for a lost cycle (hold the
+/// last command and distribution).
+#[derive(Clone, Debug)]
+pub struct FaultySensing {
+    stream: FaultStream,
+    /// Recent true observations, newest first.
+    history: std::collections::VecDeque<Observation>,
+    depth: usize,
+    seen: Observation,
+    d_o_max: f32,
+}
+
+impl FaultySensing {
+    pub fn new(spec: &FaultSpec, seed: u64, robot: u32, dt: f32, d_o_max: f32) -> Self {
+        let depth = spec.max_delay_steps(dt) + 1;
+        Self {
+            stream: FaultStream::new(spec, seed, robot, dt),
+            history: std::collections::VecDeque::with_capacity(depth),
+            depth,
+            seen: Observation::default(),
+            d_o_max,
+        }
+    }
+
+    /// This step's true observation in; the one to decide on out (None: the cycle is lost).
+    pub fn next(&mut self, now: &Observation) -> Option<&Observation> {
+        let cycle = self.stream.cycle();
+        // Recycle the oldest observation's buffers for the newest.
+        let mut slot = if self.history.len() == self.depth {
+            self.history.pop_back().expect("full")
+        } else {
+            Observation::default()
+        };
+        slot.clone_from(now);
+        self.history.push_front(slot);
+        if cycle.dropped {
+            return None;
+        }
+        let k = cycle.delay_steps.min(self.history.len() - 1);
+        self.seen.clone_from(&self.history[k]);
+        self.stream.perturb(&mut self.seen, self.d_o_max);
+        Some(&self.seen)
+    }
+
+    /// Real time: this decision's cycle (lost, and its latency in ms), with the noise added to
+    /// `obs` in place (the agent decides on the newest frame; latency holds its command back).
+    pub fn next_realtime(&mut self, obs: &mut Observation) -> Cycle {
+        let cycle = self.stream.cycle();
+        if !cycle.dropped {
+            self.stream.perturb(obs, self.d_o_max);
+        }
+        cycle
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -300,6 +357,29 @@ mod tests {
         // Free sectors stay free.
         assert_eq!(obs.lidar[1], 2.0);
         assert!(obs.lidar.iter().all(|&d| (0.0..=2.0).contains(&d)));
+    }
+
+    #[test]
+    fn sensing_delays_by_whole_steps_and_holds_on_a_lost_cycle() {
+        let s = FaultSpec {
+            command_latency_ms: 200.0,
+            ..Default::default()
+        };
+        let mut f = FaultySensing::new(&s, 1, 0, 0.1, 2.0);
+        let obs = |k: usize| Observation {
+            id: k as u32,
+            ..Default::default()
+        };
+        // 200 ms at 10 Hz: two steps old, the oldest there is at first.
+        let seen: Vec<u32> = (0..5).map(|k| f.next(&obs(k)).unwrap().id).collect();
+        assert_eq!(seen, [0, 0, 0, 1, 2]);
+        let lossy = FaultSpec {
+            drop: 0.5,
+            ..Default::default()
+        };
+        let mut f = FaultySensing::new(&lossy, 1, 0, 0.1, 2.0);
+        let lost = (0..1000).filter(|&k| f.next(&obs(k)).is_none()).count();
+        assert!((400..600).contains(&lost), "{lost}");
     }
 
     #[test]
