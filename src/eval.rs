@@ -34,7 +34,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 1000)]
     pub first_seed: u64,
     /// Comma-separated policies: names, paths to .safetensors weights, or LABEL=PATH
-    /// (e.g. ppo=runs/ppo/policy.safetensors). Default: every built-in policy (ablation: ppo-aa).
+    /// (e.g. mine=runs/x/policy.safetensors). Default: every built-in policy (ablation: ppo-aa
+    /// and ppo).
     #[arg(long)]
     pub policies: Option<String>,
     /// Episode length in control steps (default: the scenario's; 60 with --quick).
@@ -117,7 +118,7 @@ impl Suite {
 
     fn default_policies(self) -> String {
         match self {
-            Suite::Ablation => "ppo-aa".into(),
+            Suite::Ablation => "ppo-aa,ppo".into(),
             _ => POLICY_NAMES.join(","),
         }
     }
@@ -165,12 +166,6 @@ pub(crate) fn parse_policy_list(list: &str, scenario: &str) -> Result<Vec<Policy
             None if item.ends_with(".safetensors") => (weights_label(item), item.to_string()),
             None => (item.to_string(), item.to_string()),
         };
-        if spec == "ppo" {
-            bail!(
-                "--policies: `ppo` (PPO without action attention) has no shipped weights; \
-                 give them as ppo=PATH.safetensors"
-            );
-        }
         make(&spec, &params).map_err(|e| anyhow!("--policies: {e}"))?;
         if out.iter().any(|p| p.label == label) {
             bail!("--policies: `{label}` is listed twice");

@@ -200,9 +200,8 @@ fn eval_is_deterministic_and_independent_of_the_thread_count() {
 }
 
 #[test]
-fn all_six_shipped_policies_run_through_the_quick_paper_suite() {
-    // The seven minus plain PPO, which has no shipped weights (see the ppo=PATH test).
-    let dir = tmp("six");
+fn all_seven_shipped_policies_run_through_the_quick_paper_suite() {
+    let dir = tmp("seven");
     let s = json(&[
         "eval",
         "--quick",
@@ -215,8 +214,8 @@ fn all_six_shipped_policies_run_through_the_quick_paper_suite() {
         "--json",
     ]);
     let (_, rows) = csv(&dir);
-    assert_eq!(rows.len(), 6 * 9 * 2);
-    assert_eq!(murmur_policies::POLICY_NAMES.len(), 6);
+    assert_eq!(rows.len(), 7 * 9 * 2);
+    assert_eq!(murmur_policies::POLICY_NAMES.len(), 7);
     for p in murmur_policies::POLICY_NAMES {
         let mine: Vec<_> = rows.iter().filter(|r| r[0] == p).collect();
         assert_eq!(mine.len(), 18, "{p}");
@@ -227,11 +226,11 @@ fn all_six_shipped_policies_run_through_the_quick_paper_suite() {
             assert!((0.0..=1.0).contains(&success), "{r:?}");
             assert!((-1.0..=1.0).contains(&order), "{r:?}");
             assert!(tracking.is_finite() && tracking >= 0.0, "{r:?}");
-            let decide: f64 = r[14].parse().unwrap();
+            let decide: f64 = r[16].parse().unwrap();
             assert!(decide > 0.0, "{r:?}");
         }
     }
-    assert_eq!(s["policies"].as_array().unwrap().len(), 6);
+    assert_eq!(s["policies"].as_array().unwrap().len(), 7);
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -239,7 +238,7 @@ fn all_six_shipped_policies_run_through_the_quick_paper_suite() {
 fn a_weights_path_runs_under_its_label() {
     let dir = tmp("ppo");
     let w = format!(
-        "ppo={}/policies/weights/ppo-aa.safetensors,ppo-aa",
+        "mine={}/policies/weights/ppo-aa.safetensors,ppo-aa",
         env!("CARGO_MANIFEST_DIR")
     );
     json(&[
@@ -261,8 +260,8 @@ fn a_weights_path_runs_under_its_label() {
             .collect()
     };
     // The same weights under another label: the same trajectories.
-    assert_eq!(hashes("ppo").len(), 9);
-    assert_eq!(hashes("ppo"), hashes("ppo-aa"));
+    assert_eq!(hashes("mine").len(), 9);
+    assert_eq!(hashes("mine"), hashes("ppo-aa"));
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -298,13 +297,16 @@ fn ablation_plots_learning_curves_and_course_and_crossing_run() {
         (json(&a), out)
     };
     let (s, out) = quick("ablation", &["--curves", curve.to_str().unwrap()]);
-    assert_eq!(s["episodes"], 9);
+    // PPO-AA and its ablation PPO, 9 cells, one seed.
+    assert_eq!(s["episodes"], 18);
     assert_eq!(s["policies"][0]["policy"], "ppo-aa");
+    assert_eq!(s["policies"][1]["policy"], "ppo");
     assert_png(&out.join("curves.png"));
     assert_png(&out.join("metrics.png"));
 
     let (s, course) = quick("course", &[]);
-    assert_eq!(s["episodes"], 6);
+    // Every shipped policy, one seed.
+    assert_eq!(s["episodes"], murmur_policies::POLICY_NAMES.len());
     assert_eq!(s["cells"][0]["robots"], 7);
     assert_png(&course.join("metrics.png"));
     assert!(!course.join("computation.png").exists());
@@ -331,7 +333,7 @@ fn bad_eval_input_is_one_line_and_non_zero() {
         ),
         (&["--seeds", "0"], "--seeds must be at least 1, got 0"),
         (&["--steps", "0"], "--steps"),
-        (&["--policies", "ppo"], "ppo=PATH.safetensors"),
+        (&["--policies", "ppo-ab"], "unknown policy `ppo-ab`"),
         (&["--policies", "cfdc,cfdc"], "`cfdc` is listed twice"),
         (
             &["--policies", "/nonexistent/w.safetensors"],

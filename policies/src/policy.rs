@@ -101,20 +101,25 @@ pub fn decide(
 }
 
 /// Names accepted by [`make`] (besides a path to a `.safetensors` weights file).
-pub const POLICY_NAMES: [&str; 6] = [
+pub const POLICY_NAMES: [&str; 7] = [
     "olfati-saber",
     "vasarhelyi",
     "cfdc",
     "hpfc",
     "dmpc",
     "ppo-aa",
+    "ppo",
 ];
 
 /// The policy `run` and `launch` use without `--policy`.
 pub const DEFAULT_POLICY: &str = "ppo-aa";
 
 /// Learned weights shipped in the repository (`policies/weights/`), embedded in the binary.
-const SHIPPED: [(&str, &[u8]); 1] = [("ppo-aa", include_bytes!("../weights/ppo-aa.safetensors"))];
+const SHIPPED: [(&str, &[u8]); 2] = [
+    ("ppo-aa", include_bytes!("../weights/ppo-aa.safetensors")),
+    // The ablation: the same network without the action-attention keys.
+    ("ppo", include_bytes!("../weights/ppo.safetensors")),
+];
 
 /// Weights are parsed once per process and shared by every robot's policy.
 fn shared_weights(
@@ -134,7 +139,7 @@ fn shared_weights(
     Ok(w)
 }
 
-/// Build one robot's policy by name. A learned policy (`ppo-aa`, or a path to a weights
+/// Build one robot's policy by name. A learned policy (`ppo-aa`, `ppo`, or a path to a weights
 /// file) picks its most probable action (deterministic evaluation).
 pub fn make(name: &str, params: &WorldParams) -> Result<Box<dyn Policy>, String> {
     let learned = |w: Arc<ActorInference>| -> Result<Box<dyn Policy>, String> {
