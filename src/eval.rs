@@ -131,7 +131,8 @@ pub(crate) struct PolicySpec {
     pub spec: String,
 }
 
-/// The label of a weights path: its file stem, or the run directory for `…/policy.safetensors`.
+/// The label of a weights or curve path: its file stem, or the run directory for
+/// `…/policy.safetensors` and `…/curve.csv`.
 fn weights_label(path: &str) -> String {
     let p = Path::new(path);
     let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or(path);
@@ -140,7 +141,7 @@ fn weights_label(path: &str) -> String {
         .and_then(|d| d.file_name())
         .and_then(|d| d.to_str())
     {
-        Some(dir) if stem == "policy" => dir.to_string(),
+        Some(dir) if stem == "policy" || stem == "curve" => dir.to_string(),
         _ => stem.to_string(),
     }
 }
