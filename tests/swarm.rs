@@ -49,6 +49,14 @@ fn files_of(run: &str) -> Vec<String> {
     scan("/tmp/iceoryx2/services");
     scan("/tmp/iceoryx2/nodes");
     scan("/tmp/iceoryx2");
+    // A killed process's iceoryx2 node keeps its files one level down.
+    for e in std::fs::read_dir("/tmp/iceoryx2/nodes")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        scan(&e.path().to_string_lossy());
+    }
     scan(&std::env::temp_dir().to_string_lossy());
     found
 }

@@ -659,10 +659,12 @@ impl AgentPort for IpcAgent {
 /// Remove every shared-memory and service file of run `run_id` (call when the run is over).
 pub fn cleanup(run_id: &str) {
     let prefix = prefix(run_id);
-    let remove_matching = |dir: &std::path::Path| {
+    // How many entries of the run it removed from `dir`.
+    let remove_matching = |dir: &std::path::Path| -> usize {
         let Ok(entries) = std::fs::read_dir(dir) else {
-            return;
+            return 0;
         };
+        let mut removed = 0;
         for e in entries.flatten() {
             if e.file_name().to_string_lossy().starts_with(&prefix) {
                 let p = e.path();
@@ -671,8 +673,10 @@ pub fn cleanup(run_id: &str) {
                 } else {
                     std::fs::remove_file(&p)
                 };
+                removed += 1;
             }
         }
+        removed
     };
     remove_matching(std::path::Path::new("/dev/shm"));
     let root = std::path::Path::new("/tmp/iceoryx2");
@@ -684,6 +688,25 @@ pub fn cleanup(run_id: &str) {
             }
         }
     }
+    // A killed process's node keeps its files in nodes/<node id>/. A node directory holds one
+    // node, so one that held this run's files is this run's: remove it once empty (never an
+    // empty one of another run, which may be a node being created).
+    for node_dir in node_dirs() {
+        if remove_matching(&node_dir) > 0 {
+            let _ = std::fs::remove_dir(&node_dir);
+        }
+    }
+}
+
+/// iceoryx2's per-node directories (`/tmp/iceoryx2/nodes/<node id>/`).
+fn node_dirs() -> Vec<std::path::PathBuf> {
+    std::fs::read_dir("/tmp/iceoryx2/nodes")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect()
 }
 
 /// Is any process of run `run_id` alive? A run is alive while any of its iceoryx2 nodes is
@@ -743,6 +766,9 @@ pub fn runs_with_files() -> Vec<String> {
     scan(std::path::Path::new("/dev/shm"), "murmur_");
     for sub in ["", "services", "nodes"] {
         scan(&std::path::Path::new("/tmp/iceoryx2").join(sub), "murmur_");
+    }
+    for d in node_dirs() {
+        scan(&d, "murmur_");
     }
     scan(&std::env::temp_dir(), "murmur-uds-");
     runs.into_iter().collect()
