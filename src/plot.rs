@@ -173,10 +173,12 @@ fn bar_panel(
     Ok(())
 }
 
-fn legend_box<'a, X, Y>(
-    chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>,
-) -> Result<(), DrawError>
+/// The legend box of every chart (upper right, translucent, framed), on any backend.
+pub fn legend_box<'a, DB, X, Y>(
+    chart: &mut ChartContext<'a, DB, Cartesian2d<X, Y>>,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>>
 where
+    DB: DrawingBackend + 'a,
     X: Ranged,
     Y: Ranged,
 {

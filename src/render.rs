@@ -4,7 +4,7 @@
 //! position, the onset of each robot's first collision (red cross) and failure (black
 //! square), each flock's target path (black line) and the arena walls (grey).
 
-use crate::plot::{register_font, FAMILY};
+use crate::plot::{legend_box, register_font, FAMILY};
 use crate::replay;
 use anyhow::{anyhow, bail, Result};
 use clap::Args;
@@ -296,13 +296,6 @@ fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, s: &Scene, out: &Path)
             .label("agent failed")
             .legend(|(x, y)| Rectangle::new([(x + 4, y - 6), (x + 16, y + 6)], BLACK.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font((FAMILY, 15))
-        .draw()
-        .map_err(err)?;
+    legend_box(&mut chart).map_err(err)?;
     root.present().map_err(err)
 }
