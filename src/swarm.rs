@@ -481,7 +481,7 @@ pub fn launch(args: LaunchArgs) -> Result<()> {
             .map(|&robot| KillAt {
                 robot,
                 step: args.kill_at_step,
-                restart_after: None,
+                restart: Comeback::AsAnyDeadAgent,
             })
             .collect(),
         restarts: args.restarts,
@@ -514,9 +514,18 @@ pub struct Faults {
 pub struct KillAt {
     pub robot: u32,
     pub step: u64,
-    /// `Some(None)`: never restart it; `Some(Some(d))`: restart it after `d`; None: as any
-    /// dead agent (`restarts`, `backoff`).
-    pub restart_after: Option<Option<Duration>>,
+    pub restart: Comeback,
+}
+
+/// When a killed agent comes back.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Comeback {
+    /// As any dead agent (`restarts`, `backoff`).
+    AsAnyDeadAgent,
+    /// Once, this long after its crash (a scenario's `restart_after_s`).
+    After(Duration),
+    /// Never (a scenario kill without `restart_after_s`).
+    Never,
 }
 
 impl Default for Faults {
@@ -578,7 +587,10 @@ fn launch_report_with(a: &SwarmArgs, run: Option<String>, faults: &Faults) -> Re
         .extend(scenario.faults.kill.iter().map(|k| KillAt {
             robot: k.robot,
             step: (k.at_s as f64 / frame_dt).round() as u64,
-            restart_after: Some(k.restart_after_s.map(|d| Duration::from_secs_f64(d as f64))),
+            restart: match k.restart_after_s {
+                Some(d) => Comeback::After(Duration::from_secs_f64(d as f64)),
+                None => Comeback::Never,
+            },
         }));
     let (out, restarts) = launch_processes_with(a, run, None, &faults)?;
     let mut r: RunReport = serde_json::from_str(out.trim())
@@ -707,22 +719,22 @@ fn launch_processes_with(
                 tracing::warn!(%name, %status, "agent exited");
                 let i: Option<usize> = name.strip_prefix("agent ").and_then(|s| s.parse().ok());
                 // A scenario kill says when (or whether) its agent comes back, once.
-                let planned = i.and_then(|i| {
-                    let k = faults
-                        .kills
-                        .iter()
-                        .position(|k| k.robot as usize == i && k.restart_after.is_some())?;
-                    (!planned_done[k]).then(|| {
-                        planned_done[k] = true;
-                        faults.kills[k].restart_after.expect("some")
+                let planned = i
+                    .and_then(|i| {
+                        faults.kills.iter().position(|k| {
+                            k.robot as usize == i && k.restart != Comeback::AsAnyDeadAgent
+                        })
                     })
-                });
+                    .filter(|&k| !std::mem::replace(&mut planned_done[k], true))
+                    .map_or(Comeback::AsAnyDeadAgent, |k| faults.kills[k].restart);
                 match (i, planned) {
-                    (Some(i), Some(Some(after))) if stopping.is_none() => {
+                    (Some(i), Comeback::After(after)) if stopping.is_none() => {
                         due.push((Instant::now() + after, i, status.to_string()));
                     }
-                    (Some(_), Some(None)) => {}
-                    (Some(i), _) if restarts_left[i] > 0 && stopping.is_none() => {
+                    (Some(_), Comeback::Never) => {}
+                    (Some(i), Comeback::AsAnyDeadAgent)
+                        if restarts_left[i] > 0 && stopping.is_none() =>
+                    {
                         restarts_left[i] -= 1;
                         due.push((Instant::now() + backoff[i], i, status.to_string()));
                         backoff[i] = (backoff[i] * 2).min(Duration::from_secs(2));
