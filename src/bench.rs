@@ -1,9 +1,10 @@
 //! `murmur bench latency`: lock-step step latency per robot count and transport, with the
 //! floor (a bare iceoryx2 fan-out/fan-in of the same processes and frame size, no policy)
-//! measured in the same run.
+//! measured in the same run — once with each iceoryx2 wake-up (`--wake`): the futex doorbell
+//! the runtime uses by default, and iceoryx2's own events (the stock iceoryx2 floor).
 
 use crate::run::ScenarioArgs;
-use crate::swarm::{launch_processes, launch_report, Mode, SwarmArgs, WaitArg};
+use crate::swarm::{launch_processes, launch_report, Mode, SwarmArgs, WaitArg, WakeArg};
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -35,6 +36,10 @@ pub struct LatencyArgs {
     pub policy: String,
     #[arg(long, value_enum, default_value_t = WaitArg::Auto)]
     pub wait: WaitArg,
+    /// iceoryx2 wake-ups to measure, comma separated: each gives an iceoryx2 entry with its
+    /// own floor.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "futex,event")]
+    pub wake: Vec<WakeArg>,
     /// Steps left out of the percentiles at the start of each run (connection set-up).
     #[arg(long, default_value_t = 10)]
     pub warmup: u64,
@@ -56,13 +61,28 @@ struct Pcts {
 #[derive(Serialize)]
 struct Entry {
     transport: String,
+    /// iceoryx2 only: what its processes sleep on (`futex` or `event`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    wake: Option<String>,
     robots: usize,
     step_us: Pcts,
+    /// iceoryx2 only: the bare fan-out/fan-in with the same wake-ups.
     #[serde(skip_serializing_if = "Option::is_none")]
     floor_us: Option<Pcts>,
     #[serde(skip_serializing_if = "Option::is_none")]
     step_over_floor: Option<f64>,
+    /// iceoryx2 only, when `event` was measured: step p50 over the stock iceoryx2 floor
+    /// (iceoryx2's own events).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    step_over_event_floor: Option<f64>,
     trajectory_hash: String,
+}
+
+fn wake_name(w: WakeArg) -> &'static str {
+    match w {
+        WakeArg::Futex => "futex",
+        WakeArg::Event => "event",
+    }
 }
 
 fn pcts(v: &Value) -> Result<Pcts> {
@@ -93,17 +113,30 @@ fn latency(a: LatencyArgs) -> Result<()> {
     if a.steps == 0 || a.steps > 100_000 {
         bail!("--steps must be in 1..=100000, got {}", a.steps);
     }
-    let runs = a.robots.len()
-        * (a.transport.len() + a.transport.contains(&TransportKind::Iceoryx2) as usize);
+    if a.wake.is_empty() {
+        bail!("--wake: name at least one of futex, event");
+    }
+    // One (transport, wake) per entry; iceoryx2 once per wake-up.
+    let mut kinds: Vec<(TransportKind, Option<WakeArg>)> = Vec::new();
+    for &t in &a.transport {
+        if t == TransportKind::Iceoryx2 {
+            kinds.extend(a.wake.iter().map(|&w| (t, Some(w))));
+        } else {
+            kinds.push((t, None));
+        }
+    }
+    let floors = kinds.iter().filter(|k| k.1.is_some()).count();
+    let runs = a.robots.len() * (kinds.len() + floors);
     let bar = ProgressBar::new(runs as u64).with_style(
         ProgressStyle::with_template(
             "{spinner} bench latency {pos}/{len} runs [{elapsed_precise}] {msg}",
         )
         .expect("static template"),
     );
-    let mut results = Vec::new();
+    let mut results: Vec<Entry> = Vec::new();
     for &n in &a.robots {
-        for &t in &a.transport {
+        let first = results.len();
+        for &(t, wake) in &kinds {
             let swarm = SwarmArgs {
                 scenario: ScenarioArgs::new(
                     &a.scenario,
@@ -115,6 +148,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 ),
                 transport: t,
                 wait: a.wait,
+                wake: wake.unwrap_or(WakeArg::Futex),
                 latency_warmup: a.warmup,
                 mode: Mode::Lockstep,
                 rate_hz: 120.0,
@@ -123,7 +157,11 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 agent_timeout: 5.0,
                 record: None,
             };
-            bar.set_message(format!("{t} N={n}"));
+            let label = match wake {
+                Some(w) => format!("{t}/{}", wake_name(w)),
+                None => t.to_string(),
+            };
+            bar.set_message(format!("{label} N={n}"));
             let r = launch_report(&swarm, None)?;
             bar.inc(1);
             let step = pcts(
@@ -131,8 +169,8 @@ fn latency(a: LatencyArgs) -> Result<()> {
                     .as_ref()
                     .ok_or_else(|| anyhow!("no latency in report"))?["step"],
             )?;
-            let floor = if t == TransportKind::Iceoryx2 {
-                bar.set_message(format!("floor N={n}"));
+            let floor = if wake.is_some() {
+                bar.set_message(format!("floor {label} N={n}"));
                 let out = launch_processes(&swarm, None, Some(a.steps))?;
                 bar.inc(1);
                 let v: Value = serde_json::from_str(out.trim())
@@ -143,12 +181,24 @@ fn latency(a: LatencyArgs) -> Result<()> {
             };
             results.push(Entry {
                 transport: t.to_string(),
+                wake: wake.map(|w| wake_name(w).to_string()),
                 robots: n,
                 step_over_floor: floor.as_ref().map(|f| step.p50 / f.p50),
+                step_over_event_floor: None,
                 step_us: step,
                 floor_us: floor,
                 trajectory_hash: r.trajectory_hash,
             });
+        }
+        // Every iceoryx2 entry of this N against the stock iceoryx2 floor.
+        let event_floor = results[first..]
+            .iter()
+            .find(|e| e.wake.as_deref() == Some("event"))
+            .and_then(|e| e.floor_us.as_ref().map(|f| f.p50));
+        if let Some(f) = event_floor {
+            for e in results[first..].iter_mut().filter(|e| e.wake.is_some()) {
+                e.step_over_event_floor = Some(e.step_us.p50 / f);
+            }
         }
     }
     bar.finish_and_clear();
@@ -161,7 +211,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
         a.steps, a.wait
     );
     println!(
-        "{:>6} {:<9} {:>9} {:>9} {:>9} {:>11} {:>11} {:>10} {:>12}",
+        "{:>6} {:<15} {:>9} {:>9} {:>9} {:>11} {:>11} {:>10} {:>12} {:>12}",
         "robots",
         "transport",
         "p50",
@@ -170,12 +220,21 @@ fn latency(a: LatencyArgs) -> Result<()> {
         "floor p50",
         "floor p99",
         "p50/floor",
+        "p50/evfloor",
         "vs iceoryx2"
     );
     for e in &results {
+        // Against the first iceoryx2 entry of the same N (the default wake-up first).
         let ice = results
             .iter()
             .find(|x| x.robots == e.robots && x.transport == "iceoryx2");
+        let label = match &e.wake {
+            Some(w) => format!("{}/{w}", e.transport),
+            None => e.transport.clone(),
+        };
+        let evratio = e
+            .step_over_event_floor
+            .map_or("-".to_string(), |r| format!("{r:.2}"));
         let (fp50, fp99, ratio) = match &e.floor_us {
             Some(f) => (
                 format!("{:.1}", f.p50),
@@ -188,15 +247,16 @@ fn latency(a: LatencyArgs) -> Result<()> {
             format!("{:.2}×", e.step_us.p50 / i.step_us.p50)
         });
         println!(
-            "{:>6} {:<9} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>11} {:>10} {:>12}",
+            "{:>6} {:<15} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>11} {:>10} {:>12} {:>12}",
             e.robots,
-            e.transport,
+            label,
             e.step_us.p50,
             e.step_us.p99,
             e.step_us.max,
             fp50,
             fp99,
             ratio,
+            evratio,
             vs
         );
     }

@@ -34,6 +34,15 @@ pub enum WaitArg {
     Spin,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum WakeArg {
+    /// iceoryx2 transport: sleep on the run's futex doorbell (one wake-up for all agents per
+    /// frame, one for the world per step).
+    Futex,
+    /// iceoryx2 transport: sleep on iceoryx2's own events (a datagram per listener).
+    Event,
+}
+
 /// Flags common to the swarm commands.
 #[derive(Args, Clone, Debug)]
 pub struct SwarmArgs {
@@ -45,6 +54,9 @@ pub struct SwarmArgs {
     /// How waiting sides wait.
     #[arg(long, value_enum, default_value_t = WaitArg::Auto)]
     pub wait: WaitArg,
+    /// What iceoryx2 processes sleep on while they wait (other transports ignore it).
+    #[arg(long, value_enum, default_value_t = WakeArg::Futex)]
+    pub wake: WakeArg,
     /// Leave the first K steps out of the latency percentiles (connection set-up).
     #[arg(long, default_value_t = 0)]
     pub latency_warmup: u64,
@@ -126,6 +138,8 @@ impl SwarmArgs {
                 run,
                 "--wait",
                 &Self::name_of(&self.wait),
+                "--wake",
+                &Self::name_of(&self.wake),
                 "--latency-warmup",
                 &self.latency_warmup.to_string(),
                 "--mode",
@@ -155,6 +169,13 @@ impl SwarmArgs {
             WaitArg::Auto => Wait::auto(processes),
             WaitArg::Block => Wait::Block,
             WaitArg::Spin => Wait::SpinThenBlock(Duration::from_micros(50)),
+        }
+    }
+
+    fn wake(&self) -> ipc::Wake {
+        match self.wake {
+            WakeArg::Futex => ipc::Wake::Futex,
+            WakeArg::Event => ipc::Wake::Event,
         }
     }
 }
@@ -306,7 +327,8 @@ pub fn world(args: WorldArgs) -> Result<()> {
     let wait = a.wait(n + 1);
     let mut port: Box<dyn WorldPort> = match a.transport {
         TransportKind::Iceoryx2 => Box::new(
-            ipc::IpcWorld::new(&args.run, n, layout.words(), wait).map_err(|e| anyhow!(e))?,
+            ipc::IpcWorld::new(&args.run, n, layout.words(), wait, a.wake())
+                .map_err(|e| anyhow!(e))?,
         ),
         TransportKind::Uds => {
             let mut w = uds::UdsWorld::new(&args.run, n, wait).map_err(|e| anyhow!(e))?;
@@ -433,7 +455,8 @@ pub fn agent(args: AgentArgs) -> Result<()> {
     let wait = a.wait(opts.n_robots + 1);
     let mut port: Box<dyn AgentPort> = match a.transport {
         TransportKind::Iceoryx2 => Box::new(
-            ipc::IpcAgent::new(&args.run, args.id, opts.n_robots, wait).map_err(|e| anyhow!(e))?,
+            ipc::IpcAgent::new(&args.run, args.id, opts.n_robots, wait, a.wake())
+                .map_err(|e| anyhow!(e))?,
         ),
         TransportKind::Uds => {
             Box::new(uds::UdsAgent::new(&args.run, args.id, wait).map_err(|e| anyhow!(e))?)

@@ -133,13 +133,24 @@ fn lockstep_is_bit_identical_to_the_in_process_run_on_every_transport() {
     let mut args = vec!["run", "--json"];
     args.extend(SCENARIO);
     let reference = hash_of(&murmur(&args));
-    for transport in ["iceoryx2", "uds", "threads"] {
-        let run = run_id(&format!("det-{transport}"));
+    // iceoryx2 twice: sleeping on the futex doorbell (default) and on iceoryx2's events.
+    for (transport, wake) in [
+        ("iceoryx2", "futex"),
+        ("iceoryx2", "event"),
+        ("uds", "futex"),
+        ("threads", "futex"),
+    ] {
+        let run = run_id(&format!("det-{transport}-{wake}"));
         let _guard = Guard(run.clone());
         let mut args = vec!["launch", "--json", "--transport", transport, "--run", &run];
+        args.extend(["--wake", wake]);
         args.extend(SCENARIO);
         let out = murmur(&args);
-        assert_eq!(hash_of(&out), reference, "transport {transport}");
+        assert_eq!(
+            hash_of(&out),
+            reference,
+            "transport {transport}, wake {wake}"
+        );
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["transport"], transport);
         assert_eq!(v["mode"], "lockstep");

@@ -12,7 +12,7 @@ use murmur_runtime::msg::{Command, DistMsg, FrameLayout, MSG_VERSION};
 use murmur_runtime::world_node::hello;
 use murmur_runtime::AgentPort;
 use murmur_world::action::{self, ActionDist};
-use murmur_world::observation::{is_neighbor, neighbors_into, STATUS_FAILED};
+use murmur_world::observation::{neighbors_and_near_into, STATUS_FAILED};
 use murmur_world::{FaultSpec, FaultySensing, Observation, WorldParams};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -92,16 +92,10 @@ pub struct AgentSummary {
     pub missing_dists: u64,
 }
 
-/// Robots that may be robot `i`'s neighbours at the next step: same flock within
-/// d_in + 2·v_max·dt (+5 cm), since two robots close by at most 2·v_max·dt per step.
-fn push_peers(view: &murmur_world::StateView, i: usize, params: &WorldParams, out: &mut Vec<u32>) {
-    let reach = params.open.d_in + 2.0 * params.physics.v_max * params.physics.dt + 0.05;
-    out.clear();
-    out.extend(
-        (0..view.p.len())
-            .filter(|&j| is_neighbor(view, i, j, reach))
-            .map(|j| j as u32),
-    );
+/// How far robots that may be a robot's neighbours at the next step can be now: d_in +
+/// 2·v_max·dt (+5 cm), since two robots close by at most 2·v_max·dt per step.
+fn peer_reach(params: &WorldParams) -> f32 {
+    params.open.d_in + 2.0 * params.physics.v_max * params.physics.dt + 0.05
 }
 
 /// Run one agent until the world says the run is over.
@@ -112,6 +106,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     let mut obs = Observation::default();
     let mut nbrs: Vec<u32> = Vec::new();
     let mut peers: Vec<u32> = Vec::new();
+    let reach = peer_reach(&opts.params);
     let mut dists: Vec<ActionDist> = Vec::new();
     let mut summary = AgentSummary::default();
 
@@ -188,9 +183,10 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             };
             step = h.step;
             frame_stamp = h.stamp_ns;
-            neighbors_into(&view, None, i, opts.params.open.d_in, &mut nbrs);
+            // Neighbours now, and the robots that may be neighbours next step (whose
+            // distributions to push, or whose readers to open), in one pass.
+            neighbors_and_near_into(&view, i, opts.params.open.d_in, reach, &mut nbrs, &mut peers);
             obs.build(&view, i, &nbrs);
-            push_peers(&view, i, &opts.params, &mut peers);
             std::mem::swap(&mut failed_before, &mut failed_now);
             failed_now.clear();
             failed_now.extend(view.status.iter().map(|s| s & STATUS_FAILED != 0));

@@ -54,7 +54,7 @@ pub fn floor_world(
                     if now >= deadline {
                         return Err(format!("floor: round {step} timed out"));
                     }
-                    port.wait_command(deadline - now)?;
+                    port.wait_command(n - count, deadline - now)?;
                 }
             }
             if step >= warmup {

@@ -207,7 +207,10 @@ pub fn wait_for_agents(
                     list_ids((0..n).filter(|&i| !seen[i]))
                 ));
             }
-            port.wait_command((timeout - elapsed).min(Duration::from_millis(50)))?;
+            port.wait_command(
+                n - count,
+                (timeout - elapsed).min(Duration::from_millis(50)),
+            )?;
         }
     }
     Ok(Startup {
@@ -361,7 +364,7 @@ pub fn run_lockstep(
                     }
                     break;
                 }
-                port.wait_command(deadline.min(next_probe) - now)?;
+                port.wait_command(expected - count, deadline.min(next_probe) - now)?;
             }
             if k >= opts.warmup_steps && count > 0 {
                 report.latency.step.record_span(frame_stamp, last);

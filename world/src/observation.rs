@@ -102,6 +102,38 @@ pub fn neighbors_into(
     }
 }
 
+/// In one pass over the robots: robot i's neighbours within `d_in` (exactly
+/// [`neighbors_into`]'s) into `nbrs`, and the robots of its flock within `reach` ≥ `d_in`
+/// into `near`, both ascending. An agent process needs both at every step (the wider set
+/// says whose distributions it may need next step).
+pub fn neighbors_and_near_into(
+    view: &StateView,
+    i: usize,
+    d_in: f32,
+    reach: f32,
+    nbrs: &mut Vec<u32>,
+    near: &mut Vec<u32>,
+) {
+    debug_assert!(reach >= d_in);
+    nbrs.clear();
+    near.clear();
+    let (pi, fi) = (view.p[i], view.flock[i]);
+    let (din2, reach2) = (d_in * d_in, reach * reach);
+    for (j, (&pj, &fj)) in view.p.iter().zip(view.flock).enumerate() {
+        if j == i || fj != fi {
+            continue;
+        }
+        // The same arithmetic as `is_neighbor`, so the neighbour set is bit-identical.
+        let d2 = pi.distance_squared(pj);
+        if d2 <= reach2 {
+            near.push(j as u32);
+            if d2 <= din2 {
+                nbrs.push(j as u32);
+            }
+        }
+    }
+}
+
 impl Observation {
     /// Fill `self` for robot `i` with neighbour ids `neighbors` (ascending), reusing the
     /// neighbour buffer.
@@ -123,5 +155,46 @@ impl Observation {
             rel_p: view.p[j as usize] - p,
             rel_v: view.v[j as usize] - v,
         }));
+    }
+}
+
+#[cfg(test)]
+mod neighbor_tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn one_pass_neighbors_match_neighbors_into_and_is_neighbor() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for trial in 0..20 {
+            let n = rng.random_range(1..200);
+            let p: Vec<Vec2> = (0..n)
+                .map(|_| Vec2::new(rng.random_range(-8.0..8.0), rng.random_range(-8.0..8.0)))
+                .collect();
+            let flock: Vec<u16> = (0..n).map(|_| rng.random_range(0..3)).collect();
+            let (v, status) = (vec![Vec2::ZERO; n], vec![0u8; n]);
+            let lidar = vec![[0.0; N_SECTORS]; n];
+            let view = StateView {
+                p: &p,
+                v: &v,
+                flock: &flock,
+                status: &status,
+                lidar: &lidar,
+                targets: &[],
+            };
+            let (d_in, reach) = (1.5, 1.5 + rng.random_range(0.0..1.0));
+            let (mut nbrs, mut near, mut want) = (Vec::new(), Vec::new(), Vec::new());
+            for i in 0..n {
+                neighbors_and_near_into(&view, i, d_in, reach, &mut nbrs, &mut near);
+                neighbors_into(&view, None, i, d_in, &mut want);
+                assert_eq!(nbrs, want, "trial {trial} robot {i}");
+                let want_near: Vec<u32> = (0..n)
+                    .filter(|&j| is_neighbor(&view, i, j, reach))
+                    .map(|j| j as u32)
+                    .collect();
+                assert_eq!(near, want_near, "trial {trial} robot {i}");
+            }
+        }
     }
 }

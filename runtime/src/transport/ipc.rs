@@ -4,9 +4,12 @@
 //! - `frame` (publish-subscribe, `[u32]` payload + [`FrameHeader`]): the world loans one sample
 //!   per step, writes the frame into it in place, and sends it to every agent at once; buffer 1
 //!   with safe overflow, so a slow or dead agent never blocks the world.
-//! - `frame_ready` (event): wakes the agents.
+//! - `frame_ready` (event): wakes the agents that sleep on iceoryx2 events ([`Wake::Event`]);
+//!   by default they sleep on the run's futex doorbell instead ([`super::doorbell`], rung
+//!   by every publish too: one `FUTEX_WAKE` for all agents instead of a datagram each).
 //! - `cmd` (publish-subscribe, [`Command`]): every agent publishes, the world subscribes.
-//! - `cmd_ready` (event): wakes the world.
+//! - `cmd_ready` (event): wakes a world that sleeps on events; by default it sleeps on the
+//!   doorbell until all the commands it waits for are in.
 //! - `agent/{i}/dist/{g}` (blackboard, keys 0 and 1 = step parity, value [`DistMsg`]): agent i
 //!   writes its distribution of step k under key k mod 2; a neighbour reads key (k-1) mod 2 at
 //!   step k straight from i's shared memory, no event, no syscall. Lock-step makes this
@@ -16,6 +19,7 @@
 //!   entries, eclipse-iceoryx/iceoryx2#2008), so it creates the next generation, and a reader
 //!   whose peer has gone stale looks for a newer one.
 
+use super::doorbell::Doorbells;
 use super::{AgentPort, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use iceoryx2::node::NodeView;
@@ -42,6 +46,18 @@ const DIST_CACHE: usize = 48;
 const MAX_GENERATIONS: u32 = 16;
 /// A reader whose peer looks stale checks for a newer generation at most this often.
 const GENERATION_PROBE: Duration = Duration::from_millis(200);
+
+/// What a waiting iceoryx2 process sleeps on. Either side rings both, so each process may
+/// choose for itself (`--wake`); the choice is for benchmarking the two.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Wake {
+    /// The run's futex doorbell ([`super::doorbell`]): one wake-up for all agents per frame,
+    /// one for the world per step.
+    #[default]
+    Futex,
+    /// iceoryx2's own event service (a Unix datagram per listener and notification).
+    Event,
+}
 
 fn dist_service(peer: u32, generation: u32) -> Result<ServiceName, String> {
     service_name(&format!("agent/{peer}/dist/{generation}"))
@@ -161,7 +177,9 @@ pub struct IpcWorld {
     publisher: Publisher<Svc, [u32], FrameHeader>,
     notifier: Notifier<Svc>,
     subscriber: Subscriber<Svc, Command, ()>,
-    listener: Listener<Svc>,
+    /// Only with [`Wake::Event`].
+    listener: Option<Listener<Svc>>,
+    bells: Doorbells,
     wait: Wait,
     /// Recording only: every agent's distribution blackboard, opened on first use (or the
     /// call count at which to try again after a failed open).
@@ -175,6 +193,7 @@ impl IpcWorld {
         n_robots: usize,
         frame_words: usize,
         wait: Wait,
+        wake: Wake,
     ) -> Result<Self, String> {
         let node = node(run_id, "world")?;
         let s = Shared::open(&node, n_robots)?;
@@ -197,11 +216,15 @@ impl IpcWorld {
             .subscriber_builder()
             .create()
             .map_err(|e| err("cmd subscriber")(&e))?;
-        let listener = s
-            .cmd_ready
-            .listener_builder()
-            .create()
-            .map_err(|e| err("cmd listener")(&e))?;
+        let listener = match wake {
+            Wake::Event => Some(
+                s.cmd_ready
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| err("cmd listener")(&e))?,
+            ),
+            Wake::Futex => None,
+        };
         Ok(Self {
             run_id: run_id.to_string(),
             _node: node,
@@ -209,6 +232,7 @@ impl IpcWorld {
             notifier,
             subscriber,
             listener,
+            bells: Doorbells::open(run_id)?,
             wait,
             dist_readers: HashMap::new(),
             dist_calls: 0,
@@ -231,6 +255,8 @@ impl WorldPort for IpcWorld {
         fill(sample.payload_mut());
         sample.user_header_mut().stamp_ns = crate::clock::monotonic_ns();
         sample.send().map_err(|e| err("send frame")(&e))?;
+        self.bells.ring_frame();
+        // Agents sleeping on events (none by default: then this touches no socket).
         self.notifier
             .notify()
             .map_err(|e| err("notify frame")(&e))?;
@@ -245,7 +271,7 @@ impl WorldPort for IpcWorld {
             .map(|s| *s))
     }
 
-    fn wait_command(&mut self, timeout: Duration) -> Result<(), String> {
+    fn wait_command(&mut self, pending: usize, timeout: Duration) -> Result<(), String> {
         if let Wait::SpinThenBlock(spin) = self.wait {
             let until = Instant::now() + spin.min(timeout);
             while Instant::now() < until {
@@ -259,7 +285,15 @@ impl WorldPort for IpcWorld {
                 std::hint::spin_loop();
             }
         }
-        match self.listener.timed_wait(|_| {}, timeout) {
+        let Some(listener) = &self.listener else {
+            let subscriber = &self.subscriber;
+            return self.bells.wait_cmds(pending, timeout, &mut || {
+                subscriber
+                    .has_samples()
+                    .map_err(|e| err("poll commands")(&e))
+            });
+        };
+        match listener.timed_wait(|_| {}, timeout) {
             // A signal (SIGTERM to stop the run) is a wake-up like any other.
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(e) => Err(err("wait commands")(&e)),
@@ -414,12 +448,16 @@ pub struct IpcAgent {
     run_id: String,
     node: Node<Svc>,
     subscriber: Subscriber<Svc, [u32], FrameHeader>,
-    listener: Listener<Svc>,
+    /// Only with [`Wake::Event`].
+    listener: Option<Listener<Svc>>,
+    bells: Doorbells,
     publisher: Publisher<Svc, Command, ()>,
     notifier: Notifier<Svc>,
     _dist_service: iceoryx2::service::port_factory::blackboard::PortFactory<Svc, u32>,
     dist_slots: [EntryHandleMut<Svc, u32, DistMsg>; 2],
-    readers: HashMap<u32, DistReader>,
+    /// Open neighbour readers by robot id (at most [`DIST_CACHE`] at a time).
+    readers: Vec<Option<DistReader>>,
+    open_readers: usize,
     last_step: Option<u64>,
     uses: u64,
     wait: Wait,
@@ -429,8 +467,14 @@ impl IpcAgent {
     /// Join run `run_id` as robot `id`. A restarted agent (its predecessor was killed)
     /// finds that one's ports still registered: it removes the dead nodes' stale resources
     /// and tries once more.
-    pub fn new(run_id: &str, id: u32, n_robots: usize, wait: Wait) -> Result<Self, String> {
-        match Self::open(run_id, id, n_robots, wait) {
+    pub fn new(
+        run_id: &str,
+        id: u32,
+        n_robots: usize,
+        wait: Wait,
+        wake: Wake,
+    ) -> Result<Self, String> {
+        match Self::open(run_id, id, n_robots, wait, wake) {
             Ok(a) => Ok(a),
             Err(first) => {
                 let mut dead = Vec::new();
@@ -439,12 +483,18 @@ impl IpcAgent {
                     return Err(first);
                 }
                 tracing::info!(robot = id, dead = ?dead, "removed dead agents' ports, retrying");
-                Self::open(run_id, id, n_robots, wait)
+                Self::open(run_id, id, n_robots, wait, wake)
             }
         }
     }
 
-    fn open(run_id: &str, id: u32, n_robots: usize, wait: Wait) -> Result<Self, String> {
+    fn open(
+        run_id: &str,
+        id: u32,
+        n_robots: usize,
+        wait: Wait,
+        wake: Wake,
+    ) -> Result<Self, String> {
         let node = node(run_id, &format!("agent-{id}"))?;
         let s = Shared::open(&node, n_robots)?;
         let subscriber = s
@@ -453,11 +503,15 @@ impl IpcAgent {
             .buffer_size(1)
             .create()
             .map_err(|e| err("frame subscriber")(&e))?;
-        let listener = s
-            .frame_ready
-            .listener_builder()
-            .create()
-            .map_err(|e| err("frame listener")(&e))?;
+        let listener = match wake {
+            Wake::Event => Some(
+                s.frame_ready
+                    .listener_builder()
+                    .create()
+                    .map_err(|e| err("frame listener")(&e))?,
+            ),
+            Wake::Futex => None,
+        };
         let publisher = s
             .cmd
             .publisher_builder()
@@ -506,49 +560,68 @@ impl IpcAgent {
             node,
             subscriber,
             listener,
+            bells: Doorbells::open(run_id)?,
             publisher,
             notifier,
             _dist_service: dist_service,
             dist_slots,
-            readers: HashMap::new(),
+            readers: (0..n_robots).map(|_| None).collect(),
+            open_readers: 0,
             last_step: None,
             uses: 0,
             wait,
         })
     }
 
-    /// The newest generation of `peer`'s distribution from `from` on.
-    fn open_reader(&self, peer: u32, from: u32) -> Result<DistReader, String> {
-        open_newest_dist_reader(&self.node, peer, from)
-    }
-
-    /// `peer` looks stale: look for a newer generation (rate-limited).
-    fn probe_newer(&mut self, peer: u32, rate_limited: bool) {
-        if let Some(r) = self.readers.get_mut(&peer) {
-            probe_newer(&self.node, peer, r, rate_limited);
+    /// Peer's reader, opened if it is not cached (dropping the least recently used one if
+    /// the cache is full), marked used.
+    fn reader(&mut self, peer: u32) -> Result<&mut DistReader, String> {
+        let i = peer as usize;
+        if i >= self.readers.len() {
+            return Err(format!("robot {peer} is not in this run"));
         }
-    }
-
-    /// Open peer's reader if it is not cached (dropping the least recently used one if the
-    /// cache is full) and mark it used.
-    fn ensure_reader(&mut self, peer: u32) -> Result<(), String> {
         self.uses += 1;
-        if !self.readers.contains_key(&peer) {
-            if self.readers.len() >= DIST_CACHE {
+        if self.readers[i].is_none() {
+            if self.open_readers >= DIST_CACHE {
                 let oldest = self
                     .readers
                     .iter()
-                    .min_by_key(|(_, r)| r.last_used)
-                    .map(|(&k, _)| k);
+                    .enumerate()
+                    .filter_map(|(k, r)| r.as_ref().map(|r| (k, r.last_used)))
+                    .min_by_key(|&(_, used)| used)
+                    .map(|(k, _)| k);
                 if let Some(k) = oldest {
-                    self.readers.remove(&k);
+                    self.readers[k] = None;
+                    self.open_readers -= 1;
                 }
             }
-            let r = self.open_reader(peer, 0)?;
-            self.readers.insert(peer, r);
+            self.readers[i] = Some(open_newest_dist_reader(&self.node, peer, 0)?);
+            self.open_readers += 1;
         }
-        self.readers.get_mut(&peer).expect("present").last_used = self.uses;
-        Ok(())
+        let r = self.readers[i].as_mut().expect("opened above");
+        r.last_used = self.uses;
+        Ok(r)
+    }
+
+    /// Peer's distribution of `step` (None: its newest), looking for a newer generation of
+    /// its service when the one at hand is `stale` (real time: rate-limited).
+    fn read(
+        &mut self,
+        peer: u32,
+        step: Option<u64>,
+        stale: impl Fn(&Option<DistMsg>) -> bool,
+    ) -> Result<Option<DistMsg>, String> {
+        // A peer whose service is gone (it exited or died) has no distribution to give.
+        let Ok(r) = self.reader(peer) else {
+            return Ok(None);
+        };
+        let m = read_slots(&r.slots, step);
+        if !stale(&m) {
+            return Ok(m);
+        }
+        let r = self.readers[peer as usize].as_mut().expect("opened above");
+        probe_newer(&self.node, peer, r, step.is_none());
+        Ok(read_slots(&r.slots, step))
     }
 
     /// The run this agent belongs to.
@@ -589,9 +662,17 @@ impl AgentPort for IpcAgent {
                 std::hint::spin_loop();
                 continue;
             }
-            match self.listener.timed_wait(|_| {}, deadline - now) {
-                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                Err(e) => return Err(err("wait frame")(&e)),
+            match &self.listener {
+                None => {
+                    let subscriber = &self.subscriber;
+                    self.bells.wait_frame(deadline - now, &mut || {
+                        subscriber.has_samples().map_err(|e| err("poll frames")(&e))
+                    })?
+                }
+                Some(listener) => match listener.timed_wait(|_| {}, deadline - now) {
+                    Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                    Err(e) => return Err(err("wait frame")(&e)),
+                },
             }
         }
     }
@@ -602,41 +683,20 @@ impl AgentPort for IpcAgent {
     }
 
     fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
-        // A peer whose service is gone (it exited or died) has no distribution to give.
-        if self.ensure_reader(peer).is_err() {
-            return Ok(None);
-        }
-        let mut m = read_slots(
-            &self.readers.get(&peer).expect("ensured above").slots,
-            Some(step),
-        );
-        if m.is_none() {
-            self.probe_newer(peer, false);
-            m = read_slots(
-                &self.readers.get(&peer).expect("still there").slots,
-                Some(step),
-            );
-        }
-        Ok(m)
+        self.read(peer, Some(step), |m| m.is_none())
     }
 
     fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
-        if self.ensure_reader(peer).is_err() {
-            return Ok(None);
-        }
-        let mut m = read_slots(&self.readers.get(&peer).expect("ensured above").slots, None);
         // Real time: a distribution older than 5 control periods of 10 Hz is stale.
-        if m.is_none_or(|m| crate::clock::monotonic_ns().saturating_sub(m.stamp_ns) > 500_000_000) {
-            self.probe_newer(peer, true);
-            m = read_slots(&self.readers.get(&peer).expect("still there").slots, None);
-        }
-        Ok(m)
+        self.read(peer, None, |m| {
+            m.is_none_or(|m| crate::clock::monotonic_ns().saturating_sub(m.stamp_ns) > 500_000_000)
+        })
     }
 
     fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), String> {
         // Best effort: a peer may be exiting (the run's last step) or not exist any more.
         for &p in peers.iter().take(DIST_CACHE) {
-            if let Err(e) = self.ensure_reader(p) {
+            if let Err(e) = self.reader(p) {
                 tracing::debug!(peer = p, error = %e, "cannot open a neighbour's distribution yet");
             }
         }
@@ -649,6 +709,8 @@ impl AgentPort for IpcAgent {
         self.publisher
             .send_copy(c)
             .map_err(|e| err("send command")(&e))?;
+        self.bells.ring_cmd();
+        // A world sleeping on events (none by default: then this touches no socket).
         self.notifier
             .notify()
             .map_err(|e| err("notify command")(&e))?;

@@ -13,6 +13,7 @@
 //! sockets + bincode, the copying baseline), [`threads`] (all nodes as threads in one
 //! process over crossbeam channels: no isolation, the lower bound).
 
+pub mod doorbell;
 pub mod ipc;
 pub mod threads;
 pub mod uds;
@@ -74,8 +75,10 @@ pub trait WorldPort {
     ) -> Result<(), String>;
     /// A command that has arrived, if any (non-blocking).
     fn try_recv_command(&mut self) -> Result<Option<Command>, String>;
-    /// Block until a command may have arrived or `timeout` passed.
-    fn wait_command(&mut self, timeout: Duration) -> Result<(), String>;
+    /// Block until a command may have arrived or `timeout` passed. `pending` is how many
+    /// commands the world still waits for: a transport may sleep until all of them are in
+    /// (iceoryx2's doorbell does) rather than wake for each.
+    fn wait_command(&mut self, pending: usize, timeout: Duration) -> Result<(), String>;
     /// Append the robots whose agent process is known to have died. The world asks only
     /// when a step is late. Transports that cannot tell report none (the step timeout
     /// catches those agents).

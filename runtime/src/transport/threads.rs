@@ -110,7 +110,7 @@ impl WorldPort for ThreadsWorld {
         }
     }
 
-    fn wait_command(&mut self, timeout: Duration) -> Result<(), String> {
+    fn wait_command(&mut self, _pending: usize, timeout: Duration) -> Result<(), String> {
         if self.pending.is_some() {
             return Ok(());
         }

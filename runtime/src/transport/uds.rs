@@ -261,7 +261,7 @@ impl WorldPort for UdsWorld {
         Ok(None)
     }
 
-    fn wait_command(&mut self, timeout: Duration) -> Result<(), String> {
+    fn wait_command(&mut self, _pending: usize, timeout: Duration) -> Result<(), String> {
         if !self.commands.is_empty() {
             return Ok(());
         }
