@@ -240,6 +240,10 @@ pub struct LaunchArgs {
     pub run: Option<String>,
     #[arg(long)]
     pub json: bool,
+    /// Measure the latency floor instead: this many bare fan-out/fan-in rounds, printed as
+    /// JSON (what `murmur bench latency` runs beside each iceoryx2 entry).
+    #[arg(long, hide = true)]
+    pub floor: Option<u64>,
 }
 
 fn check_run_id(run: &str) -> Result<()> {
@@ -339,7 +343,7 @@ pub fn world(args: WorldArgs) -> Result<()> {
     };
     let startup = seconds("--startup-timeout", args.startup_timeout)?;
     if let Some(rounds) = args.floor {
-        let stage = floor::floor_world(
+        let (stage, wall) = floor::floor_world(
             port.as_mut(),
             n,
             layout.words(),
@@ -348,7 +352,14 @@ pub fn world(args: WorldArgs) -> Result<()> {
             startup,
         )
         .map_err(|e| anyhow!(e))?;
-        println!("{}", serde_json::json!({ "floor_us": stage.percentiles() }));
+        println!(
+            "{}",
+            serde_json::json!({
+                "floor_us": stage.percentiles(),
+                "steps": rounds + a.latency_warmup,
+                "wall_s": wall.as_secs_f64(),
+            })
+        );
         return Ok(());
     }
     if a.mode == Mode::Realtime {
@@ -491,6 +502,16 @@ impl Drop for RunFiles {
 /// `murmur launch`: the world and one process per robot, supervised.
 pub fn launch(args: LaunchArgs) -> Result<()> {
     args.swarm.check()?;
+    if let Some(rounds) = args.floor {
+        if args.swarm.transport == TransportKind::Threads {
+            bail!("--floor measures processes: use --transport iceoryx2 or uds");
+        }
+        print!(
+            "{}",
+            launch_processes(&args.swarm, args.run.clone(), Some(rounds))?
+        );
+        return Ok(());
+    }
     if !(args.restart_backoff.is_finite() && (0.0..=60.0).contains(&args.restart_backoff)) {
         bail!(
             "--restart-backoff must be in [0, 60] s, got {}",

@@ -704,3 +704,74 @@ fn realtime_agents_that_die_are_restarted_and_drive_again() {
     assert!(!verify.status.success());
     assert!(String::from_utf8_lossy(&verify.stderr).contains("real-time"));
 }
+
+#[test]
+fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
+    let out = murmur(&[
+        "bench",
+        "latency",
+        "--robots",
+        "3",
+        "--steps",
+        "20",
+        "--warmup",
+        "2",
+        "--transport",
+        "iceoryx2,uds",
+        "--policy",
+        "olfati-saber",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    let r = v["results"].as_array().expect("results");
+    let kinds: Vec<(String, String)> = r
+        .iter()
+        .map(|e| {
+            (
+                e["transport"].as_str().unwrap().to_string(),
+                e["wake"].as_str().unwrap_or("-").to_string(),
+            )
+        })
+        .collect();
+    let want = [("iceoryx2", "futex"), ("iceoryx2", "event"), ("uds", "-")];
+    assert_eq!(
+        kinds,
+        want.map(|(t, w)| (t.to_string(), w.to_string())),
+        "{v}"
+    );
+    for e in r {
+        assert!(e["step_us"]["p50"].as_f64().is_some_and(|x| x > 0.0), "{e}");
+        assert_eq!(e["trajectory_hash"], r[0]["trajectory_hash"], "{v}");
+        if e["transport"] == "iceoryx2" {
+            let floor = e["floor_us"]["p50"].as_f64().expect("floor");
+            let ratio = e["step_over_floor"].as_f64().expect("ratio");
+            assert!((ratio - e["step_us"]["p50"].as_f64().unwrap() / floor).abs() < 1e-9);
+            assert!(e["step_over_event_floor"].as_f64().is_some(), "{e}");
+        } else {
+            assert!(e.get("floor_us").is_none(), "{e}");
+        }
+    }
+}
+
+#[test]
+fn launch_floor_prints_the_bare_round_trip() {
+    let run = run_id("floor");
+    let _guard = Guard(run.clone());
+    let out = murmur(&[
+        "launch", "--robots", "3", "--floor", "30", "--run", &run, "--wake", "futex",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    assert_eq!(v["floor_us"]["count"], 30, "{v}");
+    assert!(v["wall_s"].as_f64().is_some_and(|w| w > 0.0), "{v}");
+    assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
+}

@@ -10,7 +10,7 @@ use crate::world_node::{hello, wait_for_agents};
 use std::time::Duration;
 
 /// Send `warmup + rounds` frames of `words` words to `n` agents and time each full round
-/// trip after the first `warmup`.
+/// trip after the first `warmup`. Also returns the wall time of all rounds.
 pub fn floor_world(
     port: &mut dyn WorldPort,
     n: usize,
@@ -18,8 +18,9 @@ pub fn floor_world(
     rounds: u64,
     warmup: u64,
     timeout: Duration,
-) -> Result<Stage, String> {
+) -> Result<(Stage, Duration), String> {
     wait_for_agents(port, n, timeout)?;
+    let start = std::time::Instant::now();
     let mut stage = Stage::default();
     let mut header = FrameHeader {
         version: MSG_VERSION,
@@ -65,7 +66,7 @@ pub fn floor_world(
     })();
     header.shutdown = 1;
     let _ = port.publish_frame(&header, words, &mut |w| w.fill(0));
-    result.map(|()| stage)
+    result.map(|()| (stage, start.elapsed()))
 }
 
 /// Reply to every frame at once until the world says stop.
