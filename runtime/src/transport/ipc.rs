@@ -170,6 +170,23 @@ impl Shared {
     }
 }
 
+/// A listener on `event` if this process sleeps on iceoryx2 events.
+fn listener(
+    event: &iceoryx2::service::port_factory::event::PortFactory<Svc>,
+    wake: Wake,
+    what: &str,
+) -> Result<Option<Listener<Svc>>, String> {
+    match wake {
+        Wake::Event => Ok(Some(
+            event
+                .listener_builder()
+                .create()
+                .map_err(|e| err(what)(&e))?,
+        )),
+        Wake::Futex => Ok(None),
+    }
+}
+
 /// The world's end.
 pub struct IpcWorld {
     run_id: String,
@@ -216,15 +233,7 @@ impl IpcWorld {
             .subscriber_builder()
             .create()
             .map_err(|e| err("cmd subscriber")(&e))?;
-        let listener = match wake {
-            Wake::Event => Some(
-                s.cmd_ready
-                    .listener_builder()
-                    .create()
-                    .map_err(|e| err("cmd listener")(&e))?,
-            ),
-            Wake::Futex => None,
-        };
+        let listener = listener(&s.cmd_ready, wake, "cmd listener")?;
         Ok(Self {
             run_id: run_id.to_string(),
             _node: node,
@@ -503,15 +512,7 @@ impl IpcAgent {
             .buffer_size(1)
             .create()
             .map_err(|e| err("frame subscriber")(&e))?;
-        let listener = match wake {
-            Wake::Event => Some(
-                s.frame_ready
-                    .listener_builder()
-                    .create()
-                    .map_err(|e| err("frame listener")(&e))?,
-            ),
-            Wake::Futex => None,
-        };
+        let listener = listener(&s.frame_ready, wake, "frame listener")?;
         let publisher = s
             .cmd
             .publisher_builder()
