@@ -2,75 +2,10 @@
 //! run id (its own shared-memory namespace), checks that nothing is left behind, and never
 //! leaves a process running.
 
+mod common;
+use common::{assert_left_nothing, files_of, murmur, run_id, Guard};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
-
-fn murmur(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_murmur"))
-        .args(args)
-        .output()
-        .expect("murmur runs")
-}
-
-/// A run id unique to this test process and call site. The `-x` end keeps one id from being
-/// a prefix of another (`…-rt-x` is not inside `…-rt-stale-x`), so a test's clean-up, which
-/// matches command lines, never touches another test's run.
-fn run_id(tag: &str) -> String {
-    format!("t{}-{tag}-x", std::process::id())
-}
-
-/// Processes whose command line mentions `run`.
-fn processes_of(run: &str) -> Vec<String> {
-    let mut found = Vec::new();
-    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
-        if let Ok(cmd) = std::fs::read(e.path().join("cmdline")) {
-            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
-            if cmd.contains(run) && cmd.contains("murmur") {
-                found.push(cmd);
-            }
-        }
-    }
-    found
-}
-
-/// Shared-memory and socket files of `run`.
-fn files_of(run: &str) -> Vec<String> {
-    let prefix = format!("murmur_{run}_");
-    let mut found = Vec::new();
-    let mut scan = |dir: &str| {
-        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-            let name = e.file_name().to_string_lossy().to_string();
-            if name.starts_with(&prefix) || name == format!("murmur-uds-{run}") {
-                found.push(format!("{dir}/{name}"));
-            }
-        }
-    };
-    scan("/dev/shm");
-    scan("/tmp/iceoryx2/services");
-    scan("/tmp/iceoryx2/nodes");
-    scan("/tmp/iceoryx2");
-    // A killed process's iceoryx2 node keeps its files one level down.
-    for e in std::fs::read_dir("/tmp/iceoryx2/nodes")
-        .into_iter()
-        .flatten()
-        .flatten()
-    {
-        scan(&e.path().to_string_lossy());
-    }
-    scan(&std::env::temp_dir().to_string_lossy());
-    found
-}
-
-/// Kills whatever a test's run left behind, even when the test fails.
-struct Guard(String);
-
-impl Drop for Guard {
-    fn drop(&mut self) {
-        let _ = Command::new("pkill").args(["-9", "-f", &self.0]).status();
-        murmur_runtime::transport::ipc::cleanup(&self.0);
-        murmur_runtime::transport::uds::cleanup(&self.0);
-    }
-}
 
 fn hash_of(out: &Output) -> String {
     assert!(
@@ -124,7 +59,7 @@ fn seeded_faults_give_the_in_process_trajectory_in_lockstep_too() {
         args.extend(SCENARIO);
         args.extend(faults);
         assert_eq!(hash_of(&murmur(&args)), reference, "transport {transport}");
-        assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
+        assert_left_nothing(&run, &run);
     }
 }
 
@@ -164,16 +99,7 @@ fn lockstep_is_bit_identical_to_the_in_process_run_on_every_transport() {
         }
         assert_eq!(v["latency_us"]["step"]["count"], 100, "{transport}");
         assert_eq!(v["latency_us"]["decide"]["count"], 800, "{transport}");
-        assert!(
-            processes_of(&run).is_empty(),
-            "{transport}: left {:?}",
-            processes_of(&run)
-        );
-        assert!(
-            files_of(&run).is_empty(),
-            "{transport}: left {:?}",
-            files_of(&run)
-        );
+        assert_left_nothing(&run, transport);
     }
 }
 
@@ -336,7 +262,7 @@ fn realtime_mode_holds_commands_and_brakes_robots_whose_commands_are_stale() {
     ] {
         assert!(rt[k]["p50"].as_f64().is_some(), "{k}: {rt}");
     }
-    assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
+    assert_left_nothing(&run, &run);
 
     // Agents at 2 Hz with commands valid for a tenth of a period: the world brakes most of
     // the time.
@@ -412,16 +338,7 @@ fn dead_agents_in_lockstep_are_marked_failed_and_the_run_completes() {
             assert!(f["rejoined_step"].is_null(), "{transport}: {f}");
         }
         assert_eq!(v["restarts"], serde_json::json!([]), "{transport}");
-        assert!(
-            processes_of(&run).is_empty(),
-            "{transport}: left {:?}",
-            processes_of(&run)
-        );
-        assert!(
-            files_of(&run).is_empty(),
-            "{transport}: left {:?}",
-            files_of(&run)
-        );
+        assert_left_nothing(&run, transport);
     }
 }
 
@@ -628,16 +545,7 @@ fn killed_agents_are_restarted_and_rejoin_and_sigint_ends_the_run_with_its_repor
         );
         let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(r["steps_checked"], steps, "{transport}: {r}");
-        assert!(
-            processes_of(&run).is_empty(),
-            "{transport}: left {:?}",
-            processes_of(&run)
-        );
-        assert!(
-            files_of(&run).is_empty(),
-            "{transport}: left {:?}",
-            files_of(&run)
-        );
+        assert_left_nothing(&run, transport);
     }
 }
 
@@ -670,7 +578,7 @@ fn realtime_agents_that_die_are_restarted_and_drive_again() {
     for o in v["realtime"]["outages"].as_array().unwrap() {
         assert!(o["to_s"].as_f64().is_some(), "an outage never ended: {v}");
     }
-    assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
+    assert_left_nothing(&run, &run);
 
     // The same with a recording: complete, readable by --stats; --verify says why not.
     let run = run_id("restart-realtime-rec");
@@ -773,5 +681,5 @@ fn launch_floor_prints_the_bare_round_trip() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
     assert_eq!(v["floor_us"]["count"], 30, "{v}");
     assert!(v["wall_s"].as_f64().is_some_and(|w| w > 0.0), "{v}");
-    assert!(processes_of(&run).is_empty() && files_of(&run).is_empty());
+    assert_left_nothing(&run, &run);
 }

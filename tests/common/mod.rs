@@ -1,5 +1,6 @@
 //! Helpers shared by the CLI integration tests: run the `murmur` binary, parse its JSON,
-//! check a failure is one clean line.
+//! check a failure is one clean line; for multi-process runs, unique run ids, what a run
+//! left behind, and a guard that kills and cleans up after it even when the test fails.
 #![allow(dead_code)]
 
 use std::process::{Command, Output};
@@ -37,4 +38,73 @@ pub fn fails_with(args: &[&str], needle: &str) {
         !err.contains("panicked") && !err.contains("internal error"),
         "{err}"
     );
+}
+
+// Multi-process runs: unique run ids, what a run left behind, clean-up on drop.
+
+/// A run id unique to this test process and call site. The `-x` end keeps one id from being
+/// a prefix of another (`…-rt-x` is not inside `…-rt-stale-x`), so a test's clean-up, which
+/// matches command lines, never touches another test's run.
+pub fn run_id(tag: &str) -> String {
+    format!("t{}-{tag}-x", std::process::id())
+}
+
+/// Processes whose command line mentions `run`.
+pub fn processes_of(run: &str) -> Vec<String> {
+    let mut found = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        if let Ok(cmd) = std::fs::read(e.path().join("cmdline")) {
+            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+            if cmd.contains(run) && cmd.contains("murmur") {
+                found.push(cmd);
+            }
+        }
+    }
+    found
+}
+
+/// Shared-memory and socket files of `run`.
+pub fn files_of(run: &str) -> Vec<String> {
+    let prefix = format!("murmur_{run}_");
+    let mut found = Vec::new();
+    let mut scan = |dir: &str| {
+        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if name.starts_with(&prefix) || name == format!("murmur-uds-{run}") {
+                found.push(format!("{dir}/{name}"));
+            }
+        }
+    };
+    scan("/dev/shm");
+    scan("/tmp/iceoryx2/services");
+    scan("/tmp/iceoryx2/nodes");
+    scan("/tmp/iceoryx2");
+    // A killed process's iceoryx2 node keeps its files one level down.
+    for e in std::fs::read_dir("/tmp/iceoryx2/nodes")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        scan(&e.path().to_string_lossy());
+    }
+    scan(&std::env::temp_dir().to_string_lossy());
+    found
+}
+
+/// The run left no process and no file behind.
+pub fn assert_left_nothing(run: &str, what: &str) {
+    let (procs, files) = (processes_of(run), files_of(run));
+    assert!(procs.is_empty(), "{what}: left processes {procs:?}");
+    assert!(files.is_empty(), "{what}: left files {files:?}");
+}
+
+/// Kills whatever a test's run left behind, even when the test fails.
+pub struct Guard(pub String);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = Command::new("pkill").args(["-9", "-f", &self.0]).status();
+        murmur_runtime::transport::ipc::cleanup(&self.0);
+        murmur_runtime::transport::uds::cleanup(&self.0);
+    }
 }
