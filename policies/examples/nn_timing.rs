@@ -82,6 +82,22 @@ fn inference() {
         "inference (1 robot, 10 neighbours, {} actor params): median {p50:.2} µs, p90 {p90:.2} µs, p99 {p99:.2} µs",
         net.n_params()
     );
+    // As in a swarm of many agent processes on few cores: every decision finds the caches
+    // filled by the other agents (here: 8 MiB written between calls, twice the L2 of this VM).
+    let mut junk = vec![0u8; 8 << 20];
+    let times: Vec<f64> = (0..2_000u32)
+        .map(|k| {
+            junk.iter_mut()
+                .step_by(64)
+                .for_each(|b| *b = b.wrapping_add(k as u8));
+            std::hint::black_box(&junk);
+            let t = Instant::now();
+            std::hint::black_box(pol.act(&obs, &refs, &mut prng));
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    let (p50, p90, p99) = percentiles(times);
+    println!("inference, cold caches (8 MiB touched between calls): median {p50:.2} µs, p90 {p90:.2} µs, p99 {p99:.2} µs");
 }
 
 /// 256 samples with 16 neighbours each, as one episode of 256 robots × 1 step.
