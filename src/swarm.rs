@@ -71,6 +71,7 @@ pub struct SwarmArgs {
 
 impl SwarmArgs {
     fn check(&self) -> Result<()> {
+        check_transport_built(self.transport)?;
         seconds("--agent-timeout", self.agent_timeout)?;
         if self.mode == Mode::Realtime {
             self.check_realtime()?;
@@ -174,6 +175,9 @@ pub struct WorldArgs {
     /// Measure the latency floor instead: this many bare fan-out/fan-in rounds (benchmark).
     #[arg(long, hide = true)]
     pub floor: Option<u64>,
+    /// --transport zenoh: where agents reach this world, e.g. `tcp/0.0.0.0:7447`.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -195,6 +199,9 @@ pub struct AgentArgs {
     /// Fault injection: crash (abort, no clean-up) on receiving this step's frame.
     #[arg(long, hide = true)]
     pub fault_exit_at_step: Option<u64>,
+    /// --transport zenoh: the world's endpoint, e.g. `tcp/192.168.1.10:7447`.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -227,6 +234,30 @@ fn check_run_id(run: &str) -> Result<()> {
         || !run.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
     {
         bail!("--run `{run}`: use 1 to 64 letters, digits or '-'");
+    }
+    Ok(())
+}
+
+/// A zenoh endpoint of this build: `tcp/HOST:PORT`.
+fn endpoint(flag: &str, value: Option<&str>) -> Result<String> {
+    let Some(v) = value else {
+        bail!("--transport zenoh needs {flag} tcp/ADDR:PORT");
+    };
+    let ok = v.strip_prefix("tcp/").and_then(|hp| {
+        let (host, port) = hp.rsplit_once(':')?;
+        let port: u16 = port.parse().ok()?;
+        (!host.is_empty() && port != 0 && !host.contains('/')).then_some(())
+    });
+    if ok.is_none() {
+        bail!("{flag} `{v}`: expected tcp/ADDR:PORT (e.g. tcp/192.168.1.10:7447)");
+    }
+    Ok(v.to_string())
+}
+
+/// `--transport zenoh` in a build without the feature: one line, before anything starts.
+fn check_transport_built(t: TransportKind) -> Result<()> {
+    if t == TransportKind::Zenoh && !cfg!(feature = "zenoh") {
+        bail!("{}", murmur_runtime::transport::NO_ZENOH);
     }
     Ok(())
 }
@@ -314,6 +345,7 @@ pub fn world(args: WorldArgs) -> Result<()> {
             Box::new(w)
         }
         TransportKind::Threads => bail!("--transport threads runs inside `murmur launch` only"),
+        TransportKind::Zenoh => zenoh_world(&args, n, wait)?,
     };
     let startup = seconds("--startup-timeout", args.startup_timeout)?;
     if let Some(rounds) = args.floor {
@@ -439,6 +471,7 @@ pub fn agent(args: AgentArgs) -> Result<()> {
             Box::new(uds::UdsAgent::new(&args.run, args.id, wait).map_err(|e| anyhow!(e))?)
         }
         TransportKind::Threads => bail!("--transport threads runs inside `murmur launch` only"),
+        TransportKind::Zenoh => zenoh_agent(&args, opts.frame_timeout, wait)?,
     };
     if args.floor {
         return floor::floor_agent(port.as_mut(), args.id, opts.frame_timeout)
@@ -446,6 +479,45 @@ pub fn agent(args: AgentArgs) -> Result<()> {
     }
     run_agent(port.as_mut(), &opts).map_err(|e| anyhow!(e))?;
     Ok(())
+}
+
+#[cfg(feature = "zenoh")]
+fn zenoh_world(args: &WorldArgs, n: usize, wait: Wait) -> Result<Box<dyn WorldPort>> {
+    use murmur_runtime::transport::zenoh::ZenohWorld;
+    let listen = endpoint("--listen", args.listen.as_deref())?;
+    let realtime = args.swarm.mode == Mode::Realtime;
+    Ok(Box::new(
+        ZenohWorld::new(&args.run, &listen, n, wait, realtime).map_err(|e| anyhow!(e))?,
+    ))
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn zenoh_world(_: &WorldArgs, _: usize, _: Wait) -> Result<Box<dyn WorldPort>> {
+    bail!("{}", murmur_runtime::transport::NO_ZENOH)
+}
+
+#[cfg(feature = "zenoh")]
+fn zenoh_agent(args: &AgentArgs, timeout: Duration, wait: Wait) -> Result<Box<dyn AgentPort>> {
+    use murmur_runtime::transport::zenoh::ZenohAgent;
+    let connect = endpoint("--connect", args.connect.as_deref())?;
+    Ok(Box::new(
+        ZenohAgent::new(&args.run, args.id, &connect, timeout, wait).map_err(|e| anyhow!(e))?,
+    ))
+}
+
+#[cfg(not(feature = "zenoh"))]
+fn zenoh_agent(_: &AgentArgs, _: Duration, _: Wait) -> Result<Box<dyn AgentPort>> {
+    bail!("{}", murmur_runtime::transport::NO_ZENOH)
+}
+
+/// A loopback endpoint with a port that was free a moment ago (the world of a zenoh launch).
+fn free_loopback_endpoint() -> Result<String> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").context("cannot find a free TCP port")?;
+    let port = l
+        .local_addr()
+        .context("cannot find a free TCP port")?
+        .port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
 }
 
 fn fresh_run_id() -> String {
@@ -554,6 +626,7 @@ pub fn launch_report(a: &SwarmArgs, run: Option<String>) -> Result<RunReport> {
 }
 
 fn launch_report_with(a: &SwarmArgs, run: Option<String>, faults: &Faults) -> Result<RunReport> {
+    check_transport_built(a.transport)?;
     let scenario = a.scenario.scenario()?;
     murmur_policies::make(&a.scenario.policy, &scenario.params)
         .map_err(|e| anyhow!("--policy: {e}"))?;
@@ -613,6 +686,7 @@ fn launch_processes_with(
 ) -> Result<(String, Vec<Restart>)> {
     let run = run.unwrap_or_else(fresh_run_id);
     check_run_id(&run)?;
+    check_transport_built(a.transport)?;
     supervise::raise_fd_limit();
     let scenario = a.scenario.scenario()?;
     let n = scenario.robots();
@@ -630,6 +704,11 @@ fn launch_processes_with(
     supervise::catch_interrupts();
     let exe = std::env::current_exe().context("cannot find the murmur executable")?;
     let child_args = a.child_args(&run);
+    // Zenoh: the world listens on loopback, the agents connect to it.
+    let zenoh_at = match a.transport {
+        TransportKind::Zenoh => Some(free_loopback_endpoint()?),
+        _ => None,
+    };
     let common = |cmd: &mut Command| {
         cmd.args(&child_args);
     };
@@ -642,6 +721,9 @@ fn launch_processes_with(
     }
     if let Some(rounds) = floor {
         w.args(["--floor", &rounds.to_string()]);
+    }
+    if let Some(at) = &zenoh_at {
+        w.args(["--listen", at]);
     }
     common(&mut w);
     w.stdout(Stdio::piped()).stdin(Stdio::null());
@@ -660,6 +742,9 @@ fn launch_processes_with(
         c.arg("agent").args(["--id", &i.to_string()]);
         if floor.is_some() {
             c.arg("--floor");
+        }
+        if let Some(at) = &zenoh_at {
+            c.args(["--connect", at]);
         }
         if let Some(k) = faults.kills.iter().find(|k| first && k.robot as usize == i) {
             c.args(["--fault-exit-at-step", &k.step.to_string()]);

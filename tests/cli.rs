@@ -282,3 +282,20 @@ fn train_writes_a_curve_and_weights_that_run_and_resume() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A build without the `zenoh` feature names the feature instead of failing obscurely.
+#[cfg(not(feature = "zenoh"))]
+#[test]
+fn zenoh_without_the_feature_is_a_one_line_error() {
+    let msg = "this murmur was built without the `zenoh` feature; rebuild with `--features zenoh`";
+    for cmd in ["launch", "world", "agent"] {
+        let mut args = vec![cmd, "--transport", "zenoh", "--robots", "2", "--steps", "2"];
+        if cmd != "launch" {
+            args.extend(["--run", "t-nozenoh-x"]);
+        }
+        if cmd == "agent" {
+            args.extend(["--id", "0"]);
+        }
+        fails_with(&args, msg);
+    }
+}

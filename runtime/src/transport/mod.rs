@@ -11,11 +11,14 @@
 //!
 //! Implementations: [`ipc`] (iceoryx2, zero-copy, the default), [`uds`] (Unix datagram
 //! sockets + bincode, the copying baseline), [`threads`] (all nodes as threads in one
-//! process over crossbeam channels: no isolation, the lower bound).
+//! process over crossbeam channels: no isolation, the lower bound), [`zenoh`] (Zenoh over
+//! TCP: across machines; behind the `zenoh` cargo feature).
 
 pub mod ipc;
 pub mod threads;
 pub mod uds;
+#[cfg(feature = "zenoh")]
+pub mod zenoh;
 
 use crate::msg::{Command, DistMsg, FrameHeader};
 use std::collections::HashMap;
@@ -29,19 +32,27 @@ pub enum TransportKind {
     Iceoryx2,
     Uds,
     Threads,
+    /// Across machines; the transport exists only in a build with the `zenoh` feature.
+    Zenoh,
 }
 
+/// The one-line error of `--transport zenoh` in a build without the `zenoh` feature.
+pub const NO_ZENOH: &str =
+    "this murmur was built without the `zenoh` feature; rebuild with `--features zenoh`";
+
 impl TransportKind {
-    pub const ALL: [TransportKind; 3] = [
+    pub const ALL: [TransportKind; 4] = [
         TransportKind::Iceoryx2,
         TransportKind::Uds,
         TransportKind::Threads,
+        TransportKind::Zenoh,
     ];
     pub fn name(&self) -> &'static str {
         match self {
             TransportKind::Iceoryx2 => "iceoryx2",
             TransportKind::Uds => "uds",
             TransportKind::Threads => "threads",
+            TransportKind::Zenoh => "zenoh",
         }
     }
 }
@@ -58,7 +69,9 @@ impl FromStr for TransportKind {
         Self::ALL
             .into_iter()
             .find(|k| k.name() == s)
-            .ok_or_else(|| format!("unknown transport `{s}` (known: iceoryx2, uds, threads)"))
+            .ok_or_else(|| {
+                format!("unknown transport `{s}` (known: iceoryx2, uds, threads, zenoh)")
+            })
     }
 }
 
