@@ -239,6 +239,7 @@ fn check_run_id(run: &str) -> Result<()> {
 }
 
 /// A zenoh endpoint of this build: `tcp/HOST:PORT`.
+#[cfg_attr(not(feature = "zenoh"), allow(dead_code))]
 fn endpoint(flag: &str, value: Option<&str>) -> Result<String> {
     let Some(v) = value else {
         bail!("--transport zenoh needs {flag} tcp/ADDR:PORT");
