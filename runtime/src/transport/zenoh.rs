@@ -39,7 +39,9 @@ const RUNTIME: &str = "(app: (worker_threads: 1, max_blocking_threads: 2), acc: 
                        rx: (worker_threads: 1, max_blocking_threads: 2), net: (handover: app), \
                        tx: (handover: app))";
 
-/// Skip batching (each message its own write).
+/// Not `express`: zenoh then batches what is queued for one link into one write, which
+/// matters for the world's session relaying distributions (32 robots on 2 cores: step p50
+/// ≈ 5 ms batched against ≈ 12 ms express).
 const EXPRESS: bool = false;
 
 fn zerr(what: &str) -> impl Fn(zenoh::Error) -> String + '_ {
@@ -52,15 +54,11 @@ fn key(run_id: &str, rest: &str) -> String {
 
 /// Bound zenoh's threads (before the first session of the process).
 fn limit_threads() {
-    if std::env::var_os(zenoh_runtime_env()).is_none() {
-        // SAFETY (edition 2024 terms): called before zenoh starts any thread; the other
-        // threads of this process do not read the environment.
-        std::env::set_var(zenoh_runtime_env(), RUNTIME);
+    if std::env::var_os("ZENOH_RUNTIME").is_none() {
+        // Before zenoh starts any thread; no other thread of this process reads the
+        // environment.
+        std::env::set_var("ZENOH_RUNTIME", RUNTIME);
     }
-}
-
-fn zenoh_runtime_env() -> &'static str {
-    "ZENOH_RUNTIME"
 }
 
 fn config(mode: &str, endpoints: (&str, &str), timeout: Duration) -> Result<Config, String> {
