@@ -45,7 +45,24 @@ const RUNTIME: &str = "(app: (worker_threads: 1, max_blocking_threads: 2), acc: 
 const EXPRESS: bool = false;
 
 fn zerr(what: &str) -> impl Fn(zenoh::Error) -> String + '_ {
-    move |e| format!("zenoh: {what}: {e}")
+    move |e| format!("zenoh: {what}: {}", tidy(&e))
+}
+
+/// A zenoh error without the source locations it carries (` at /…/file.rs:61.`).
+fn tidy(e: &zenoh::Error) -> String {
+    let mut s = e.to_string();
+    while let Some(at) = s.find(" at /") {
+        let Some(rs) = s[at..].find(".rs:") else {
+            break;
+        };
+        let mut end = at + rs + 4;
+        end += s[end..].bytes().take_while(u8::is_ascii_digit).count();
+        if s[end..].starts_with('.') {
+            end += 1;
+        }
+        s.replace_range(at..end, "");
+    }
+    s.trim().to_string()
 }
 
 fn key(run_id: &str, rest: &str) -> String {
@@ -140,7 +157,7 @@ impl ZenohWorld {
         limit_threads();
         let session = zenoh::open(config("peer", (listen, ""), Duration::ZERO)?)
             .wait()
-            .map_err(|e| format!("zenoh: cannot listen on {listen}: {e}"))?;
+            .map_err(|e| format!("zenoh: cannot listen on {listen}: {}", tidy(&e)))?;
         let frame = session
             .declare_publisher(key(run_id, "frame"))
             .congestion_control(if realtime {
@@ -320,7 +337,7 @@ impl ZenohAgent {
                 format!(
                     "zenoh: robot {id}: cannot reach the world at {connect} within {:.1} s ({})",
                     timeout.as_secs_f64(),
-                    e.to_string().trim()
+                    tidy(&e)
                 )
             })?;
         let frames = session
