@@ -3,19 +3,9 @@
 //! leaves a process running.
 
 mod common;
-use common::{assert_left_nothing, files_of, murmur, run_id, Guard};
-use std::process::{Command, Output};
+use common::{assert_left_nothing, files_of, hash_of, murmur, run_id, Guard};
+use std::process::Command;
 use std::time::{Duration, Instant};
-
-fn hash_of(out: &Output) -> String {
-    assert!(
-        out.status.success(),
-        "failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
-    v["trajectory_hash"].as_str().expect("hash").to_string()
-}
 
 const SCENARIO: [&str; 8] = [
     "--robots",

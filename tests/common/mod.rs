@@ -108,3 +108,14 @@ impl Drop for Guard {
         murmur_runtime::transport::uds::cleanup(&self.0);
     }
 }
+
+/// The `trajectory_hash` of a successful run's JSON report.
+pub fn hash_of(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    v["trajectory_hash"].as_str().expect("hash").to_string()
+}
