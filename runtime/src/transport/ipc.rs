@@ -20,7 +20,7 @@
 //!   whose peer has gone stale looks for a newer one.
 
 use super::doorbell::Doorbells;
-use super::{AgentPort, Wait, WorldPort};
+use super::{AgentPort, Next, RecvClock, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
@@ -637,11 +637,7 @@ impl AgentPort for IpcAgent {
         timeout: Duration,
         f: &mut dyn FnMut(&FrameHeader, &[u32]),
     ) -> Result<bool, String> {
-        let deadline = Instant::now() + timeout;
-        let spin_until = match self.wait {
-            Wait::SpinThenBlock(d) => Instant::now() + d,
-            Wait::Block => Instant::now(),
-        };
+        let clock = RecvClock::start(timeout, self.wait);
         loop {
             while let Some(sample) = self
                 .subscriber
@@ -655,22 +651,22 @@ impl AgentPort for IpcAgent {
                     return Ok(true);
                 }
             }
-            let now = Instant::now();
-            if now >= deadline {
-                return Ok(false);
-            }
-            if now < spin_until {
-                std::hint::spin_loop();
-                continue;
-            }
+            let sleep = match clock.next() {
+                Next::TimedOut => return Ok(false),
+                Next::Poll => {
+                    std::hint::spin_loop();
+                    continue;
+                }
+                Next::Sleep(d) => d,
+            };
             match &self.listener {
                 None => {
                     let subscriber = &self.subscriber;
-                    self.bells.wait_frame(deadline - now, &mut || {
+                    self.bells.wait_frame(sleep, &mut || {
                         subscriber.has_samples().map_err(|e| err("poll frames")(&e))
                     })?
                 }
-                Some(listener) => match listener.timed_wait(|_| {}, deadline - now) {
+                Some(listener) => match listener.timed_wait(|_| {}, sleep) {
                     Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
                     Err(e) => return Err(err("wait frame")(&e)),
                 },

@@ -25,7 +25,7 @@ use crate::msg::{Command, DistMsg, FrameHeader};
 use std::collections::HashMap;
 use std::fmt;
 use std::str::FromStr;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Which transport a run uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -159,6 +159,50 @@ impl Wait {
     }
 }
 
+/// The timing of an agent's receive loop: poll while it spins ([`Wait::SpinThenBlock`]),
+/// then sleep, at most until the deadline.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RecvClock {
+    deadline: Instant,
+    spin_until: Instant,
+}
+
+/// What a receive loop does next (see [`RecvClock::next`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum Next {
+    /// Look again at once (spinning).
+    Poll,
+    /// Sleep on the transport's wake-up for at most this long.
+    Sleep(Duration),
+    /// The deadline has passed.
+    TimedOut,
+}
+
+impl RecvClock {
+    pub(crate) fn start(timeout: Duration, wait: Wait) -> Self {
+        let now = Instant::now();
+        let spin = match wait {
+            Wait::SpinThenBlock(d) => d.min(timeout),
+            Wait::Block => Duration::ZERO,
+        };
+        Self {
+            deadline: now + timeout,
+            spin_until: now + spin,
+        }
+    }
+
+    pub(crate) fn next(&self) -> Next {
+        let now = Instant::now();
+        if now >= self.deadline {
+            Next::TimedOut
+        } else if now < self.spin_until {
+            Next::Poll
+        } else {
+            Next::Sleep(self.deadline - now)
+        }
+    }
+}
+
 /// Received distributions of the push transports, two deep (by step parity), per peer.
 #[derive(Default)]
 pub(crate) struct DistCache {
@@ -195,5 +239,26 @@ impl DistCache {
             let now = self.frames;
             self.slots.retain(|_, (_, seen)| *seen + 64 >= now);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_receive_loop_spins_then_sleeps_until_its_deadline() {
+        let long = Duration::from_secs(60);
+        assert!(matches!(RecvClock::start(long, Wait::Block).next(), Next::Sleep(d) if d <= long));
+        let spin = Wait::SpinThenBlock(Duration::from_secs(30));
+        assert_eq!(RecvClock::start(long, spin).next(), Next::Poll);
+        let c = RecvClock::start(Duration::from_millis(500), spin);
+        assert_eq!(c.next(), Next::Poll, "spinning is cut to the timeout");
+        std::thread::sleep(Duration::from_millis(501));
+        assert_eq!(c.next(), Next::TimedOut);
+        assert_eq!(
+            RecvClock::start(Duration::ZERO, Wait::Block).next(),
+            Next::TimedOut
+        );
     }
 }

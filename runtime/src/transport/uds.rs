@@ -9,7 +9,7 @@
 //! datagrams per socket, so a sender that finds a queue full drains its own socket while it
 //! retries: no two nodes can wait on each other forever.
 
-use super::{AgentPort, DistCache, Wait, WorldPort};
+use super::{AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use bincode::{Decode, Encode};
 use std::collections::VecDeque;
@@ -359,11 +359,7 @@ impl AgentPort for UdsAgent {
         timeout: Duration,
         f: &mut dyn FnMut(&FrameHeader, &[u32]),
     ) -> Result<bool, String> {
-        let deadline = Instant::now() + timeout;
-        let spin_until = match self.wait {
-            Wait::SpinThenBlock(d) => Instant::now() + d,
-            Wait::Block => Instant::now(),
-        };
+        let clock = RecvClock::start(timeout, self.wait);
         loop {
             while let Some(w) = self.socket.try_recv()? {
                 self.absorb(w);
@@ -376,12 +372,10 @@ impl AgentPort for UdsAgent {
                     return Ok(true);
                 }
             }
-            let now = Instant::now();
-            if now >= deadline {
-                return Ok(false);
-            }
-            if now >= spin_until {
-                poll_readable(&self.socket.sock, deadline - now);
+            match clock.next() {
+                Next::TimedOut => return Ok(false),
+                Next::Poll => {}
+                Next::Sleep(d) => poll_readable(&self.socket.sock, d),
             }
         }
     }

@@ -22,7 +22,7 @@
 //! the world (one address, no ports of its own), and N links instead of N² at 128 robots.
 //! No shared memory: every message is copied (through the kernel's TCP stack) like uds.
 
-use super::{AgentPort, DistCache, Wait, WorldPort};
+use super::{AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
@@ -420,22 +420,13 @@ impl AgentPort for ZenohAgent {
         timeout: Duration,
         f: &mut dyn FnMut(&FrameHeader, &[u32]),
     ) -> Result<bool, String> {
-        let deadline = Instant::now() + timeout;
-        let spin_until = match self.wait {
-            Wait::SpinThenBlock(d) => Instant::now() + d,
-            Wait::Block => Instant::now(),
-        };
+        let clock = RecvClock::start(timeout, self.wait);
         let hsize = std::mem::size_of::<FrameHeader>();
         loop {
-            let now = Instant::now();
-            let sample = if now < spin_until {
-                self.frames.try_recv().map_err(zerr("receive frame"))?
-            } else if now < deadline {
-                self.frames
-                    .recv_timeout(deadline - now)
-                    .map_err(zerr("receive frame"))?
-            } else {
-                return Ok(false);
+            let sample = match clock.next() {
+                Next::Poll => self.frames.try_recv().map_err(zerr("receive frame"))?,
+                Next::Sleep(d) => self.frames.recv_timeout(d).map_err(zerr("receive frame"))?,
+                Next::TimedOut => return Ok(false),
             };
             let Some(s) = sample else {
                 continue;
