@@ -8,7 +8,7 @@ use murmur_runtime::clock::monotonic_ns;
 use murmur_runtime::msg::{Command, DistMsg, MSG_VERSION};
 use murmur_runtime::record::Recorder;
 use murmur_runtime::world_node::header;
-use murmur_world::{Overrides, Scenario, World};
+use murmur_world::{FaultSpec, Overrides, Scenario, World};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -53,6 +53,56 @@ pub struct ScenarioArgs {
     #[arg(long)]
     pub lidar_noise: Option<f32>,
 }
+
+/// One fault flag: its name, its value among the flags, and the `[faults]` field it sets.
+struct FaultFlag {
+    /// `--name`; without the dashes, the key of [`ScenarioArgs::fault_values`].
+    flag: &'static str,
+    slot: fn(&ScenarioArgs) -> &Option<f32>,
+    slot_mut: fn(&mut ScenarioArgs) -> &mut Option<f32>,
+    field: fn(&mut FaultSpec) -> &mut f32,
+}
+
+/// Every fault flag, the one list that the flags' forwarding, hashing, overriding and
+/// validation messages go by.
+const FAULT_FLAGS: [FaultFlag; 6] = [
+    FaultFlag {
+        flag: "--drop",
+        slot: |a| &a.drop,
+        slot_mut: |a| &mut a.drop,
+        field: |f| &mut f.drop,
+    },
+    FaultFlag {
+        flag: "--drop-burst",
+        slot: |a| &a.drop_burst,
+        slot_mut: |a| &mut a.drop_burst,
+        field: |f| &mut f.drop_burst,
+    },
+    FaultFlag {
+        flag: "--latency-ms",
+        slot: |a| &a.latency_ms,
+        slot_mut: |a| &mut a.latency_ms,
+        field: |f| &mut f.command_latency_ms,
+    },
+    FaultFlag {
+        flag: "--jitter-ms",
+        slot: |a| &a.jitter_ms,
+        slot_mut: |a| &mut a.jitter_ms,
+        field: |f| &mut f.command_jitter_ms,
+    },
+    FaultFlag {
+        flag: "--position-noise",
+        slot: |a| &a.position_noise,
+        slot_mut: |a| &mut a.position_noise,
+        field: |f| &mut f.position_noise,
+    },
+    FaultFlag {
+        flag: "--lidar-noise",
+        slot: |a| &a.lidar_noise,
+        slot_mut: |a| &mut a.lidar_noise,
+        field: |f| &mut f.lidar_noise,
+    },
+];
 
 impl ScenarioArgs {
     /// Flags for one run without faults.
@@ -135,29 +185,16 @@ impl ScenarioArgs {
     /// Set the fault flags from [`Self::fault_values`]'s map (unknown names are errors).
     pub fn set_fault_values(&mut self, m: &std::collections::BTreeMap<String, f32>) -> Result<()> {
         for (k, &v) in m {
-            let slot = match k.as_str() {
-                "drop" => &mut self.drop,
-                "drop-burst" => &mut self.drop_burst,
-                "latency-ms" => &mut self.latency_ms,
-                "jitter-ms" => &mut self.jitter_ms,
-                "position-noise" => &mut self.position_noise,
-                "lidar-noise" => &mut self.lidar_noise,
-                other => anyhow::bail!("unknown fault flag `{other}`"),
+            let Some(flag) = FAULT_FLAGS.iter().find(|f| f.flag[2..] == *k) else {
+                anyhow::bail!("unknown fault flag `{k}`");
             };
-            *slot = Some(v);
+            *(flag.slot_mut)(self) = Some(v);
         }
         Ok(())
     }
 
     fn fault_flags(&self) -> [(&'static str, Option<f32>); 6] {
-        [
-            ("--drop", self.drop),
-            ("--drop-burst", self.drop_burst),
-            ("--latency-ms", self.latency_ms),
-            ("--jitter-ms", self.jitter_ms),
-            ("--position-noise", self.position_noise),
-            ("--lidar-noise", self.lidar_noise),
-        ]
+        FAULT_FLAGS.map(|f| (f.flag, *(f.slot)(self)))
     }
 
     /// The scenario with the overrides applied; errors name the file, field or flag.
@@ -169,17 +206,9 @@ impl ScenarioArgs {
             steps: self.steps,
         })
         .map_err(|e| anyhow!(e))?;
-        let f = &mut s.faults;
-        for (v, field) in [
-            (self.drop, &mut f.drop),
-            (self.drop_burst, &mut f.drop_burst),
-            (self.latency_ms, &mut f.command_latency_ms),
-            (self.jitter_ms, &mut f.command_jitter_ms),
-            (self.position_noise, &mut f.position_noise),
-            (self.lidar_noise, &mut f.lidar_noise),
-        ] {
-            if let Some(v) = v {
-                *field = v;
+        for f in &FAULT_FLAGS {
+            if let Some(v) = *(f.slot)(self) {
+                *(f.field)(&mut s.faults) = v;
             }
         }
         let robots = s.robots();
