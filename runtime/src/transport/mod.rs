@@ -159,6 +159,23 @@ impl Wait {
     }
 }
 
+/// A copying transport's frame: `fill` writes the `words` payload words into `buf` (resized;
+/// what it held is overwritten), and the header is stamped after the fill, as iceoryx2 stamps
+/// its sample.
+pub(crate) fn fill_frame(
+    header: &FrameHeader,
+    words: usize,
+    fill: &mut dyn FnMut(&mut [u32]),
+    buf: &mut Vec<u32>,
+) -> FrameHeader {
+    buf.resize(words, 0);
+    fill(buf);
+    FrameHeader {
+        stamp_ns: crate::clock::monotonic_ns(),
+        ..*header
+    }
+}
+
 /// The timing of an agent's receive loop: poll while it spins ([`Wait::SpinThenBlock`]),
 /// then sleep, at most until the deadline.
 #[derive(Clone, Copy, Debug)]

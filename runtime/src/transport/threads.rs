@@ -3,7 +3,7 @@
 //! so nothing is copied), distributions pushed to the robots that may be neighbours next
 //! step, commands to the world.
 
-use super::{AgentPort, DistCache, WorldPort};
+use super::{fill_frame, AgentPort, DistCache, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use crossbeam::channel::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -83,10 +83,8 @@ impl WorldPort for ThreadsWorld {
         words: usize,
         fill: &mut dyn FnMut(&mut [u32]),
     ) -> Result<(), String> {
-        let mut buf = vec![0u32; words];
-        fill(&mut buf);
-        let mut h = *header;
-        h.stamp_ns = crate::clock::monotonic_ns();
+        let mut buf = Vec::new();
+        let h = fill_frame(header, words, fill, &mut buf);
         let frame = Arc::new((h, buf));
         for (tx, rx) in &self.frames {
             // Never block on a slow agent (real-time mode publishes faster than agents read):

@@ -9,7 +9,7 @@
 //! datagrams per socket, so a sender that finds a queue full drains its own socket while it
 //! retries: no two nodes can wait on each other forever.
 
-use super::{AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
+use super::{fill_frame, AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use bincode::{Decode, Encode};
 use std::collections::VecDeque;
@@ -199,10 +199,7 @@ impl WorldPort for UdsWorld {
         words: usize,
         fill: &mut dyn FnMut(&mut [u32]),
     ) -> Result<(), String> {
-        self.frame_buf.resize(words, 0);
-        fill(&mut self.frame_buf);
-        let mut h = *header;
-        h.stamp_ns = crate::clock::monotonic_ns();
+        let h = fill_frame(header, words, fill, &mut self.frame_buf);
         let bytes =
             bincode::encode_to_vec(Wire::Frame(h, std::mem::take(&mut self.frame_buf)), cfg())
                 .map_err(|e| format!("uds: encode frame: {e}"))?;

@@ -22,7 +22,7 @@
 //! the world (one address, no ports of its own), and N links instead of N² at 128 robots.
 //! No shared memory: every message is copied (through the kernel's TCP stack) like uds.
 
-use super::{AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
+use super::{fill_frame, AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
@@ -219,10 +219,7 @@ impl WorldPort for ZenohWorld {
         words: usize,
         fill: &mut dyn FnMut(&mut [u32]),
     ) -> Result<(), String> {
-        self.frame_buf.resize(words, 0);
-        fill(&mut self.frame_buf);
-        let mut h = *header;
-        h.stamp_ns = crate::clock::monotonic_ns();
+        let h = fill_frame(header, words, fill, &mut self.frame_buf);
         let mut bytes = Vec::with_capacity(std::mem::size_of::<FrameHeader>() + 4 * words);
         bytes.extend_from_slice(bytemuck::bytes_of(&h));
         bytes.extend_from_slice(bytemuck::cast_slice(&self.frame_buf));
