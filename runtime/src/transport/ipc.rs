@@ -466,7 +466,6 @@ pub struct IpcAgent {
     dist_slots: [EntryHandleMut<Svc, u32, DistMsg>; 2],
     /// Open neighbour readers by robot id (at most [`DIST_CACHE`] at a time).
     readers: Vec<Option<DistReader>>,
-    open_readers: usize,
     last_step: Option<u64>,
     uses: u64,
     wait: Wait,
@@ -567,7 +566,6 @@ impl IpcAgent {
             _dist_service: dist_service,
             dist_slots,
             readers: (0..n_robots).map(|_| None).collect(),
-            open_readers: 0,
             last_step: None,
             uses: 0,
             wait,
@@ -583,7 +581,8 @@ impl IpcAgent {
         }
         self.uses += 1;
         if self.readers[i].is_none() {
-            if self.open_readers >= DIST_CACHE {
+            // Opening is rare (≈ 1 ms each): counting the open ones then costs nothing.
+            if self.readers.iter().flatten().count() >= DIST_CACHE {
                 let oldest = self
                     .readers
                     .iter()
@@ -593,11 +592,9 @@ impl IpcAgent {
                     .map(|(k, _)| k);
                 if let Some(k) = oldest {
                     self.readers[k] = None;
-                    self.open_readers -= 1;
                 }
             }
             self.readers[i] = Some(open_newest_dist_reader(&self.node, peer, 0)?);
-            self.open_readers += 1;
         }
         let r = self.readers[i].as_mut().expect("opened above");
         r.last_used = self.uses;
