@@ -78,13 +78,6 @@ struct Entry {
     trajectory_hash: String,
 }
 
-fn wake_name(w: WakeArg) -> &'static str {
-    match w {
-        WakeArg::Futex => "futex",
-        WakeArg::Event => "event",
-    }
-}
-
 fn pcts(v: &Value) -> Result<Pcts> {
     let f = |k: &str| {
         v[k].as_f64()
@@ -158,7 +151,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 record: None,
             };
             let label = match wake {
-                Some(w) => format!("{t}/{}", wake_name(w)),
+                Some(w) => format!("{t}/{}", SwarmArgs::name_of(&w)),
                 None => t.to_string(),
             };
             bar.set_message(format!("{label} N={n}"));
@@ -181,7 +174,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
             };
             results.push(Entry {
                 transport: t.to_string(),
-                wake: wake.map(|w| wake_name(w).to_string()),
+                wake: wake.map(|w| SwarmArgs::name_of(&w)),
                 robots: n,
                 step_over_floor: floor.as_ref().map(|f| step.p50 / f.p50),
                 step_over_event_floor: None,

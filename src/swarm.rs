@@ -121,7 +121,8 @@ impl SwarmArgs {
         Duration::from_secs_f64(1.0 / self.control_hz)
     }
 
-    fn name_of<T: ValueEnum>(v: &T) -> String {
+    /// A flag value's name as clap spells it.
+    pub fn name_of<T: ValueEnum>(v: &T) -> String {
         v.to_possible_value()
             .expect("no skipped variants")
             .get_name()
@@ -731,7 +732,6 @@ fn launch_processes_with(
 ) -> Result<(String, Vec<Restart>)> {
     let run = run.unwrap_or_else(fresh_run_id);
     check_run_id(&run)?;
-    check_transport_built(a.transport)?;
     supervise::raise_fd_limit();
     let scenario = a.scenario.scenario()?;
     let n = scenario.robots();
