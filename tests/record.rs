@@ -4,7 +4,7 @@
 //! (by pid) even when it fails.
 
 mod common;
-use common::{fails_with, json, murmur};
+use common::{fails_with, json, murmur, EVERY_FAULT};
 use murmur_runtime::record::{Ending, Recorder, RecordingReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -102,20 +102,7 @@ fn run_record_replays_bit_for_bit_and_has_no_transport_stamps() {
 
 #[test]
 fn faulty_runs_replay_bit_for_bit_with_their_seeded_faults() {
-    let faults = [
-        "--drop",
-        "0.2",
-        "--drop-burst",
-        "3",
-        "--latency-ms",
-        "150",
-        "--jitter-ms",
-        "100",
-        "--position-noise",
-        "0.05",
-        "--lidar-noise",
-        "0.05",
-    ];
+    let faults = EVERY_FAULT;
     let s = Scratch::new("faulty");
     let run = s.file("run.mcap");
     let mut args = vec!["run", "--json", "--record", &run];

@@ -3,39 +3,17 @@
 //! leaves a process running.
 
 mod common;
-use common::{assert_left_nothing, files_of, hash_of, murmur, run_id, Guard};
+use common::{
+    assert_left_nothing, files_of, hash_of, murmur, run_id, Guard, EVERY_FAULT, SCENARIO,
+};
 use std::process::Command;
 use std::time::{Duration, Instant};
-
-const SCENARIO: [&str; 8] = [
-    "--robots",
-    "8",
-    "--obstacles",
-    "8",
-    "--steps",
-    "100",
-    "--seed",
-    "3",
-];
 
 #[test]
 fn seeded_faults_give_the_in_process_trajectory_in_lockstep_too() {
     // Lost cycles in bursts, latency with jitter, sensor noise: the same seeded streams in
     // the simulator and in every agent process.
-    let faults = [
-        "--drop",
-        "0.2",
-        "--drop-burst",
-        "3",
-        "--latency-ms",
-        "150",
-        "--jitter-ms",
-        "100",
-        "--position-noise",
-        "0.05",
-        "--lidar-noise",
-        "0.05",
-    ];
+    let faults = EVERY_FAULT;
     let mut args = vec!["run", "--json"];
     args.extend(SCENARIO);
     let clean = hash_of(&murmur(&args));

@@ -5,21 +5,10 @@
 #![cfg(feature = "zenoh")]
 
 mod common;
-use common::{hash_of, murmur, processes_of, run_id};
+use common::{hash_of, murmur, processes_of, run_id, SCENARIO};
 
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-const SCENARIO: [&str; 8] = [
-    "--robots",
-    "8",
-    "--obstacles",
-    "8",
-    "--steps",
-    "100",
-    "--seed",
-    "3",
-];
 
 fn reference(scenario: &[&str]) -> String {
     let mut args = vec!["run", "--json"];

@@ -119,3 +119,32 @@ pub fn hash_of(out: &Output) -> String {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
     v["trajectory_hash"].as_str().expect("hash").to_string()
 }
+
+/// The lock-step determinism runs' scenario flags (8 robots × 100 steps).
+pub const SCENARIO: [&str; 8] = [
+    "--robots",
+    "8",
+    "--obstacles",
+    "8",
+    "--steps",
+    "100",
+    "--seed",
+    "3",
+];
+
+/// Every kind of seeded fault at once: lost cycles in bursts, latency with jitter, position
+/// and LiDAR noise.
+pub const EVERY_FAULT: [&str; 12] = [
+    "--drop",
+    "0.2",
+    "--drop-burst",
+    "3",
+    "--latency-ms",
+    "150",
+    "--jitter-ms",
+    "100",
+    "--position-noise",
+    "0.05",
+    "--lidar-noise",
+    "0.05",
+];
