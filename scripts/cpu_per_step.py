@@ -47,8 +47,8 @@ if p.returncode != 0:
     sys.exit(f"murmur launch failed (exit {p.returncode})")
 r = json.loads(out)
 steps = (t1 - t0) / (r["wall_s"] / r["steps"])
-if p.returncode == 0 and (r["wall_s"] < window or any(v[1] == b.get(k, v)[1] for k, v in a.items() if v[0] == "world")):
-    sys.exit("the run ended inside the sampling window: raise --steps (or --floor rounds)")
+if not all(any(kind == "world" for kind, _ in x.values()) for x in (a, b)):
+    sys.exit("the run was not running over the whole sampling window: raise --steps (or --floor rounds), or SETTLE")
 both = [k for k in a if k in b]
 world = sum(b[k][1] - a[k][1] for k in both if a[k][0] == "world") / hz
 agents = [(b[k][1] - a[k][1]) / hz for k in both if a[k][0] == "agent"]
