@@ -22,11 +22,12 @@ pub struct EvalArgs {
     /// paper (robots {10,30,50} × obstacles {10,30,50} on paper-grid), crossing (two flocks
     /// of 100), course (the real-world course), ablation (paper grid, learned policies, and
     /// learning curves from --curves), faults (paper-grid 30×30 against lost cycles and
-    /// added latency).
+    /// added latency), encounter (2–4 flocks of random sizes, headings and speeds meet; a new
+    /// layout per seed).
     #[arg(long, default_value = "paper")]
     pub suite: String,
     /// Seeds per cell (default 10 for paper and ablation, 5 for faults, 3 for crossing and
-    /// course, 2 with --quick).
+    /// course, 20 for encounter, 2 with --quick).
     #[arg(long)]
     pub seeds: Option<u64>,
     /// The first episode seed; a cell runs seeds first..first+K. Training uses the `train`
@@ -62,9 +63,10 @@ enum Suite {
     Course,
     Ablation,
     Faults,
+    Encounter,
 }
 
-const SUITES: &str = "paper, crossing, course, ablation, faults";
+const SUITES: &str = "paper, crossing, course, ablation, faults, encounter";
 const GRID: [usize; 3] = [10, 30, 50];
 
 impl Suite {
@@ -75,6 +77,7 @@ impl Suite {
             "course" => Suite::Course,
             "ablation" => Suite::Ablation,
             "faults" => Suite::Faults,
+            "encounter" => Suite::Encounter,
             other => bail!("--suite: unknown suite `{other}` (known: {SUITES})"),
         })
     }
@@ -86,6 +89,7 @@ impl Suite {
             Suite::Course => "course",
             Suite::Ablation => "ablation",
             Suite::Faults => "faults",
+            Suite::Encounter => "encounter",
         }
     }
 
@@ -94,6 +98,7 @@ impl Suite {
             Suite::Paper | Suite::Ablation | Suite::Faults => "paper-grid",
             Suite::Crossing => "crossing",
             Suite::Course => "course",
+            Suite::Encounter => "encounter",
         }
     }
 
@@ -104,7 +109,9 @@ impl Suite {
                 .iter()
                 .flat_map(|&r| GRID.iter().map(move |&o| (Some(r), Some(o))))
                 .collect(),
-            Suite::Crossing | Suite::Course | Suite::Faults => vec![(None, None)],
+            Suite::Crossing | Suite::Course | Suite::Faults | Suite::Encounter => {
+                vec![(None, None)]
+            }
         }
     }
 
@@ -113,6 +120,7 @@ impl Suite {
             Suite::Paper | Suite::Ablation => 10,
             Suite::Crossing | Suite::Course => 3,
             Suite::Faults => 5,
+            Suite::Encounter => 20,
         }
     }
 

@@ -16,7 +16,7 @@ use murmur_policies::{decide, make, policy_rng, Decision, Policy, PolicyRng};
 use murmur_runtime::latency::{LatencyReport, StepLatency};
 use murmur_runtime::record::{Ending, Meta, Recorder, RecordingReader, ScenarioMeta};
 use murmur_world::action::{self, ActionDist};
-use murmur_world::observation::{neighbors_into, STATUS_FAILED};
+use murmur_world::observation::{neighbors_into, others_into, others_range, STATUS_FAILED};
 use murmur_world::{FaultySensing, Observation, Vec2, World};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -271,7 +271,7 @@ fn verify(file: &Path, json: bool) -> Result<()> {
     let mut skipped_from: Vec<Option<u64>> = vec![None; n];
     let mut skipped = Vec::new();
     let mut obs = Observation::default();
-    let mut nbrs = Vec::new();
+    let (mut nbrs, mut others) = (Vec::new(), Vec::new());
     let mut dists: Vec<ActionDist> = Vec::new();
     let (mut steps_checked, mut decisions, mut mismatches) = (0u64, 0u64, 0u64);
     let mut first: Option<Mismatch> = None;
@@ -323,7 +323,8 @@ fn verify(file: &Path, json: bool) -> Result<()> {
             }
             let c = cmd[i].expect("checked");
             neighbors_into(&view, None, i, params.open.d_in, &mut nbrs);
-            obs.build(&view, i, &nbrs);
+            others_into(&view, i, others_range(&params), &mut others);
+            obs.build(&view, i, &nbrs, &others);
             let lost = match sensing.as_mut().map(|f| f[i].next(&obs)) {
                 Some(Some(seen)) => {
                     obs.clone_from(seen);

@@ -206,6 +206,8 @@ impl ScenarioArgs {
             steps: self.steps,
         })
         .map_err(|e| anyhow!(e))?;
+        s.resolve(self.seed)
+            .map_err(|e| anyhow!("{}: {e}", self.scenario))?;
         for f in &FAULT_FLAGS {
             if let Some(v) = *(f.slot)(self) {
                 *(f.field)(&mut s.faults) = v;

@@ -651,3 +651,94 @@ fn launch_floor_prints_the_bare_round_trip() {
     assert!(v["wall_s"].as_f64().is_some_and(|w| w > 0.0), "{v}");
     assert_left_nothing(&run, &run);
 }
+
+#[test]
+fn flocks_that_meet_give_the_in_process_trajectory_in_lockstep() {
+    // Two flocks of 4 head-on, in sight of each other from the first step, so every robot's
+    // observation holds robots of the other flock; a freshly initialised policy has non-zero
+    // weights on those inputs, so an agent that saw other flocks differently from the
+    // simulator would diverge.
+    let dir = std::env::temp_dir().join(run_id("meet"));
+    std::fs::create_dir_all(&dir).unwrap();
+    struct Rm(std::path::PathBuf);
+    impl Drop for Rm {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+    let _rm = Rm(dir.clone());
+    let scenario = dir.join("meet.toml");
+    std::fs::write(
+        &scenario,
+        r#"name = "meet"
+steps = 60
+[[flocks]]
+robots = 4
+spawn = { kind = "cluster", center = [-1.2, 0.0], spacing = 0.8, jitter = 0.05 }
+target = { kind = "line", start = [-1.2, 0.0], velocity = [0.3, 0.0] }
+[[flocks]]
+robots = 4
+spawn = { kind = "cluster", center = [1.2, 0.1], spacing = 0.8, jitter = 0.05 }
+target = { kind = "line", start = [1.2, 0.1], velocity = [-0.3, 0.0] }
+"#,
+    )
+    .unwrap();
+    let config = dir.join("tiny.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "scenario = {:?}\nepisodes = 1\nepisodes_per_batch = 1\nsteps = 10\nminibatch = 16\n\
+             [actor]\nnbr_embed = 8\nvalue_dim = 8\nown_embed = 8\nhidden = [16]\n\
+             [critic]\nnbr_embed = 8\nown_embed = 8\nhidden = [16]\n",
+            scenario.display().to_string()
+        ),
+    )
+    .unwrap();
+    let out = dir.join("trained");
+    let t = murmur(&[
+        "train",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(t.status.success(), "{}", String::from_utf8_lossy(&t.stderr));
+    // A barely trained network is near uniform and its greedy action hardly depends on the
+    // observation: make the other-flock inputs dominate, so the test fails where they differ.
+    let mut a = murmur_policies::nn::load_actor(&out.join("policy.safetensors")).unwrap();
+    let own = a.net.layout.get("own_embed.weight").unwrap().range();
+    use murmur_policies::nn::features::{N_OWN, N_OWN_V1};
+    for row in a.params[own].chunks_exact_mut(N_OWN) {
+        row[N_OWN_V1..].iter_mut().for_each(|w| *w *= 100.0);
+    }
+    let policy = dir.join("sensitive.safetensors");
+    let meta = Default::default();
+    murmur_policies::nn::save_actor(&policy, &a.net, &a.params, &a.scales, &meta).unwrap();
+    let (sc, pol) = (scenario.to_str().unwrap(), policy.to_str().unwrap());
+    let reference = hash_of(&murmur(&[
+        "run",
+        "--json",
+        "--scenario",
+        sc,
+        "--policy",
+        pol,
+    ]));
+    for transport in ["iceoryx2", "uds"] {
+        let run = run_id(&format!("meet-{transport}"));
+        let _guard = Guard(run.clone());
+        let args = [
+            "launch",
+            "--json",
+            "--scenario",
+            sc,
+            "--policy",
+            pol,
+            "--transport",
+            transport,
+            "--run",
+            &run,
+        ];
+        assert_eq!(hash_of(&murmur(&args)), reference, "{transport}");
+        assert_left_nothing(&run, transport);
+    }
+}

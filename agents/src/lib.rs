@@ -12,7 +12,7 @@ use murmur_runtime::msg::{Command, DistMsg, FrameLayout, MSG_VERSION};
 use murmur_runtime::world_node::hello;
 use murmur_runtime::AgentPort;
 use murmur_world::action::{self, ActionDist};
-use murmur_world::observation::{neighbors_and_near_into, STATUS_FAILED};
+use murmur_world::observation::{neighbors_and_near_into, others_range, Around, STATUS_FAILED};
 use murmur_world::{FaultSpec, FaultySensing, Observation, WorldParams};
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -104,9 +104,9 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     let mut rng: PolicyRng = policy_rng(opts.seed, opts.id);
     let i = opts.id as usize;
     let mut obs = Observation::default();
-    let mut nbrs: Vec<u32> = Vec::new();
-    let mut peers: Vec<u32> = Vec::new();
+    let mut around = Around::default();
     let reach = peer_reach(&opts.params);
+    let others_reach = others_range(&opts.params);
     let mut dists: Vec<ActionDist> = Vec::new();
     let mut summary = AgentSummary::default();
 
@@ -183,10 +183,12 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             };
             step = h.step;
             frame_stamp = h.stamp_ns;
-            // Neighbours now, and the robots that may be neighbours next step (whose
-            // distributions to push, or whose readers to open), in one pass.
-            neighbors_and_near_into(&view, i, opts.params.open.d_in, reach, &mut nbrs, &mut peers);
-            obs.build(&view, i, &nbrs);
+            // Neighbours now, the robots that may be neighbours next step (whose
+            // distributions to push, or whose readers to open) and the robots of other
+            // flocks in sight, in one pass.
+            let d_in = opts.params.open.d_in;
+            neighbors_and_near_into(&view, i, d_in, reach, others_reach, &mut around);
+            obs.build(&view, i, &around.nbrs, &around.others);
             std::mem::swap(&mut failed_before, &mut failed_now);
             failed_now.clear();
             failed_now.extend(view.status.iter().map(|s| s & STATUS_FAILED != 0));
@@ -242,7 +244,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                             stamp_ns: now,
                             probs: last_dist,
                         },
-                        if opts.push_peers { &peers } else { &[] },
+                        if opts.push_peers { &around.near } else { &[] },
                     )?;
                     port.send_command(&Command {
                         version: MSG_VERSION,
@@ -254,7 +256,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                         decided_ns: now,
                         sent_ns: 0,
                     })?;
-                    port.prepare_peers(&peers)?;
+                    port.prepare_peers(&around.near)?;
                 }
                 summary.steps += 1;
                 continue;
@@ -307,7 +309,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             stamp_ns: decided_ns,
             probs: d.dist,
         };
-        port.publish_dist(&msg, if opts.push_peers { &peers } else { &[] })?;
+        port.publish_dist(&msg, if opts.push_peers { &around.near } else { &[] })?;
         last_accel = d.accel;
         last_dist = d.dist;
         let cmd = Command {
@@ -328,7 +330,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             }
             _ => port.send_command(&cmd)?,
         }
-        port.prepare_peers(&peers)?;
+        port.prepare_peers(&around.near)?;
         summary.steps += 1;
     }
 }

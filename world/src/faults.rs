@@ -205,6 +205,10 @@ impl FaultStream {
                 let e = Vec2::new(self.gauss(), self.gauss()) * sp;
                 obs.neighbors[k].rel_p += e;
             }
+            for k in 0..obs.others.len() {
+                let e = Vec2::new(self.gauss(), self.gauss()) * sp;
+                obs.others[k].rel_p += e;
+            }
         }
         if sl > 0.0 {
             for k in 0..obs.lidar.len() {

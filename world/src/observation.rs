@@ -36,6 +36,11 @@ pub struct Observation {
     pub neighbors: Vec<Neighbor>,
     /// o_io: LiDAR sector distances (see [`crate::lidar`]).
     pub lidar: [f32; N_SECTORS],
+    /// Robots of other flocks within [`others_range`] (the moving obstacles the LiDAR sees),
+    /// relative as in [`Observation::neighbors`], ascending by id. Beyond the paper, whose
+    /// robots see other flocks only through o_io: a LiDAR scan says where an obstacle is
+    /// but not whether it moves, and a robot of another flock closes in at up to 2 v_max.
+    pub others: Vec<Neighbor>,
     /// The robot is stopped after a collision; its command is ignored this step.
     pub stopped: bool,
 }
@@ -67,6 +72,20 @@ pub struct StateView<'a> {
     pub lidar: &'a [[f32; N_SECTORS]],
     /// Target of each flock, indexed by flock id.
     pub targets: &'a [TargetState],
+}
+
+/// How far a robot sees robots of other flocks: the LiDAR range d_o,max from its centre to
+/// their surface (their centre within d_o,max + r). One definition for the simulator (which
+/// also scans these robots as moving disks) and the agent processes.
+#[inline]
+pub fn others_range(params: &crate::WorldParams) -> f32 {
+    params.open.d_o_max + params.physics.radius
+}
+
+/// Is j a robot of another flock seen by i? `range2` is [`others_range`] squared.
+#[inline]
+pub fn is_other(view: &StateView, i: usize, j: usize, range2: f32) -> bool {
+    view.flock[i] != view.flock[j] && view.p[i].distance_squared(view.p[j]) <= range2
 }
 
 /// Is j a neighbour of i? The single definition of N_i: same flock, j ≠ i, |p_j - p_i| ≤ d_in.
@@ -102,29 +121,59 @@ pub fn neighbors_into(
     }
 }
 
-/// In one pass over the robots: robot i's neighbours within `d_in` (exactly
-/// [`neighbors_into`]'s) into `nbrs`, and the robots of its flock within `reach` ≥ `d_in`
-/// into `near`, both ascending. An agent process needs both at every step (the wider set
-/// says whose distributions it may need next step).
+/// The ids of the robots of other flocks robot i sees ([`is_other`] within `range`),
+/// ascending, written into `out` (a scan of every robot).
+pub fn others_into(view: &StateView, i: usize, range: f32, out: &mut Vec<u32>) {
+    out.clear();
+    out.extend(
+        (0..view.p.len())
+            .filter(|&j| is_other(view, i, j, range * range))
+            .map(|j| j as u32),
+    );
+}
+
+/// What robot i sees around it, as [`neighbors_and_near_into`] fills it.
+#[derive(Clone, Debug, Default)]
+pub struct Around {
+    /// Neighbours within d_in (exactly [`neighbors_into`]'s), ascending.
+    pub nbrs: Vec<u32>,
+    /// Robots of its flock within `reach` ≥ d_in, ascending: whose distributions it may need
+    /// next step.
+    pub near: Vec<u32>,
+    /// Robots of other flocks within [`others_range`] ([`is_other`]), ascending.
+    pub others: Vec<u32>,
+}
+
+/// In one pass over the robots: robot i's neighbours within `d_in`, the robots of its flock
+/// within `reach` ≥ `d_in` and the robots of other flocks within `others_range` into `out`.
+/// An agent process needs all three at every step.
 pub fn neighbors_and_near_into(
     view: &StateView,
     i: usize,
     d_in: f32,
     reach: f32,
-    nbrs: &mut Vec<u32>,
-    near: &mut Vec<u32>,
+    others_range: f32,
+    out: &mut Around,
 ) {
     debug_assert!(reach >= d_in);
+    let Around { nbrs, near, others } = out;
     nbrs.clear();
     near.clear();
+    others.clear();
     let (pi, fi) = (view.p[i], view.flock[i]);
-    let (din2, reach2) = (d_in * d_in, reach * reach);
+    let (din2, reach2, other2) = (d_in * d_in, reach * reach, others_range * others_range);
     for (j, (&pj, &fj)) in view.p.iter().zip(view.flock).enumerate() {
-        if j == i || fj != fi {
+        if j == i {
             continue;
         }
-        // The same arithmetic as `is_neighbor`, so the neighbour set is bit-identical.
+        // The same arithmetic as `is_neighbor` and `is_other`, so the sets are bit-identical.
         let d2 = pi.distance_squared(pj);
+        if fj != fi {
+            if d2 <= other2 {
+                others.push(j as u32);
+            }
+            continue;
+        }
         if d2 <= reach2 {
             near.push(j as u32);
             if d2 <= din2 {
@@ -135,9 +184,9 @@ pub fn neighbors_and_near_into(
 }
 
 impl Observation {
-    /// Fill `self` for robot `i` with neighbour ids `neighbors` (ascending), reusing the
-    /// neighbour buffer.
-    pub fn build(&mut self, view: &StateView, i: usize, neighbors: &[u32]) {
+    /// Fill `self` for robot `i` with neighbour ids `neighbors` and ids of robots of other
+    /// flocks `others` (both ascending), reusing the buffers.
+    pub fn build(&mut self, view: &StateView, i: usize, neighbors: &[u32], others: &[u32]) {
         let (p, v) = (view.p[i], view.v[i]);
         let flock = view.flock[i];
         let TargetState { p: tp, v: tv } = view.targets[flock as usize];
@@ -149,12 +198,15 @@ impl Observation {
         self.target_v = tv;
         self.lidar = view.lidar[i];
         self.stopped = view.status[i] & STATUS_STOPPED != 0;
-        self.neighbors.clear();
-        self.neighbors.extend(neighbors.iter().map(|&j| Neighbor {
+        let rel = |&j: &u32| Neighbor {
             id: j,
             rel_p: view.p[j as usize] - p,
             rel_v: view.v[j as usize] - v,
-        }));
+        };
+        self.neighbors.clear();
+        self.neighbors.extend(neighbors.iter().map(rel));
+        self.others.clear();
+        self.others.extend(others.iter().map(rel));
     }
 }
 
@@ -184,16 +236,23 @@ mod neighbor_tests {
                 targets: &[],
             };
             let (d_in, reach) = (1.5, 1.5 + rng.random_range(0.0..1.0));
-            let (mut nbrs, mut near, mut want) = (Vec::new(), Vec::new(), Vec::new());
+            let range = rng.random_range(0.5..3.0);
+            let (mut around, mut want) = (Around::default(), Vec::new());
             for i in 0..n {
-                neighbors_and_near_into(&view, i, d_in, reach, &mut nbrs, &mut near);
+                neighbors_and_near_into(&view, i, d_in, reach, range, &mut around);
+                let Around { nbrs, near, others } = &around;
                 neighbors_into(&view, None, i, d_in, &mut want);
-                assert_eq!(nbrs, want, "trial {trial} robot {i}");
+                assert_eq!(*nbrs, want, "trial {trial} robot {i}");
+                let want_others: Vec<u32> = (0..n)
+                    .filter(|&j| is_other(&view, i, j, range * range))
+                    .map(|j| j as u32)
+                    .collect();
+                assert_eq!(*others, want_others, "trial {trial} robot {i}");
                 let want_near: Vec<u32> = (0..n)
                     .filter(|&j| is_neighbor(&view, i, j, reach))
                     .map(|j| j as u32)
                     .collect();
-                assert_eq!(near, want_near, "trial {trial} robot {i}");
+                assert_eq!(*near, want_near, "trial {trial} robot {i}");
             }
         }
     }

@@ -14,7 +14,7 @@ use std::f32::consts::TAU;
 use std::path::Path;
 
 /// The scenarios shipped with murmur, by name.
-pub const BUILTIN: [(&str, &str); 4] = [
+pub const BUILTIN: [(&str, &str); 5] = [
     ("train", include_str!("../../scenarios/train.toml")),
     (
         "paper-grid",
@@ -22,6 +22,7 @@ pub const BUILTIN: [(&str, &str); 4] = [
     ),
     ("crossing", include_str!("../../scenarios/crossing.toml")),
     ("course", include_str!("../../scenarios/course.toml")),
+    ("encounter", include_str!("../../scenarios/encounter.toml")),
 ];
 
 /// Upper bound on robots per flock and obstacles accepted from files and the command line.
@@ -96,7 +97,8 @@ pub struct FlockSpec {
 #[serde(deny_unknown_fields)]
 pub struct RandomObstacles {
     pub count: usize,
-    /// Draw the count itself uniformly from 0..=count (the training scenario).
+    /// Draw the count itself uniformly from 0..=count (the training scenario); as many as
+    /// fit of the drawn count are placed (no error where spawns leave too little room).
     #[serde(default)]
     pub random_count: bool,
     pub min: [f32; 2],
@@ -119,6 +121,41 @@ pub struct ObstaclesSpec {
     pub random: Option<RandomObstacles>,
 }
 
+/// Flocks that meet, drawn anew for every seed (the multi-flock training curriculum): a
+/// number of flocks, each of a random size, heading and target speed, whose targets pass near
+/// one meeting point (the origin) at the same instant. Head-on, crossing at any angle,
+/// overtaking (a later flock copies an earlier one's heading at another speed) and a flock
+/// meeting a stationary one all come out of these draws. [`Scenario::resolve`] turns it into
+/// ordinary `[[flocks]]` (cluster spawns at rest, straight-line targets).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Encounter {
+    /// `[lo, hi]` number of flocks.
+    pub flocks: [usize; 2],
+    /// `[lo, hi]` robots of each flock (each flock draws its own).
+    pub robots: [usize; 2],
+    /// `[lo, hi]` target speed of a moving flock (m/s).
+    pub speed: [f32; 2],
+    /// Probability that the first flock is stationary (its target stays at the meeting point).
+    #[serde(default)]
+    pub stationary: f32,
+    /// Probability that a later flock takes an earlier one's heading (overtaking or being
+    /// overtaken, as the speeds fall).
+    #[serde(default)]
+    pub overtake: f32,
+    /// `[lo, hi]` time (s) at which the targets pass the meeting point.
+    pub meet_after: [f32; 2],
+    /// Each flock's line passes the meeting point at a lateral offset drawn from ±`offset` (m).
+    #[serde(default)]
+    pub offset: f32,
+    /// Cluster spawn lattice spacing and jitter (m), as in `spawn = { kind = "cluster" }`.
+    pub spacing: f32,
+    #[serde(default)]
+    pub jitter: f32,
+    /// Free gap (m) kept between the spawn clusters of two flocks.
+    pub gap: f32,
+}
+
 /// A whole scenario file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -131,7 +168,12 @@ pub struct Scenario {
     pub arena: Option<Arena>,
     #[serde(default)]
     pub params: WorldParams,
+    /// The flocks (may be empty where `encounter` draws them).
+    #[serde(default)]
     pub flocks: Vec<FlockSpec>,
+    /// Flocks drawn per seed instead of `flocks` (see [`Encounter`]).
+    #[serde(default)]
+    pub encounter: Option<Encounter>,
     #[serde(default)]
     pub obstacles: ObstaclesSpec,
     /// Seeded faults (none by default): see [`crate::faults`].
@@ -241,8 +283,13 @@ impl Scenario {
         if let Some(a) = &self.arena {
             a.validate()?;
         }
-        if self.flocks.is_empty() {
-            return Err("needs at least one [[flocks]] entry".into());
+        if let Some(e) = &self.encounter {
+            if !self.flocks.is_empty() {
+                return Err("has both [[flocks]] and [encounter]; give one".into());
+            }
+            e.validate()?;
+        } else if self.flocks.is_empty() {
+            return Err("needs at least one [[flocks]] entry (or an [encounter])".into());
         }
         if self.flocks.len() > u16::MAX as usize {
             return Err("too many flocks".into());
@@ -336,7 +383,9 @@ impl Scenario {
             }
             non_negative("obstacles.random.clearance", r.clearance)?;
         }
-        self.faults.validate(self.robots())?;
+        if self.encounter.is_none() {
+            self.faults.validate(self.robots())?;
+        }
         Ok(())
     }
 
@@ -350,6 +399,9 @@ impl Scenario {
             }
             for f in &mut self.flocks {
                 f.robots = n;
+            }
+            if let Some(e) = &mut self.encounter {
+                e.robots = [n, n];
             }
         }
         if let Some(m) = o.obstacles {
@@ -378,14 +430,29 @@ impl Scenario {
             }
             self.steps = s;
         }
-        let total: usize = self.flocks.iter().map(|f| f.robots).sum();
+        let total = match &self.encounter {
+            Some(e) => e.flocks[1] * e.robots[1],
+            None => self.robots(),
+        };
         if total > MAX_ROBOTS {
             return Err(format!(
                 "{total} robots in all exceed the limit of {MAX_ROBOTS}"
             ));
         }
-        self.faults.validate(total)?;
+        if self.encounter.is_none() {
+            self.faults.validate(total)?;
+        }
         Ok(())
+    }
+
+    /// Draw an `[encounter]`'s flocks for `seed` (a scenario without one is left as it is).
+    /// Every run of the scenario resolves it before it counts robots or builds a world.
+    pub fn resolve(&mut self, seed: u64) -> Result<(), String> {
+        let Some(e) = self.encounter.take() else {
+            return Ok(());
+        };
+        self.flocks = e.draw(seed, self.params.physics.radius);
+        self.faults.validate(self.robots())
     }
 
     /// Total number of robots.
@@ -402,6 +469,11 @@ impl Scenario {
     }
 
     fn build_inner(&self, seed: u64) -> Result<World, String> {
+        if self.encounter.is_some() {
+            return Err(
+                "its [encounter] is not resolved (Scenario::resolve) before building".into(),
+            );
+        }
         // Independent streams so that, e.g., more robots do not move the obstacles.
         let rng_for = |stream: u64| {
             let mut r = ChaCha8Rng::seed_from_u64(seed);
@@ -452,6 +524,10 @@ impl Scenario {
             while drawn < count {
                 attempts += 1;
                 if attempts > 2000 + 500 * count {
+                    if ro.random_count {
+                        // The count is a random draw of "up to count": keep what fits.
+                        break;
+                    }
                     return Err(format!(
                         "could not place {count} random obstacles without overlap in the box {:?}..{:?} \
                          (placed {drawn}); lower --obstacles or widen obstacles.random",
@@ -577,6 +653,152 @@ impl Scenario {
     }
 }
 
+impl Encounter {
+    fn validate(&self) -> Result<(), String> {
+        let range = |field: &str, [lo, hi]: [usize; 2], min: usize, max: usize| {
+            if lo < min || hi < lo || hi > max {
+                Err(format!(
+                    "encounter.{field} must be [lo, hi] with {min} ≤ lo ≤ hi ≤ {max}, got [{lo}, {hi}]"
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        range("flocks", self.flocks, 1, 64)?;
+        range("robots", self.robots, 1, MAX_ROBOTS_PER_FLOCK)?;
+        if self.flocks[1] * self.robots[1] > MAX_ROBOTS {
+            return Err(format!(
+                "encounter: up to {} robots in all exceed the limit of {MAX_ROBOTS}",
+                self.flocks[1] * self.robots[1]
+            ));
+        }
+        let [lo, hi] = self.speed;
+        if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && hi >= lo && hi <= 100.0) {
+            return Err(format!(
+                "encounter.speed must be [lo, hi] with 0 ≤ lo ≤ hi ≤ 100 m/s, got {:?}",
+                self.speed
+            ));
+        }
+        let [lo, hi] = self.meet_after;
+        if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && hi >= lo && hi <= 1e4) {
+            return Err(format!(
+                "encounter.meet_after must be [lo, hi] with 0 ≤ lo ≤ hi ≤ 10000 s, got {:?}",
+                self.meet_after
+            ));
+        }
+        for (field, p) in [("stationary", self.stationary), ("overtake", self.overtake)] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(format!("encounter.{field} must be in [0, 1], got {p}"));
+            }
+        }
+        for (field, v) in [
+            ("offset", self.offset),
+            ("jitter", self.jitter),
+            ("gap", self.gap),
+        ] {
+            if !(v.is_finite() && (0.0..=100.0).contains(&v)) {
+                return Err(format!("encounter.{field} must be in [0, 100] m, got {v}"));
+            }
+        }
+        if !(self.spacing.is_finite() && self.spacing > 0.0 && self.spacing <= 100.0) {
+            return Err(format!(
+                "encounter.spacing must be in (0, 100] m, got {}",
+                self.spacing
+            ));
+        }
+        Ok(())
+    }
+
+    /// The flocks of `seed`: sizes, headings, speeds and lateral offsets drawn, each spawn
+    /// cluster at rest where its target starts, `meet_after` before the meeting point; a
+    /// cluster that would overlap another (or lie within `gap` of it) is moved back along
+    /// its line, the faster flock first, until none does.
+    fn draw(&self, seed: u64, robot_radius: f32) -> Vec<FlockSpec> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(7);
+        let k = rng.random_range(self.flocks[0]..=self.flocks[1]);
+        let t_meet = rng.random_range(self.meet_after[0]..=self.meet_after[1]);
+        let stationary = rng.random::<f32>() < self.stationary;
+        struct Drawn {
+            n: usize,
+            dir: Vec2,
+            speed: f32,
+            start: Vec2,
+            reach: f32,
+        }
+        let mut flocks: Vec<Drawn> = Vec::with_capacity(k);
+        for f in 0..k {
+            let n = rng.random_range(self.robots[0]..=self.robots[1]);
+            let copy = f > 0 && rng.random::<f32>() < self.overtake;
+            let heading = rng.random_range(0.0..TAU);
+            let dir = if copy {
+                flocks[rng.random_range(0..f)].dir
+            } else {
+                Vec2::new(heading.cos(), heading.sin())
+            };
+            let speed = if stationary && f == 0 {
+                0.0
+            } else {
+                rng.random_range(self.speed[0]..=self.speed[1])
+            };
+            let side = rng.random_range(-1.0..=1.0f32) * self.offset;
+            let start = dir.perp() * side - dir * speed * t_meet;
+            let reach = cluster_radius(n, self.spacing) + self.jitter + robot_radius;
+            flocks.push(Drawn {
+                n,
+                dir,
+                speed,
+                start,
+                reach,
+            });
+        }
+        // Separate the spawn clusters: move the faster of an overlapping pair (the first on a
+        // tie) back along its line, so a stationary flock stays at the meeting point while
+        // the other comes later. Moving far enough back along a line parts any pair; the
+        // loop is bounded all the same.
+        for _ in 0..10_000 {
+            let mut moved = false;
+            for a in 0..k {
+                for b in a + 1..k {
+                    let need = flocks[a].reach + flocks[b].reach + self.gap;
+                    let d = flocks[a].start.distance(flocks[b].start);
+                    if d >= need {
+                        continue;
+                    }
+                    let m = if flocks[a].speed >= flocks[b].speed {
+                        a
+                    } else {
+                        b
+                    };
+                    let back = (need - d).max(0.05);
+                    let dir = flocks[m].dir;
+                    flocks[m].start -= dir * back;
+                    moved = true;
+                }
+            }
+            if !moved {
+                break;
+            }
+        }
+        flocks
+            .iter()
+            .map(|f| FlockSpec {
+                robots: f.n,
+                spawn: SpawnSpec::Cluster {
+                    center: f.start.into(),
+                    spacing: self.spacing,
+                    jitter: self.jitter,
+                    speed_max: 0.0,
+                },
+                target: FlockTarget::Fixed(TargetSpec::Line {
+                    start: f.start.into(),
+                    velocity: (f.dir * f.speed).into(),
+                }),
+            })
+            .collect()
+    }
+}
+
 /// The `n` points of a triangular lattice with spacing `d` nearest the origin, centred.
 pub fn lattice_points(n: usize, d: f32) -> Vec<Vec2> {
     let h = d * 3f32.sqrt() / 2.0;
@@ -622,9 +844,127 @@ mod tests {
                 })
                 .unwrap();
             }
+            s.resolve(1).unwrap();
             let w = s.build(1).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(w.len(), s.robots());
         }
+    }
+
+    #[test]
+    fn encounters_draw_meeting_flocks_apart_at_the_start() {
+        let base = Scenario::load("encounter").unwrap();
+        let e = base.encounter.clone().unwrap();
+        let r = base.params.physics.radius;
+        let (mut stationary, mut overtaking, mut counts) = (0, 0, [0usize; 5]);
+        for seed in 0..300 {
+            let mut s = base.clone();
+            s.resolve(seed).unwrap();
+            assert!(s.encounter.is_none());
+            let k = s.flocks.len();
+            counts[k] += 1;
+            assert!(
+                (e.flocks[0]..=e.flocks[1]).contains(&k),
+                "seed {seed}: {k} flocks"
+            );
+            let mut dirs = Vec::new();
+            for f in &s.flocks {
+                assert!((e.robots[0]..=e.robots[1]).contains(&f.robots));
+                let FlockTarget::Fixed(TargetSpec::Line { start, velocity }) = f.target else {
+                    panic!("seed {seed}: not a line target");
+                };
+                let (p0, v) = (Vec2::from(start), Vec2::from(velocity));
+                let speed = v.length();
+                if speed == 0.0 {
+                    stationary += 1;
+                    assert!(
+                        p0.length() <= e.offset + 1e-3,
+                        "seed {seed}: stationary at {p0}"
+                    );
+                    continue;
+                }
+                assert!(speed >= e.speed[0] - 1e-6 && speed <= e.speed[1] + 1e-6);
+                // The line passes within `offset` of the meeting point, ahead of the start.
+                let u = v / speed;
+                assert!(
+                    u.perp_dot(-p0).abs() <= e.offset + 1e-3,
+                    "seed {seed}: line misses"
+                );
+                assert!(
+                    u.dot(-p0) >= -1e-3,
+                    "seed {seed}: starts past the meeting point"
+                );
+                if dirs.iter().any(|d: &Vec2| d.distance(u) < 1e-6) {
+                    overtaking += 1;
+                }
+                dirs.push(u);
+            }
+            let w = s
+                .build(seed)
+                .unwrap_or_else(|err| panic!("seed {seed}: {err}"));
+            assert_eq!(w.len(), s.robots());
+            // Flocks start apart: robots of different flocks at least `gap` apart, minus the
+            // jitter of both.
+            let (p, fl) = (w.positions(), w.flocks());
+            for i in 0..p.len() {
+                for j in i + 1..p.len() {
+                    if fl[i] != fl[j] {
+                        let d = p[i].distance(p[j]);
+                        let min = e.gap + 2.0 * r - 2.0 * e.jitter;
+                        assert!(d >= min, "seed {seed}: {i} and {j} {d} m apart");
+                    }
+                }
+            }
+        }
+        // Every shape of meeting comes up.
+        assert!(
+            counts[2] > 0 && counts[3] > 0 && counts[4] > 0,
+            "{counts:?}"
+        );
+        assert!(
+            stationary > 20 && overtaking > 20,
+            "{stationary} {overtaking}"
+        );
+        // The same seed, the same encounter; another seed, another.
+        let draw = |seed| {
+            let mut s = base.clone();
+            s.resolve(seed).unwrap();
+            s.flocks
+        };
+        assert_eq!(draw(5), draw(5));
+        assert_ne!(draw(5), draw(6));
+    }
+
+    #[test]
+    fn encounter_errors_name_the_field() {
+        let text = include_str!("../../scenarios/encounter.toml");
+        let bad = |from: &str, to: &str| {
+            let t = text.replace(from, to);
+            assert_ne!(t, text, "{from}");
+            Scenario::parse("e.toml", &t).unwrap_err().to_string()
+        };
+        assert!(bad("flocks = [2, 4]", "flocks = [3, 2]").contains("encounter.flocks"));
+        assert!(bad("robots = [5, 60]", "robots = [0, 60]").contains("encounter.robots"));
+        assert!(bad("speed = [0.05, 0.4]", "speed = [0.05, nan]").contains("encounter.speed"));
+        assert!(bad("stationary = 0.2", "stationary = 1.5").contains("encounter.stationary"));
+        assert!(bad("gap = 1.0", "gap = -1.0").contains("encounter.gap"));
+        let both = format!(
+            "{text}\n[[flocks]]\nrobots = 3\nspawn = {{ kind = \"cluster\", center = [0.0, 0.0], spacing = 1.0 }}\ntarget = {{ kind = \"line\", start = [0.0, 0.0], velocity = [0.1, 0.0] }}\n"
+        );
+        let e = Scenario::parse("e.toml", &both).unwrap_err().to_string();
+        assert!(e.contains("both [[flocks]] and [encounter]"), "{e}");
+        // `--robots` fixes every flock's size.
+        let mut s = Scenario::parse("e.toml", text).unwrap();
+        s.apply(&Overrides {
+            robots: Some(7),
+            ..Default::default()
+        })
+        .unwrap();
+        s.resolve(3).unwrap();
+        assert!(s.flocks.iter().all(|f| f.robots == 7));
+        // An unresolved encounter cannot be built by mistake.
+        let s = Scenario::parse("e.toml", text).unwrap();
+        let err = s.build(1).err().expect("unresolved encounter builds");
+        assert!(err.to_string().contains("not resolved"), "{err}");
     }
 
     #[test]

@@ -11,7 +11,9 @@ use crate::grid::Grid;
 use crate::hash::TrajectoryHash;
 use crate::lidar::{self, NearestObstacle, N_SECTORS};
 use crate::metrics::{count_clusters, Metrics, MetricsAccumulator};
-use crate::observation::{Observation, StateView, TargetState, STATUS_COLLIDED, STATUS_STOPPED};
+use crate::observation::{
+    others_range, Observation, StateView, TargetState, STATUS_COLLIDED, STATUS_STOPPED,
+};
 use crate::obstacle::{Arena, StaticScene};
 use crate::params::WorldParams;
 use crate::target::Target;
@@ -55,6 +57,8 @@ pub struct World {
     nbr_ids: Vec<u32>,
     mover_offsets: Vec<u32>,
     movers: Vec<(Vec2, Vec2)>,
+    /// Ids of the movers of each robot (at `mover_offsets`), ascending.
+    other_ids: Vec<u32>,
     contacts: Vec<(u32, u32)>,
     prev_contacts: Vec<(u32, u32)>,
     lidar: Vec<[f32; N_SECTORS]>,
@@ -115,6 +119,7 @@ impl World {
             nbr_ids: Vec::new(),
             mover_offsets: Vec::new(),
             movers: Vec::new(),
+            other_ids: Vec::new(),
             contacts: Vec::new(),
             prev_contacts: Vec::new(),
             lidar: vec![[0.0; N_SECTORS]; n],
@@ -204,6 +209,10 @@ impl World {
     pub fn neighbors(&self, i: usize) -> &[u32] {
         &self.nbr_ids[self.nbr_offsets[i] as usize..self.nbr_offsets[i + 1] as usize]
     }
+    /// Robots of other flocks robot i sees (within [`others_range`]), ascending.
+    pub fn others(&self, i: usize) -> &[u32] {
+        &self.other_ids[self.mover_offsets[i] as usize..self.mover_offsets[i + 1] as usize]
+    }
     /// Robot–robot pairs `(i, j)`, `i < j`, in contact (closer than 2r) in the current state.
     pub fn robot_contacts(&self) -> &[(u32, u32)] {
         &self.contacts
@@ -240,7 +249,7 @@ impl World {
 
     /// Robot i's observation of the current state.
     pub fn observe(&self, i: usize, out: &mut Observation) {
-        out.build(&self.view(), i, self.neighbors(i));
+        out.build(&self.view(), i, self.neighbors(i), self.others(i));
     }
 
     /// Apply one acceleration per robot (id order) and advance to the next state.
@@ -288,7 +297,7 @@ impl World {
         // One grid query per robot classifies the robots around it: neighbours (same flock,
         // within d_in), movers (other flocks, within LiDAR range of their surface) and
         // contacts (closer than 2r).
-        let mover_range = op.d_o_max + r;
+        let mover_range = others_range(&self.params);
         let query = if self.targets.len() > 1 {
             op.d_in.max(mover_range)
         } else {
@@ -300,6 +309,7 @@ impl World {
         self.nbr_ids.clear();
         self.mover_offsets.clear();
         self.movers.clear();
+        self.other_ids.clear();
         std::mem::swap(&mut self.contacts, &mut self.prev_contacts);
         self.contacts.clear();
         self.nbr_offsets.push(0);
@@ -307,7 +317,7 @@ impl World {
         let (d_in2, mover2, contact2) = (op.d_in * op.d_in, mover_range * mover_range, 4.0 * r * r);
         let mut min_d2 = f32::INFINITY;
         for i in 0..n {
-            let start = self.nbr_ids.len();
+            let (start, other_start) = (self.nbr_ids.len(), self.other_ids.len());
             let pi = self.p[i];
             let grid = &self.grid;
             grid.for_each_within(&self.p, pi, query, |j| {
@@ -327,9 +337,11 @@ impl World {
                     }
                 } else if d2 <= mover2 {
                     self.movers.push((self.p[j], self.v[j]));
+                    self.other_ids.push(j as u32);
                 }
             });
             self.nbr_ids[start..].sort_unstable();
+            self.other_ids[other_start..].sort_unstable();
             self.nbr_offsets.push(self.nbr_ids.len() as u32);
             self.mover_offsets.push(self.movers.len() as u32);
         }

@@ -7,8 +7,8 @@
 //! |-----|---------|
 //! | `format` | `murmur-weights-v1` |
 //! | `net` | `actor` (or `critic`) |
-//! | `obs_layout` | [`OBS_LAYOUT_DESCRIPTION`] (starts with `murmur-v1`) |
-//! | `n_actions`, `n_sectors`, `n_own`, `n_nbr` | `130`, `32`, `39`, `4` |
+//! | `obs_layout` | [`OBS_LAYOUT_DESCRIPTION`] (starts with `murmur-v2`) |
+//! | `n_actions`, `n_sectors`, `n_own`, `n_nbr` | `130`, `32`, `59`, `4` |
 //! | `variant` | `ppo-aa` or `ppo` (actor only) |
 //! | `nbr_embed`, `value_dim` (actor), `own_embed`, `hidden` | `64`, `64`, `64`, `128,128` |
 //! | `scale_pos`, `scale_d_in`, `scale_v_max`, `scale_d_o_max` | the [`FeatureScales`] |
@@ -17,13 +17,21 @@
 //! Tensors are F32, named as the layers register them (`nbr_embed.weight` `[64, 4]`,
 //! `attn.query.weight` `[130, 64]`, `head.2.bias` `[130]`, ...).
 //!
+//! Files of the previous layout `murmur-v1` (`n_own` 39, no other-flock slots) still load:
+//! their `own_embed.weight` `[rows, 39]` gains zero columns for the slots
+//! ([`super::features::upgrade_v1_rows`]), which computes the same function (the checksum is
+//! checked on the file as written).
+//!
 //! Loading never panics: an unreadable, truncated or corrupt file, a missing or mismatching
 //! metadata field, a missing/extra/misshapen tensor, a non-finite value or a checksum
 //! mismatch is an `Err` that names the file and the field.
 
-use super::features::{FeatureScales, N_NBR, N_OWN, OBS_LAYOUT, OBS_LAYOUT_DESCRIPTION};
+use super::features::{
+    upgrade_v1_rows, FeatureScales, N_NBR, N_OWN, N_OWN_V1, OBS_LAYOUT, OBS_LAYOUT_DESCRIPTION,
+    OBS_LAYOUT_V1_DESCRIPTION,
+};
 use super::net::{ActorConfig, ActorNet, CriticConfig, CriticNet, Variant};
-use super::param::ParamLayout;
+use super::param::{ParamLayout, ParamSpec};
 use murmur_world::{N_ACTIONS, N_SECTORS};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::{BTreeMap, HashMap};
@@ -156,6 +164,54 @@ fn common_meta(net: &str, scales: &FeatureScales, hidden: &[usize]) -> Meta {
     m
 }
 
+/// The one tensor whose shape depends on the observation layout (actor and critic alike).
+const OWN_WEIGHT: &str = "own_embed.weight";
+
+/// The observation layout a weights file was written for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FileLayout {
+    /// `murmur-v1`: no other-flock slots (loaded with zero weights on them).
+    V1,
+    /// `murmur-v2`: this build's.
+    V2,
+}
+
+impl FileLayout {
+    /// The shape `spec`'s tensor has in a file of this layout.
+    fn file_shape(self, spec: &ParamSpec) -> Vec<usize> {
+        match self {
+            FileLayout::V1 if spec.name == OWN_WEIGHT => vec![spec.shape[0], N_OWN_V1],
+            _ => spec.shape.clone(),
+        }
+    }
+
+    /// A flat vector of a `layout` network as a file of this layout stores it (tensors in
+    /// layout order), in this build's layout. Also used for optimiser moments.
+    pub fn upgrade(self, layout: &ParamLayout, flat: &[f32]) -> Result<Vec<f32>, String> {
+        let want: usize = layout
+            .specs()
+            .iter()
+            .map(|s| self.file_shape(s).iter().product::<usize>())
+            .sum();
+        if flat.len() != want {
+            return Err(format!("{} values, expected {want}", flat.len()));
+        }
+        let mut out = Vec::with_capacity(layout.len());
+        let mut at = 0;
+        for spec in layout.specs() {
+            let n: usize = self.file_shape(spec).iter().product();
+            let t = &flat[at..at + n];
+            at += n;
+            if n == spec.len() {
+                out.extend_from_slice(t);
+            } else {
+                out.extend(upgrade_v1_rows(t));
+            }
+        }
+        Ok(out)
+    }
+}
+
 /// Reads and checks metadata fields of one file.
 struct MetaReader<'a> {
     path: &'a Path,
@@ -208,19 +264,23 @@ impl MetaReader<'_> {
     }
 
     /// Check the layout fields shared by every file and read the feature scales.
-    fn common(&self, net: &str) -> Result<FeatureScales, String> {
+    fn common(&self, net: &str) -> Result<(FeatureScales, FileLayout), String> {
         self.expect("format", FORMAT)?;
         self.expect("net", net)?;
         let layout = self.get("obs_layout")?;
-        if layout != OBS_LAYOUT_DESCRIPTION {
+        let (file_layout, n_own) = if layout == OBS_LAYOUT_DESCRIPTION {
+            (FileLayout::V2, N_OWN)
+        } else if layout == OBS_LAYOUT_V1_DESCRIPTION {
+            (FileLayout::V1, N_OWN_V1)
+        } else {
             return Err(self.err(format!(
                 "metadata field `obs_layout` is `{layout}` but this build reads `{OBS_LAYOUT}` \
-                 (`{OBS_LAYOUT_DESCRIPTION}`)"
+                 (`{OBS_LAYOUT_DESCRIPTION}`) and murmur-v1"
             )));
-        }
+        };
         self.expect("n_actions", &N_ACTIONS.to_string())?;
         self.expect("n_sectors", &N_SECTORS.to_string())?;
-        self.expect("n_own", &N_OWN.to_string())?;
+        self.expect("n_own", &n_own.to_string())?;
         self.expect("n_nbr", &N_NBR.to_string())?;
         let scales = FeatureScales {
             pos: self.f32("scale_pos")?,
@@ -229,7 +289,7 @@ impl MetaReader<'_> {
             d_o_max: self.f32("scale_d_o_max")?,
         };
         scales.validate().map_err(|e| self.err(e))?;
-        Ok(scales)
+        Ok((scales, file_layout))
     }
 }
 
@@ -251,19 +311,25 @@ fn checksum(layout: &ParamLayout, params: &[f32]) -> String {
 }
 
 /// Fill a flat parameter vector from the file's tensors, checking names, shapes, values and
-/// the checksum.
-fn params_from(path: &Path, file: &TensorFile, layout: &ParamLayout) -> Result<Vec<f32>, String> {
+/// the checksum, and bring it to this build's layout.
+fn params_from(
+    path: &Path,
+    file: &TensorFile,
+    layout: &ParamLayout,
+    file_layout: FileLayout,
+) -> Result<Vec<f32>, String> {
     let err = |m: String| format!("weights file `{}`: {m}", path.display());
-    let mut p = vec![0.0f32; layout.len()];
+    let mut p = Vec::with_capacity(layout.len());
     for spec in layout.specs() {
         let (shape, data) = file
             .tensors
             .get(&spec.name)
             .ok_or_else(|| err(format!("tensor `{}` is missing", spec.name)))?;
-        if *shape != spec.shape {
+        let want = file_layout.file_shape(spec);
+        if *shape != want {
             return Err(err(format!(
-                "tensor `{}` has shape {shape:?} but the metadata's sizes give {:?}",
-                spec.name, spec.shape
+                "tensor `{}` has shape {shape:?} but the metadata's sizes give {want:?}",
+                spec.name
             )));
         }
         if let Some(k) = data.iter().position(|v| !v.is_finite()) {
@@ -272,7 +338,7 @@ fn params_from(path: &Path, file: &TensorFile, layout: &ParamLayout) -> Result<V
                 spec.name, data[k]
             )));
         }
-        p[spec.range()].copy_from_slice(data);
+        p.extend_from_slice(data);
     }
     if let Some(extra) = file
         .tensors
@@ -284,9 +350,9 @@ fn params_from(path: &Path, file: &TensorFile, layout: &ParamLayout) -> Result<V
             "unexpected tensor `{extra}` (not part of the network the metadata describes)"
         )));
     }
-    let want = checksum(layout, &p);
+    let want = format!("{:016x}", fnv1a(FNV_START, &p));
     match file.metadata.get("checksum") {
-        Some(c) if *c == want => Ok(p),
+        Some(c) if *c == want => file_layout.upgrade(layout, &p).map_err(err),
         Some(c) => Err(err(format!(
             "metadata field `checksum` is {c} but the tensors hash to {want} (corrupt file)"
         ))),
@@ -317,8 +383,10 @@ pub fn save_actor(
 #[derive(Clone, Debug)]
 pub struct LoadedActor {
     pub net: ActorNet,
+    /// In this build's layout (upgraded from `file_layout`).
     pub params: Vec<f32>,
     pub scales: FeatureScales,
+    pub file_layout: FileLayout,
     pub metadata: Meta,
 }
 
@@ -337,7 +405,7 @@ fn load_actor_from(path: &Path, file: TensorFile) -> Result<LoadedActor, String>
         path,
         meta: &file.metadata,
     };
-    let scales = r.common("actor")?;
+    let (scales, file_layout) = r.common("actor")?;
     let v = r.get("variant")?;
     let variant = Variant::parse(v).ok_or_else(|| {
         r.err(format!(
@@ -352,11 +420,12 @@ fn load_actor_from(path: &Path, file: TensorFile) -> Result<LoadedActor, String>
         hidden: r.list("hidden")?,
     };
     let net = ActorNet::new(&cfg).map_err(|e| r.err(format!("metadata: {e}")))?;
-    let params = params_from(path, &file, &net.layout)?;
+    let params = params_from(path, &file, &net.layout, file_layout)?;
     Ok(LoadedActor {
         net,
         params,
         scales,
+        file_layout,
         metadata: file.metadata,
     })
 }
@@ -381,8 +450,10 @@ pub fn save_critic(
 #[derive(Clone, Debug)]
 pub struct LoadedCritic {
     pub net: CriticNet,
+    /// In this build's layout (upgraded from `file_layout`).
     pub params: Vec<f32>,
     pub scales: FeatureScales,
+    pub file_layout: FileLayout,
     pub metadata: Meta,
 }
 
@@ -393,18 +464,19 @@ pub fn load_critic(path: &Path) -> Result<LoadedCritic, String> {
         path,
         meta: &file.metadata,
     };
-    let scales = r.common("critic")?;
+    let (scales, file_layout) = r.common("critic")?;
     let cfg = CriticConfig {
         nbr_embed: r.usize("nbr_embed")?,
         own_embed: r.usize("own_embed")?,
         hidden: r.list("hidden")?,
     };
     let net = CriticNet::new(&cfg).map_err(|e| r.err(format!("metadata: {e}")))?;
-    let params = params_from(path, &file, &net.layout)?;
+    let params = params_from(path, &file, &net.layout, file_layout)?;
     Ok(LoadedCritic {
         net,
         params,
         scales,
+        file_layout,
         metadata: file.metadata,
     })
 }
@@ -480,7 +552,76 @@ mod tests {
         );
         assert_eq!(l.metadata["episodes"], "12");
         assert_eq!(l.metadata["n_actions"], "130");
-        assert!(l.metadata["obs_layout"].starts_with("murmur-v1 "));
+        assert!(l.metadata["obs_layout"].starts_with("murmur-v2 "));
+    }
+
+    /// Write `params` of `net` as a `murmur-v1` file would hold them: the own-feature
+    /// weight without the other-flock columns, v1 metadata, the checksum of what is written.
+    fn write_v1(path: &Path, net: &ActorNet, params: &[f32]) {
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        let mut tensors = Vec::new();
+        for spec in net.layout.specs() {
+            let t = &params[spec.range()];
+            if spec.name == OWN_WEIGHT {
+                let rows: Vec<f32> = t
+                    .chunks_exact(N_OWN)
+                    .flat_map(|r| r[..N_OWN_V1].to_vec())
+                    .collect();
+                tensors.push((spec.name.clone(), vec![spec.shape[0], N_OWN_V1], rows));
+            } else {
+                tensors.push((spec.name.clone(), spec.shape.clone(), t.to_vec()));
+            }
+        }
+        let flat: Vec<f32> = tensors.iter().flat_map(|t| t.2.clone()).collect();
+        let mut m = common_meta("actor", &scales, &net.cfg.hidden);
+        m.insert("obs_layout".into(), OBS_LAYOUT_V1_DESCRIPTION.into());
+        m.insert("n_own".into(), N_OWN_V1.to_string());
+        m.insert("variant".into(), net.cfg.variant.name().into());
+        m.insert("nbr_embed".into(), net.cfg.nbr_embed.to_string());
+        m.insert("value_dim".into(), net.cfg.value_dim.to_string());
+        m.insert("own_embed".into(), net.cfg.own_embed.to_string());
+        m.insert(
+            "checksum".into(),
+            format!("{:016x}", fnv1a(FNV_START, &flat)),
+        );
+        let named: Vec<(String, Vec<usize>, &[f32])> = tensors
+            .iter()
+            .map(|(n, s, d)| (n.clone(), s.clone(), d.as_slice()))
+            .collect();
+        write_tensors(path, &named, &m).unwrap();
+    }
+
+    #[test]
+    fn v1_files_load_with_zero_weights_on_the_other_flock_slots() {
+        let net = ActorNet::new(&small_cfg()).unwrap();
+        let mut p = net.init(5);
+        // What a v1 network is in this layout: zero weights on the slots.
+        let own = net.layout.get(OWN_WEIGHT).unwrap().range();
+        for row in p[own.clone()].chunks_exact_mut(N_OWN) {
+            row[N_OWN_V1..].fill(0.0);
+        }
+        let path = tmp("v1.safetensors");
+        write_v1(&path, &net, &p);
+        let l = load_actor(&path).unwrap();
+        assert_eq!(l.file_layout, FileLayout::V1);
+        assert_eq!(l.params, p);
+        // Damage is still found: the checksum covers the file as written.
+        let mut bytes = std::fs::read(&path).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 1;
+        let e = load_actor_bytes(&path, &bytes).unwrap_err();
+        assert!(e.contains("checksum"), "{e}");
+        // Optimiser moments (flat, in file layout) upgrade the same way.
+        let flat: Vec<f32> = (0..net.layout.len() - (N_OWN - N_OWN_V1) * small_cfg().own_embed)
+            .map(|k| k as f32 + 1.0)
+            .collect();
+        let up = FileLayout::V1.upgrade(&net.layout, &flat).unwrap();
+        assert_eq!(up.len(), net.layout.len());
+        assert!(up[own.clone()]
+            .chunks_exact(N_OWN)
+            .all(|r| r[N_OWN_V1..].iter().all(|&x| x == 0.0) && r[0] != 0.0));
+        assert_eq!(up.iter().filter(|&&x| x != 0.0).count(), flat.len());
+        assert!(FileLayout::V1.upgrade(&net.layout, &flat[1..]).is_err());
     }
 
     #[test]

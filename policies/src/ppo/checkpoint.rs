@@ -12,7 +12,8 @@
 //! It is written to `NAME.tmp` and renamed, so a checkpoint directory is always complete.
 
 use super::update::ValueNorm;
-use crate::nn::io::{read_tensors, write_tensors, Meta};
+use crate::nn::io::{read_tensors, write_tensors, FileLayout, Meta};
+use crate::nn::param::ParamLayout;
 use crate::nn::{load_actor, load_critic, save_actor, save_critic};
 use crate::nn::{ActorNet, Adam, AdamConfig, CriticNet, FeatureScales};
 use serde::{Deserialize, Serialize};
@@ -188,27 +189,28 @@ impl TrainState {
             )));
         }
         let o = read_tensors(&dir.join("optim.safetensors"))?;
-        let moment = |name: &str, n: usize| -> Result<Vec<f32>, String> {
-            match o.tensors.get(name) {
-                Some((_, d)) if d.len() == n => Ok(d.clone()),
-                Some((_, d)) => Err(err(format!(
-                    "optim.safetensors: `{name}` has {} values, expected {n}",
-                    d.len()
-                ))),
-                None => Err(err(format!("optim.safetensors: `{name}` is missing"))),
-            }
-        };
-        let (na, nc) = (actor.n_params(), critic.n_params());
+        // Moments as the checkpoint's layout stores them, brought to this build's (a
+        // `murmur-v1` checkpoint gains zero moments for the other-flock slots).
+        let moment =
+            |name: &str, net: &ParamLayout, layout: FileLayout| -> Result<Vec<f32>, String> {
+                match o.tensors.get(name) {
+                    Some((_, d)) => layout
+                        .upgrade(net, d)
+                        .map_err(|e| err(format!("optim.safetensors: `{name}` has {e}"))),
+                    None => Err(err(format!("optim.safetensors: `{name}` is missing"))),
+                }
+            };
+        let (la, lc) = (&actor.layout, &critic.layout);
         let actor_adam = Adam {
             cfg: adam,
-            m: moment("actor.m", na)?,
-            v: moment("actor.v", na)?,
+            m: moment("actor.m", la, a.file_layout)?,
+            v: moment("actor.v", la, a.file_layout)?,
             t: c.actor_adam_t,
         };
         let critic_adam = Adam {
             cfg: adam,
-            m: moment("critic.m", nc)?,
-            v: moment("critic.v", nc)?,
+            m: moment("critic.m", lc, k.file_layout)?,
+            v: moment("critic.v", lc, k.file_layout)?,
             t: c.critic_adam_t,
         };
         Ok(Self {

@@ -188,6 +188,8 @@ impl Setup {
             steps: config.steps,
         })
         .map_err(|e| format!("train config: scenario `{}`: {e}", entry.scenario))?;
+        sc.resolve(seed)
+            .map_err(|e| format!("train config: scenario `{}`: {e}", entry.scenario))?;
         let world = sc.build(seed).map_err(|e| e.to_string())?;
         Ok((world, sc.steps as usize))
     }

@@ -89,9 +89,18 @@ fn tiny_run_learns_writes_its_curve_and_a_loadable_policy() {
     let init = initial_state(&cfg, &s.actor, &s.critic);
     let trained = load_actor(&summary.weights).unwrap();
     let critic = load_critic(&summary.critic).unwrap();
-    let moved = |a: &[f32], b: &[f32]| a.iter().zip(b).filter(|(x, y)| x != y).count();
-    assert!(moved(&trained.params, &init.actor_params) > trained.params.len() / 2);
-    assert!(moved(&critic.params, &init.critic_params) > critic.params.len() / 2);
+    // Past the own-feature encoders (whose columns for inputs that stay 0 here — the
+    // other-flock slots, `stopped` — rightly get no gradient), most weights moved.
+    let moved = |layout: &crate::nn::param::ParamLayout, a: &[f32], b: &[f32]| {
+        let own = layout.get("own_embed.weight").unwrap().range();
+        let rest = (0..a.len()).filter(|k| !own.contains(k));
+        let n = rest.clone().count();
+        (rest.filter(|&k| a[k] != b[k]).count(), n)
+    };
+    let (m, n) = moved(&s.actor.layout, &trained.params, &init.actor_params);
+    assert!(m > n / 2, "actor: {m} of {n} moved");
+    let (m, n) = moved(&s.critic.layout, &critic.params, &init.critic_params);
+    assert!(m > n / 2, "critic: {m} of {n} moved");
     assert_eq!(trained.metadata["trained_episodes"], "4");
     // Curve: header + one row per episode with increasing world steps.
     let curve = rows(&out.join("curve.csv"));
