@@ -15,7 +15,9 @@
 //!   500 steps × 30 robots of the `train` scenario), simulator in the loop; reports
 //!   world-steps per hour and the rollout/update split.
 
-use murmur_policies::nn::{ActorConfig, ActorNet, Adam, CriticConfig, CriticNet, FeatureScales};
+use murmur_policies::nn::{
+    ActorConfig, ActorNet, Adam, CriticConfig, CriticNet, FeatureScales, N_OWN,
+};
 use murmur_policies::ppo::update::{update, Learner, UpdateParams};
 use murmur_policies::ppo::{train, Episode, TrainConfig};
 use murmur_policies::{policy_rng, ActionSelection, LearnedPolicy, Policy};
@@ -117,7 +119,7 @@ fn synthetic_episode(samples: usize, nbrs: usize) -> Episode {
         }
         ep.offsets.push(((s + 1) * nbrs) as u32);
         ep.own
-            .extend((0..39).map(|_| rng.random_range(-1.0..1.0f32)));
+            .extend((0..N_OWN).map(|_| rng.random_range(-1.0..1.0f32)));
         ep.dists.extend_from_slice(&random_dist(&mut rng));
         ep.actions.push(rng.random_range(0..N_ACTIONS as u8));
         ep.logp.push(-(N_ACTIONS as f32).ln());

@@ -1,0 +1,112 @@
+#!/usr/bin/env python3
+"""Score training checkpoints on validation seeds, to choose the weights to ship.
+
+    python3 scripts/validate.py runs/enc-aa/checkpoints [--every 5] [--last 10] [--out FILE]
+
+For every checkpoint directory `batch-NNNNNN` (its `actor.safetensors`) not yet in the output
+CSV (default `<checkpoints>/../validation.csv`), runs `murmur eval` on validation seeds only —
+never the test seeds (1000..) that docs/results and the acceptance numbers use:
+
+- paper grid, 9 cells x 3 seeds (2000-2002),
+- encounter, 12 seeds (2000-2011): 2-4 flocks that meet, a new layout per seed,
+- crossing, 2 seeds (2000-2001): two flocks of 100 head-on (other obstacles than the test
+  seeds'),
+
+and appends one row per checkpoint: per suite the mean success rate, the worst paper cell's
+success, robot and obstacle contact onsets per episode, order and tracking. `score` ranks
+checkpoints: the mean of the three suites' success rates minus 0.01 per contact onset per
+episode of encounter and crossing (a collision-free crossing is the goal).
+
+Uses `target/release/murmur` (build it first); runs at whatever priority it is started with
+(start it with `nice -n 19` beside a training run).
+"""
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MURMUR = os.path.join(ROOT, "target", "release", "murmur")
+SUITES = [("paper", 3), ("encounter", 12), ("crossing", 2)]
+FIRST_SEED = 2000
+COLUMNS = ["checkpoint", "batch", "world_steps", "score"] + [
+    f"{s}_{m}"
+    for s, _ in SUITES
+    for m in ["success", "worst_cell", "robot_collisions", "obstacle_collisions", "order", "tracking"]
+]
+
+
+def world_steps(ckpt):
+    import json
+
+    with open(os.path.join(ckpt, "state.json")) as f:
+        return json.load(f)["world_steps"]
+
+
+def run_suite(policy, suite, seeds):
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [MURMUR, "eval", "--suite", suite, "--seeds", str(seeds), "--first-seed",
+               str(FIRST_SEED), "--policies", f"ckpt={policy}", "--out", out]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with open(os.path.join(out, "episodes.csv")) as f:
+            rows = list(csv.DictReader(f))
+    mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)
+    cells = {}
+    for r in rows:
+        cells.setdefault((r["robots"], r["obstacles"]), []).append(float(r["success_rate"]))
+    worst = min(sum(v) / len(v) for v in cells.values()) if suite == "paper" else mean("success_rate")
+    return {
+        "success": mean("success_rate"),
+        "worst_cell": worst,
+        "robot_collisions": mean("robot_collisions"),
+        "obstacle_collisions": mean("obstacle_collisions"),
+        "order": mean("order"),
+        "tracking": mean("tracking"),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("checkpoints")
+    ap.add_argument("--every", type=int, default=1, help="only every k-th checkpoint")
+    ap.add_argument("--last", type=int, default=0, help="only the last k checkpoints")
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    out = a.out or os.path.join(os.path.dirname(os.path.abspath(a.checkpoints)), "validation.csv")
+    done = set()
+    if os.path.exists(out):
+        with open(out) as f:
+            done = {r["checkpoint"] for r in csv.DictReader(f)}
+    names = sorted(n for n in os.listdir(a.checkpoints) if n.startswith("batch-") and not n.endswith(".tmp"))
+    names = names[:: a.every]
+    if a.last:
+        names = names[-a.last:]
+    new = not os.path.exists(out)
+    with open(out, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=COLUMNS)
+        if new:
+            w.writeheader()
+        for name in names:
+            if name in done:
+                continue
+            ckpt = os.path.join(a.checkpoints, name)
+            row = {"checkpoint": name, "batch": int(name.split("-")[1]), "world_steps": world_steps(ckpt)}
+            policy = os.path.join(ckpt, "actor.safetensors")
+            for suite, seeds in SUITES:
+                for k, v in run_suite(policy, suite, seeds).items():
+                    row[f"{suite}_{k}"] = round(v, 4)
+            contacts = sum(row[f"{s}_{k}"] for s in ("encounter", "crossing")
+                           for k in ("robot_collisions", "obstacle_collisions"))
+            row["score"] = round(sum(row[f"{s}_success"] for s, _ in SUITES) / len(SUITES) - 0.01 * contacts, 4)
+            w.writerow(row)
+            f.flush()
+            print(", ".join(f"{k} {row[k]}" for k in ["checkpoint", "score", "paper_success", "paper_worst_cell",
+                                                       "encounter_success", "crossing_success",
+                                                       "crossing_robot_collisions"]), file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
