@@ -15,6 +15,7 @@ pub mod faults;
 pub mod grid;
 pub mod hash;
 pub mod lidar;
+pub mod limits;
 pub mod metrics;
 pub mod observation;
 pub mod obstacle;

@@ -128,11 +128,10 @@ impl Obstacle {
     pub fn new(spec: ObstacleSpec) -> Result<Self, String> {
         match &spec {
             ObstacleSpec::Circle { center, radius } => {
-                let c = Vec2::from(*center);
-                if !c.is_finite() || !radius.is_finite() || *radius <= 0.0 {
-                    return Err(format!(
-                        "circle needs a finite center and radius > 0, got center {center:?} radius {radius}"
-                    ));
+                let c = crate::limits::point("circle center", *center)?;
+                crate::limits::length("circle radius", *radius)?;
+                if *radius <= 0.0 {
+                    return Err(format!("circle needs a radius > 0, got {radius}"));
                 }
                 let r = Vec2::splat(*radius);
                 Ok(Self {
@@ -150,12 +149,12 @@ impl Obstacle {
                 })
             }
             ObstacleSpec::Polygon { points } => {
-                let mut v: Vec<Vec2> = points.iter().map(|&p| Vec2::from(p)).collect();
+                let mut v = points
+                    .iter()
+                    .map(|&p| crate::limits::point("polygon point", p))
+                    .collect::<Result<Vec<Vec2>, String>>()?;
                 if v.len() < 3 {
                     return Err(format!("polygon needs at least 3 points, got {}", v.len()));
-                }
-                if v.iter().any(|p| !p.is_finite()) {
-                    return Err("polygon has a non-finite point".into());
                 }
                 if !is_simple(&v) {
                     return Err("polygon edges cross each other (it must be simple)".into());
@@ -245,8 +244,9 @@ impl Arena {
         [[a, b], [b, c], [c, d], [d, a]]
     }
     pub fn validate(&self) -> Result<(), String> {
-        let (a, c) = (self.min(), self.max());
-        if !a.is_finite() || !c.is_finite() || c.x <= a.x || c.y <= a.y {
+        let a = crate::limits::point("arena.min", self.min)?;
+        let c = crate::limits::point("arena.max", self.max)?;
+        if c.x <= a.x || c.y <= a.y {
             return Err(format!(
                 "arena needs finite min < max, got min {:?} max {:?}",
                 self.min, self.max

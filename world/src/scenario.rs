@@ -2,6 +2,7 @@
 //! flocks with their spawn and target, obstacles (fixed and randomly drawn), parameter
 //! overrides and the episode length. A seed makes every random draw reproducible.
 
+use crate::limits::{length, point, speed};
 use crate::obstacle::{Arena, Obstacle, ObstacleSpec, StaticScene};
 use crate::params::WorldParams;
 use crate::sim::{RobotInit, World, MAX_ROBOTS};
@@ -201,6 +202,11 @@ fn toml_error(source_name: &str, text: &str, e: &toml::de::Error) -> ScenarioErr
             let line = before.matches('\n').count() + 1;
             let col = before.len() - before.rfind('\n').map_or(0, |k| k + 1) + 1;
             let line_text = text.lines().nth(line - 1).unwrap_or("").trim();
+            // Echo at most 60 characters of the line (a line may be megabytes long).
+            let line_text = match line_text.char_indices().nth(60) {
+                Some((k, _)) => format!("{}…", &line_text[..k]),
+                None => line_text.to_string(),
+            };
             format!(
                 "line {line}, column {col}: {} (at `{line_text}`)",
                 e.message().trim()
@@ -211,23 +217,6 @@ fn toml_error(source_name: &str, text: &str, e: &toml::de::Error) -> ScenarioErr
     ScenarioError {
         source_name: source_name.to_string(),
         message: message.replace('\n', " "),
-    }
-}
-
-fn finite2(field: &str, v: [f32; 2]) -> Result<Vec2, String> {
-    let p = Vec2::from(v);
-    if p.is_finite() {
-        Ok(p)
-    } else {
-        Err(format!("{field} must be finite, got {v:?}"))
-    }
-}
-
-fn non_negative(field: &str, v: f32) -> Result<(), String> {
-    if v.is_finite() && v >= 0.0 {
-        Ok(())
-    } else {
-        Err(format!("{field} must be a finite number ≥ 0, got {v}"))
     }
 }
 
@@ -256,10 +245,11 @@ impl Scenario {
         }
         let path = Path::new(name_or_path);
         if path.extension().is_some_and(|e| e == "toml") || path.exists() {
-            let text = std::fs::read_to_string(path).map_err(|e| ScenarioError {
-                source_name: name_or_path.to_string(),
-                message: format!("cannot read: {e}"),
-            })?;
+            let text = crate::limits::read_bounded_text(path, crate::limits::MAX_SCENARIO_BYTES)
+                .map_err(|message| ScenarioError {
+                    source_name: name_or_path.to_string(),
+                    message,
+                })?;
             return Self::parse(name_or_path, &text);
         }
         Err(ScenarioError {
@@ -310,15 +300,16 @@ impl Scenario {
                     jitter,
                     speed_max,
                 } => {
-                    finite2(&at("spawn.center"), *center)?;
-                    if !spacing.is_finite() || *spacing <= 0.0 {
+                    point(&at("spawn.center"), *center)?;
+                    length(&at("spawn.spacing"), *spacing)?;
+                    if *spacing <= 0.0 {
                         return Err(format!(
                             "{} must be > 0, got {spacing}",
                             at("spawn.spacing")
                         ));
                     }
-                    non_negative(&at("spawn.jitter"), *jitter)?;
-                    non_negative(&at("spawn.speed_max"), *speed_max)?;
+                    length(&at("spawn.jitter"), *jitter)?;
+                    speed(&at("spawn.speed_max"), *speed_max)?;
                 }
                 SpawnSpec::Uniform {
                     min,
@@ -327,8 +318,8 @@ impl Scenario {
                     speed_max,
                 } => {
                     let (a, b) = (
-                        finite2(&at("spawn.min"), *min)?,
-                        finite2(&at("spawn.max"), *max)?,
+                        point(&at("spawn.min"), *min)?,
+                        point(&at("spawn.max"), *max)?,
                     );
                     if b.x <= a.x || b.y <= a.y {
                         return Err(format!(
@@ -337,8 +328,8 @@ impl Scenario {
                             at("spawn.max")
                         ));
                     }
-                    non_negative(&at("spawn.min_separation"), *min_separation)?;
-                    non_negative(&at("spawn.speed_max"), *speed_max)?;
+                    length(&at("spawn.min_separation"), *min_separation)?;
+                    speed(&at("spawn.speed_max"), *speed_max)?;
                 }
             }
             match &f.target {
@@ -346,10 +337,17 @@ impl Scenario {
                     Target::new(t).map_err(|e| format!("{}: {e}", at("target")))?;
                 }
                 FlockTarget::Random(r) => {
-                    finite2(&at("target.start"), r.start)?;
-                    non_negative(&at("target.speed_max"), r.speed_max)?;
+                    point(&at("target.start"), r.start)?;
+                    speed(&at("target.speed_max"), r.speed_max)?;
                 }
             }
+        }
+        let random = self.obstacles.random.as_ref().map_or(0, |r| r.count);
+        if self.obstacles.fixed.len() + random > MAX_OBSTACLES {
+            return Err(format!(
+                "{} fixed and {random} random obstacles exceed the limit of {MAX_OBSTACLES}",
+                self.obstacles.fixed.len()
+            ));
         }
         for (k, o) in self.obstacles.fixed.iter().enumerate() {
             Obstacle::new(o.clone()).map_err(|e| format!("obstacles.fixed[{k}]: {e}"))?;
@@ -362,8 +360,8 @@ impl Scenario {
                 ));
             }
             let (a, b) = (
-                finite2("obstacles.random.min", r.min)?,
-                finite2("obstacles.random.max", r.max)?,
+                point("obstacles.random.min", r.min)?,
+                point("obstacles.random.max", r.max)?,
             );
             if b.x <= a.x || b.y <= a.y {
                 return Err("obstacles.random.min must be below obstacles.random.max".into());
@@ -381,7 +379,8 @@ impl Scenario {
                     r.polygon_fraction
                 ));
             }
-            non_negative("obstacles.random.clearance", r.clearance)?;
+            length("obstacles.random.radius", r.radius[1])?;
+            length("obstacles.random.clearance", r.clearance)?;
         }
         if self.encounter.is_none() {
             self.faults.validate(self.robots())?;
@@ -405,9 +404,11 @@ impl Scenario {
             }
         }
         if let Some(m) = o.obstacles {
-            if m > MAX_OBSTACLES {
+            let most = MAX_OBSTACLES - self.obstacles.fixed.len();
+            if m > most {
                 return Err(format!(
-                    "--obstacles must be in 0..={MAX_OBSTACLES}, got {m}"
+                    "--obstacles must be in 0..={most} (the scenario has {} fixed obstacles), got {m}",
+                    self.obstacles.fixed.len()
                 ));
             }
             match &mut self.obstacles.random {
@@ -649,7 +650,36 @@ impl Scenario {
                 }
             }
         }
-        World::new(self.params, scene, self.arena, targets, &robots)
+        if let Some((k, r)) = robots
+            .iter()
+            .enumerate()
+            .find(|(_, r)| r.p.abs().max_element() > crate::limits::MAX_COORD)
+        {
+            return Err(format!(
+                "robot {k} of flock {} would start at {} (beyond ±{} m); make its spawn smaller",
+                r.flock,
+                r.p,
+                crate::limits::MAX_COORD
+            ));
+        }
+        let world = World::new(self.params, scene, self.arena, targets, &robots)?;
+        // A spawn that puts robots on each other or into an obstacle would make every one of
+        // them collide at step 0: refuse it.
+        if let Some(&(i, j)) = world.robot_contacts().first() {
+            let (fi, fj) = (robots[i as usize].flock, robots[j as usize].flock);
+            return Err(format!(
+                "robots {i} (flock {fi}) and {j} (flock {fj}) start in contact (closer than \
+                 2 × radius); move the flocks' spawns apart or give them more spacing"
+            ));
+        }
+        if let Some(i) = world.obstacle_contacts().iter().position(|&c| c) {
+            return Err(format!(
+                "robot {i} (flock {}) starts inside or touching an obstacle, at {}; move its \
+                 flock's spawn or the obstacle",
+                robots[i].flock, robots[i].p
+            ));
+        }
+        Ok(world)
     }
 }
 
@@ -1086,5 +1116,148 @@ mod tests {
                 assert!(pts[i].distance(pts[j]) > 0.999);
             }
         }
+    }
+}
+
+/// Hostile inputs: each a scenario that once panicked, hung or ran with non-finite metrics.
+#[cfg(test)]
+mod hostile {
+    use super::*;
+
+    const PG: &str = include_str!("../../scenarios/paper-grid.toml");
+
+    /// The error of `text` with `from` replaced by `to` (parse, apply and build).
+    fn error_of(from: &str, to: &str) -> String {
+        let t = PG.replace(from, to);
+        assert_ne!(t, PG, "`{from}` not in paper-grid.toml");
+        match Scenario::parse("x.toml", &t) {
+            Err(e) => e.to_string(),
+            Ok(s) => match s.build(1) {
+                Err(e) => e.to_string(),
+                Ok(_) => panic!("`{to}` was accepted"),
+            },
+        }
+    }
+
+    #[test]
+    fn finite_but_absurd_sizes_are_refused_with_the_field() {
+        let e = error_of("min = [-3.5, -5.5]", "min = [-3e38, -3e38]");
+        assert!(
+            e.contains("obstacles.random.min") && e.contains("10000"),
+            "{e}"
+        );
+        let e = error_of("spacing = 1.0", "spacing = 3e38");
+        assert!(e.contains("flocks[0].spawn.spacing"), "{e}");
+        // Within the bounds field by field, but a lattice of 30 reaching beyond them.
+        let t = PG
+            .replace("spacing = 1.0", "spacing = 9000.0")
+            .replace("count = 30", "count = 0");
+        let e = Scenario::parse("x.toml", &t)
+            .unwrap()
+            .build(1)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("beyond ±10000 m"), "{e}");
+        let e = error_of("velocity = [0.3, 0.0]", "velocity = [3e38, 0.0]");
+        assert!(e.contains("target.velocity"), "{e}");
+        let e = error_of("radius = [0.2, 0.5]", "radius = [0.2, 3e30]");
+        assert!(e.contains("obstacles.random.radius"), "{e}");
+        let course = include_str!("../../scenarios/course.toml");
+        let t = course.replace("period = 60.0", "period = 1e-38");
+        let e = Scenario::parse("c.toml", &t).unwrap_err().to_string();
+        assert!(
+            e.contains("target.period") && e.contains("[0, 100] m/s"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn spawns_on_each_other_or_in_an_obstacle_are_refused() {
+        let e = error_of("spacing = 1.0", "spacing = 0.2");
+        assert!(e.contains("start in contact"), "{e}");
+        let t = format!(
+            "{PG}\n[[obstacles.fixed]]\nkind = \"circle\"\ncenter = [-8.0, 0.0]\nradius = 0.5\n"
+        );
+        let e = Scenario::parse("x.toml", &t)
+            .unwrap()
+            .build(1)
+            .err()
+            .unwrap();
+        assert!(
+            e.to_string().contains("inside or touching an obstacle"),
+            "{e}"
+        );
+        // Two flocks spawned on one spot.
+        let crossing = include_str!("../../scenarios/crossing.toml");
+        let t = crossing.replace("center = [9.0, 0.0]", "center = [-9.0, 0.0]");
+        let e = Scenario::parse("x.toml", &t)
+            .unwrap()
+            .build(1)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("start in contact"), "{e}");
+    }
+
+    #[test]
+    fn fixed_and_random_obstacles_count_against_one_limit() {
+        let mut t = PG.to_string();
+        for k in 0..MAX_OBSTACLES - 29 {
+            t += &format!(
+                "\n[[obstacles.fixed]]\nkind = \"circle\"\ncenter = [{k}.0, 40.0]\nradius = 0.1\n"
+            );
+        }
+        let e = Scenario::parse("x.toml", &t).unwrap_err().to_string();
+        assert!(e.contains("exceed the limit of 10000"), "{e}");
+        let mut s = Scenario::parse("x.toml", &PG.replace("count = 30", "count = 0")).unwrap();
+        s.obstacles.fixed = vec![
+            ObstacleSpec::Circle {
+                center: [0.0, 40.0],
+                radius: 0.1
+            };
+            10
+        ];
+        let e = s
+            .apply(&Overrides {
+                obstacles: Some(MAX_OBSTACLES - 9),
+                ..Default::default()
+            })
+            .unwrap_err();
+        assert!(e.contains("0..=9990"), "{e}");
+    }
+
+    #[test]
+    fn files_that_are_not_scenarios_are_refused_at_once() {
+        let e = Scenario::load("/dev/zero").unwrap_err().to_string();
+        assert!(e.contains("not a regular file"), "{e}");
+        let dir = std::env::temp_dir().join(format!("murmur-hostile-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let fifo = dir.join("fifo.toml");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        if made.is_ok_and(|s| s.success()) {
+            let e = Scenario::load(fifo.to_str().unwrap())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("not a regular file"), "{e}");
+        }
+        let big = dir.join("big.toml");
+        std::fs::write(
+            &big,
+            vec![b'#'; (crate::limits::MAX_SCENARIO_BYTES + 1) as usize],
+        )
+        .unwrap();
+        let e = Scenario::load(big.to_str().unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bytes"), "{e}");
+        // A malformed line of a megabyte is echoed in 60 characters.
+        let long = format!("name = {}\n", "x".repeat(1 << 20));
+        let e = Scenario::parse("long.toml", &long).unwrap_err().to_string();
+        assert!(
+            e.len() < 400 && e.contains("line 1"),
+            "{} bytes: {}",
+            e.len(),
+            &e[..200]
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -41,10 +41,9 @@ impl Target {
     pub fn new(spec: &TargetSpec) -> Result<Self, String> {
         match spec {
             TargetSpec::Line { start, velocity } => {
-                let (s, v) = (Vec2::from(*start), Vec2::from(*velocity));
-                if !s.is_finite() || !v.is_finite() {
-                    return Err("target.start and target.velocity must be finite".into());
-                }
+                let s = crate::limits::point("target.start", *start)?;
+                let v = Vec2::from(*velocity);
+                crate::limits::speed("target.velocity's length", v.length())?;
                 Ok(Target::Line {
                     start: s,
                     velocity: v,
@@ -56,12 +55,12 @@ impl Target {
                 period,
                 closed,
             } => {
-                let mut points: Vec<Vec2> = waypoints.iter().map(|&p| Vec2::from(p)).collect();
+                let mut points = waypoints
+                    .iter()
+                    .map(|&p| crate::limits::point("target.waypoints", p))
+                    .collect::<Result<Vec<Vec2>, String>>()?;
                 if points.len() < 2 {
                     return Err("target.waypoints needs at least 2 points".into());
-                }
-                if points.iter().any(|p| !p.is_finite()) {
-                    return Err("target.waypoints must be finite".into());
                 }
                 if *closed {
                     points.push(points[0]);
@@ -81,8 +80,15 @@ impl Target {
                     (None, Some(p)) => return Err(format!("target.period must be > 0, got {p}")),
                     _ => return Err("target needs exactly one of `speed` or `period`".into()),
                 };
-                if !speed.is_finite() || speed < 0.0 {
-                    return Err(format!("target.speed must be finite and ≥ 0, got {speed}"));
+                let max = crate::limits::MAX_SPEED;
+                if !speed.is_finite() || !(0.0..=max).contains(&speed) {
+                    return Err(match period {
+                        Some(p) => format!(
+                            "target.period {p:?} s gives a speed of {speed} m/s on this {length} m \
+                             path; the speed must be in [0, {max}] m/s"
+                        ),
+                        None => format!("target.speed must be in [0, {max}] m/s, got {speed}"),
+                    });
                 }
                 Ok(Target::Path {
                     points,

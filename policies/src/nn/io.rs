@@ -37,6 +37,10 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
+/// Largest weights file read (bytes): the default networks take 0.4 MB, the largest sizes a
+/// config allows a few tens.
+pub const MAX_WEIGHTS_BYTES: u64 = 256 << 20;
+
 /// `format` of every murmur weights file.
 pub const FORMAT: &str = "murmur-weights-v1";
 
@@ -98,8 +102,8 @@ pub fn write_tensors(
 
 /// Read every tensor (F32 only) and the metadata of `path`.
 pub fn read_tensors(path: &Path) -> Result<TensorFile, String> {
-    let buf = std::fs::read(path)
-        .map_err(|e| format!("weights file `{}`: cannot read: {e}", path.display()))?;
+    let buf = murmur_world::limits::read_bounded(path, MAX_WEIGHTS_BYTES)
+        .map_err(|e| format!("weights file `{}`: {e}", path.display()))?;
     read_tensors_from(path, &buf)
 }
 
@@ -622,6 +626,15 @@ mod tests {
             .all(|r| r[N_OWN_V1..].iter().all(|&x| x == 0.0) && r[0] != 0.0));
         assert_eq!(up.iter().filter(|&&x| x != 0.0).count(), flat.len());
         assert!(FileLayout::V1.upgrade(&net.layout, &flat[1..]).is_err());
+    }
+
+    #[test]
+    fn devices_and_fifos_are_not_read() {
+        let e = load_actor(Path::new("/dev/zero")).unwrap_err();
+        assert!(
+            e.contains("/dev/zero") && e.contains("not a regular file"),
+            "{e}"
+        );
     }
 
     #[test]
