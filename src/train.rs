@@ -26,9 +26,22 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: TrainArgs) -> Result<()> {
-    let mut cfg = match &args.config {
-        Some(p) => TrainConfig::load(p).map_err(|e| anyhow!(e))?,
-        None => TrainConfig::default(),
+    // A resumed run continues with its checkpoint's config unless --config gives another
+    // (a new phase of a curriculum).
+    let mut cfg = match (&args.config, &args.resume) {
+        (Some(p), _) => TrainConfig::load(p).map_err(|e| anyhow!(e))?,
+        (None, Some(ckpt)) => {
+            let p = ckpt.join("config.toml");
+            if !p.is_file() {
+                bail!(
+                    "--resume {}: the checkpoint has no config.toml (written before checkpoints \
+                     carried their config); give the run's config with --config",
+                    ckpt.display()
+                );
+            }
+            TrainConfig::load(&p).map_err(|e| anyhow!(e))?
+        }
+        (None, None) => TrainConfig::default(),
     };
     if let Some(e) = args.episodes {
         if e == 0 || e > 100_000_000 {

@@ -276,6 +276,37 @@ fn train_writes_a_curve_and_weights_that_run_and_resume() {
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let curve = std::fs::read_to_string(out.join("curve.csv")).unwrap();
     assert_eq!(curve.lines().count(), 1 + 6, "{curve}");
+    // Without --config a resumed run continues with the config its checkpoint carries (4
+    // robots × 20 steps per episode, not the default 30 × 500).
+    let ckpt = out.join("checkpoints").join("batch-000003");
+    let toml = std::fs::read_to_string(ckpt.join("config.toml")).unwrap();
+    assert!(toml.contains("steps = 20"), "{toml}");
+    let r = murmur(&[
+        "train",
+        "--out",
+        o,
+        "--resume",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "8",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let curve = std::fs::read_to_string(out.join("curve.csv")).unwrap();
+    let last = curve.lines().last().unwrap();
+    assert_eq!(curve.lines().count(), 1 + 8, "{curve}");
+    assert!(
+        last.starts_with("8,4,160,"),
+        "8 episodes of 20 steps: {last}"
+    );
+    // A new run over an existing one is refused; nothing of it is touched.
+    fails_with(
+        &["train", "--config", c, "--out", o],
+        "already holds a training run",
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("curve.csv")).unwrap(),
+        curve
+    );
     fails_with(
         &["train", "--config", "/nonexistent/t.toml", "--out", o],
         "/nonexistent/t.toml",

@@ -73,6 +73,7 @@ impl TrainState {
         scales: &FeatureScales,
         curve: &Path,
         updates: &Path,
+        config: &super::TrainConfig,
     ) -> Result<(), String> {
         let name = dir
             .file_name()
@@ -139,6 +140,7 @@ impl TrainState {
         };
         let json = serde_json::to_string_pretty(&counters).expect("counters serialise");
         std::fs::write(tmp.join("state.json"), json).map_err(err)?;
+        std::fs::write(tmp.join("config.toml"), config.to_toml()).map_err(err)?;
         std::fs::copy(curve, tmp.join("curve.csv")).map_err(err)?;
         std::fs::copy(updates, tmp.join("updates.csv")).map_err(err)?;
         if dir.exists() {

@@ -21,7 +21,7 @@
 //! | `updates.csv` | one row per batch: [`UPDATES_HEADER`] |
 //! | `policy.safetensors` | the actor (a [`crate::LearnedPolicy`] weights file), at every checkpoint and at the end |
 //! | `critic.safetensors` | the critic |
-//! | `checkpoints/batch-NNNNNN/` | the last `keep_checkpoints` checkpoints |
+//! | `checkpoints/batch-NNNNNN/` | the last `keep_checkpoints` checkpoints, each with the `config.toml` it was trained with (what `--resume` without `--config` continues with) |
 //!
 //! Seeds: episode e (counted over the whole run) builds its world with
 //! `mix(seed, 2e)` and seeds its robots' policy streams with `mix(seed, 2e + 1)`; batch k
@@ -310,6 +310,14 @@ fn train_inner(
 ) -> Result<TrainSummary, String> {
     let s = setup(config)?;
     let io = |e: std::io::Error| format!("output directory `{}`: {e}", out.display());
+    if resume.is_none() && out.join("curve.csv").exists() {
+        return Err(format!(
+            "output directory `{}` already holds a training run (curve.csv); continue it with \
+             --resume {}/checkpoints/batch-NNNNNN or choose another --out",
+            out.display(),
+            out.display()
+        ));
+    }
     std::fs::create_dir_all(out.join("checkpoints")).map_err(io)?;
     let mut state = match resume {
         Some(dir) => {
@@ -464,6 +472,7 @@ fn train_inner(
                 &s.scales,
                 &curve_path,
                 &updates_path,
+                config,
             )?;
             save_final(out, &s, &state)?;
             prune_checkpoints(&out.join("checkpoints"), config.keep_checkpoints)?;
