@@ -7,7 +7,9 @@
 //!   `critic.v` (flat, in parameter-layout order), stored binary so they round-trip exactly;
 //! - `state.json`: counters, Adam step counts, the return normaliser, elapsed wall time;
 //! - `curve.csv`, `updates.csv`: the learning curve up to this point (a resumed run starts
-//!   its CSVs from these).
+//!   its CSVs from these);
+//! - `config.toml`: the config the run was trained with (a resume without `--config`
+//!   continues with it).
 //!
 //! It is written to `NAME.tmp` and renamed, so a checkpoint directory is always complete.
 
@@ -63,16 +65,15 @@ pub fn progress_meta(s: &TrainState) -> Meta {
 }
 
 impl TrainState {
-    /// Write the checkpoint into `dir` (replacing it if it exists). `curve` and `updates`
-    /// are the CSV files to snapshot.
+    /// Write the checkpoint into `dir` (replacing it if it exists), with the run directory
+    /// `run`'s `curve.csv` and `updates.csv` as they are now and the run's `config`.
     pub fn save(
         &self,
         dir: &Path,
         actor: &ActorNet,
         critic: &CriticNet,
         scales: &FeatureScales,
-        curve: &Path,
-        updates: &Path,
+        run: &Path,
         config: &super::TrainConfig,
     ) -> Result<(), String> {
         let name = dir
@@ -141,8 +142,9 @@ impl TrainState {
         let json = serde_json::to_string_pretty(&counters).expect("counters serialise");
         std::fs::write(tmp.join("state.json"), json).map_err(err)?;
         std::fs::write(tmp.join("config.toml"), config.to_toml()).map_err(err)?;
-        std::fs::copy(curve, tmp.join("curve.csv")).map_err(err)?;
-        std::fs::copy(updates, tmp.join("updates.csv")).map_err(err)?;
+        for csv in ["curve.csv", "updates.csv"] {
+            std::fs::copy(run.join(csv), tmp.join(csv)).map_err(err)?;
+        }
         if dir.exists() {
             std::fs::remove_dir_all(dir).map_err(err)?;
         }

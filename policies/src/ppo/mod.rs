@@ -465,15 +465,7 @@ fn train_inner(
             let dir = out
                 .join("checkpoints")
                 .join(format!("batch-{:06}", state.batches));
-            state.save(
-                &dir,
-                &s.actor,
-                &s.critic,
-                &s.scales,
-                &curve_path,
-                &updates_path,
-                config,
-            )?;
+            state.save(&dir, &s.actor, &s.critic, &s.scales, out, config)?;
             save_final(out, &s, &state)?;
             prune_checkpoints(&out.join("checkpoints"), config.keep_checkpoints)?;
             last_checkpoint = Some(dir.clone());
