@@ -1,7 +1,8 @@
 //! `murmur render RECORDING --out FILE.png|svg`: one picture of a recorded run, like the
 //! paper's "cluster crossing" figure: the obstacles (rebuilt from the recorded scenario and
-//! seed), every robot's trajectory in its own colour with its start (hollow) and end (filled)
-//! position, the onset of each robot's first collision (red cross) and failure (black
+//! seed), every robot's trajectory — in its own colour with one flock, in its flock's colour
+//! with several (two flocks of 100 crossing stay readable) — with its start (hollow) and end
+//! (filled) position, the onset of each robot's first collision (red cross) and failure (black
 //! square), each flock's target path (black line) and the arena walls (grey).
 
 use crate::plot::{legend_box, register_font, FAMILY};
@@ -33,6 +34,8 @@ struct Scene {
     walls: Vec<[(f64, f64); 2]>,
     /// Per robot, its positions step by step.
     paths: Vec<Vec<(f64, f64)>>,
+    /// Per robot, its flock.
+    flock: Vec<u16>,
     /// Per flock, its target's positions step by step.
     targets: Vec<Vec<(f64, f64)>>,
     collisions: Vec<(f64, f64)>,
@@ -147,6 +150,7 @@ fn load(file: &Path) -> Result<Scene> {
         obstacles,
         walls,
         paths: vec![Vec::new(); n],
+        flock: world.flocks().to_vec(),
         targets: vec![Vec::new(); world.num_flocks()],
         collisions: Vec::new(),
         failures: Vec::new(),
@@ -196,8 +200,32 @@ fn load(file: &Path) -> Result<Scene> {
     Ok(scene)
 }
 
-fn robot_colour(i: usize, n: usize) -> HSLColor {
-    HSLColor(0.9 * i as f64 / n.max(1) as f64, 0.8, 0.42)
+/// Flock colours (Okabe–Ito, distinguishable with colour-blindness), cycled past eight.
+const FLOCK_COLOURS: [RGBColor; 8] = [
+    RGBColor(0, 114, 178),
+    RGBColor(213, 94, 0),
+    RGBColor(0, 158, 115),
+    RGBColor(204, 121, 167),
+    RGBColor(230, 159, 0),
+    RGBColor(86, 180, 233),
+    RGBColor(120, 120, 20),
+    RGBColor(60, 60, 60),
+];
+
+impl Scene {
+    fn flocks(&self) -> usize {
+        self.targets.len()
+    }
+
+    /// Robot i's colour: a hue of its own with one flock, its flock's colour with several.
+    fn colour(&self, i: usize) -> RGBColor {
+        if self.flocks() > 1 {
+            return FLOCK_COLOURS[self.flock[i] as usize % FLOCK_COLOURS.len()];
+        }
+        let n = self.paths.len().max(1) as f64;
+        let (r, g, b) = HSLColor(0.9 * i as f64 / n, 0.8, 0.42).rgb();
+        RGBColor(r, g, b)
+    }
 }
 
 fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, s: &Scene, out: &Path) -> Result<()> {
@@ -236,14 +264,18 @@ fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, s: &Scene, out: &Path)
             .label("arena wall")
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], wall));
     }
-    let n = s.paths.len();
+    let mut labelled = vec![false; s.flocks()];
     for (i, p) in s.paths.iter().enumerate() {
-        chart
-            .draw_series(LineSeries::new(
-                p.iter().copied(),
-                robot_colour(i, n).stroke_width(2),
-            ))
+        let c = s.colour(i);
+        let series = chart
+            .draw_series(LineSeries::new(p.iter().copied(), c.stroke_width(2)))
             .map_err(err)?;
+        let f = s.flock[i] as usize;
+        if s.flocks() > 1 && !std::mem::replace(&mut labelled[f], true) {
+            series.label(format!("flock {f}")).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
+            });
+        }
     }
     for (f, t) in s.targets.iter().enumerate() {
         let series = chart
@@ -258,7 +290,7 @@ fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, s: &Scene, out: &Path)
     let ends = |first: bool| {
         s.paths.iter().enumerate().filter_map(move |(i, p)| {
             let q = if first { p.first() } else { p.last() }?;
-            let c = robot_colour(i, n);
+            let c = s.colour(i);
             Some(if first {
                 Circle::new(*q, 5, c.stroke_width(2))
             } else {
@@ -298,4 +330,35 @@ fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, s: &Scene, out: &Path)
     }
     legend_box(&mut chart).map_err(err)?;
     root.present().map_err(err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene(flock: Vec<u16>, flocks: usize) -> Scene {
+        Scene {
+            title: String::new(),
+            obstacles: Vec::new(),
+            walls: Vec::new(),
+            paths: vec![Vec::new(); flock.len()],
+            flock,
+            targets: vec![Vec::new(); flocks],
+            collisions: Vec::new(),
+            failures: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn robots_take_their_flocks_colour_when_there_are_several() {
+        let s = scene(vec![0, 0, 1, 1, 0], 2);
+        assert_eq!(s.colour(0), s.colour(1));
+        assert_eq!(s.colour(0), s.colour(4));
+        assert_eq!(s.colour(2), s.colour(3));
+        assert_ne!(s.colour(0), s.colour(2));
+        // One flock: a colour per robot.
+        let s = scene(vec![0; 4], 1);
+        assert_ne!(s.colour(0), s.colour(1));
+        assert_ne!(s.colour(1), s.colour(3));
+    }
 }
