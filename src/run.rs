@@ -61,6 +61,8 @@ struct FaultFlag {
     slot: fn(&ScenarioArgs) -> &Option<f32>,
     slot_mut: fn(&mut ScenarioArgs) -> &mut Option<f32>,
     field: fn(&mut FaultSpec) -> &mut f32,
+    /// The `[faults]` field it sets, as [`murmur_world::FaultError::field`] names it.
+    field_name: &'static str,
 }
 
 /// Every fault flag, the one list that the flags' forwarding, hashing, overriding and
@@ -71,36 +73,42 @@ const FAULT_FLAGS: [FaultFlag; 6] = [
         slot: |a| &a.drop,
         slot_mut: |a| &mut a.drop,
         field: |f| &mut f.drop,
+        field_name: "drop",
     },
     FaultFlag {
         flag: "--drop-burst",
         slot: |a| &a.drop_burst,
         slot_mut: |a| &mut a.drop_burst,
         field: |f| &mut f.drop_burst,
+        field_name: "drop_burst",
     },
     FaultFlag {
         flag: "--latency-ms",
         slot: |a| &a.latency_ms,
         slot_mut: |a| &mut a.latency_ms,
         field: |f| &mut f.command_latency_ms,
+        field_name: "command_latency_ms",
     },
     FaultFlag {
         flag: "--jitter-ms",
         slot: |a| &a.jitter_ms,
         slot_mut: |a| &mut a.jitter_ms,
         field: |f| &mut f.command_jitter_ms,
+        field_name: "command_jitter_ms",
     },
     FaultFlag {
         flag: "--position-noise",
         slot: |a| &a.position_noise,
         slot_mut: |a| &mut a.position_noise,
         field: |f| &mut f.position_noise,
+        field_name: "position_noise",
     },
     FaultFlag {
         flag: "--lidar-noise",
         slot: |a| &a.lidar_noise,
         slot_mut: |a| &mut a.lidar_noise,
         field: |f| &mut f.lidar_noise,
+        field_name: "lidar_noise",
     },
 ];
 
@@ -216,11 +224,11 @@ impl ScenarioArgs {
         let robots = s.robots();
         s.faults.validate(robots).map_err(|e| {
             // Name the flag where one set the field.
-            let flag = self
-                .fault_flags()
+            let field = e.field();
+            let flag = FAULT_FLAGS
                 .iter()
-                .find(|(flag, v)| v.is_some() && e.contains(&flag[2..].replace('-', "_")))
-                .map(|(flag, _)| *flag);
+                .find(|f| (f.slot)(self).is_some() && f.field_name == field)
+                .map(|f| f.flag);
             match flag {
                 Some(flag) => anyhow!("{flag}: {e}"),
                 None => anyhow!("{}: {e}", self.scenario),

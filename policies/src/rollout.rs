@@ -59,7 +59,7 @@ impl Rollout {
         spec: &FaultSpec,
     ) -> Result<Self, String> {
         let n = world.len();
-        spec.validate(n)?;
+        spec.validate(n).map_err(|e| e.to_string())?;
         let dt = world.params().physics.dt;
         let d_o_max = world.params().open.d_o_max;
         let mut r = Self::new(world, policy, seed)?;

@@ -54,16 +54,50 @@ pub struct FaultSpec {
     pub kill: Vec<Kill>,
 }
 
-fn check(field: &str, v: f32, lo: f32, hi: f32) -> Result<(), String> {
+/// A `[faults]` value out of its range; the field is named structurally (see
+/// [`FaultError::field`]) so that a front end can name the flag that set it.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum FaultError {
+    #[error("faults.{field} must be in [{lo}, {hi}], got {value}")]
+    OutOfRange {
+        field: String,
+        lo: f32,
+        hi: f32,
+        value: f32,
+    },
+    #[error("faults.kill[{index}].robot: robot {robot} does not exist ({robots} robots)")]
+    NoSuchRobot {
+        index: usize,
+        robot: u32,
+        robots: usize,
+    },
+}
+
+impl FaultError {
+    /// The offending field of `[faults]` (`drop`, `command_latency_ms`, `kill[0].robot`, …).
+    pub fn field(&self) -> String {
+        match self {
+            FaultError::OutOfRange { field, .. } => field.clone(),
+            FaultError::NoSuchRobot { index, .. } => format!("kill[{index}].robot"),
+        }
+    }
+}
+
+fn check(field: &str, v: f32, lo: f32, hi: f32) -> Result<(), FaultError> {
     if v.is_finite() && v >= lo && v <= hi {
         Ok(())
     } else {
-        Err(format!("faults.{field} must be in [{lo}, {hi}], got {v}"))
+        Err(FaultError::OutOfRange {
+            field: field.to_string(),
+            lo,
+            hi,
+            value: v,
+        })
     }
 }
 
 impl FaultSpec {
-    pub fn validate(&self, robots: usize) -> Result<(), String> {
+    pub fn validate(&self, robots: usize) -> Result<(), FaultError> {
         check("drop", self.drop, 0.0, 0.99)?;
         if self.drop_burst != 0.0 {
             check("drop_burst", self.drop_burst, 1.0, 1e6)?;
@@ -80,10 +114,11 @@ impl FaultSpec {
         check("lidar_noise", self.lidar_noise, 0.0, 100.0)?;
         for (k, kill) in self.kill.iter().enumerate() {
             if kill.robot as usize >= robots {
-                return Err(format!(
-                    "faults.kill[{k}].robot: robot {} does not exist ({robots} robots)",
-                    kill.robot
-                ));
+                return Err(FaultError::NoSuchRobot {
+                    index: k,
+                    robot: kill.robot,
+                    robots,
+                });
             }
             check(&format!("kill[{k}].at_s"), kill.at_s, 0.0, 1e7)?;
             if let Some(d) = kill.restart_after_s {
@@ -391,10 +426,12 @@ mod tests {
         assert!(spec(1.0, 1.0)
             .validate(4)
             .unwrap_err()
+            .to_string()
             .contains("faults.drop"));
         assert!(spec(0.1, 0.5)
             .validate(4)
             .unwrap_err()
+            .to_string()
             .contains("drop_burst"));
         let s = FaultSpec {
             kill: vec![Kill {
@@ -405,7 +442,12 @@ mod tests {
             ..Default::default()
         };
         s.validate(4).unwrap();
-        assert!(s.validate(2).unwrap_err().contains("faults.kill[0].robot"));
+        assert_eq!(s.validate(2).unwrap_err().field(), "kill[0].robot");
+        assert!(s
+            .validate(2)
+            .unwrap_err()
+            .to_string()
+            .contains("faults.kill[0].robot"));
         assert!(!s.killed(2, 0.9) && s.killed(2, 1.0) && s.killed(2, 1.4) && !s.killed(2, 1.5));
         assert!(!s.killed(1, 1.2));
         assert!(s.any() && !FaultSpec::default().any());

@@ -25,7 +25,7 @@ pub mod sim;
 pub mod target;
 
 pub use action::{ActionDist, N_ACTIONS};
-pub use faults::{FaultSpec, FaultStream, FaultySensing};
+pub use faults::{FaultError, FaultSpec, FaultStream, FaultySensing};
 pub use glam::Vec2;
 pub use lidar::N_SECTORS;
 pub use metrics::Metrics;

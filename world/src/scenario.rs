@@ -383,7 +383,9 @@ impl Scenario {
             length("obstacles.random.clearance", r.clearance)?;
         }
         if self.encounter.is_none() {
-            self.faults.validate(self.robots())?;
+            self.faults
+                .validate(self.robots())
+                .map_err(|e| e.to_string())?;
         }
         Ok(())
     }
@@ -441,7 +443,7 @@ impl Scenario {
             ));
         }
         if self.encounter.is_none() {
-            self.faults.validate(total)?;
+            self.faults.validate(total).map_err(|e| e.to_string())?;
         }
         Ok(())
     }
@@ -453,7 +455,9 @@ impl Scenario {
             return Ok(());
         };
         self.flocks = e.draw(seed, self.params.physics.radius);
-        self.faults.validate(self.robots())
+        self.faults
+            .validate(self.robots())
+            .map_err(|e| e.to_string())
     }
 
     /// Total number of robots.
