@@ -3,21 +3,21 @@
 //!
 //! `--verify` rebuilds every robot's observation from the recorded frame exactly as an agent
 //! does (the frame's words viewed with `FrameLayout`, neighbours within d_in, the same
-//! `Observation::build`), re-runs its policy (the recording's, one instance per robot, seeded
-//! with `policy_rng(seed, i)`) with the *recorded* distributions of its neighbours at the
-//! previous step (uniform at step 0, and for a neighbour with none recorded), and checks that
+//! `Observation::build`), re-runs its decision (the recording's policy, one `Decider` per
+//! robot, seeded as the run was) with the *recorded* distributions of its neighbours at the
+//! previous step (none at step 0, or for a neighbour with none recorded), and checks that
 //! the recorded acceleration and distribution are the same bits. `--stats` gives the latency
 //! percentiles per stage from the recorded command stamps.
 
 use crate::run::ScenarioArgs;
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{ArgGroup, Args};
-use murmur_policies::{decide, make, policy_rng, Decision, Policy, PolicyRng};
+use murmur_policies::Decider;
 use murmur_runtime::latency::{LatencyReport, StepLatency};
 use murmur_runtime::record::{Ending, Meta, Recorder, RecordingReader, ScenarioMeta};
-use murmur_world::action::{self, ActionDist};
+use murmur_world::action::ActionDist;
 use murmur_world::observation::{neighbors_into, others_into, others_range, STATUS_FAILED};
-use murmur_world::{FaultySensing, Observation, Vec2, World};
+use murmur_world::{FaultySensing, Observation, World};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -253,18 +253,10 @@ fn verify(file: &Path, json: bool) -> Result<()> {
             })
             .collect()
     });
-    let mut last: Vec<Decision> = vec![
-        Decision {
-            dist: action::uniform(),
-            accel: Vec2::ZERO,
-        };
-        n
-    ];
-    let mut policies: Vec<Box<dyn Policy>> = (0..n)
-        .map(|_| make(&args.policy, &params))
+    let mut deciders: Vec<Decider> = (0..n as u32)
+        .map(|i| Decider::new(&args.policy, &params, args.seed, i))
         .collect::<Result<_, _>>()
         .map_err(|e| anyhow!("recording {name}: policy `{}`: {e}", args.policy))?;
-    let mut rngs: Vec<PolicyRng> = (0..n as u32).map(|i| policy_rng(args.seed, i)).collect();
     // The distributions recorded at the previous step, by robot.
     let mut prev: Vec<Option<ActionDist>> = vec![None; n];
     let mut next: Vec<Option<ActionDist>> = vec![None; n];
@@ -272,7 +264,6 @@ fn verify(file: &Path, json: bool) -> Result<()> {
     let mut skipped = Vec::new();
     let mut obs = Observation::default();
     let (mut nbrs, mut others) = (Vec::new(), Vec::new());
-    let mut dists: Vec<ActionDist> = Vec::new();
     let (mut steps_checked, mut decisions, mut mismatches) = (0u64, 0u64, 0u64);
     let mut first: Option<Mismatch> = None;
     let mut expect_step = 0u64;
@@ -333,24 +324,13 @@ fn verify(file: &Path, json: bool) -> Result<()> {
                 Some(None) => true,
                 None => false,
             };
+            // The recorded distributions of the previous step (none at step 0, none of a
+            // robot without one recorded: the decider's rule).
             let d = if lost {
-                last[i].clone()
+                deciders[i].hold().clone()
             } else {
-                dists.clear();
-                dists.extend(obs.neighbors.iter().map(|nb| match prev[nb.id as usize] {
-                    Some(d) if k > 0 => d,
-                    _ => action::uniform(),
-                }));
-                let refs: Vec<&ActionDist> = dists.iter().collect();
-                decide(
-                    policies[i].as_mut(),
-                    &obs,
-                    &refs,
-                    &mut rngs[i],
-                    params.physics.a_max,
-                )
+                deciders[i].decide(&obs, |j| prev[j as usize])
             };
-            last[i] = d.clone();
             decisions += 1;
             let a: [f32; 2] = d.accel.into();
             let what = if !bits(&a).eq(bits(&c.accel)) {

@@ -419,6 +419,8 @@ fn record_decisions(r: &mut Recorder, rollout: &Rollout) -> Result<()> {
     let now = monotonic_ns();
     let decided = rollout.accelerations().iter().zip(rollout.distributions());
     for (i, (a, d)) in decided.enumerate() {
+        // A killed robot has no agent: no command, no distribution (as a launch records).
+        let Some(d) = d else { continue };
         let robot = i as u32;
         let version = MSG_VERSION;
         let accel = (*a).into();

@@ -71,6 +71,57 @@ fn lockstep_is_bit_identical_to_the_in_process_run_on_every_transport() {
     }
 }
 
+/// paper-grid with robot 2's agent killed at t = 3.96 s (step 40) for good.
+fn kill_scenario(tag: &str) -> std::path::PathBuf {
+    let good = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenarios/paper-grid.toml"
+    ))
+    .unwrap();
+    let path = std::env::temp_dir().join(format!("murmur-{}-{tag}.toml", std::process::id()));
+    std::fs::write(
+        &path,
+        format!("{good}\n[[faults.kill]]\nrobot = 2\nat_s = 3.96\n"),
+    )
+    .unwrap();
+    path
+}
+
+#[test]
+fn a_killed_agent_in_lockstep_gives_the_in_process_trajectory() {
+    // A killed robot publishes no distribution; its neighbours take uniform in the
+    // simulator and in the agent processes alike (the one rule of `Decider`).
+    let path = kill_scenario("kill-det");
+    let p = path.to_str().unwrap();
+    let mut args = vec!["run", "--json", "--scenario", p];
+    args.extend(SCENARIO);
+    let reference = hash_of(&murmur(&args));
+    args[2..4].copy_from_slice(&["--scenario", "paper-grid"]);
+    assert_ne!(
+        hash_of(&murmur(&args)),
+        reference,
+        "the kill must change the run"
+    );
+    for transport in ["iceoryx2", "uds"] {
+        let run = run_id(&format!("killdet-{transport}"));
+        let _guard = Guard(run.clone());
+        let mut args = vec!["launch", "--json", "--transport", transport, "--run", &run];
+        args.extend(["--scenario", p]);
+        args.extend(SCENARIO);
+        let out = murmur(&args);
+        assert_eq!(hash_of(&out), reference, "transport {transport}");
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let failed = &v["failed_robots"][0];
+        assert_eq!(
+            (&failed["robot"], &failed["step"]),
+            (&2.into(), &40.into()),
+            "{v}"
+        );
+        assert_left_nothing(&run, transport);
+    }
+    std::fs::remove_file(&path).ok();
+}
+
 #[test]
 fn two_concurrent_launches_do_not_interfere() {
     let (ra, rb) = (run_id("conc-a"), run_id("conc-b"));

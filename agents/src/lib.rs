@@ -3,15 +3,15 @@
 //! Each step the agent takes the world's frame (in place, from shared memory for iceoryx2),
 //! builds its own observation with the same [`Observation::build`] as the in-process
 //! simulator, reads its neighbours' distributions of the previous step from their own
-//! services, calls the same [`murmur_policies::decide`], publishes its new distribution and
-//! sends its command. Given the same seed this reproduces the in-process run bit for bit.
+//! services, decides through the same [`Decider`] (one rule for a missing neighbour),
+//! publishes its new distribution and sends its command. Given the same seed this reproduces
+//! the in-process run bit for bit.
 
-use murmur_policies::{decide, make, policy_rng, Policy, PolicyRng};
+use murmur_policies::Decider;
 use murmur_runtime::clock::monotonic_ns;
 use murmur_runtime::msg::{Command, DistMsg, FrameLayout, MSG_VERSION};
 use murmur_runtime::world_node::hello;
 use murmur_runtime::AgentPort;
-use murmur_world::action::{self, ActionDist};
 use murmur_world::observation::{neighbors_and_near_into, others_range, Around, STATUS_FAILED};
 use murmur_world::{FaultSpec, FaultySensing, Observation, WorldParams};
 use std::collections::VecDeque;
@@ -87,7 +87,8 @@ impl AgentFaults {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct AgentSummary {
     pub steps: u64,
-    /// Neighbour distributions that were not there when needed (uniform used instead).
+    /// Neighbour distributions that were not there when needed (uniform used instead; a
+    /// neighbour failed at the last frame is not counted).
     /// Always 0 in a healthy lock-step run.
     pub missing_dists: u64,
 }
@@ -100,14 +101,12 @@ fn peer_reach(params: &WorldParams) -> f32 {
 
 /// Run one agent until the world says the run is over.
 pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentSummary, String> {
-    let mut policy: Box<dyn Policy> = make(&opts.policy, &opts.params)?;
-    let mut rng: PolicyRng = policy_rng(opts.seed, opts.id);
+    let mut decider = Decider::new(&opts.policy, &opts.params, opts.seed, opts.id)?;
     let i = opts.id as usize;
     let mut obs = Observation::default();
     let mut around = Around::default();
     let reach = peer_reach(&opts.params);
     let others_reach = others_range(&opts.params);
-    let mut dists: Vec<ActionDist> = Vec::new();
     let mut summary = AgentSummary::default();
 
     let hello = hello(opts.id);
@@ -117,9 +116,6 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     let mut waited = Duration::ZERO;
     let mut next_tick = Instant::now();
     let mut faults = AgentFaults::new(opts);
-    // The last command and distribution (a lost lock-step cycle repeats them).
-    let mut last_accel = murmur_world::Vec2::ZERO;
-    let mut last_dist: ActionDist = action::uniform();
     // Which robots the last two frames marked failed.
     let (mut failed_before, mut failed_now): (Vec<bool>, Vec<bool>) = (Vec::new(), Vec::new());
     loop {
@@ -235,6 +231,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                 if opts.realtime_period.is_none() {
                     // Lock-step: the world holds our last command; neighbours see our last
                     // distribution (republished under this step).
+                    let last = decider.hold();
                     let now = monotonic_ns();
                     port.publish_dist(
                         &DistMsg {
@@ -242,7 +239,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                             robot: opts.id,
                             step,
                             stamp_ns: now,
-                            probs: last_dist,
+                            probs: last.dist,
                         },
                         if opts.push_peers { &around.near } else { &[] },
                     )?;
@@ -250,7 +247,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                         version: MSG_VERSION,
                         robot: opts.id,
                         step,
-                        accel: last_accel.into(),
+                        accel: last.accel.into(),
                         frame_stamp_ns: frame_stamp,
                         recv_ns,
                         decided_ns: now,
@@ -262,39 +259,25 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                 continue;
             }
         }
-        // Neighbours' distributions of the previous step (uniform before the first); in
-        // real time, their newest.
-        dists.clear();
-        for nb in &obs.neighbors {
+        // Neighbours' distributions of the previous step (none before the first: uniform,
+        // the decider's rule); in real time, their newest.
+        let d = decider.try_decide(&obs, |nb| {
             // Lock-step: a robot that was failed at the last frame has no distribution of that
             // step (its restarted agent may have published one, late, that the world never
-            // waited for): uniform, as the recording says.
-            let was_failed = failed_before.get(nb.id as usize).copied().unwrap_or(false);
+            // waited for): none, as the recording says.
+            let was_failed = failed_before.get(nb as usize).copied().unwrap_or(false);
             let d = if opts.realtime_period.is_some() {
-                port.read_latest_dist(nb.id)?
+                port.read_latest_dist(nb)?
             } else if step == 0 || was_failed {
-                None
+                return Ok(None);
             } else {
-                port.read_dist(nb.id, step - 1)?
+                port.read_dist(nb, step - 1)?
             };
-            match d {
-                Some(m) => dists.push(m.probs),
-                None => {
-                    if step > 0 && !was_failed {
-                        summary.missing_dists += 1;
-                    }
-                    dists.push(action::uniform());
-                }
+            if d.is_none() && step > 0 && !was_failed {
+                summary.missing_dists += 1;
             }
-        }
-        let refs: Vec<&ActionDist> = dists.iter().collect();
-        let d = decide(
-            policy.as_mut(),
-            &obs,
-            &refs,
-            &mut rng,
-            opts.params.physics.a_max,
-        );
+            Ok::<_, String>(d.map(|m| m.probs))
+        })?;
         let decided_ns = monotonic_ns();
         let msg = DistMsg {
             version: MSG_VERSION,
@@ -310,8 +293,6 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             probs: d.dist,
         };
         port.publish_dist(&msg, if opts.push_peers { &around.near } else { &[] })?;
-        last_accel = d.accel;
-        last_dist = d.dist;
         let cmd = Command {
             version: MSG_VERSION,
             robot: opts.id,

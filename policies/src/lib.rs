@@ -1,9 +1,10 @@
 //! murmur-policies: decision-making, and nothing else.
 //!
-//! [`Policy`] is implemented by every controller; [`decide`] is the one function that turns
-//! (observation, neighbours' last action distributions, rng) into (new distribution,
-//! acceleration). The in-process simulator loop and the agent processes both call it, which
-//! is what makes a lock-step multi-process run reproduce an in-process run bit for bit.
+//! [`Policy`] is implemented by every controller; [`Decider`] is one robot's decision step,
+//! the one place that turns (observation, neighbours' last action distributions, rng) into
+//! (new distribution, acceleration), with the one rule for a missing neighbour (uniform).
+//! The in-process simulator loop, the agent processes and replay all decide through it,
+//! which is what makes a lock-step multi-process run reproduce an in-process run bit for bit.
 
 pub mod cfdc;
 pub mod dmpc;
@@ -23,6 +24,8 @@ pub use policy::{
 pub use vasarhelyi::Vasarhelyi;
 pub mod rollout;
 pub use rollout::Rollout;
+mod step;
+pub use step::Decider;
 pub mod learned;
 pub mod nn;
 pub mod ppo;

@@ -1,9 +1,11 @@
-//! The in-process simulator loop: one world, one policy instance per robot, stepped in
-//! lock-step. At step k every robot reads its neighbours' distributions of step k-1 (uniform
-//! at the first step), exactly what an agent process reads from its neighbours' services.
+//! The in-process simulator loop: one world, one [`Decider`] per robot, stepped in
+//! lock-step. At step k every robot reads its neighbours' distributions of step k-1 (none at
+//! the first step, and none of a killed robot: uniform, the [`Decider`]'s rule), exactly what
+//! an agent process reads from its neighbours' services.
 
-use crate::policy::{decide, make, policy_rng, Decision, Policy, PolicyRng};
-use murmur_world::action::{self, ActionDist};
+use crate::policy::Decision;
+use crate::step::Decider;
+use murmur_world::action::ActionDist;
 use murmur_world::{FaultSpec, FaultySensing, Observation, Vec2, World};
 use std::time::{Duration, Instant};
 
@@ -17,11 +19,12 @@ struct Faulty {
 
 pub struct Rollout {
     world: World,
-    policies: Vec<Box<dyn Policy>>,
-    rngs: Vec<PolicyRng>,
-    /// Distributions of the previous step, by robot id.
-    dists: Vec<ActionDist>,
-    next: Vec<ActionDist>,
+    policy: String,
+    seed: u64,
+    deciders: Vec<Decider>,
+    /// Distributions of the previous step, by robot id (None: the robot published none).
+    dists: Vec<Option<ActionDist>>,
+    next: Vec<Option<ActionDist>>,
     accels: Vec<Vec2>,
     obs: Observation,
     decide_time: Duration,
@@ -34,14 +37,15 @@ impl Rollout {
     /// random streams (one per robot).
     pub fn new(world: World, policy: &str, seed: u64) -> Result<Self, String> {
         let n = world.len();
-        let policies = (0..n)
-            .map(|_| make(policy, world.params()))
+        let deciders = (0..n as u32)
+            .map(|i| Decider::new(policy, world.params(), seed, i))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
-            policies,
-            rngs: (0..n as u32).map(|i| policy_rng(seed, i)).collect(),
-            dists: vec![action::uniform(); n],
-            next: vec![action::uniform(); n],
+            policy: policy.to_string(),
+            seed,
+            deciders,
+            dists: vec![None; n],
+            next: vec![None; n],
             accels: vec![Vec2::ZERO; n],
             obs: Observation::default(),
             decide_time: Duration::ZERO,
@@ -79,8 +83,8 @@ impl Rollout {
         &self.world
     }
 
-    /// The distributions every robot published at the last step.
-    pub fn distributions(&self) -> &[ActionDist] {
+    /// The distributions every robot published at the last step (None: a killed robot's).
+    pub fn distributions(&self) -> &[Option<ActionDist>] {
         &self.dists
     }
 
@@ -106,20 +110,8 @@ impl Rollout {
     }
 
     fn decide_on_obs(&mut self, i: usize) -> Decision {
-        let nd: Vec<&ActionDist> = self
-            .obs
-            .neighbors
-            .iter()
-            .map(|n| &self.dists[n.id as usize])
-            .collect();
-        let a_max = self.world.params().physics.a_max;
-        decide(
-            self.policies[i].as_mut(),
-            &self.obs,
-            &nd,
-            &mut self.rngs[i],
-            a_max,
-        )
+        let prev = &self.dists;
+        self.deciders[i].decide(&self.obs, |j| prev[j as usize])
     }
 
     /// Decide for every robot and advance the world one step.
@@ -131,7 +123,7 @@ impl Rollout {
                 continue;
             }
             let d = self.decide_one(i);
-            self.next[i] = d.dist;
+            self.next[i] = Some(d.dist);
             self.accels[i] = d.accel;
         }
         self.decide_time += start.elapsed();
@@ -140,8 +132,10 @@ impl Rollout {
         self.world.step(&self.accels);
     }
 
-    /// Robot i's step under faults: killed (brakes, marked failed), lost cycle (holds its
-    /// last command and distribution), or a decision on a delayed, noisy observation.
+    /// Robot i's step under faults: killed (brakes, marked failed, publishes no
+    /// distribution), lost cycle (holds its last command and distribution), or a decision on
+    /// a delayed, noisy observation. A killed robot that comes back is a new agent process:
+    /// a fresh decider and fresh faulty sensing, as `murmur launch` restarts it.
     fn faulty_decision(&mut self, i: usize) {
         let t = self.world.time();
         let f = self.faults.as_mut().expect("faulty");
@@ -152,23 +146,27 @@ impl Rollout {
                 self.world.mark_failed(i);
             } else {
                 self.world.clear_failed(i);
+                let p = self.world.params();
+                f.sensing[i] =
+                    FaultySensing::new(&f.spec, self.seed, i as u32, p.physics.dt, p.open.d_o_max);
+                self.deciders[i] =
+                    Decider::new(&self.policy, p, self.seed, i as u32).expect("built before");
             }
         }
         if killed {
             self.accels[i] = -self.world.velocities()[i];
-            self.next[i] = self.dists[i];
+            self.next[i] = None;
             return;
         }
         self.world.observe(i, &mut self.obs);
-        match f.sensing[i].next(&self.obs) {
-            Some(seen) => self.obs.clone_from(seen),
-            None => {
-                self.next[i] = self.dists[i];
-                return;
+        let d = match f.sensing[i].next(&self.obs) {
+            Some(seen) => {
+                self.obs.clone_from(seen);
+                self.decide_on_obs(i)
             }
-        }
-        let d = self.decide_on_obs(i);
-        self.next[i] = d.dist;
+            None => self.deciders[i].hold().clone(),
+        };
+        self.next[i] = Some(d.dist);
         self.accels[i] = d.accel;
     }
 }
