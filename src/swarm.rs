@@ -681,9 +681,6 @@ fn launch_report_with(a: &SwarmArgs, run: Option<String>, faults: &Faults) -> Re
         std::fs::File::create(p)
             .with_context(|| format!("--record {}: cannot create", p.display()))?;
     }
-    if a.transport == TransportKind::Threads {
-        return launch_threads(a, &scenario);
-    }
     if let Some(bad) = faults
         .kills
         .iter()
@@ -711,6 +708,15 @@ fn launch_report_with(a: &SwarmArgs, run: Option<String>, faults: &Faults) -> Re
                 None => Comeback::Never,
             },
         }));
+    if a.transport == TransportKind::Threads {
+        if !faults.kills.is_empty() {
+            bail!(
+                "--transport threads cannot kill agents (--kill-agents, [[faults.kill]]): they are threads \
+                 of this process; use --transport iceoryx2 or uds"
+            );
+        }
+        return launch_threads(a, &scenario);
+    }
     let (out, restarts) = launch_processes_with(a, run, None, &faults)?;
     let mut r: RunReport = serde_json::from_str(out.trim())
         .with_context(|| format!("unreadable world report: {}", out.trim()))?;

@@ -319,6 +319,41 @@ fn a_decision_that_differs_from_the_re_run_fails_verify_naming_robot_and_step() 
 }
 
 #[test]
+fn a_sound_recording_with_an_out_of_range_flock_id_is_refused_in_one_line() {
+    let s = Scratch::new("flock");
+    let good = s.file("good.mcap");
+    json(&with(&["run", "--json", "--record", &good], &SMALL));
+    // Copied through the runtime's own writer with robot 1 in flock 7 at step 5: every CRC
+    // is right, the frame is not.
+    let bad = s.file("flock.mcap");
+    let mut r = RecordingReader::open(Path::new(&good)).unwrap();
+    let mut w = Recorder::create(Path::new(&bad), r.meta()).unwrap();
+    while let Some(step) = r.next_step() {
+        let view = step.view();
+        let mut flock = view.flock.to_vec();
+        if step.header.step == 5 {
+            flock[1] = 7;
+        }
+        w.frame(
+            &step.header,
+            &murmur_world::StateView {
+                flock: &flock,
+                ..view
+            },
+        );
+        for c in &step.commands {
+            w.command(&c.msg, c.log_time);
+        }
+        for d in &step.dists {
+            w.dist(&d.msg, d.log_time);
+        }
+        w.end_step().unwrap();
+    }
+    w.finish().unwrap();
+    fails_with(&["replay", &bad, "--verify"], "robot 1 has flock id 7");
+}
+
+#[test]
 fn render_draws_a_recording_as_png_and_svg() {
     let s = Scratch::new("render");
     let f = s.file("r.mcap");

@@ -123,6 +123,21 @@ fn a_killed_agent_in_lockstep_gives_the_in_process_trajectory() {
 }
 
 #[test]
+fn threads_refuse_agent_kills_they_cannot_carry_out() {
+    let path = kill_scenario("kill-threads");
+    let p = path.to_str().unwrap();
+    let needle = "--transport threads cannot kill agents";
+    let small = ["--robots", "4", "--steps", "10"];
+    let mut flags = vec!["launch", "--transport", "threads", "--kill-agents", "1"];
+    flags.extend(small);
+    common::fails_with(&flags, needle);
+    let mut scenario = vec!["launch", "--transport", "threads", "--scenario", p];
+    scenario.extend(small);
+    common::fails_with(&scenario, needle);
+    std::fs::remove_file(&path).ok();
+}
+
+#[test]
 fn two_concurrent_launches_do_not_interfere() {
     let (ra, rb) = (run_id("conc-a"), run_id("conc-b"));
     let _guards = (Guard(ra.clone()), Guard(rb.clone()));

@@ -174,13 +174,12 @@ fn lockstep_across_two_network_namespaces_is_bit_identical_too() {
         "5",
     ];
     let want = reference(&scenario);
-    let mut ns = match Netns::new() {
-        Ok(ns) => ns,
-        Err(e) => {
-            eprintln!("SKIPPED lockstep_across_two_network_namespaces: cannot create network namespaces ({e})");
-            return;
-        }
-    };
+    // Needs `ip netns` (root, or CAP_NET_ADMIN and CAP_SYS_ADMIN). Where namespaces cannot be
+    // made this fails rather than passing untested; leave it out there with
+    // `--skip lockstep_across_two_network_namespaces`.
+    let mut ns = Netns::new().unwrap_or_else(|e| {
+        panic!("cannot create network namespaces ({e}); this test needs them (or --skip it)")
+    });
     let run = run_id("zenoh-netns");
     let common: Vec<&str> = ["--transport", "zenoh", "--run", &run]
         .into_iter()

@@ -107,6 +107,14 @@ impl FrameLayout {
         let n = self.n_robots;
         let flock: &[u16] = bytemuck::cast_slice(&words[self.flock()..self.status()]);
         let status: &[u8] = bytemuck::cast_slice(&words[self.status()..]);
+        // A flock id indexes the targets: one out of range would panic whoever reads the
+        // view (an observation of that robot), so the frame is refused here.
+        if let Some(i) = flock[..n].iter().position(|&f| f as usize >= self.n_flocks) {
+            return Err(format!(
+                "frame: robot {i} has flock id {}, the frame has {} flock(s)",
+                flock[i], self.n_flocks
+            ));
+        }
         Ok(StateView {
             p: bytemuck::cast_slice::<u32, Vec2>(&words[self.p()..self.v()]),
             v: bytemuck::cast_slice::<u32, Vec2>(&words[self.v()..self.lidar()]),
@@ -201,6 +209,21 @@ mod tests {
         assert_eq!(back.lidar, &lidar[..]);
         assert_eq!(back.targets, &targets[..]);
         assert!(layout.view(&words[1..]).is_err());
+    }
+
+    #[test]
+    fn a_frame_with_an_out_of_range_flock_id_is_refused() {
+        let layout = FrameLayout::new(3, 2);
+        let mut words = vec![0u32; layout.words()];
+        flock_of(&mut words, &layout)[2] = 2;
+        let e = layout.view(&words).unwrap_err();
+        assert!(e.contains("robot 2 has flock id 2"), "{e}");
+        flock_of(&mut words, &layout)[2] = 1;
+        assert!(layout.view(&words).is_ok());
+    }
+
+    fn flock_of<'a>(words: &'a mut [u32], l: &FrameLayout) -> &'a mut [u16] {
+        bytemuck::cast_slice_mut(&mut words[l.flock()..l.status()])
     }
 
     #[test]

@@ -101,7 +101,7 @@ pub struct Meta {
     pub murmur_version: String,
     /// `run` (in-process), `lockstep` or `realtime`.
     pub mode: String,
-    /// `in-process`, `iceoryx2`, `uds` or `threads`.
+    /// `in-process`, `iceoryx2`, `uds`, `threads` or `zenoh`.
     pub transport: String,
     pub config_hash: u32,
     pub robots: usize,
@@ -1062,10 +1062,14 @@ fn decode_frame(data: &[u8]) -> Result<(FrameHeader, Vec<u32>), String> {
             layout.bytes()
         ));
     }
-    let words = data[hl..]
+    let words: Vec<u32> = data[hl..]
         .chunks_exact(4)
         .map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")))
         .collect();
+    // What `Step::view` relies on (flock ids in range, among others).
+    layout
+        .view(&words)
+        .map_err(|e| format!("step {}: {e}", h.step))?;
     Ok((h, words))
 }
 

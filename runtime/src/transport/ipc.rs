@@ -73,7 +73,7 @@ pub fn prefix(run_id: &str) -> String {
 }
 
 fn config(run_id: &str) -> Result<Config, String> {
-    // iceoryx2 logs to stdout; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
+    // iceoryx2's console logger writes to stderr; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
     set_log_level_from_env_or(LogLevel::Error);
     // The defaults, not a config file: a run must not depend on the host's iceoryx2.toml.
     let mut cfg = Config::default();
