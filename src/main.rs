@@ -1,14 +1,9 @@
-//! `murmur`: the command-line front end. Thin: parse, wire, print.
+//! `murmur`: the command-line front end over the `murmur` library. Thin: parse, wire,
+//! print, plot.
 
-mod bench;
-mod eval;
-mod eval_faults;
-mod plot;
-mod render;
-mod replay;
-mod run;
-mod swarm;
-mod train;
+mod cli;
+
+use cli::{bench, eval, render, replay, run, swarm, train};
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -70,6 +65,12 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
+    // A process `murmur launch` started as its world or one of its agents.
+    let mut bar = None;
+    murmur::node::serve_if_node_with(&mut |k, total| {
+        bar.get_or_insert_with(|| run::step_bar("world", total))
+            .set_position(k)
+    });
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Run(args) => run::run(args),

@@ -41,8 +41,7 @@ impl Drop for Scratch {
             let _ = c.kill();
             let _ = c.wait();
         }
-        murmur_runtime::transport::ipc::cleanup(&self.run);
-        murmur_runtime::transport::uds::cleanup(&self.run);
+        murmur_runtime::runs::cleanup(&self.run);
         let _ = std::fs::remove_dir_all(&self.dir);
     }
 }

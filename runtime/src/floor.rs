@@ -19,7 +19,7 @@ pub fn floor_world(
     warmup: u64,
     timeout: Duration,
 ) -> Result<(Stage, Duration), String> {
-    wait_for_agents(port, n, timeout)?;
+    wait_for_agents(port, n, timeout, &crate::Cancel::new())?;
     let start = std::time::Instant::now();
     let mut stage = Stage::default();
     let mut header = FrameHeader {

@@ -2,14 +2,18 @@
 //! latency measurement. It knows nothing of policies: agents plug their decision in through
 //! the `agents` crate.
 
+pub mod cancel;
 pub mod clock;
 pub mod latency;
 pub mod msg;
 pub mod transport;
 
+pub use cancel::Cancel;
 pub use transport::{AgentPort, TransportKind, Wait, WorldPort};
 pub mod floor;
 pub mod realtime;
 pub mod record;
+pub mod runs;
+pub mod sink;
 pub mod supervise;
 pub mod world_node;

@@ -8,14 +8,14 @@
 use crate::clock::monotonic_ns;
 use crate::latency::{Percentiles, Stage};
 use crate::msg::FrameLayout;
-use crate::record::StepSink;
+use crate::sink::StepSink;
 use crate::transport::WorldPort;
 use crate::world_node::{header, wait_for_agents};
 use murmur_world::{Vec2, World};
 use serde::Serialize;
 use std::time::{Duration, Instant};
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct RealtimeOptions {
     /// World ticks to run (integration and frame rate `rate_hz`).
     pub ticks: u64,
@@ -24,6 +24,8 @@ pub struct RealtimeOptions {
     pub max_command_age: Duration,
     pub config_hash: u32,
     pub startup_timeout: Duration,
+    /// Ends the run at the next tick once cancelled.
+    pub cancel: crate::Cancel,
 }
 
 /// Timing of a real-time run.
@@ -64,7 +66,7 @@ pub struct Outage {
 }
 
 /// Run the world on its own clock for `opts.ticks` ticks. `sink` sees every tick (a
-/// recording, or [`crate::record::NoRecord`]).
+/// recording, or `()`).
 pub fn run_realtime(
     world: &mut World,
     port: &mut dyn WorldPort,
@@ -74,7 +76,7 @@ pub fn run_realtime(
 ) -> Result<RealtimeReport, String> {
     let n = world.len();
     let layout = FrameLayout::new(n, world.num_flocks());
-    let startup = wait_for_agents(port, n, opts.startup_timeout)?.took;
+    let startup = wait_for_agents(port, n, opts.startup_timeout, &opts.cancel)?.took;
     let period = Duration::from_secs_f64(1.0 / opts.rate_hz);
     let max_age_ns = opts.max_command_age.as_nanos() as u64;
     // Held command and when it arrived, per robot (none yet: brake).
@@ -98,7 +100,7 @@ pub fn run_realtime(
     let start = Instant::now();
     let result = (|| {
         for tick in 0..opts.ticks {
-            if crate::supervise::interrupted() {
+            if opts.cancel.is_cancelled() {
                 r.interrupted = true;
                 tracing::warn!(tick, "interrupted: ending the run at this tick");
                 break;

@@ -37,6 +37,7 @@
 
 use crate::clock::monotonic_ns;
 use crate::msg::{Command, DistMsg, FrameHeader, FrameLayout, MSG_VERSION};
+use crate::sink::StepSink;
 use crate::transport::WorldPort;
 use mcap::records::{op, MessageHeader, Record};
 use murmur_world::observation::STATUS_FAILED;
@@ -51,8 +52,10 @@ use std::sync::Arc;
 
 /// `Meta::format` of every murmur recording.
 pub const FORMAT: &str = "murmur-recording";
-/// `Meta::format_version` this code writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// `Meta::format_version` this code writes and reads. Version 2 embeds the resolved
+/// scenario ([`Meta::resolved`]) and fingerprints it (the config hash of its canonical JSON);
+/// version 1 recordings named a scenario file and are refused.
+pub const FORMAT_VERSION: u32 = 2;
 /// Message encoding of the Pod messages.
 pub const POD_ENCODING: &str = "murmur-pod-v1";
 
@@ -61,7 +64,7 @@ pub const TOPIC_FRAME: &str = "/murmur/frame";
 pub const TOPIC_COMMAND: &str = "/murmur/command";
 pub const TOPIC_DIST: &str = "/murmur/dist";
 
-pub const SCHEMA_META: &str = "murmur.Meta.v1";
+pub const SCHEMA_META: &str = "murmur.Meta.v2";
 pub const SCHEMA_FRAME: &str = "murmur.Frame.v1";
 pub const SCHEMA_COMMAND: &str = "murmur.Command.v1";
 pub const SCHEMA_DIST: &str = "murmur.DistMsg.v1";
@@ -76,7 +79,77 @@ u32 robot, u64 step, [2]f32 accel, u64 frame_stamp_ns, u64 recv_ns, u64 decided_
 const DIST_SCHEMA_TEXT: &str =
     "murmur.DistMsg.v1 (544 bytes, repr(C), little-endian: u32 version, \
 u32 robot, u64 step, u64 stamp_ns, [130]f32 probs)";
-const META_JSON_SCHEMA: &str = r#"{"title":"murmur.Meta.v1","type":"object","required":["format","format_version","mode","transport","robots","scenario"]}"#;
+const META_JSON_SCHEMA: &str = r#"{"title":"murmur.Meta.v2","type":"object","required":["format","format_version","mode","transport","robots","scenario","resolved"]}"#;
+
+/// How the recorded run stepped.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunMode {
+    /// In-process (`murmur run`).
+    #[default]
+    Run,
+    Lockstep,
+    Realtime,
+}
+
+/// What carried the recorded run's messages.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// No transport: the in-process simulator.
+    #[default]
+    #[serde(rename = "in-process")]
+    InProcess,
+    Iceoryx2,
+    Uds,
+    Threads,
+    Zenoh,
+}
+
+impl RunMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            RunMode::Run => "run",
+            RunMode::Lockstep => "lockstep",
+            RunMode::Realtime => "realtime",
+        }
+    }
+}
+
+impl From<crate::TransportKind> for Transport {
+    fn from(t: crate::TransportKind) -> Self {
+        match t {
+            crate::TransportKind::Iceoryx2 => Transport::Iceoryx2,
+            crate::TransportKind::Uds => Transport::Uds,
+            crate::TransportKind::Threads => Transport::Threads,
+            crate::TransportKind::Zenoh => Transport::Zenoh,
+        }
+    }
+}
+
+impl Transport {
+    pub fn name(self) -> &'static str {
+        match self {
+            Transport::InProcess => "in-process",
+            Transport::Iceoryx2 => "iceoryx2",
+            Transport::Uds => "uds",
+            Transport::Threads => "threads",
+            Transport::Zenoh => "zenoh",
+        }
+    }
+}
+
+impl fmt::Display for RunMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl fmt::Display for Transport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// How a run was given (the scenario flags), enough to rebuild its world and policies.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -99,16 +172,19 @@ pub struct Meta {
     pub format: String,
     pub format_version: u32,
     pub murmur_version: String,
-    /// `run` (in-process), `lockstep` or `realtime`.
-    pub mode: String,
-    /// `in-process`, `iceoryx2`, `uds`, `threads` or `zenoh`.
-    pub transport: String,
+    pub mode: RunMode,
+    pub transport: Transport,
     pub config_hash: u32,
     pub robots: usize,
     pub flocks: usize,
     /// Steps the run meant to do (real time: world ticks).
     pub planned_steps: u64,
     pub scenario: ScenarioMeta,
+    /// The scenario the run was built from, every override applied (faults included): what
+    /// replay rebuilds the run from, wherever the scenario file is and whatever it says now.
+    /// Always there in this format version (None only before a reader has read the file).
+    #[serde(default)]
+    pub resolved: Option<murmur_world::Scenario>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rate_hz: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -120,57 +196,30 @@ impl Meta {
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         murmur_version: &str,
-        mode: &str,
-        transport: &str,
+        mode: RunMode,
+        transport: Transport,
         config_hash: u32,
         robots: usize,
         flocks: usize,
         planned_steps: u64,
         scenario: ScenarioMeta,
+        resolved: Option<murmur_world::Scenario>,
     ) -> Self {
         Meta {
             format: FORMAT.into(),
             format_version: FORMAT_VERSION,
             murmur_version: murmur_version.into(),
-            mode: mode.into(),
-            transport: transport.into(),
+            mode,
+            transport,
             config_hash,
             robots,
             flocks,
             planned_steps,
             scenario,
+            resolved,
             rate_hz: None,
             control_hz: None,
         }
-    }
-}
-
-/// What the world node tells a recording, once per step. [`NoRecord`] ignores it all.
-pub trait StepSink {
-    /// Frame `header` of state `view` has just been published.
-    fn frame(&mut self, header: &FrameHeader, view: &StateView) -> Result<(), String>;
-    /// The world took command `cmd` at `received_ns` (CLOCK_MONOTONIC).
-    fn command(&mut self, cmd: &Command, received_ns: u64);
-    /// The step is over (lock-step: its commands are in or timed out; real time: the tick's
-    /// frame is out): write it, with the distributions read from `port`.
-    fn end_step(&mut self, port: &mut dyn WorldPort) -> Result<(), String>;
-    /// A restarted agent said hello (before its first frame): a recording asks the
-    /// transport again to show it the agents' distributions.
-    fn restarted(&mut self, _port: &mut dyn WorldPort) -> Result<(), String> {
-        Ok(())
-    }
-}
-
-/// The sink of a run that does not record.
-pub struct NoRecord;
-
-impl StepSink for NoRecord {
-    fn frame(&mut self, _: &FrameHeader, _: &StateView) -> Result<(), String> {
-        Ok(())
-    }
-    fn command(&mut self, _: &Command, _: u64) {}
-    fn end_step(&mut self, _: &mut dyn WorldPort) -> Result<(), String> {
-        Ok(())
     }
 }
 
@@ -323,7 +372,7 @@ impl Recorder {
             name: name.to_string(),
             writer: Some(w),
             ch,
-            mode_lockstep: meta.mode == "lockstep",
+            mode_lockstep: meta.mode == RunMode::Lockstep,
             frame: Vec::new(),
             has_frame: false,
             commands: Vec::new(),
@@ -642,7 +691,17 @@ impl RecordingReader {
             input,
             len,
             pos: 0,
-            meta: Meta::new("", "", "", 0, 0, 0, 0, ScenarioMeta::default()),
+            meta: Meta::new(
+                "",
+                RunMode::default(),
+                Transport::default(),
+                0,
+                0,
+                0,
+                0,
+                ScenarioMeta::default(),
+                None,
+            ),
             channels: HashMap::new(),
             schemas: HashMap::new(),
             pending: Default::default(),
@@ -1140,8 +1199,8 @@ mod tests {
     fn meta() -> Meta {
         Meta::new(
             "test",
-            "lockstep",
-            "iceoryx2",
+            RunMode::Lockstep,
+            Transport::Iceoryx2,
             0xabcd,
             3,
             1,
@@ -1155,6 +1214,7 @@ mod tests {
                 policy: "olfati-saber".into(),
                 faults: Default::default(),
             },
+            None,
         )
     }
 

@@ -3,23 +3,7 @@
 
 use std::os::unix::process::CommandExt;
 use std::process::{Child, Command, ExitStatus};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
-
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    INTERRUPTED.store(true, Ordering::SeqCst);
-}
-
-/// Catch SIGINT and SIGTERM from now on; [`interrupted`] tells whether one came.
-pub fn catch_interrupts() {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
-}
 
 /// Die quietly on a closed pipe (`murmur … | head`), as Unix tools do, instead of failing
 /// the next write to stdout. Rust starts programs with SIGPIPE ignored.
@@ -28,10 +12,6 @@ pub fn default_sigpipe() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-}
-
-pub fn interrupted() -> bool {
-    INTERRUPTED.load(Ordering::SeqCst)
 }
 
 /// Raise the soft open-file limit to the hard limit (every iceoryx2 connection is a file).
@@ -49,18 +29,25 @@ pub fn raise_fd_limit() {
     }
 }
 
-/// A set of children that never outlive the supervisor.
-#[derive(Default)]
-pub struct Supervisor {
-    children: Vec<(String, Child)>,
+/// A set of children that never outlive the supervisor, each known by an id of type `K`.
+pub struct Supervisor<K = String> {
+    children: Vec<(K, Child)>,
 }
 
-impl Supervisor {
+impl<K> Default for Supervisor<K> {
+    fn default() -> Self {
+        Supervisor {
+            children: Vec::new(),
+        }
+    }
+}
+
+impl<K: PartialEq + std::fmt::Display> Supervisor<K> {
     /// Spawn `cmd` as child `name`. The kernel kills it if this process dies (PDEATHSIG), so
     /// not even a SIGKILL of the launcher leaves orphans. The child gets its own process
     /// group, so a Ctrl-C in the terminal reaches only the supervisor, which decides how
     /// the children end.
-    pub fn spawn(&mut self, name: &str, mut cmd: Command) -> Result<&mut Child, String> {
+    pub fn spawn(&mut self, name: K, mut cmd: Command) -> Result<&mut Child, String> {
         // SAFETY: prctl and setpgid are async-signal-safe and touch no memory of the parent.
         unsafe {
             cmd.pre_exec(|| {
@@ -72,12 +59,12 @@ impl Supervisor {
         let child = cmd
             .spawn()
             .map_err(|e| format!("cannot start {name}: {e}"))?;
-        self.children.push((name.to_string(), child));
+        self.children.push((name, child));
         Ok(&mut self.children.last_mut().expect("just pushed").1)
     }
 
     /// The first child (in spawn order) that has exited since the last call, if any.
-    pub fn poll_exited(&mut self) -> Result<Option<(String, ExitStatus)>, String> {
+    pub fn poll_exited(&mut self) -> Result<Option<(K, ExitStatus)>, String> {
         for k in 0..self.children.len() {
             let (name, child) = &mut self.children[k];
             if let Some(status) = child
@@ -92,7 +79,7 @@ impl Supervisor {
     }
 
     /// Ask child `name` to stop (SIGTERM), if it is still there.
-    pub fn terminate(&self, name: &str) {
+    pub fn terminate(&self, name: &K) {
         if let Some((_, c)) = self.children.iter().find(|(n, _)| n == name) {
             // SAFETY: kill on the pid of a child we have not reaped (so not reused).
             unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGTERM) };
@@ -115,13 +102,7 @@ impl Supervisor {
 
     /// Kill and reap every child.
     pub fn kill_all(&mut self) {
-        for (_, c) in &mut self.children {
-            let _ = c.kill();
-        }
-        for (_, c) in &mut self.children {
-            let _ = c.wait();
-        }
-        self.children.clear();
+        kill_all(&mut self.children);
     }
 
     pub fn len(&self) -> usize {
@@ -133,8 +114,18 @@ impl Supervisor {
     }
 }
 
-impl Drop for Supervisor {
+fn kill_all<K>(children: &mut Vec<(K, Child)>) {
+    for (_, c) in children.iter_mut() {
+        let _ = c.kill();
+    }
+    for (_, c) in children.iter_mut() {
+        let _ = c.wait();
+    }
+    children.clear();
+}
+
+impl<K> Drop for Supervisor<K> {
     fn drop(&mut self) {
-        self.kill_all();
+        kill_all(&mut self.children);
     }
 }

@@ -2,10 +2,11 @@
 //! integrate, repeat. As fast as the agents answer; deterministic; the same trajectory as the
 //! in-process run with the same seed.
 
+use crate::cancel::Cancel;
 use crate::clock::monotonic_ns;
 use crate::latency::StepLatency;
 use crate::msg::{Command, FrameHeader, FrameLayout, MSG_VERSION};
-use crate::record::StepSink;
+use crate::sink::StepSink;
 use crate::transport::WorldPort;
 use murmur_world::{Vec2, World};
 use std::time::{Duration, Instant};
@@ -27,7 +28,7 @@ pub fn hello(robot: u32) -> Command {
     }
 }
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct LockstepOptions {
     pub steps: u64,
     pub config_hash: u32,
@@ -45,6 +46,8 @@ pub struct LockstepOptions {
     /// after every further such period), so a killed agent is noticed in about this time
     /// instead of `step_timeout`.
     pub probe_after: Duration,
+    /// Ends the run at the next step boundary (with its report) once cancelled.
+    pub cancel: Cancel,
 }
 
 /// What a lock-step run measured.
@@ -178,6 +181,7 @@ pub fn wait_for_agents(
     port: &mut dyn WorldPort,
     n: usize,
     timeout: Duration,
+    cancel: &Cancel,
 ) -> Result<Startup, String> {
     let start = Instant::now();
     let mut seen = vec![false; n];
@@ -194,7 +198,7 @@ pub fn wait_for_agents(
         }
         let elapsed = start.elapsed();
         if count < n {
-            if crate::supervise::interrupted() {
+            if cancel.is_cancelled() {
                 return Err(format!(
                     "interrupted while waiting for robot(s) {}",
                     list_ids((0..n).filter(|&i| !seen[i]))
@@ -234,7 +238,7 @@ pub fn header(world: &World, step: u64, config_hash: u32, shutdown: bool) -> Fra
 }
 
 /// Run `opts.steps` lock-step steps of `world` with the agents behind `port`.
-/// `sink` sees every step (a recording, or [`crate::record::NoRecord`]); `progress` is
+/// `sink` sees every step (a recording, or `()`); `progress` is
 /// called after every step.
 pub fn run_lockstep(
     world: &mut World,
@@ -248,7 +252,7 @@ pub fn run_lockstep(
     let Startup {
         took,
         mut incarnation,
-    } = wait_for_agents(port, n, opts.startup_timeout)?;
+    } = wait_for_agents(port, n, opts.startup_timeout, &opts.cancel)?;
     let mut report = LockstepReport {
         startup: took,
         ..Default::default()
@@ -260,7 +264,7 @@ pub fn run_lockstep(
     let start = Instant::now();
     let result = (|| {
         for k in 0..opts.steps {
-            if crate::supervise::interrupted() {
+            if opts.cancel.is_cancelled() {
                 report.interrupted = true;
                 tracing::warn!(
                     step = k,

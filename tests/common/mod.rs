@@ -104,8 +104,7 @@ pub struct Guard(pub String);
 impl Drop for Guard {
     fn drop(&mut self) {
         let _ = Command::new("pkill").args(["-9", "-f", &self.0]).status();
-        murmur_runtime::transport::ipc::cleanup(&self.0);
-        murmur_runtime::transport::uds::cleanup(&self.0);
+        murmur_runtime::runs::cleanup(&self.0);
     }
 }
 

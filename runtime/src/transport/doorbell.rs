@@ -49,7 +49,7 @@ const _: () = assert!(std::mem::size_of::<Page>() <= PAGE);
 /// The path of run `run_id`'s doorbell page (under the run's iceoryx2 prefix, so the run's
 /// clean-up and stale-run detection see it).
 pub fn path(run_id: &str) -> PathBuf {
-    PathBuf::from(format!("/dev/shm/{}doorbells", super::ipc::prefix(run_id)))
+    PathBuf::from(format!("/dev/shm/{}doorbells", crate::runs::prefix(run_id)))
 }
 
 /// A process's mapping of its run's doorbell page.

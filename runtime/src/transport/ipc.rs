@@ -67,27 +67,8 @@ fn err(what: &str) -> impl Fn(&dyn std::fmt::Debug) -> String + '_ {
     move |e| format!("iceoryx2: {what}: {e:?}")
 }
 
-/// The iceoryx2 file prefix of run `run_id`.
-pub fn prefix(run_id: &str) -> String {
-    format!("murmur_{run_id}_")
-}
-
-fn config(run_id: &str) -> Result<Config, String> {
-    // iceoryx2's console logger writes to stderr; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
-    set_log_level_from_env_or(LogLevel::Error);
-    // The defaults, not a config file: a run must not depend on the host's iceoryx2.toml.
-    let mut cfg = Config::default();
-    cfg.global.prefix = FileName::new(prefix(run_id).as_bytes()).map_err(|e| err("run id")(&e))?;
-    // Each run has its own prefix and is cleaned as a whole at its end; scanning for dead
-    // nodes at every port creation makes 200 agents start in seconds instead of < 1 s.
-    cfg.global.service.cleanup_dead_nodes_on_open = false;
-    cfg.global.node.cleanup_dead_nodes_on_creation = false;
-    cfg.global.node.cleanup_dead_nodes_on_destruction = false;
-    Ok(cfg)
-}
-
 fn node(run_id: &str, name: &str) -> Result<Node<Svc>, String> {
-    let cfg = config(run_id)?;
+    let cfg = crate::runs::iceoryx2_config(run_id)?;
     let name = NodeName::new(name).map_err(|e| err("node name")(&e))?;
     NodeBuilder::new()
         .name(&name)
@@ -324,7 +305,7 @@ impl WorldPort for IpcWorld {
 /// Append the ids of run `run_id`'s agents whose node is dead, and remove their stale
 /// resources (best effort: another process may be cleaning them already).
 pub fn dead_agent_nodes(run_id: &str, out: &mut Vec<u32>) -> Result<(), String> {
-    let cfg = config(run_id)?;
+    let cfg = crate::runs::iceoryx2_config(run_id)?;
     Node::<Svc>::list(&cfg, |state| {
         if let NodeState::Dead(view) = state {
             let id = view
@@ -710,136 +691,4 @@ impl AgentPort for IpcAgent {
             .map_err(|e| err("notify command")(&e))?;
         Ok(())
     }
-}
-
-/// Remove every shared-memory and service file of run `run_id` (call when the run is over).
-pub fn cleanup(run_id: &str) {
-    let prefix = prefix(run_id);
-    // How many entries of the run it removed from `dir`.
-    let remove_matching = |dir: &std::path::Path| -> usize {
-        let Ok(entries) = std::fs::read_dir(dir) else {
-            return 0;
-        };
-        let mut removed = 0;
-        for e in entries.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                let p = e.path();
-                let _ = if p.is_dir() {
-                    std::fs::remove_dir_all(&p)
-                } else {
-                    std::fs::remove_file(&p)
-                };
-                removed += 1;
-            }
-        }
-        removed
-    };
-    remove_matching(std::path::Path::new("/dev/shm"));
-    let root = std::path::Path::new("/tmp/iceoryx2");
-    remove_matching(root);
-    if let Ok(entries) = std::fs::read_dir(root) {
-        for e in entries.flatten() {
-            if e.path().is_dir() {
-                remove_matching(&e.path());
-            }
-        }
-    }
-    // A killed process's node keeps its files in nodes/<node id>/. A node directory holds one
-    // node, so one that held this run's files is this run's: remove it once empty (never an
-    // empty one of another run, which may be a node being created).
-    for node_dir in node_dirs() {
-        if remove_matching(&node_dir) > 0 {
-            let _ = std::fs::remove_dir(&node_dir);
-        }
-    }
-}
-
-/// iceoryx2's per-node directories (`/tmp/iceoryx2/nodes/<node id>/`).
-fn node_dirs() -> Vec<std::path::PathBuf> {
-    std::fs::read_dir("/tmp/iceoryx2/nodes")
-        .into_iter()
-        .flatten()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect()
-}
-
-/// Is any process of run `run_id` alive? A run is alive while any of its iceoryx2 nodes is
-/// (checked through iceoryx2's node monitoring), or while any process has `--run <run_id>`
-/// on its command line (covers the uds transport and a run that is just starting).
-pub fn run_is_alive(run_id: &str) -> bool {
-    let mut alive = false;
-    if let Ok(cfg) = config(run_id) {
-        let _ = Node::<Svc>::list(&cfg, |state| {
-            if matches!(state, NodeState::Alive(_)) {
-                alive = true;
-                CallbackProgression::Stop
-            } else {
-                CallbackProgression::Continue
-            }
-        });
-    }
-    alive || process_with_run(run_id)
-}
-
-fn process_with_run(run_id: &str) -> bool {
-    let needle = format!("--run\0{run_id}\0");
-    let me = std::process::id().to_string();
-    std::fs::read_dir("/proc")
-        .into_iter()
-        .flatten()
-        .flatten()
-        .any(|e| {
-            let name = e.file_name();
-            let name = name.to_string_lossy();
-            name.bytes().all(|b| b.is_ascii_digit())
-                && name != me
-                && std::fs::read(e.path().join("cmdline"))
-                    .map(|c| String::from_utf8_lossy(&c).contains(&needle))
-                    .unwrap_or(false)
-        })
-}
-
-/// Run ids that left files behind (shared memory, iceoryx2 service/node files, uds sockets).
-pub fn runs_with_files() -> Vec<String> {
-    let mut runs = std::collections::BTreeSet::new();
-    let mut scan = |dir: &std::path::Path, lead: &str| {
-        for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-            let name = e.file_name().to_string_lossy().to_string();
-            if let Some(rest) = name.strip_prefix(lead) {
-                // Run ids are letters, digits and '-', so the id ends at the first '_'.
-                let id: String = rest
-                    .chars()
-                    .take_while(|c| c.is_ascii_alphanumeric() || *c == '-')
-                    .collect();
-                if !id.is_empty() {
-                    runs.insert(id);
-                }
-            }
-        }
-    };
-    scan(std::path::Path::new("/dev/shm"), "murmur_");
-    for sub in ["", "services", "nodes"] {
-        scan(&std::path::Path::new("/tmp/iceoryx2").join(sub), "murmur_");
-    }
-    for d in node_dirs() {
-        scan(&d, "murmur_");
-    }
-    scan(&std::env::temp_dir(), "murmur-uds-");
-    runs.into_iter().collect()
-}
-
-/// Remove the files of every run none of whose processes is alive (a run killed with
-/// SIGKILL leaves them); never touches a live run. Returns the runs cleaned.
-pub fn cleanup_stale_runs() -> Vec<String> {
-    let stale: Vec<String> = runs_with_files()
-        .into_iter()
-        .filter(|r| !run_is_alive(r))
-        .collect();
-    for r in &stale {
-        cleanup(r);
-        super::uds::cleanup(r);
-    }
-    stale
 }

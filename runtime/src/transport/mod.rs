@@ -14,12 +14,15 @@
 //! process over crossbeam channels: no isolation, the lower bound), [`zenoh`] (Zenoh over
 //! TCP: across machines; behind the `zenoh` cargo feature).
 
+pub mod config;
 pub mod doorbell;
 pub mod ipc;
 pub mod threads;
 pub mod uds;
 #[cfg(feature = "zenoh")]
 pub mod zenoh;
+
+pub use config::TransportConfig;
 
 use crate::msg::{Command, DistMsg, FrameHeader};
 use std::collections::HashMap;
@@ -28,7 +31,8 @@ use std::str::FromStr;
 use std::time::{Duration, Instant};
 
 /// Which transport a run uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum TransportKind {
     Iceoryx2,
     Uds,

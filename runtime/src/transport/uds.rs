@@ -11,6 +11,7 @@
 
 use super::{fill_frame, AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader};
+use crate::runs::uds_dir as dir;
 use bincode::{Decode, Encode};
 use std::collections::VecDeque;
 use std::io::ErrorKind;
@@ -36,11 +37,6 @@ enum Wire {
 
 fn cfg() -> impl bincode::config::Config {
     bincode::config::standard().with_fixed_int_encoding()
-}
-
-/// The socket directory of run `run_id`.
-pub fn dir(run_id: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("murmur-uds-{run_id}"))
 }
 
 fn agent_path(dir: &Path, id: u32) -> PathBuf {
@@ -413,9 +409,4 @@ impl AgentPort for UdsAgent {
         let to = self.world.clone();
         self.send(&bytes, &to)
     }
-}
-
-/// Remove the socket directory of run `run_id`.
-pub fn cleanup(run_id: &str) {
-    let _ = std::fs::remove_dir_all(dir(run_id));
 }

@@ -3,8 +3,8 @@
 //! measured in the same run — once with each iceoryx2 wake-up (`--wake`): the futex doorbell
 //! the runtime uses by default, and iceoryx2's own events (the stock iceoryx2 floor).
 
-use crate::run::ScenarioArgs;
-use crate::swarm::{launch_processes, launch_report, Mode, SwarmArgs, WaitArg, WakeArg};
+use super::run::ScenarioArgs;
+use super::swarm::{launcher, ModeArg, SwarmArgs, WaitArg, WakeArg};
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -131,19 +131,25 @@ fn latency(a: LatencyArgs) -> Result<()> {
         let first = results.len();
         for &(t, wake) in &kinds {
             let swarm = SwarmArgs {
-                scenario: ScenarioArgs::new(
-                    &a.scenario,
-                    Some(n),
-                    None,
-                    1,
-                    Some(a.steps + a.warmup),
-                    &a.policy,
-                ),
+                scenario: ScenarioArgs {
+                    scenario: a.scenario.clone(),
+                    robots: Some(n),
+                    obstacles: None,
+                    seed: 1,
+                    steps: Some(a.steps + a.warmup),
+                    policy: a.policy.clone(),
+                    drop: None,
+                    drop_burst: None,
+                    latency_ms: None,
+                    jitter_ms: None,
+                    position_noise: None,
+                    lidar_noise: None,
+                },
                 transport: t,
                 wait: a.wait,
                 wake: wake.unwrap_or(WakeArg::Futex),
                 latency_warmup: a.warmup,
-                mode: Mode::Lockstep,
+                mode: ModeArg::Lockstep,
                 rate_hz: 120.0,
                 control_hz: 10.0,
                 max_command_age: 3.0,
@@ -155,7 +161,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 None => t.to_string(),
             };
             bar.set_message(format!("{label} N={n}"));
-            let r = launch_report(&swarm, None)?;
+            let r = launcher(&swarm, None).run()?;
             bar.inc(1);
             let step = pcts(
                 &r.latency_us
@@ -164,7 +170,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
             )?;
             let floor = if wake.is_some() {
                 bar.set_message(format!("floor {label} N={n}"));
-                let out = launch_processes(&swarm, None, Some(a.steps))?;
+                let out = launcher(&swarm, None).floor(a.steps)?;
                 bar.inc(1);
                 let v: Value = serde_json::from_str(out.trim())
                     .map_err(|e| anyhow!("floor report: {e}: {out}"))?;

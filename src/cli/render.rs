@@ -4,10 +4,10 @@
 //! position, the onset of each robot's first collision (red cross) and failure (black
 //! square), each flock's target path (black line) and the arena walls (grey).
 
-use crate::plot::{legend_box, register_font, FAMILY};
-use crate::replay;
+use super::plot::{legend_box, register_font, FAMILY};
 use anyhow::{anyhow, bail, Result};
 use clap::Args;
+use murmur::recording;
 use murmur_world::observation::{STATUS_COLLIDED, STATUS_FAILED};
 use murmur_world::obstacle::Boundary;
 use plotters::coord::Shift;
@@ -116,8 +116,8 @@ pub fn run(args: RenderArgs) -> Result<()> {
 
 /// Read the recording and rebuild its scene.
 fn load(file: &Path) -> Result<Scene> {
-    let (mut reader, args, scenario) = replay::open(file)?;
-    let world = scenario.build(args.seed)?;
+    let (mut reader, scenario) = recording::open(file)?;
+    let world = scenario.build(reader.meta().scenario.seed)?;
     let n = reader.meta().robots;
     let mut obstacles: Vec<Vec<(f64, f64)>> = Vec::new();
     for o in &world.scene().obstacles {
@@ -175,7 +175,7 @@ fn load(file: &Path) -> Result<Scene> {
     if reader.steps() == 0 {
         bail!("{}", reader.ending_message());
     }
-    if let Some(murmur_runtime::record::Ending::Corrupt { .. }) = reader.ending() {
+    if let Some(recording::Ending::Corrupt { .. }) = reader.ending() {
         eprintln!(
             "murmur: warning: {} (drawing the steps before it)",
             reader.ending_message()
@@ -190,7 +190,7 @@ fn load(file: &Path) -> Result<Scene> {
         m.scenario.seed,
         first_step.unwrap_or(0),
         reader.last_step().unwrap_or(0),
-        replay::how(&m.mode, &m.transport),
+        recording::how(m.mode, m.transport),
         scene.collisions.len()
     );
     Ok(scene)

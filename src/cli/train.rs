@@ -75,8 +75,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
     println!("  weights   {}", summary.weights.display());
     println!("  curve     {}", summary.curve.display());
     let png = args.out.join("curve.png");
-    let label = crate::plot::Curve::load("train", &summary.curve)?;
-    crate::plot::learning_curves(&png, &[label])?;
+    let label = super::plot::Curve::load("train", &summary.curve)?;
+    super::plot::learning_curves(&png, &[label])?;
     println!("  plot      {}", png.display());
     if let Some(c) = &summary.last_checkpoint {
         println!(

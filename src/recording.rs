@@ -1,154 +1,130 @@
-//! Recordings on the CLI side: the metadata of a run that records (`--record FILE`), and
-//! `murmur replay FILE --verify | --stats`.
+//! Recordings from the library side: opening one for a run (`--record FILE`), and replay:
+//! [`verify`] and [`stats`].
 //!
-//! `--verify` rebuilds every robot's observation from the recorded frame exactly as an agent
-//! does (the frame's words viewed with `FrameLayout`, neighbours within d_in, the same
-//! `Observation::build`), re-runs its decision (the recording's policy, one `Decider` per
-//! robot, seeded as the run was) with the *recorded* distributions of its neighbours at the
-//! previous step (none at step 0, or for a neighbour with none recorded), and checks that
-//! the recorded acceleration and distribution are the same bits. `--stats` gives the latency
-//! percentiles per stage from the recorded command stamps.
+//! A recording embeds the scenario its run was built from, every override applied
+//! (`Meta::resolved`), so it replays anywhere, even after the scenario file changed or from
+//! another working directory. [`verify`] rebuilds every robot's observation from the recorded
+//! frame exactly as an agent does (the frame's words viewed with `FrameLayout`, neighbours
+//! within d_in, the same `Observation::build`), re-runs its decision (the recording's policy,
+//! one `Decider` per robot, seeded as the run was) with the *recorded* distributions of its
+//! neighbours at the previous step (none at step 0, or for a neighbour with none recorded),
+//! and checks that the recorded acceleration and distribution are the same bits. [`stats`]
+//! gives the latency percentiles per stage from the recorded command stamps.
 
-use crate::run::ScenarioArgs;
-use anyhow::{anyhow, bail, Context, Result};
-use clap::{ArgGroup, Args};
+use crate::error::{fail, Error, Result};
+use crate::spec::{config_hash, Resolved};
 use murmur_policies::Decider;
 use murmur_runtime::latency::{LatencyReport, StepLatency};
-use murmur_runtime::record::{Ending, Meta, Recorder, RecordingReader, ScenarioMeta};
+pub use murmur_runtime::record::{
+    Ending, Meta, Recorder, RecordingReader, RunMode, ScenarioMeta, Transport,
+};
 use murmur_world::action::ActionDist;
 use murmur_world::observation::{neighbors_into, others_into, others_range, STATUS_FAILED};
-use murmur_world::{FaultySensing, Observation, World};
+use murmur_world::{FaultySensing, Observation, Scenario, World};
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-/// Open a recording of a run of `a` on `world` (before its first step).
-pub fn recorder(
+impl From<crate::swarm::Mode> for RunMode {
+    fn from(m: crate::swarm::Mode) -> Self {
+        match m {
+            crate::swarm::Mode::Lockstep => RunMode::Lockstep,
+            crate::swarm::Mode::Realtime => RunMode::Realtime,
+        }
+    }
+}
+
+/// Open a recording of `run` on `world` (before its first step).
+pub fn create(
     path: &Path,
-    a: &ScenarioArgs,
-    mode: &str,
-    transport: &str,
+    run: &Resolved,
+    mode: RunMode,
+    transport: Transport,
     world: &World,
     planned_steps: u64,
     rates: Option<(f64, f64)>,
 ) -> Result<Recorder> {
+    let spec = &run.spec;
     let mut meta = Meta::new(
         env!("CARGO_PKG_VERSION"),
         mode,
         transport,
-        a.config_hash()?,
+        run.config_hash(),
         world.len(),
         world.num_flocks(),
         planned_steps,
         ScenarioMeta {
-            scenario: a.scenario.clone(),
-            robots: a.robots,
-            obstacles: a.obstacles,
-            seed: a.seed,
-            steps: a.steps,
-            policy: a.policy.clone(),
-            faults: a.fault_values(),
+            scenario: spec.scenario.clone(),
+            robots: spec.robots,
+            obstacles: spec.obstacles,
+            seed: spec.seed,
+            steps: spec.steps,
+            policy: spec.policy.clone(),
+            faults: spec.faults.values(),
         },
+        Some(run.scenario.clone()),
     );
     if let Some((rate, control)) = rates {
         meta.rate_hz = Some(rate);
         meta.control_hz = Some(control);
     }
-    Recorder::create(path, &meta).map_err(|e| anyhow!(e))
+    Recorder::create(path, &meta).map_err(Error::Recording)
 }
 
-/// The scenario flags a recording was made with.
-pub fn scenario_args(meta: &Meta) -> Result<ScenarioArgs> {
-    let s = &meta.scenario;
-    let mut a = ScenarioArgs::new(
-        &s.scenario,
-        s.robots,
-        s.obstacles,
-        s.seed,
-        s.steps,
-        &s.policy,
-    );
-    a.set_fault_values(&s.faults)?;
-    Ok(a)
-}
-
-/// Open a recording and check that its scenario can still be built as it was recorded.
-pub fn open(file: &Path) -> Result<(RecordingReader, ScenarioArgs, murmur_world::Scenario)> {
-    let reader = RecordingReader::open(file).map_err(|e| anyhow!(e))?;
+/// Open a recording and take the scenario it embeds, checked against its fingerprint.
+pub fn open(file: &Path) -> Result<(RecordingReader, Scenario)> {
+    let reader = RecordingReader::open(file).map_err(Error::Recording)?;
     let name = reader.name().to_string();
-    let args = scenario_args(reader.meta()).with_context(|| format!("recording {name}"))?;
-    let scenario = args
-        .scenario()
-        .with_context(|| format!("recording {name}: its scenario"))?;
-    let hash = args.config_hash()?;
-    if hash != reader.meta().config_hash {
-        bail!(
-            "recording {name}: scenario `{}` is not what it was at recording time (config hash {hash:08x}, recorded {:08x})",
-            args.scenario,
-            reader.meta().config_hash
+    let m = reader.meta();
+    let Some(mut scenario) = m.resolved.clone() else {
+        fail!("recording {name}: no scenario in its metadata");
+    };
+    scenario.source_name = format!("recording {name}");
+    let hash = config_hash(&scenario, m.scenario.seed, &m.scenario.policy);
+    if hash != m.config_hash {
+        fail!(
+            "recording {name}: its scenario does not match its fingerprint (config hash {hash:08x}, recorded {:08x})",
+            m.config_hash
         );
     }
-    if scenario.robots() != reader.meta().robots {
-        bail!(
-            "recording {name}: {} robots recorded, the scenario builds {}",
-            reader.meta().robots,
+    if scenario.robots() != m.robots {
+        fail!(
+            "recording {name}: {} robots recorded, its scenario has {}",
+            m.robots,
             scenario.robots()
         );
     }
-    Ok((reader, args, scenario))
-}
-
-#[derive(Args, Debug)]
-#[command(group(ArgGroup::new("what").required(true).args(["verify", "stats"])))]
-pub struct ReplayArgs {
-    /// A recording written with `--record` (MCAP).
-    pub file: PathBuf,
-    /// Re-run every robot's policy on the recorded frames and neighbour distributions and
-    /// check every recorded action and distribution (a mismatch is an error).
-    #[arg(long)]
-    pub verify: bool,
-    /// Latency percentiles per stage from the recorded stamps; steps, robots, duration.
-    #[arg(long)]
-    pub stats: bool,
-    /// Print one JSON object on stdout.
-    #[arg(long)]
-    pub json: bool,
-}
-
-pub fn run(args: ReplayArgs) -> Result<()> {
-    if args.verify {
-        verify(&args.file, args.json)
-    } else {
-        stats(&args.file, args.json)
-    }
+    Ok((reader, scenario))
 }
 
 /// The recording's description and how it ends, shared by both reports.
 #[derive(Serialize, Debug)]
-struct About {
-    file: String,
-    mode: String,
-    transport: String,
-    robots: usize,
-    scenario: String,
-    seed: u64,
-    policy: String,
-    planned_steps: u64,
+pub struct About {
+    pub file: String,
+    pub mode: RunMode,
+    pub transport: Transport,
+    pub robots: usize,
+    pub scenario: String,
+    pub seed: u64,
+    pub policy: String,
+    pub planned_steps: u64,
     /// complete, unfinished, truncated or corrupt.
-    ending: String,
+    pub ending: String,
     /// Steps read (complete ones).
-    steps: u64,
-    last_step: Option<u64>,
-    ending_message: String,
+    pub steps: u64,
+    pub last_step: Option<u64>,
+    pub ending_message: String,
     #[serde(skip)]
-    ending_summary: String,
+    pub ending_summary: String,
+    #[serde(skip)]
+    pub ended: Option<Ending>,
 }
 
 fn about(r: &RecordingReader) -> About {
     let m = r.meta();
     About {
         file: r.name().to_string(),
-        mode: m.mode.clone(),
-        transport: m.transport.clone(),
+        mode: m.mode,
+        transport: m.transport,
         robots: m.robots,
         scenario: m.scenario.scenario.clone(),
         seed: m.scenario.seed,
@@ -159,79 +135,77 @@ fn about(r: &RecordingReader) -> About {
         last_step: r.last_step(),
         ending_message: r.ending_message(),
         ending_summary: r.ending_summary(),
+        ended: r.ending().cloned(),
     }
 }
 
-fn print_about(a: &About) {
-    println!(
-        "replay {}: {}, {} robots, scenario {} seed {}, policy {}",
-        a.file,
-        how(&a.mode, &a.transport),
-        a.robots,
-        a.scenario,
-        a.seed,
-        a.policy
-    );
+impl About {
+    /// A corrupt recording is an error; one cut short a warning (`Some`).
+    pub fn verdict(&self) -> Result<Option<String>> {
+        match &self.ended {
+            Some(Ending::Complete) => Ok(None),
+            Some(Ending::Corrupt { .. }) => Err(Error::Recording(self.ending_message.clone())),
+            _ => Ok(Some(self.ending_message.clone())),
+        }
+    }
+
+    /// "in-process run", "lockstep over uds", ...
+    pub fn how(&self) -> String {
+        how(self.mode, self.transport)
+    }
 }
 
 /// "in-process run", "lockstep over uds", ...
-pub fn how(mode: &str, transport: &str) -> String {
-    if mode == "run" {
+pub fn how(mode: RunMode, transport: Transport) -> String {
+    if mode == RunMode::Run {
         "in-process run".into()
     } else {
         format!("{mode} over {transport}")
     }
 }
 
-/// After the report: a cut-short recording is a warning, a corrupt one an error.
-fn check_ending(r: &RecordingReader) -> Result<()> {
-    match r.ending() {
-        Some(Ending::Complete) => Ok(()),
-        Some(Ending::Corrupt { .. }) => Err(anyhow!(r.ending_message())),
-        _ => {
-            eprintln!("murmur: warning: {}", r.ending_message());
-            Ok(())
-        }
-    }
-}
-
 /// A robot left out of the check from some step on.
 #[derive(Serialize, Debug, Clone)]
-struct Skipped {
-    robot: u32,
-    step: u64,
-    reason: &'static str,
+pub struct Skipped {
+    pub robot: u32,
+    pub step: u64,
+    pub reason: &'static str,
 }
 
 #[derive(Serialize, Debug, Clone)]
-struct Mismatch {
-    robot: u32,
-    step: u64,
-    what: String,
+pub struct Mismatch {
+    pub robot: u32,
+    pub step: u64,
+    pub what: String,
 }
 
 #[derive(Serialize, Debug)]
-struct VerifyReport {
+pub struct VerifyReport {
     #[serde(flatten)]
-    about: About,
-    steps_checked: u64,
-    decisions_checked: u64,
-    mismatches: u64,
-    first_mismatch: Option<Mismatch>,
-    skipped: Vec<Skipped>,
-    ok: bool,
+    pub about: About,
+    pub steps_checked: u64,
+    pub decisions_checked: u64,
+    pub mismatches: u64,
+    pub first_mismatch: Option<Mismatch>,
+    pub skipped: Vec<Skipped>,
+    pub ok: bool,
 }
 
 fn bits(v: &[f32]) -> impl Iterator<Item = u32> + '_ {
     v.iter().map(|x| x.to_bits())
 }
 
-fn verify(file: &Path, json: bool) -> Result<()> {
-    let (mut reader, args, scenario) = open(file)?;
+/// Re-run every decision of the recording `file` (see the module's documentation).
+pub fn verify(file: &Path) -> Result<VerifyReport> {
+    let (mut reader, scenario) = open(file)?;
+    let (seed, policy) = (
+        reader.meta().scenario.seed,
+        reader.meta().scenario.policy.clone(),
+    );
     let name = reader.name().to_string();
     let meta = reader.meta().clone();
-    if meta.mode == "realtime" {
-        bail!(
+    if meta.mode == RunMode::Realtime {
+        fail!(
             "recording {name}: a real-time recording: each agent decided on its own clock from the newest frame and \
              distributions, which cannot be re-run exactly; `murmur replay --stats` reads it"
         );
@@ -245,7 +219,7 @@ fn verify(file: &Path, json: bool) -> Result<()> {
             .map(|i| {
                 FaultySensing::new(
                     &scenario.faults,
-                    args.seed,
+                    seed,
                     i,
                     params.physics.dt,
                     params.open.d_o_max,
@@ -254,9 +228,9 @@ fn verify(file: &Path, json: bool) -> Result<()> {
             .collect()
     });
     let mut deciders: Vec<Decider> = (0..n as u32)
-        .map(|i| Decider::new(&args.policy, &params, args.seed, i))
+        .map(|i| Decider::new(&policy, &params, seed, i))
         .collect::<Result<_, _>>()
-        .map_err(|e| anyhow!("recording {name}: policy `{}`: {e}", args.policy))?;
+        .map_err(|e| Error::Recording(format!("recording {name}: policy `{policy}`: {e}")))?;
     // The distributions recorded at the previous step, by robot.
     let mut prev: Vec<Option<ActionDist>> = vec![None; n];
     let mut next: Vec<Option<ActionDist>> = vec![None; n];
@@ -270,14 +244,14 @@ fn verify(file: &Path, json: bool) -> Result<()> {
     while let Some(s) = reader.next_step() {
         let k = s.header.step;
         if k != expect_step {
-            bail!(
+            fail!(
                 "recording {name}: step {k} follows step {}",
                 expect_step.wrapping_sub(1)
             );
         }
         expect_step += 1;
         if s.header.n_robots as usize != n || s.header.config_hash != meta.config_hash {
-            bail!(
+            fail!(
                 "recording {name}: step {k}'s frame is of another run ({} robots, config {:08x})",
                 s.header.n_robots,
                 s.header.config_hash
@@ -370,81 +344,57 @@ fn verify(file: &Path, json: bool) -> Result<()> {
         steps_checked,
         decisions_checked: decisions,
         mismatches,
-        first_mismatch: first.clone(),
+        first_mismatch: first,
         skipped,
         ok: mismatches == 0,
     };
-    if json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        print_verify(&report);
-    }
-    if let Some(m) = first {
-        bail!(
-            "recording {name}: {mismatches} decision(s) differ from the re-run; first: robot {} at step {}: {}",
-            m.robot,
-            m.step,
-            m.what
-        );
-    }
-    check_ending(&reader)?;
-    if steps_checked == 0 {
-        bail!("recording {name}: no complete step to check");
-    }
-    Ok(())
+    Ok(report)
 }
 
-fn print_verify(r: &VerifyReport) {
-    print_about(&r.about);
-    let range = match (r.steps_checked, r.about.last_step) {
-        (0, _) | (_, None) => String::new(),
-        (n, Some(last)) => format!(" (steps {}..={last})", last + 1 - n),
-    };
-    println!(
-        "  checked    {} steps{range}, {} decisions",
-        r.steps_checked, r.decisions_checked
-    );
-    match &r.first_mismatch {
-        None => println!(
-            "  result     every recorded action and distribution is reproduced bit for bit"
-        ),
-        Some(m) => println!(
-            "  result     {} MISMATCH(ES); first: robot {} at step {}: {}",
-            r.mismatches, m.robot, m.step, m.what
-        ),
+impl VerifyReport {
+    /// The verdict: an error if a decision differs, the file is corrupt or no step could be
+    /// checked; `Ok(Some(warning))` if the recording was cut short.
+    pub fn verdict(&self) -> Result<Option<String>> {
+        if let Some(m) = &self.first_mismatch {
+            fail!(
+                "recording {}: {} decision(s) differ from the re-run; first: robot {} at step {}: {}",
+                self.about.file,
+                self.mismatches,
+                m.robot,
+                m.step,
+                m.what
+            );
+        }
+        let warning = self.about.verdict()?;
+        if self.steps_checked == 0 {
+            fail!("recording {}: no complete step to check", self.about.file);
+        }
+        Ok(warning)
     }
-    if !r.skipped.is_empty() {
-        let list: Vec<String> = r
-            .skipped
-            .iter()
-            .map(|s| format!("robot {} from step {} ({})", s.robot, s.step, s.reason))
-            .collect();
-        println!("  skipped    {}", list.join(", "));
-    }
-    println!("  recording  {}", r.about.ending_summary);
 }
 
 #[derive(Serialize, Debug)]
-struct StatsReport {
+pub struct StatsReport {
     #[serde(flatten)]
-    about: About,
-    commands: u64,
-    distributions: u64,
+    pub about: About,
+    pub commands: u64,
+    pub distributions: u64,
     /// Simulated time of the last frame (s).
-    sim_time_s: f64,
+    pub sim_time_s: f64,
     /// First frame sent → last command taken (s); none without transport stamps.
-    wall_s: Option<f64>,
-    file_bytes: u64,
-    bytes_per_step: f64,
+    pub wall_s: Option<f64>,
+    pub file_bytes: u64,
+    pub bytes_per_step: f64,
     /// Per stage, from the recorded command stamps (every step, no warm-up left out).
-    latency_us: Option<LatencyReport>,
-    note: Option<String>,
+    pub latency_us: Option<LatencyReport>,
+    pub note: Option<String>,
 }
 
-fn stats(file: &Path, json: bool) -> Result<()> {
-    let mut reader = RecordingReader::open(file).map_err(|e| anyhow!(e))?;
+/// Latency percentiles per stage from the recorded stamps; steps, robots, duration.
+pub fn stats(file: &Path) -> Result<StatsReport> {
+    let mut reader = RecordingReader::open(file).map_err(Error::Recording)?;
     let name = reader.name().to_string();
-    let mode = reader.meta().mode.clone();
+    let mode = reader.meta().mode;
     let mut lat = StepLatency::default();
     let (mut commands, mut dists, mut stamped) = (0u64, 0u64, 0u64);
     let (mut sim_time, mut first_ns, mut last_ns) = (0.0, None, 0u64);
@@ -467,23 +417,23 @@ fn stats(file: &Path, json: bool) -> Result<()> {
         if let Some(t) = last_in {
             first_ns.get_or_insert(s.header.stamp_ns);
             last_ns = last_ns.max(t);
-            if mode == "lockstep" {
+            if mode == RunMode::Lockstep {
                 lat.step.record_span(s.header.stamp_ns, t);
             }
         }
     }
     let file_bytes = std::fs::metadata(file)
-        .with_context(|| format!("recording {name}"))?
+        .map_err(Error::io(format!("recording {name}")))?
         .len();
     let steps = reader.steps();
-    let note = match mode.as_str() {
-        _ if stamped > 0 && mode == "realtime" => Some(
+    let note = match mode {
+        _ if stamped > 0 && mode == RunMode::Realtime => Some(
             "real time: agents decide on their own clocks from the newest frame (`to_agent` is that frame's age), \
              so there is no lock-step round trip (`step` is empty)"
                 .to_string(),
         ),
         _ if stamped > 0 => None,
-        "run" => Some(
+        RunMode::Run => Some(
             "in-process run: no transport, so no stamps to time (`murmur run` reports its decision time)"
                 .to_string(),
         ),
@@ -504,44 +454,12 @@ fn stats(file: &Path, json: bool) -> Result<()> {
         latency_us: (stamped > 0).then(|| lat.report()),
         note,
     };
-    if json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        print_stats(&report);
-    }
-    check_ending(&reader)
+    Ok(report)
 }
 
-fn print_stats(r: &StatsReport) {
-    print_about(&r.about);
-    println!(
-        "  steps      {} ({} planned), {} commands, {} distributions",
-        r.about.steps, r.about.planned_steps, r.commands, r.distributions
-    );
-    let wall = r
-        .wall_s
-        .map_or(String::new(), |w| format!(", wall {w:.3} s"));
-    println!("  duration   sim {:.2} s{wall}", r.sim_time_s);
-    println!(
-        "  file       {} bytes ({:.0} per step)",
-        r.file_bytes, r.bytes_per_step
-    );
-    if let Some(l) = &r.latency_us {
-        println!("  latency (µs)    count      p50      p90      p99    p99.9      max");
-        for (stage, p) in [
-            ("to_agent", l.to_agent),
-            ("decide", l.decide),
-            ("to_world", l.to_world),
-            ("step", l.step),
-        ] {
-            println!(
-                "    {stage:<10}{:>9}{:>9.1}{:>9.1}{:>9.1}{:>9.1}{:>9.1}",
-                p.count, p.p50, p.p90, p.p99, p.p999, p.max
-            );
-        }
+impl StatsReport {
+    /// A corrupt recording is an error; one cut short a warning (`Some`).
+    pub fn verdict(&self) -> Result<Option<String>> {
+        self.about.verdict()
     }
-    if let Some(n) = &r.note {
-        println!("  note       {n}");
-    }
-    println!("  recording  {}", r.about.ending_summary);
 }

@@ -4,77 +4,24 @@
 //! the faults are the seeded model of `murmur_world::faults`, the same one lock-step agents
 //! apply.
 
-use crate::eval::{parse_policy_list, EvalArgs};
-use crate::plot::{self, Line, LinePanel};
-use crate::run::{progress_bar, run_episode, RunReport, ScenarioArgs};
+use super::eval::EvalArgs;
+use super::plot::{self, Line, LinePanel};
+use super::run::progress_bar;
 use anyhow::{bail, Context, Result};
-use rayon::prelude::*;
-use serde::Serialize;
+use murmur::eval::{
+    parse_policy_list, run_episodes, Fault, FaultsSummary, Point, DROPS, FAULTS_HEADER,
+    FAULT_POLICIES, LATENCIES,
+};
+use murmur::{RunReport, RunSpec};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
-
-/// Probability that a robot's control cycle is lost (independent losses).
-const DROPS: [f32; 5] = [0.0, 0.1, 0.2, 0.3, 0.5];
-/// Added command latency (ms); the control period is 100 ms.
-const LATENCIES: [f32; 5] = [0.0, 100.0, 200.0, 300.0, 500.0];
-const DEFAULT_POLICIES: &str = "ppo-aa,olfati-saber,vasarhelyi,cfdc,hpfc";
-
-/// The columns of `faults.csv`.
-pub const FAULTS_HEADER: &str =
-    "policy,fault,level,seed,success_rate,order,tracking,min_distance,collisions";
-
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-#[serde(rename_all = "lowercase")]
-enum Fault {
-    Drop,
-    Latency,
-}
-
-impl Fault {
-    fn name(self) -> &'static str {
-        match self {
-            Fault::Drop => "drop",
-            Fault::Latency => "latency",
-        }
-    }
-}
-
-/// Mean over seeds of one (policy, fault, level).
-#[derive(Clone, Debug, Serialize)]
-struct Point {
-    policy: String,
-    fault: Fault,
-    level: f32,
-    episodes: usize,
-    success_rate: f64,
-    order: f64,
-    tracking: f64,
-    /// Mean over episodes of the smallest distance between two robots (m).
-    min_distance: f64,
-}
-
-#[derive(Serialize)]
-struct FaultsSummary {
-    suite: &'static str,
-    scenario: &'static str,
-    robots: usize,
-    obstacles: usize,
-    steps: u64,
-    seeds: u64,
-    first_seed: u64,
-    episodes: usize,
-    wall_s: f64,
-    out: String,
-    files: Vec<String>,
-    points: Vec<Point>,
-}
 
 pub fn run(args: &EvalArgs, seeds: u64, steps: Option<u64>) -> Result<()> {
     if args.curves.is_some() {
         bail!("--curves is only for --suite ablation");
     }
-    let list = args.policies.as_deref().unwrap_or(DEFAULT_POLICIES);
+    let list = args.policies.as_deref().unwrap_or(FAULT_POLICIES);
     let policies = parse_policy_list(list, "paper-grid")?;
     let (robots, obstacles) = if args.quick { (10, 10) } else { (30, 30) };
     let levels = |v: &'static [f32]| if args.quick { &v[..2] } else { v };
@@ -83,24 +30,24 @@ pub fn run(args: &EvalArgs, seeds: u64, steps: Option<u64>) -> Result<()> {
         for (fault, values) in [(Fault::Drop, &DROPS[..]), (Fault::Latency, &LATENCIES[..])] {
             for &level in levels(values) {
                 for seed in args.first_seed..args.first_seed + seeds {
-                    let mut a = ScenarioArgs::new(
-                        "paper-grid",
-                        Some(robots),
-                        Some(obstacles),
-                        seed,
+                    let mut a = RunSpec {
                         steps,
-                        &p.spec,
-                    );
+                        ..RunSpec::new("paper-grid")
+                            .robots(robots)
+                            .obstacles(obstacles)
+                            .seed(seed)
+                            .policy(&p.spec)
+                    };
                     match fault {
-                        Fault::Drop => a.drop = Some(level),
-                        Fault::Latency => a.latency_ms = Some(level),
+                        Fault::Drop => a.faults.drop = Some(level),
+                        Fault::Latency => a.faults.latency_ms = Some(level),
                     }
                     jobs.push((k, fault, level, a));
                 }
             }
         }
     }
-    let episode_steps = jobs[0].3.scenario()?.steps;
+    let episode_steps = jobs[0].3.resolve()?.scenario.steps;
     eprintln!(
         "murmur eval: suite faults — {} episodes ({} policies × {} fault levels × {seeds} seeds \
          from {}), paper-grid {robots}×{obstacles}, {episode_steps} steps",
@@ -111,15 +58,12 @@ pub fn run(args: &EvalArgs, seeds: u64, steps: Option<u64>) -> Result<()> {
     );
     let bar = progress_bar("eval faults", "episodes", jobs.len() as u64);
     let start = Instant::now();
-    let reports: Vec<RunReport> = jobs
-        .par_iter()
-        .map(|(k, _, _, a)| {
-            let mut r = run_episode(a, &|| {})?;
-            r.policy = policies[*k].label.clone();
-            bar.inc(1);
-            Ok(r)
-        })
-        .collect::<Result<_>>()?;
+    let labelled: Vec<(String, RunSpec)> = jobs
+        .iter()
+        .map(|(k, _, _, a)| (policies[*k].label.clone(), a.clone()))
+        .collect();
+    // Every episode costs about the same: in job order.
+    let reports = run_episodes(&labelled, &vec![0.0; jobs.len()], &|| bar.inc(1))?;
     bar.finish_and_clear();
     let wall_s = start.elapsed().as_secs_f64();
 

@@ -1,0 +1,11 @@
+//! The CLI's commands: clap flags, printing, plots and progress bars over the library.
+
+pub mod bench;
+pub mod eval;
+pub mod eval_faults;
+pub mod plot;
+pub mod render;
+pub mod replay;
+pub mod run;
+pub mod swarm;
+pub mod train;

@@ -1,0 +1,273 @@
+//! `murmur world`, `murmur agent` and `murmur launch`: flags, and printing what the library's
+//! nodes and launcher report.
+
+use super::run::{print, step_bar, ScenarioArgs};
+use anyhow::{bail, Result};
+use clap::{Args, ValueEnum};
+use murmur::swarm::{run_agent_node, run_world, AgentNode, WorldNode, WorldOutcome};
+use murmur::{Cancel, Launcher, Mode, RestartPolicy, SwarmSpec, WaitMode, Wake};
+use murmur_runtime::TransportKind;
+use std::time::Duration;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ModeArg {
+    /// The world waits for every command of a step before it integrates (deterministic).
+    Lockstep,
+    /// Hardware-in-the-loop stand-in: the world runs at --rate-hz on its own clock, agents
+    /// decide at --control-hz on theirs, the world holds the last command and brakes a
+    /// robot whose command is older than --max-command-age control periods.
+    Realtime,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum WaitArg {
+    /// Spin briefly before sleeping when every process has its own core, else sleep at once.
+    Auto,
+    /// Always sleep on the wake-up event at once.
+    Block,
+    /// Spin 50 µs before sleeping.
+    Spin,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum WakeArg {
+    /// iceoryx2 transport: sleep on the run's futex doorbell (one wake-up for all agents per
+    /// frame, one for the world per step).
+    Futex,
+    /// iceoryx2 transport: sleep on iceoryx2's own events (a datagram per listener).
+    Event,
+}
+
+/// Flags common to the swarm commands.
+#[derive(Args, Clone, Debug)]
+pub struct SwarmArgs {
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Transport between the world and the agents.
+    #[arg(long, default_value = "iceoryx2", value_parser = parse_transport)]
+    pub transport: TransportKind,
+    /// How waiting sides wait.
+    #[arg(long, value_enum, default_value_t = WaitArg::Auto)]
+    pub wait: WaitArg,
+    /// What iceoryx2 processes sleep on while they wait (other transports ignore it).
+    #[arg(long, value_enum, default_value_t = WakeArg::Futex)]
+    pub wake: WakeArg,
+    /// Leave the first K steps out of the latency percentiles (connection set-up).
+    #[arg(long, default_value_t = 0)]
+    pub latency_warmup: u64,
+    #[arg(long, value_enum, default_value_t = ModeArg::Lockstep)]
+    pub mode: ModeArg,
+    /// Real-time mode: world integration and frame rate (motion capture: 120 Hz).
+    #[arg(long, default_value_t = 120.0)]
+    pub rate_hz: f64,
+    /// Real-time mode: agents' decision rate (the paper's drones: 10 Hz).
+    #[arg(long, default_value_t = 10.0)]
+    pub control_hz: f64,
+    /// Real-time mode: a held command older than this many control periods means braking.
+    #[arg(long, default_value_t = 3.0)]
+    pub max_command_age: f64,
+    /// Lock-step: an agent silent this long (s) in one step is marked failed; its robot brakes
+    /// and the run goes on.
+    #[arg(long, default_value_t = 5.0)]
+    pub agent_timeout: f64,
+    /// Record every step (frame, commands, distributions) to this MCAP file; the world
+    /// process writes it.
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<std::path::PathBuf>,
+}
+
+fn parse_transport(s: &str) -> Result<TransportKind, String> {
+    s.parse()
+}
+
+impl SwarmArgs {
+    /// How the swarm runs, as the library takes it.
+    pub fn swarm(&self) -> SwarmSpec {
+        SwarmSpec {
+            transport: self.transport,
+            mode: match self.mode {
+                ModeArg::Lockstep => Mode::Lockstep,
+                ModeArg::Realtime => Mode::Realtime,
+            },
+            wait: match self.wait {
+                WaitArg::Auto => WaitMode::Auto,
+                WaitArg::Block => WaitMode::Block,
+                WaitArg::Spin => WaitMode::Spin,
+            },
+            wake: match self.wake {
+                WakeArg::Futex => Wake::Futex,
+                WakeArg::Event => Wake::Event,
+            },
+            latency_warmup: self.latency_warmup,
+            rate_hz: self.rate_hz,
+            control_hz: self.control_hz,
+            max_command_age: self.max_command_age,
+            agent_timeout: self.agent_timeout,
+            record: self.record.clone(),
+        }
+    }
+
+    /// A flag value's name as clap spells it.
+    pub fn name_of<T: ValueEnum>(v: &T) -> String {
+        v.to_possible_value()
+            .expect("no skipped variants")
+            .get_name()
+            .to_string()
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct WorldArgs {
+    #[command(flatten)]
+    pub swarm: SwarmArgs,
+    /// Run id: names the shared-memory services; agents join with the same id.
+    #[arg(long)]
+    pub run: String,
+    /// Wait this long for every agent to connect (s).
+    #[arg(long, default_value_t = 30.0)]
+    pub startup_timeout: f64,
+    #[arg(long)]
+    pub json: bool,
+    /// Measure the latency floor instead: this many bare fan-out/fan-in rounds (benchmark).
+    #[arg(long, hide = true)]
+    pub floor: Option<u64>,
+    /// --transport zenoh: where agents reach this world, e.g. `tcp/0.0.0.0:7447`.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct AgentArgs {
+    #[command(flatten)]
+    pub swarm: SwarmArgs,
+    /// Run id of the world to join.
+    #[arg(long)]
+    pub run: String,
+    /// This agent's robot id (0-based).
+    #[arg(long)]
+    pub id: u32,
+    /// Give up if no frame comes for this long (s).
+    #[arg(long, default_value_t = 30.0)]
+    pub frame_timeout: f64,
+    /// Reply to frames at once without deciding (the benchmark's latency floor).
+    #[arg(long, hide = true)]
+    pub floor: bool,
+    /// Fault injection: crash (abort, no clean-up) on receiving this step's frame.
+    #[arg(long, hide = true)]
+    pub fault_exit_at_step: Option<u64>,
+    /// --transport zenoh: the world's endpoint, e.g. `tcp/192.168.1.10:7447`.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub connect: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct LaunchArgs {
+    #[command(flatten)]
+    pub swarm: SwarmArgs,
+    /// Fault injection: these agents (comma-separated ids) crash at --kill-at-step.
+    #[arg(long, value_delimiter = ',')]
+    pub kill_agents: Vec<u32>,
+    /// Fault injection: the step at which the --kill-agents crash.
+    #[arg(long, default_value_t = 0)]
+    pub kill_at_step: u64,
+    /// Restart an agent that dies, at most this many times per robot (0: never); the
+    /// restarted agent rejoins and drives its robot again.
+    #[arg(long, default_value_t = 3)]
+    pub restarts: u32,
+    /// First restart delay (s); it doubles with every restart of the same robot, up to 2 s.
+    #[arg(long, default_value_t = 0.1)]
+    pub restart_backoff: f64,
+    /// Run id (default: a fresh one).
+    #[arg(long)]
+    pub run: Option<String>,
+    #[arg(long)]
+    pub json: bool,
+    /// Measure the latency floor instead: this many bare fan-out/fan-in rounds, printed as
+    /// JSON (what `murmur bench latency` runs beside each iceoryx2 entry).
+    #[arg(long, hide = true)]
+    pub floor: Option<u64>,
+}
+
+/// `murmur world`: the world process.
+pub fn world(args: WorldArgs) -> Result<()> {
+    let node = WorldNode {
+        run: args.run.clone(),
+        startup_timeout: args.startup_timeout,
+        listen: args.listen.clone(),
+        floor: args.floor,
+    };
+    // SIGINT/SIGTERM end the run at the next step boundary, with its report.
+    let cancel = Cancel::on_signals();
+    let spec = args.swarm.scenario.spec();
+    let mut bar = None;
+    let mut progress = |k, total| {
+        bar.get_or_insert_with(|| step_bar("world", total))
+            .set_position(k)
+    };
+    let out = run_world(&spec, &args.swarm.swarm(), &node, &cancel, &mut progress)?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    match out {
+        WorldOutcome::Run(r) => print(&r, args.json),
+        WorldOutcome::Floor(v) => {
+            println!("{v}");
+            Ok(())
+        }
+    }
+}
+
+/// `murmur agent`: one robot's process.
+pub fn agent(args: AgentArgs) -> Result<()> {
+    let node = AgentNode {
+        run: args.run.clone(),
+        id: args.id,
+        frame_timeout: args.frame_timeout,
+        connect: args.connect.clone(),
+        floor: args.floor,
+        fault_exit_at_step: args.fault_exit_at_step,
+    };
+    run_agent_node(&args.swarm.scenario.spec(), &args.swarm.swarm(), &node)?;
+    Ok(())
+}
+
+/// The launcher of a swarm run with these flags.
+pub fn launcher(a: &SwarmArgs, run: Option<String>) -> Launcher {
+    let l = Launcher::new(a.scenario.spec(), a.swarm()).cancel(Cancel::on_signals());
+    match run {
+        Some(r) => l.run_id(r),
+        None => l,
+    }
+}
+
+/// `murmur launch`: the world and one process per robot, supervised.
+pub fn launch(args: LaunchArgs) -> Result<()> {
+    args.swarm.swarm().check()?;
+    if let Some(rounds) = args.floor {
+        print!("{}", launcher(&args.swarm, args.run.clone()).floor(rounds)?);
+        return Ok(());
+    }
+    if !(args.restart_backoff.is_finite() && (0.0..=60.0).contains(&args.restart_backoff)) {
+        bail!(
+            "--restart-backoff must be in [0, 60] s, got {}",
+            args.restart_backoff
+        );
+    }
+    let mut l = launcher(&args.swarm, args.run.clone()).restart_policy(RestartPolicy {
+        max_restarts: args.restarts,
+        backoff: Duration::from_secs_f64(args.restart_backoff),
+        ..Default::default()
+    });
+    for &robot in &args.kill_agents {
+        l = l.kill(robot, args.kill_at_step);
+    }
+    let report = l.run()?;
+    print(&report, args.json)?;
+    if report.interrupted {
+        bail!(
+            "interrupted: the run ended early at step {} (summary above)",
+            report.steps
+        );
+    }
+    Ok(())
+}

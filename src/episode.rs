@@ -1,0 +1,105 @@
+//! One in-process run: the world and one [`murmur_policies::Decider`] per robot in this
+//! thread, stepped in lock-step ([`Rollout`]).
+
+use crate::error::{Error, Result, Setting};
+use crate::recording::{self, Recorder, RunMode, Transport};
+use crate::report::RunReport;
+use crate::spec::RunSpec;
+use murmur_policies::Rollout;
+use murmur_runtime::clock::monotonic_ns;
+use murmur_runtime::msg::{Command, DistMsg, MSG_VERSION};
+use murmur_runtime::world_node::header;
+use murmur_runtime::Cancel;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// How to carry out an in-process run.
+#[derive(Default)]
+pub struct RunOptions<'a> {
+    /// Record every step (frame, commands, distributions) to this MCAP file.
+    pub record: Option<PathBuf>,
+    /// Called after every control step with (steps done, steps planned).
+    pub progress: Option<&'a (dyn Fn(u64, u64) + Sync)>,
+    /// Ends the run early, at a step boundary (the report says `interrupted`).
+    pub cancel: Cancel,
+}
+
+/// Run `spec` in-process. Errors name the scenario file and field, or the setting.
+pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
+    let run = spec.resolve()?;
+    let scenario = &run.scenario;
+    let world = scenario.build(run.seed)?;
+    let mut rollout = Rollout::with_faults(world, &run.policy, run.seed, &scenario.faults)
+        .map_err(|e| Error::setting(Setting::Policy, e))?;
+    let mut rec = match &opts.record {
+        Some(p) => Some(recording::create(
+            p,
+            &run,
+            RunMode::Run,
+            Transport::InProcess,
+            rollout.world(),
+            scenario.steps,
+            None,
+        )?),
+        None => None,
+    };
+    let hash = run.config_hash();
+    tracing::info!(scenario = %scenario.name, robots = scenario.robots(), seed = run.seed, "episode");
+    let start = Instant::now();
+    let mut interrupted = false;
+    for k in 0..scenario.steps {
+        if opts.cancel.is_cancelled() {
+            interrupted = true;
+            break;
+        }
+        if let Some(r) = rec.as_mut() {
+            let w = rollout.world();
+            r.frame(&header(w, w.step_index(), hash, false), &w.view());
+        }
+        rollout.step();
+        if let Some(r) = rec.as_mut() {
+            record_decisions(r, &rollout)?;
+        }
+        if let Some(p) = opts.progress {
+            p(k + 1, scenario.steps);
+        }
+    }
+    if let Some(r) = rec {
+        r.finish().map_err(Error::Recording)?;
+    }
+    let mut report = RunReport::from_world(&run, rollout.world(), start.elapsed());
+    report.decide_us_per_robot = Some(rollout.mean_decide_time().as_secs_f64() * 1e6);
+    report.interrupted = interrupted;
+    Ok(report)
+}
+
+/// The commands and distributions of the step `rollout` has just made, as agents send them
+/// (no transport, so no stamps).
+fn record_decisions(r: &mut Recorder, rollout: &Rollout) -> Result<()> {
+    let step = rollout.world().step_index() - 1;
+    let now = monotonic_ns();
+    let decided = rollout.accelerations().iter().zip(rollout.distributions());
+    for (i, (a, d)) in decided.enumerate() {
+        // A killed robot has no agent: no command, no distribution (as a launch records).
+        let Some(d) = d else { continue };
+        let (robot, version) = (i as u32, MSG_VERSION);
+        let accel = (*a).into();
+        let cmd = Command {
+            version,
+            robot,
+            step,
+            accel,
+            ..Default::default()
+        };
+        r.command(&cmd, now);
+        let dist = DistMsg {
+            version,
+            robot,
+            step,
+            stamp_ns: 0,
+            probs: *d,
+        };
+        r.dist(&dist, now);
+    }
+    r.end_step().map_err(Error::Recording)
+}

@@ -1,0 +1,163 @@
+//! The library's error. Every variant keeps its cause as a `source`, so a front end can
+//! print the whole chain (the CLI joins it with ": " on one line).
+
+use std::fmt;
+
+/// A setting of a run, named as the CLI spells its flag (so a message says which flag to
+/// fix); an embedder matches on the variant.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Setting {
+    Policy,
+    Policies,
+    Robots,
+    RunId,
+    Record,
+    KillAgents,
+    AgentTimeout,
+    StartupTimeout,
+    FrameTimeout,
+    RestartBackoff,
+    RateHz,
+    ControlHz,
+    MaxCommandAge,
+    Id,
+    Listen,
+    Connect,
+    Transport,
+    Suite,
+    Floor,
+    /// A fault override (`drop`, `drop-burst`, `latency-ms`, …).
+    Fault(&'static str),
+}
+
+impl fmt::Display for Setting {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let name = match self {
+            Setting::Policy => "policy",
+            Setting::Policies => "policies",
+            Setting::Robots => "robots",
+            Setting::RunId => "run",
+            Setting::Record => "record",
+            Setting::KillAgents => "kill-agents",
+            Setting::AgentTimeout => "agent-timeout",
+            Setting::StartupTimeout => "startup-timeout",
+            Setting::FrameTimeout => "frame-timeout",
+            Setting::RestartBackoff => "restart-backoff",
+            Setting::RateHz => "rate-hz",
+            Setting::ControlHz => "control-hz",
+            Setting::MaxCommandAge => "max-command-age",
+            Setting::Id => "id",
+            Setting::Listen => "listen",
+            Setting::Connect => "connect",
+            Setting::Transport => "transport",
+            Setting::Suite => "suite",
+            Setting::Floor => "floor",
+            Setting::Fault(name) => name,
+        };
+        write!(f, "--{name}")
+    }
+}
+
+/// A message without a further cause (the leaf of a chain).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Message(pub String);
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A setting's value is wrong; the source says how.
+    #[error("{setting}")]
+    Setting {
+        setting: Setting,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    #[error(transparent)]
+    Scenario(#[from] murmur_world::ScenarioError),
+    /// Robots, obstacles or steps out of range (the message names the flag).
+    #[error("{0}")]
+    Overrides(String),
+    /// The scenario's own `[faults]` table is wrong.
+    #[error("{scenario}")]
+    ScenarioFaults {
+        scenario: String,
+        #[source]
+        source: murmur_world::FaultError,
+    },
+    #[error("unknown fault setting `{0}`")]
+    UnknownFault(String),
+    /// The swarm runtime failed (a transport, the world or an agent node).
+    #[error("{0}")]
+    Runtime(String),
+    /// A recording could not be written or read.
+    #[error("{0}")]
+    Recording(String),
+    /// A run ended early on request (SIGINT/SIGTERM, or a cancelled token).
+    #[error("interrupted: {0}")]
+    Interrupted(String),
+    #[error("{context}")]
+    Io {
+        context: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{context}")]
+    Json {
+        context: String,
+        #[source]
+        source: serde_json::Error,
+    },
+    /// Something with a context around its cause.
+    #[error("{context}")]
+    Context {
+        context: String,
+        #[source]
+        source: Box<Error>,
+    },
+    #[error("{0}")]
+    Other(String),
+}
+
+impl Error {
+    /// `setting` is wrong: `message` says how.
+    pub fn setting(setting: Setting, message: impl Into<String>) -> Self {
+        Error::Setting {
+            setting,
+            source: Box::new(Message(message.into())),
+        }
+    }
+
+    /// This error with `context` in front of it.
+    pub fn context(self, context: impl Into<String>) -> Self {
+        Error::Context {
+            context: context.into(),
+            source: Box::new(self),
+        }
+    }
+
+    pub(crate) fn io(context: impl Into<String>) -> impl FnOnce(std::io::Error) -> Error {
+        let context = context.into();
+        move |source| Error::Io { context, source }
+    }
+}
+
+/// `bail!`, for the library's [`Error::Other`].
+macro_rules! fail {
+    ($($t:tt)*) => {
+        return Err($crate::error::Error::Other(format!($($t)*)))
+    };
+}
+pub(crate) use fail;
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// An error and its sources on one line, joined by ": " (what the CLI prints).
+pub fn one_line(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut parts = vec![e.to_string()];
+    let mut cur = e.source();
+    while let Some(s) = cur {
+        parts.push(s.to_string());
+        cur = s.source();
+    }
+    parts.join(": ").replace('\n', " ")
+}

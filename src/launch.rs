@@ -1,0 +1,468 @@
+//! The launcher: one world process and one agent process per robot (or, for `threads`, all
+//! of them as threads of this process), supervised to the end of the run; dead agents are
+//! restarted by a [`RestartPolicy`]; the run's shared memory and sockets are removed on every
+//! exit path.
+
+use crate::error::{fail, Error, Result, Setting};
+use crate::node::{NodeSpec, Role};
+use crate::report::RunReport;
+use crate::spec::{Resolved, RunSpec};
+use crate::swarm::{
+    agent_options, check_policy, check_run_id, check_transport_built, world_lockstep,
+    world_realtime, AgentNode, Mode, SwarmSpec, WorldNode,
+};
+use murmur_agents::run_agent;
+use murmur_runtime::supervise::{self, Supervisor};
+use murmur_runtime::transport::{ipc, TransportConfig};
+use murmur_runtime::{runs, Cancel, TransportKind};
+use serde::Serialize;
+use std::fmt;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A child process of a launch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ChildId {
+    World,
+    Agent(u32),
+}
+
+impl fmt::Display for ChildId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ChildId::World => f.write_str("world"),
+            ChildId::Agent(i) => write!(f, "agent {i}"),
+        }
+    }
+}
+
+/// How dead agents come back: at most `max_restarts` times per robot (0: never), the first
+/// after `backoff`, doubling per restart of the same robot up to `max_backoff`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RestartPolicy {
+    pub max_restarts: u32,
+    pub backoff: Duration,
+    pub max_backoff: Duration,
+}
+
+impl Default for RestartPolicy {
+    fn default() -> Self {
+        RestartPolicy {
+            max_restarts: 3,
+            backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(2),
+        }
+    }
+}
+
+impl RestartPolicy {
+    /// Never restart.
+    pub fn never() -> Self {
+        RestartPolicy {
+            max_restarts: 0,
+            ..Default::default()
+        }
+    }
+}
+
+/// When a killed agent comes back.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Comeback {
+    /// As any dead agent (the [`RestartPolicy`]).
+    AsAnyDeadAgent,
+    /// Once, this long after its crash (a scenario's `restart_after_s`).
+    After(Duration),
+    /// Never (a scenario kill without `restart_after_s`).
+    Never,
+}
+
+/// Fault injection: robot `robot`'s agent crashes on the first frame at or after `step`.
+#[derive(Clone, Copy, Debug)]
+pub struct KillAt {
+    pub robot: u32,
+    pub step: u64,
+    pub restart: Comeback,
+}
+
+/// An agent the launcher restarted.
+#[derive(Clone, Debug, Serialize)]
+pub struct Restart {
+    pub robot: u32,
+    /// When it was started again (s since launch).
+    pub after_s: f64,
+    /// How its predecessor ended.
+    pub status: String,
+}
+
+/// A launch of a run through the swarm runtime.
+#[derive(Clone, Debug)]
+pub struct Launcher {
+    spec: RunSpec,
+    swarm: SwarmSpec,
+    run: Option<String>,
+    exe: Option<PathBuf>,
+    restart: RestartPolicy,
+    kills: Vec<KillAt>,
+    cancel: Cancel,
+}
+
+impl Launcher {
+    pub fn new(spec: RunSpec, swarm: SwarmSpec) -> Self {
+        Launcher {
+            spec,
+            swarm,
+            run: None,
+            exe: None,
+            restart: RestartPolicy::default(),
+            kills: Vec::new(),
+            cancel: Cancel::new(),
+        }
+    }
+
+    /// The run id (default: a fresh one).
+    pub fn run_id(mut self, run: impl Into<String>) -> Self {
+        self.run = Some(run.into());
+        self
+    }
+
+    /// The binary to start as world and agents (default: this process's own). It must call
+    /// [`crate::node::serve_if_node`] first thing in `main`.
+    pub fn exe(mut self, path: impl Into<PathBuf>) -> Self {
+        self.exe = Some(path.into());
+        self
+    }
+
+    pub fn restart_policy(mut self, p: RestartPolicy) -> Self {
+        self.restart = p;
+        self
+    }
+
+    /// Crash `robot`'s agent on purpose at `step` (it comes back by the restart policy).
+    pub fn kill(mut self, robot: u32, step: u64) -> Self {
+        self.kills.push(KillAt {
+            robot,
+            step,
+            restart: Comeback::AsAnyDeadAgent,
+        });
+        self
+    }
+
+    /// End the run at its next step boundary (with its report) once `cancel` is cancelled.
+    pub fn cancel(mut self, cancel: Cancel) -> Self {
+        self.cancel = cancel;
+        self
+    }
+
+    /// Run it and return the world's report, with the restarts.
+    pub fn run(&self) -> Result<RunReport> {
+        self.swarm.check()?;
+        let run = self.spec.resolve()?;
+        check_policy(&run)?;
+        if let Some(p) = &self.swarm.record {
+            // Fail here, in one line, rather than in the world process after the agents started.
+            std::fs::File::create(p).map_err(Error::io(format!(
+                "--record {}: cannot create",
+                p.display()
+            )))?;
+        }
+        if let Some(bad) = self.kills.iter().find(|k| k.robot as usize >= run.robots()) {
+            fail!(
+                "--kill-agents: robot {} does not exist (the run has {} robots)",
+                bad.robot,
+                run.robots()
+            );
+        }
+        // The scenario's [[faults.kill]] entries, in frame steps of this mode.
+        let mut kills = self.kills.clone();
+        let frame_dt = match self.swarm.mode {
+            Mode::Lockstep => run.scenario.params.physics.dt as f64,
+            Mode::Realtime => 1.0 / self.swarm.rate_hz,
+        };
+        kills.extend(run.scenario.faults.kill.iter().map(|k| KillAt {
+            robot: k.robot,
+            step: (k.at_s as f64 / frame_dt).round() as u64,
+            restart: match k.restart_after_s {
+                Some(d) => Comeback::After(Duration::from_secs_f64(d as f64)),
+                None => Comeback::Never,
+            },
+        }));
+        if self.swarm.transport == TransportKind::Threads {
+            if !kills.is_empty() {
+                fail!(
+                    "--transport threads cannot kill agents (--kill-agents, [[faults.kill]]): they are threads \
+                     of this process; use --transport iceoryx2 or uds"
+                );
+            }
+            return self.run_threads(&run);
+        }
+        let (out, restarts) = self.processes(&run, None, &kills)?;
+        let mut r: RunReport = serde_json::from_str(out.trim()).map_err(|source| Error::Json {
+            context: format!("unreadable world report: {}", out.trim()),
+            source,
+        })?;
+        r.restarts = Some(serde_json::to_value(&restarts).expect("plain values"));
+        Ok(r)
+    }
+
+    /// The latency floor: `rounds` bare fan-out/fan-in rounds between the same processes,
+    /// as the world prints them (JSON).
+    pub fn floor(&self, rounds: u64) -> Result<String> {
+        self.swarm.check()?;
+        if self.swarm.transport == TransportKind::Threads {
+            return Err(Error::setting(
+                Setting::Floor,
+                "measures processes: use --transport iceoryx2 or uds",
+            ));
+        }
+        let run = self.spec.resolve()?;
+        Ok(self.processes(&run, Some(rounds), &[])?.0)
+    }
+
+    /// Start the world and one agent process per robot, supervise them to the end, clean
+    /// up the run, and return what the world printed.
+    fn processes(
+        &self,
+        run: &Resolved,
+        floor: Option<u64>,
+        kills: &[KillAt],
+    ) -> Result<(String, Vec<Restart>)> {
+        check_transport_built(self.swarm.transport)?;
+        let id = self.run.clone().unwrap_or_else(runs::fresh_run_id);
+        check_run_id(&id)?;
+        supervise::raise_fd_limit();
+        let n = run.robots();
+        if self.swarm.transport == TransportKind::Iceoryx2 && n > ipc::MAX_AGENTS {
+            fail!(
+                "--robots: {n} robots exceed the iceoryx2 transport's limit of {} agents",
+                ipc::MAX_AGENTS
+            );
+        }
+        let stale = runs::cleanup_stale_runs();
+        if !stale.is_empty() {
+            tracing::info!(runs = ?stale, "removed the shared memory and sockets of dead runs");
+        }
+        let _files = runs::RunFiles(id.clone());
+        let exe = match &self.exe {
+            Some(p) => p.clone(),
+            None => std::env::current_exe()
+                .map_err(Error::io("cannot find the executable to start nodes with"))?,
+        };
+        // Zenoh: the world listens on loopback, the agents connect to it.
+        let zenoh_at = match self.swarm.transport {
+            TransportKind::Zenoh => Some(free_loopback_endpoint()?),
+            _ => None,
+        };
+        let mut swarm = self.swarm.clone();
+        if let Some(p) = &swarm.record {
+            swarm.record = Some(std::path::absolute(p).unwrap_or(p.clone()));
+        }
+        let command = |role: Role, stdout: Stdio| {
+            let node = NodeSpec {
+                spec: self.spec.clone(),
+                swarm: swarm.clone(),
+                role,
+            };
+            let mut c = Command::new(&exe);
+            c.args(node.args()).stdout(stdout).stdin(Stdio::null());
+            c
+        };
+        let mut agent_swarm = swarm.clone();
+        agent_swarm.record = None;
+        let agent = |i: u32, first: bool| {
+            let node = NodeSpec {
+                spec: self.spec.clone(),
+                swarm: agent_swarm.clone(),
+                role: Role::Agent(AgentNode {
+                    run: id.clone(),
+                    id: i,
+                    frame_timeout: 30.0,
+                    connect: zenoh_at.clone(),
+                    floor: floor.is_some(),
+                    fault_exit_at_step: kills
+                        .iter()
+                        .find(|k| first && k.robot == i)
+                        .map(|k| k.step),
+                }),
+            };
+            let mut c = Command::new(&exe);
+            c.args(node.args())
+                .stdout(Stdio::null())
+                .stdin(Stdio::null());
+            c
+        };
+        let mut sup: Supervisor<ChildId> = Supervisor::default();
+        let world = command(
+            Role::World(WorldNode {
+                run: id.clone(),
+                startup_timeout: 30.0,
+                listen: zenoh_at.clone(),
+                floor,
+            }),
+            Stdio::piped(),
+        );
+        let world_stdout = sup
+            .spawn(ChildId::World, world)
+            .map_err(Error::Runtime)?
+            .stdout
+            .take()
+            .expect("piped");
+        let reader = std::thread::spawn(move || {
+            let mut s = String::new();
+            std::io::Read::read_to_string(&mut { world_stdout }, &mut s).map(|_| s)
+        });
+        for i in 0..n as u32 {
+            sup.spawn(ChildId::Agent(i), agent(i, true))
+                .map_err(Error::Runtime)?;
+        }
+        tracing::info!(run = %id, robots = n, transport = %self.swarm.transport, "launched");
+        let started = Instant::now();
+        // Dead agents wait here for their restart time.
+        let mut due: Vec<(Instant, u32, String)> = Vec::new();
+        let policy = self.restart;
+        let mut restarts_left = vec![
+            if floor.is_some() {
+                0
+            } else {
+                policy.max_restarts
+            };
+            n
+        ];
+        let mut backoff = vec![policy.backoff; n];
+        let mut planned_done = vec![false; kills.len()];
+        let mut restarts = Vec::new();
+        // On cancel the world is asked to stop at its next step boundary; it then sends the
+        // agents away and prints its report. If it does not, it is killed.
+        let mut stopping: Option<Instant> = None;
+        let grace = Duration::from_secs_f64(self.swarm.agent_timeout + 5.0);
+        let world_status = loop {
+            if self.cancel.is_cancelled() && stopping.is_none() {
+                tracing::warn!("interrupted: asking the world to stop at the next step");
+                sup.terminate(&ChildId::World);
+                stopping = Some(Instant::now());
+                due.clear();
+            }
+            if stopping.is_some_and(|t| t.elapsed() > grace) {
+                sup.kill_all();
+                return Err(Error::Interrupted(format!(
+                    "the world did not stop within {:.0} s; run {id} killed, {} processes reaped",
+                    grace.as_secs_f64(),
+                    n + 1
+                )));
+            }
+            let now = Instant::now();
+            if let Some(k) = due.iter().position(|(t, _, _)| *t <= now) {
+                let (_, i, status) = due.swap_remove(k);
+                tracing::warn!(robot = i, "restarting agent");
+                sup.spawn(ChildId::Agent(i), agent(i, false))
+                    .map_err(Error::Runtime)?;
+                restarts.push(Restart {
+                    robot: i,
+                    after_s: started.elapsed().as_secs_f64(),
+                    status,
+                });
+            }
+            match sup.poll_exited().map_err(Error::Runtime)? {
+                Some((ChildId::World, status)) => break status,
+                // An agent that dies is the world's to handle (it marks the robot failed,
+                // brakes it and goes on); the launcher restarts it by the policy.
+                Some((ChildId::Agent(i), status)) if !status.success() => {
+                    tracing::warn!(robot = i, %status, "agent exited");
+                    let iu = i as usize;
+                    // A scenario kill says when (or whether) its agent comes back, once.
+                    let planned = kills
+                        .iter()
+                        .position(|k| k.robot == i && k.restart != Comeback::AsAnyDeadAgent)
+                        .filter(|&k| !std::mem::replace(&mut planned_done[k], true))
+                        .map_or(Comeback::AsAnyDeadAgent, |k| kills[k].restart);
+                    match planned {
+                        Comeback::After(after) if stopping.is_none() => {
+                            due.push((Instant::now() + after, i, status.to_string()));
+                        }
+                        Comeback::AsAnyDeadAgent if restarts_left[iu] > 0 && stopping.is_none() => {
+                            restarts_left[iu] -= 1;
+                            due.push((Instant::now() + backoff[iu], i, status.to_string()));
+                            backoff[iu] = (backoff[iu] * 2).min(policy.max_backoff);
+                        }
+                        _ => {}
+                    }
+                }
+                Some(_) => {}
+                None => std::thread::sleep(Duration::from_millis(2)),
+            }
+        };
+        // The agents leave on the world's shutdown frame; give them a moment, then reap.
+        sup.finish(Duration::from_secs(2));
+        let out = reader
+            .join()
+            .map_err(|_| Error::Other("world output reader panicked".into()))?
+            .map_err(Error::io("cannot read the world's report"))?;
+        if !world_status.success() {
+            fail!(
+                "the world process failed ({world_status}) after {:.1} s",
+                started.elapsed().as_secs_f64()
+            );
+        }
+        Ok((out, restarts))
+    }
+
+    /// All nodes as threads of this process.
+    fn run_threads(&self, run: &Resolved) -> Result<RunReport> {
+        let mut world = run.scenario.build(run.seed)?;
+        let n = world.len();
+        let (mut wport, agents) = TransportConfig::open_threads(n);
+        let startup = Duration::from_secs(30);
+        let handles: Vec<_> = agents
+            .into_iter()
+            .enumerate()
+            .map(|(i, mut port)| {
+                let o = agent_options(run, &self.swarm, i as u32, startup);
+                std::thread::Builder::new()
+                    .name(format!("agent-{i}"))
+                    .spawn(move || -> Result<()> {
+                        run_agent(&mut port, &o?).map_err(Error::Runtime)?;
+                        Ok(())
+                    })
+                    .map_err(Error::io(format!("cannot start agent thread {i}")))
+            })
+            .collect::<Result<_>>()?;
+        let mut none = |_, _| {};
+        let r = match self.swarm.mode {
+            Mode::Realtime => world_realtime(
+                run,
+                &self.swarm,
+                &mut wport,
+                startup,
+                &self.cancel,
+                &mut none,
+            ),
+            Mode::Lockstep => world_lockstep(
+                run,
+                &self.swarm,
+                &mut world,
+                &mut wport,
+                startup,
+                &self.cancel,
+                &mut none,
+            ),
+        };
+        drop(wport);
+        for (i, h) in handles.into_iter().enumerate() {
+            h.join()
+                .map_err(|_| Error::Other(format!("agent thread {i} panicked")))?
+                .map_err(|e| e.context(format!("agent {i}")))?;
+        }
+        r
+    }
+}
+
+/// A loopback endpoint with a port that was free a moment ago (the world of a zenoh launch).
+fn free_loopback_endpoint() -> Result<String> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0")
+        .map_err(Error::io("cannot find a free TCP port"))?;
+    let port = l
+        .local_addr()
+        .map_err(Error::io("cannot find a free TCP port"))?
+        .port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}

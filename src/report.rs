@@ -1,0 +1,93 @@
+//! What a run reports, in-process or through the swarm runtime (the object `--json` prints).
+
+use crate::spec::Resolved;
+use murmur_world::World;
+use serde::{Deserialize, Serialize};
+use std::time::Duration;
+
+/// The result of a run, in-process or through the swarm runtime.
+#[derive(Serialize, Deserialize, Debug, Clone)]
+pub struct RunReport {
+    pub scenario: String,
+    pub robots: usize,
+    pub obstacles: usize,
+    pub steps: u64,
+    pub seed: u64,
+    pub policy: String,
+    pub success_rate: f64,
+    pub order: f64,
+    pub tracking: f64,
+    pub final_order: f64,
+    pub final_tracking: f64,
+    pub collisions: u64,
+    #[serde(default)]
+    pub obstacle_collisions: u64,
+    #[serde(default)]
+    pub robot_collisions: u64,
+    pub min_distance: Option<f64>,
+    pub clusters: usize,
+    pub control_effort: f64,
+    pub trajectory_hash: String,
+    /// In-process runs: mean decision time per robot.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub decide_us_per_robot: Option<f64>,
+    pub wall_s: f64,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub transport: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub mode: Option<String>,
+    /// Swarm runs: time until every agent was connected.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub startup_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub latency_us: Option<serde_json::Value>,
+    /// Swarm runs: robots whose agent stopped answering (`[{"robot":..,"step":..}]`).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub failed_robots: Option<serde_json::Value>,
+    /// Real-time runs: tick jitter, deadline misses, command age, failsafe braking.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub realtime: Option<serde_json::Value>,
+    /// Swarm runs ended early by SIGINT/SIGTERM (at a step boundary).
+    #[serde(skip_serializing_if = "std::ops::Not::not", default)]
+    pub interrupted: bool,
+    /// `launch`: agents restarted after they died (`[{"robot":..,"after_s":..,"status":..}]`).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub restarts: Option<serde_json::Value>,
+}
+
+impl RunReport {
+    /// The metrics part, from a finished world.
+    pub fn from_world(run: &Resolved, w: &World, wall: Duration) -> Self {
+        let m = w.metrics();
+        RunReport {
+            scenario: run.scenario.name.clone(),
+            robots: m.robots,
+            obstacles: w.scene().obstacles.len(),
+            steps: m.steps,
+            seed: run.seed,
+            policy: run.policy.clone(),
+            success_rate: m.success_rate,
+            order: m.order,
+            tracking: m.tracking,
+            final_order: m.final_order,
+            final_tracking: m.final_tracking,
+            collisions: m.collisions,
+            obstacle_collisions: m.obstacle_collisions,
+            robot_collisions: m.robot_collisions,
+            min_distance: m.min_distance,
+            clusters: m.clusters,
+            control_effort: m.control_effort,
+            trajectory_hash: w.trajectory_hash().hex(),
+            decide_us_per_robot: None,
+            wall_s: wall.as_secs_f64(),
+            transport: None,
+            mode: None,
+            startup_s: None,
+            latency_us: None,
+            realtime: None,
+            failed_robots: None,
+            interrupted: false,
+            restarts: None,
+        }
+    }
+}
