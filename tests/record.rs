@@ -353,6 +353,40 @@ fn a_sound_recording_with_an_out_of_range_flock_id_is_refused_in_one_line() {
 }
 
 #[test]
+fn a_recording_replays_after_its_scenario_file_changed_from_another_directory() {
+    let s = Scratch::new("moved");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenarios/paper-grid.toml"
+    ))
+    .unwrap();
+    std::fs::write(s.dir.join("mine.toml"), &text).unwrap();
+    let f = s.file("mine.mcap");
+    // Recorded with a scenario path relative to the scratch directory …
+    let out = Command::new(env!("CARGO_BIN_EXE_murmur"))
+        .args(with(
+            &["run", "--json", "--record", &f, "--scenario", "mine.toml"],
+            &SMALL,
+        ))
+        .current_dir(&s.dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // … then the file is edited, and the recording is verified from elsewhere.
+    let edited = text.replacen("speed_max = 0.0", "speed_max = 0.3", 1);
+    assert_ne!(edited, text);
+    std::fs::write(s.dir.join("mine.toml"), edited).unwrap();
+    let v = verified(&f);
+    assert_eq!(v["steps_checked"], 40, "{v}");
+    std::fs::remove_file(s.dir.join("mine.toml")).unwrap();
+    verified(&f);
+}
+
+#[test]
 fn render_draws_a_recording_as_png_and_svg() {
     let s = Scratch::new("render");
     let f = s.file("r.mcap");

@@ -71,8 +71,17 @@ fn lockstep_is_bit_identical_to_the_in_process_run_on_every_transport() {
     }
 }
 
+/// A scenario file, removed when dropped (also when the test fails).
+struct TempFile(std::path::PathBuf);
+
+impl Drop for TempFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
 /// paper-grid with robot 2's agent killed at t = 3.96 s (step 40) for good.
-fn kill_scenario(tag: &str) -> std::path::PathBuf {
+fn kill_scenario(tag: &str) -> TempFile {
     let good = std::fs::read_to_string(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/scenarios/paper-grid.toml"
@@ -84,7 +93,7 @@ fn kill_scenario(tag: &str) -> std::path::PathBuf {
         format!("{good}\n[[faults.kill]]\nrobot = 2\nat_s = 3.96\n"),
     )
     .unwrap();
-    path
+    TempFile(path)
 }
 
 #[test]
@@ -92,7 +101,7 @@ fn a_killed_agent_in_lockstep_gives_the_in_process_trajectory() {
     // A killed robot publishes no distribution; its neighbours take uniform in the
     // simulator and in the agent processes alike (the one rule of `Decider`).
     let path = kill_scenario("kill-det");
-    let p = path.to_str().unwrap();
+    let p = path.0.to_str().unwrap();
     let mut args = vec!["run", "--json", "--scenario", p];
     args.extend(SCENARIO);
     let reference = hash_of(&murmur(&args));
@@ -119,13 +128,12 @@ fn a_killed_agent_in_lockstep_gives_the_in_process_trajectory() {
         );
         assert_left_nothing(&run, transport);
     }
-    std::fs::remove_file(&path).ok();
 }
 
 #[test]
 fn threads_refuse_agent_kills_they_cannot_carry_out() {
     let path = kill_scenario("kill-threads");
-    let p = path.to_str().unwrap();
+    let p = path.0.to_str().unwrap();
     let needle = "--transport threads cannot kill agents";
     let small = ["--robots", "4", "--steps", "10"];
     let mut flags = vec!["launch", "--transport", "threads", "--kill-agents", "1"];
@@ -134,7 +142,6 @@ fn threads_refuse_agent_kills_they_cannot_carry_out() {
     let mut scenario = vec!["launch", "--transport", "threads", "--scenario", p];
     scenario.extend(small);
     common::fails_with(&scenario, needle);
-    std::fs::remove_file(&path).ok();
 }
 
 #[test]

@@ -18,9 +18,9 @@ pub use cfdc::Cfdc;
 pub use dmpc::Dmpc;
 pub use hpfc::Hpfc;
 pub use olfati_saber::OlfatiSaber;
-pub use policy::{
-    decide, make, policy_rng, Decision, Policy, PolicyRng, RuleBased, DEFAULT_POLICY, POLICY_NAMES,
-};
+pub use policy::{decide, policy_rng, Decision, Policy, PolicyRng, RuleBased};
+mod registry;
+pub use registry::{make, DEFAULT_POLICY, POLICY_NAMES};
 pub use vasarhelyi::Vasarhelyi;
 pub mod rollout;
 pub use rollout::Rollout;

@@ -1,12 +1,7 @@
-use crate::learned::{ActionSelection, LearnedPolicy};
-use crate::nn::{load_actor_bytes, ActorInference};
 use murmur_world::action::{self, ActionDist};
-use murmur_world::{Observation, Vec2, WorldParams};
+use murmur_world::{Observation, Vec2};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::collections::HashMap;
-use std::path::Path;
-use std::sync::{Arc, Mutex, OnceLock};
 
 /// The random stream of one robot's policy.
 pub type PolicyRng = ChaCha8Rng;
@@ -98,74 +93,4 @@ pub fn decide(
         d.dist = action::uniform();
     }
     d
-}
-
-/// Names accepted by [`make`] (besides a path to a `.safetensors` weights file).
-pub const POLICY_NAMES: [&str; 7] = [
-    "olfati-saber",
-    "vasarhelyi",
-    "cfdc",
-    "hpfc",
-    "dmpc",
-    "ppo-aa",
-    "ppo",
-];
-
-/// The policy `run` and `launch` use without `--policy`.
-pub const DEFAULT_POLICY: &str = "ppo-aa";
-
-/// Learned weights shipped in the repository (`policies/weights/`), embedded in the binary.
-const SHIPPED: [(&str, &[u8]); 2] = [
-    ("ppo-aa", include_bytes!("../weights/ppo-aa.safetensors")),
-    // The ablation: the same network without the action-attention keys.
-    ("ppo", include_bytes!("../weights/ppo.safetensors")),
-];
-
-/// Weights are parsed once per process and shared by every robot's policy.
-fn shared_weights(
-    key: &str,
-    load: impl FnOnce() -> Result<Arc<ActorInference>, String>,
-) -> Result<Arc<ActorInference>, String> {
-    static CACHE: OnceLock<Mutex<HashMap<String, Arc<ActorInference>>>> = OnceLock::new();
-    let mut cache = CACHE
-        .get_or_init(Default::default)
-        .lock()
-        .unwrap_or_else(|p| p.into_inner());
-    if let Some(w) = cache.get(key) {
-        return Ok(w.clone());
-    }
-    let w = load()?;
-    cache.insert(key.to_string(), w.clone());
-    Ok(w)
-}
-
-/// Build one robot's policy by name. A learned policy (`ppo-aa`, `ppo`, or a path to a weights
-/// file) picks its most probable action (deterministic evaluation).
-pub fn make(name: &str, params: &WorldParams) -> Result<Box<dyn Policy>, String> {
-    let learned = |w: Arc<ActorInference>| -> Result<Box<dyn Policy>, String> {
-        Ok(Box::new(LearnedPolicy::new(w, ActionSelection::Greedy)))
-    };
-    match name {
-        "olfati-saber" => Ok(Box::new(crate::OlfatiSaber::new(params))),
-        "vasarhelyi" => Ok(Box::new(crate::Vasarhelyi::new(params))),
-        "cfdc" => Ok(Box::new(crate::Cfdc::new(params))),
-        "hpfc" => Ok(Box::new(crate::Hpfc::new(params))),
-        "dmpc" => Ok(Box::new(crate::Dmpc::new(params))),
-        path if path.ends_with(".safetensors") => learned(shared_weights(path, || {
-            LearnedPolicy::load_shared(Path::new(path))
-        })?),
-        other => match SHIPPED.iter().find(|(n, _)| *n == other) {
-            Some((n, bytes)) => learned(shared_weights(n, || {
-                let l = load_actor_bytes(
-                    Path::new(&format!("policies/weights/{n}.safetensors")),
-                    bytes,
-                )?;
-                Ok(Arc::new(ActorInference::new(&l.net, &l.params, l.scales)))
-            })?),
-            None => Err(format!(
-                "unknown policy `{other}` (known: {}, or a path to a .safetensors weights file)",
-                POLICY_NAMES.join(", ")
-            )),
-        },
-    }
 }

@@ -13,7 +13,8 @@
 //! A lost control cycle (a seeded fault) is not a decision: the robot holds its last command
 //! and republishes its last distribution ([`Decider::hold`]).
 
-use crate::policy::{decide, make, policy_rng, Decision, Policy, PolicyRng};
+use crate::policy::{decide, Decision, Policy, PolicyRng};
+use crate::registry::make;
 use murmur_world::action::{self, ActionDist};
 use murmur_world::{Observation, Vec2, WorldParams};
 use std::convert::Infallible;
@@ -34,7 +35,7 @@ impl Decider {
     pub fn new(policy: &str, params: &WorldParams, seed: u64, id: u32) -> Result<Self, String> {
         Ok(Self::with_policy(
             make(policy, params)?,
-            policy_rng(seed, id),
+            crate::policy::policy_rng(seed, id),
             params.physics.a_max,
         ))
     }
@@ -98,6 +99,7 @@ impl Decider {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::policy_rng;
     use murmur_world::observation::Neighbor;
     use std::sync::{Arc, Mutex};
 

@@ -7,55 +7,16 @@
 
 use super::plot::{self, BarPanel, Curve, Line, LinePanel};
 use super::run::progress_bar;
+use super::EvalArgs;
 use anyhow::{bail, Context, Result};
-use clap::Args;
 use murmur::eval::{
     calibrate, csv_row, parse_policy_list, run_episodes, summarize, weights_label, CellSummary,
     EvalSummary, Stat, Suite, EPISODES_HEADER,
 };
 use murmur::RunSpec;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
-
-#[derive(Args, Debug)]
-pub struct EvalArgs {
-    /// paper (robots {10,30,50} × obstacles {10,30,50} on paper-grid), crossing (two flocks
-    /// of 100), course (the real-world course), ablation (paper grid, learned policies, and
-    /// learning curves from --curves), faults (paper-grid 30×30 against lost cycles and
-    /// added latency), encounter (2–4 flocks of random sizes, headings and speeds meet; a new
-    /// layout per seed).
-    #[arg(long, default_value = "paper")]
-    pub suite: String,
-    /// Seeds per cell (default 10 for paper and ablation, 5 for faults, 3 for crossing and
-    /// course, 20 for encounter, 2 with --quick).
-    #[arg(long)]
-    pub seeds: Option<u64>,
-    /// The first episode seed; a cell runs seeds first..first+K. Training uses the `train`
-    /// scenario, so these episodes are never ones it saw.
-    #[arg(long, default_value_t = 1000)]
-    pub first_seed: u64,
-    /// Comma-separated policies: names, paths to .safetensors weights, or LABEL=PATH
-    /// (e.g. mine=runs/x/policy.safetensors). Default: every built-in policy (ablation: ppo-aa
-    /// and ppo).
-    #[arg(long)]
-    pub policies: Option<String>,
-    /// Episode length in control steps (default: the scenario's; 60 with --quick).
-    #[arg(long)]
-    pub steps: Option<u64>,
-    /// Output directory.
-    #[arg(long, default_value = "eval-out")]
-    pub out: PathBuf,
-    /// Print the summary as one JSON object on stdout.
-    #[arg(long)]
-    pub json: bool,
-    /// CI-sized: 60 steps and 2 seeds unless --steps/--seeds say otherwise.
-    #[arg(long)]
-    pub quick: bool,
-    /// Ablation: training curves (curve.csv from murmur train), comma-separated, plotted in curves.png.
-    #[arg(long)]
-    pub curves: Option<String>,
-}
 
 pub fn run(args: EvalArgs) -> Result<()> {
     let suite = Suite::parse(&args.suite)?;

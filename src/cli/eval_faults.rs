@@ -4,9 +4,9 @@
 //! the faults are the seeded model of `murmur_world::faults`, the same one lock-step agents
 //! apply.
 
-use super::eval::EvalArgs;
 use super::plot::{self, Line, LinePanel};
 use super::run::progress_bar;
+use super::EvalArgs;
 use anyhow::{bail, Context, Result};
 use murmur::eval::{
     parse_policy_list, run_episodes, Fault, FaultsSummary, Point, DROPS, FAULTS_HEADER,
