@@ -24,15 +24,6 @@ use murmur_world::{FaultySensing, Observation, Scenario, World};
 use serde::Serialize;
 use std::path::Path;
 
-impl From<crate::swarm::Mode> for RunMode {
-    fn from(m: crate::swarm::Mode) -> Self {
-        match m {
-            crate::swarm::Mode::Lockstep => RunMode::Lockstep,
-            crate::swarm::Mode::Realtime => RunMode::Realtime,
-        }
-    }
-}
-
 /// Open a recording of `run` on `world` (before its first step).
 pub fn create(
     path: &Path,

@@ -29,6 +29,15 @@ pub enum Mode {
     Realtime,
 }
 
+impl From<Mode> for recording::RunMode {
+    fn from(m: Mode) -> Self {
+        match m {
+            Mode::Lockstep => recording::RunMode::Lockstep,
+            Mode::Realtime => recording::RunMode::Realtime,
+        }
+    }
+}
+
 impl Mode {
     pub fn name(self) -> &'static str {
         match self {
