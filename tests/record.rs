@@ -41,8 +41,7 @@ impl Drop for Scratch {
             let _ = c.kill();
             let _ = c.wait();
         }
-        murmur_runtime::transport::ipc::cleanup(&self.run);
-        murmur_runtime::transport::uds::cleanup(&self.run);
+        murmur_runtime::runs::cleanup(&self.run);
         let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
@@ -316,6 +315,75 @@ fn a_decision_that_differs_from_the_re_run_fails_verify_naming_robot_and_step() 
             && err.contains("acceleration"),
         "{err}"
     );
+}
+
+#[test]
+fn a_sound_recording_with_an_out_of_range_flock_id_is_refused_in_one_line() {
+    let s = Scratch::new("flock");
+    let good = s.file("good.mcap");
+    json(&with(&["run", "--json", "--record", &good], &SMALL));
+    // Copied through the runtime's own writer with robot 1 in flock 7 at step 5: every CRC
+    // is right, the frame is not.
+    let bad = s.file("flock.mcap");
+    let mut r = RecordingReader::open(Path::new(&good)).unwrap();
+    let mut w = Recorder::create(Path::new(&bad), r.meta()).unwrap();
+    while let Some(step) = r.next_step() {
+        let view = step.view();
+        let mut flock = view.flock.to_vec();
+        if step.header.step == 5 {
+            flock[1] = 7;
+        }
+        w.frame(
+            &step.header,
+            &murmur_world::StateView {
+                flock: &flock,
+                ..view
+            },
+        );
+        for c in &step.commands {
+            w.command(&c.msg, c.log_time);
+        }
+        for d in &step.dists {
+            w.dist(&d.msg, d.log_time);
+        }
+        w.end_step().unwrap();
+    }
+    w.finish().unwrap();
+    fails_with(&["replay", &bad, "--verify"], "robot 1 has flock id 7");
+}
+
+#[test]
+fn a_recording_replays_after_its_scenario_file_changed_from_another_directory() {
+    let s = Scratch::new("moved");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenarios/paper-grid.toml"
+    ))
+    .unwrap();
+    std::fs::write(s.dir.join("mine.toml"), &text).unwrap();
+    let f = s.file("mine.mcap");
+    // Recorded with a scenario path relative to the scratch directory …
+    let out = Command::new(env!("CARGO_BIN_EXE_murmur"))
+        .args(with(
+            &["run", "--json", "--record", &f, "--scenario", "mine.toml"],
+            &SMALL,
+        ))
+        .current_dir(&s.dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // … then the file is edited, and the recording is verified from elsewhere.
+    let edited = text.replacen("speed_max = 0.0", "speed_max = 0.3", 1);
+    assert_ne!(edited, text);
+    std::fs::write(s.dir.join("mine.toml"), edited).unwrap();
+    let v = verified(&f);
+    assert_eq!(v["steps_checked"], 40, "{v}");
+    std::fs::remove_file(s.dir.join("mine.toml")).unwrap();
+    verified(&f);
 }
 
 #[test]
