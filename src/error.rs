@@ -89,6 +89,9 @@ pub enum Error {
     /// The swarm runtime failed (a transport, the world or an agent node).
     #[error("{0}")]
     Runtime(String),
+    /// The run id is another live run's (or its claim could not be taken).
+    #[error(transparent)]
+    Claim(#[from] murmur_runtime::runs::ClaimError),
     /// A recording could not be written or read.
     #[error("{0}")]
     Recording(String),

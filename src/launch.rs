@@ -230,6 +230,10 @@ impl Launcher {
         check_transport_built(self.swarm.transport)?;
         let id = self.run.clone().unwrap_or_else(runs::fresh_run_id);
         check_run_id(&id)?;
+        // Own the id before touching anything of it: a second launch of a live run's id ends
+        // here, and what a dead owner left is ours to clear.
+        let claim = runs::claim(&id)?;
+        runs::take_over(&id, &claim, Duration::from_secs(3));
         supervise::raise_fd_limit();
         let n = run.robots();
         if self.swarm.transport == TransportKind::Iceoryx2 && n > ipc::MAX_AGENTS {

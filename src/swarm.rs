@@ -209,7 +209,7 @@ pub fn check_transport_built(t: TransportKind) -> Result<()> {
 /// `run` as a run id, or the setting's error.
 pub fn check_run_id(run: &str) -> Result<()> {
     if !runs::valid_run_id(run) {
-        fail!("--run `{run}`: use 1 to 64 letters, digits or '-'");
+        fail!("--run `{run}`: use 1 to 64 letters, digits or '-', starting with a letter or digit");
     }
     Ok(())
 }

@@ -251,6 +251,17 @@ fn launch_rejects_what_the_runtime_cannot_hold() {
     let out = murmur(&["launch", "--run", "bad/id"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--run `bad/id`"));
+    // A leading '-' would read as a flag in the children's arguments.
+    for id in ["--run=-x", "--run=-"] {
+        let out = murmur(&["launch", id]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{id}");
+        assert!(
+            err.contains("starting with a letter or digit"),
+            "{id}: {err}"
+        );
+        assert_eq!(err.trim_end().lines().count(), 1, "{id}: {err}");
+    }
 }
 
 fn realtime(run: &str, extra: &[&str]) -> serde_json::Value {
@@ -814,4 +825,91 @@ target = { kind = "line", start = [1.2, 0.1], velocity = [-0.3, 0.0] }
         assert_eq!(hash_of(&murmur(&args)), reference, "{transport}");
         assert_left_nothing(&run, transport);
     }
+}
+
+/// A launch of `flags` under `run` in the background, its output captured.
+fn spawn_launch(run: &str, flags: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_murmur"))
+        .args(["launch", "--json", "--run", run])
+        .args(flags)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("murmur starts")
+}
+
+/// Wait until `run` has shared-memory files (its world and agents are up).
+fn wait_for_files(run: &str) {
+    let start = Instant::now();
+    while files_of(run).iter().all(|f| f.contains("murmur-claim-")) {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "{run} never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn a_live_runs_id_is_refused_at_once_and_the_live_run_is_untouched() {
+    let run = run_id("claim");
+    let _guard = Guard(run.clone());
+    let flags = [
+        "--robots",
+        "8",
+        "--obstacles",
+        "8",
+        "--steps",
+        "40000",
+        "--seed",
+        "4",
+        "--policy",
+        "olfati-saber",
+    ];
+    let mut args = vec!["run", "--json"];
+    args.extend(flags);
+    let reference = hash_of(&murmur(&args));
+    let first = spawn_launch(&run, &flags);
+    wait_for_files(&run);
+    let t = Instant::now();
+    let second = murmur(&[
+        "launch", "--json", "--run", &run, "--robots", "8", "--steps", "300",
+    ]);
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success(), "the second launch ran: {err}");
+    assert!(err.contains("is in use by a live run (pid"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "refused after {:?}",
+        t.elapsed()
+    );
+    // The first run went on untouched: the in-process trajectory, every robot alive.
+    let out = first.wait_with_output().unwrap();
+    assert_eq!(hash_of(&out), reference);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["success_rate"], 1.0, "{v}");
+    assert_left_nothing(&run, "claim");
+}
+
+#[test]
+fn an_id_whose_launch_was_killed_can_be_launched_again_at_once() {
+    let run = run_id("relaunch");
+    let _guard = Guard(run.clone());
+    let mut args = vec!["run", "--json"];
+    args.extend(SCENARIO);
+    let reference = hash_of(&murmur(&args));
+    for round in 0..2 {
+        let mut killed = spawn_launch(&run, &["--robots", "8", "--steps", "1000000"]);
+        wait_for_files(&run);
+        // Well into the run: every agent has its ports open.
+        std::thread::sleep(Duration::from_millis(800));
+        killed.kill().unwrap();
+        killed.wait().unwrap();
+        let mut args = vec!["launch", "--json", "--run", &run];
+        args.extend(SCENARIO);
+        assert_eq!(hash_of(&murmur(&args)), reference, "round {round}");
+    }
+    assert_left_nothing(&run, "relaunch");
 }

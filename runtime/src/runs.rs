@@ -7,10 +7,15 @@ use std::path::PathBuf;
 
 type Svc = ipc::Service;
 
-/// Is `run` a usable run id (1 to 64 letters, digits or '-')? Its files are named after it.
+/// Is `run` a usable run id (1 to 64 letters, digits or '-', starting with a letter or a
+/// digit)? Its files are named after it, and it is handed to child processes as an argument,
+/// where a leading '-' would read as a flag.
 pub fn valid_run_id(run: &str) -> bool {
-    !run.is_empty()
-        && run.len() <= 64
+    run.len() <= 64
+        && run
+            .bytes()
+            .next()
+            .is_some_and(|b| b.is_ascii_alphanumeric())
         && run.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
 }
 
@@ -20,6 +25,105 @@ pub fn fresh_run_id() -> String {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos());
     format!("{:x}-{:x}", std::process::id(), (t as u64) & 0xff_ffff_ffff)
+}
+
+/// A run id owned by this process while the claim lives: an exclusive `flock(2)` on
+/// `/dev/shm/murmur-claim-<run>` (outside the run's prefix, so cleaning the run's files never
+/// removes it). The kernel drops the lock when the process dies, however it dies, so a
+/// SIGKILLed run never blocks its id, and a second claim of a live run's id fails at once —
+/// before it has touched anything of that run. Dropping the claim removes the file.
+#[derive(Debug)]
+pub struct RunClaim {
+    _file: std::fs::File,
+    path: PathBuf,
+}
+
+/// Why a run id could not be claimed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClaimError {
+    #[error("run id `{run}` is in use by a live run{}", owner.map_or(String::new(), |p| format!(" (pid {p})")))]
+    InUse { run: String, owner: Option<u32> },
+    #[error("run id `{run}`: cannot claim `{}`: {source}", path.display())]
+    Io {
+        run: String,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// The claim file of run `run_id`.
+pub fn claim_path(run_id: &str) -> PathBuf {
+    PathBuf::from("/dev/shm").join(format!("murmur-claim-{run_id}"))
+}
+
+/// Claim run `run_id` for this process (see [`RunClaim`]).
+pub fn claim(run_id: &str) -> Result<RunClaim, ClaimError> {
+    use std::io::{Read, Seek, Write};
+    use std::os::fd::AsRawFd;
+    use std::os::unix::fs::MetadataExt;
+    let path = claim_path(run_id);
+    let io = |source| ClaimError::Io {
+        run: run_id.to_string(),
+        path: path.clone(),
+        source,
+    };
+    // A previous owner unlinks the file as it lets go: if it did so between our open and our
+    // lock, we hold a lock on a file nobody else can see; open again.
+    for _ in 0..100 {
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(io)?;
+        // SAFETY: flock on a descriptor this function owns.
+        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            let e = std::io::Error::last_os_error();
+            if e.raw_os_error() == Some(libc::EWOULDBLOCK) {
+                let mut text = String::new();
+                let _ = file.read_to_string(&mut text);
+                return Err(ClaimError::InUse {
+                    run: run_id.to_string(),
+                    owner: text.trim().parse().ok(),
+                });
+            }
+            return Err(io(e));
+        }
+        let same = match (file.metadata(), std::fs::metadata(&path)) {
+            (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
+            _ => false,
+        };
+        if same {
+            file.set_len(0).map_err(io)?;
+            file.rewind().map_err(io)?;
+            write!(file, "{}", std::process::id()).map_err(io)?;
+            return Ok(RunClaim { _file: file, path });
+        }
+    }
+    Err(io(std::io::Error::other(
+        "the claim file keeps being replaced",
+    )))
+}
+
+impl Drop for RunClaim {
+    fn drop(&mut self) {
+        // Unlink while the lock is held; the lock goes with the descriptor.
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// A freshly claimed run id may still have processes of its previous, dead owner (a launcher
+/// killed with SIGKILL takes its children with it, but not at once) and their files: wait
+/// for those processes to end (at most `patience`), then remove every file of the run. Only
+/// the holder of the run's claim may call this.
+pub fn take_over(run_id: &str, _claim: &RunClaim, patience: std::time::Duration) {
+    let start = std::time::Instant::now();
+    while process_with_run(run_id) && start.elapsed() < patience {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    cleanup(run_id);
 }
 
 /// Removes a run's shared memory and sockets when dropped (also on error paths).
@@ -188,5 +292,23 @@ pub fn cleanup_stale_runs() -> Vec<String> {
     for r in &stale {
         cleanup(r);
     }
+    remove_stale_claims();
     stale
+}
+
+/// Remove the claim files that no live process holds (left by owners killed with SIGKILL).
+fn remove_stale_claims() {
+    let entries = std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten();
+    for e in entries {
+        let name = e.file_name().to_string_lossy().to_string();
+        if let Some(run) = name.strip_prefix("murmur-claim-") {
+            // Claiming it proves nobody holds it; the claim's drop removes the file.
+            if valid_run_id(run) {
+                let _ = claim(run);
+            }
+        }
+    }
 }

@@ -190,6 +190,11 @@ pub struct LaunchArgs {
 
 /// `murmur world`: the world process.
 pub fn world(args: WorldArgs) -> Result<()> {
+    // A world started by hand owns its run id as a launcher does (a launcher's world child
+    // runs in node mode, under its launcher's claim). Agents of the run may already be up and
+    // waiting for it, so nothing of the run is cleared here.
+    murmur::swarm::check_run_id(&args.run)?;
+    let _claim = murmur_runtime::runs::claim(&args.run).map_err(murmur::Error::from)?;
     let node = WorldNode {
         run: args.run.clone(),
         startup_timeout: args.startup_timeout,

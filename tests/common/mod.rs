@@ -70,7 +70,10 @@ pub fn files_of(run: &str) -> Vec<String> {
     let mut scan = |dir: &str| {
         for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
             let name = e.file_name().to_string_lossy().to_string();
-            if name.starts_with(&prefix) || name == format!("murmur-uds-{run}") {
+            if name.starts_with(&prefix)
+                || name == format!("murmur-uds-{run}")
+                || name == format!("murmur-claim-{run}")
+            {
                 found.push(format!("{dir}/{name}"));
             }
         }
