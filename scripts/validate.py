@@ -15,7 +15,8 @@ never the test seeds (1000..) that docs/results and the acceptance numbers use:
 and appends one row per checkpoint: per suite the mean success rate, the worst paper cell's
 success, robot and obstacle contact onsets per episode, order and tracking. `score` ranks
 checkpoints: the mean of the three suites' success rates minus 0.01 per contact onset per
-episode of encounter and crossing (a collision-free crossing is the goal).
+episode of encounter and crossing (a collision-free crossing is the goal); `grid_ok` says
+whether the paper grid stays within GRID_BOUNDS (choose the best score among those).
 
 Uses `target/release/murmur` (build it first); runs at whatever priority it is started with
 (start it with `nice -n 19` beside a training run).
@@ -32,7 +33,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MURMUR = os.path.join(ROOT, "target", "release", "murmur")
 SUITES = [("paper", 3), ("encounter", 12), ("crossing", 2)]
 FIRST_SEED = 2000
-COLUMNS = ["checkpoint", "batch", "world_steps", "score"] + [
+# The paper-grid bounds a shipped policy must keep (the issue's acceptance, and the shipped
+# single-flock policy's tracking on the grid): a checkpoint outside them is not shipped, however
+# it scores.
+GRID_BOUNDS = {"paper_success": (">=", 0.995), "paper_worst_cell": (">=", 0.98),
+               "paper_order": (">=", 0.92), "paper_tracking": ("<=", 2.14)}
+COLUMNS = ["checkpoint", "batch", "world_steps", "score", "grid_ok"] + [
     f"{s}_{m}"
     for s, _ in SUITES
     for m in ["success", "worst_cell", "robot_collisions", "obstacle_collisions", "order", "tracking"]
@@ -100,11 +106,13 @@ def main():
                     row[f"{suite}_{k}"] = round(v, 4)
             contacts = sum(row[f"{s}_{k}"] for s in ("encounter", "crossing")
                            for k in ("robot_collisions", "obstacle_collisions"))
+            row["grid_ok"] = all(row[k] >= v if op == ">=" else row[k] <= v
+                                 for k, (op, v) in GRID_BOUNDS.items())
             row["score"] = round(sum(row[f"{s}_success"] for s, _ in SUITES) / len(SUITES) - 0.01 * contacts, 4)
             w.writerow(row)
             f.flush()
-            print(", ".join(f"{k} {row[k]}" for k in ["checkpoint", "score", "paper_success", "paper_worst_cell",
-                                                       "encounter_success", "crossing_success",
+            print(", ".join(f"{k} {row[k]}" for k in ["checkpoint", "score", "grid_ok", "paper_success", "paper_worst_cell",
+                                                       "paper_tracking", "encounter_success", "crossing_success",
                                                        "crossing_robot_collisions"]), file=sys.stderr)
 
 
