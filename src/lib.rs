@@ -15,6 +15,7 @@
 //! A lock-step launch gives the in-process run's trajectory bit for bit (the same
 //! `trajectory_hash`): both decide through `murmur_policies::Decider`.
 
+pub mod describe;
 pub mod episode;
 pub mod error;
 pub mod eval;

@@ -3,7 +3,7 @@
 
 mod cli;
 
-use cli::{bench, eval, render, replay, run, swarm, train};
+use cli::{bench, describe, eval, render, replay, run, swarm, train};
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -40,6 +40,9 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Draw a recording: obstacles, trajectories, collisions, target path (PNG or SVG).
     Render(render::RenderArgs),
+    /// What a bridge that replaces the world needs: config hash, initial state, targets,
+    /// obstacles, parameters and the step-0 frame's bytes (JSON with --json).
+    Describe(describe::DescribeArgs),
 }
 
 fn main() -> ExitCode {
@@ -82,6 +85,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => eval::run(args),
         Command::Replay(args) => replay::run(args),
         Command::Render(args) => render::run(args),
+        Command::Describe(args) => describe::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

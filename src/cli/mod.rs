@@ -1,6 +1,7 @@
 //! The CLI's commands: clap flags, printing, plots and progress bars over the library.
 
 pub mod bench;
+pub mod describe;
 pub mod eval;
 pub mod eval_faults;
 pub mod plot;

@@ -178,6 +178,11 @@ impl World {
     pub fn targets(&self) -> &[TargetState] {
         &self.target_now
     }
+    /// How each flock's target moves (p_c(t), v_c(t)), as drawn for this world: what a
+    /// bridge that replaces the world needs to put the targets into its frames.
+    pub fn target_motions(&self) -> &[Target] {
+        &self.targets
+    }
     pub fn lidar(&self) -> &[[f32; N_SECTORS]] {
         &self.lidar
     }
