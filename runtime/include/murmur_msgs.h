@@ -5,6 +5,12 @@
  * commands out). Every struct is the exact C layout of its #[repr(C)] Rust twin; a test
  * (runtime/tests/c_header.rs) compiles this header and checks every size and offset.
  * Little-endian, IEEE-754 floats, CLOCK_MONOTONIC nanosecond stamps.
+ *
+ * The protocol around these messages (iceoryx2 service names and their exact settings, the
+ * type names murmur.FrameHeader.v1 / murmur.Command.v1 / murmur.DistMsg.v1, units, status
+ * bits, the hello/goodbye handshake, wake-ups, what the world does when an agent dies,
+ * clean-up, versioning) is specified in docs/protocol.md; bridge/ is a world written from it
+ * in Python.
  */
 #ifndef MURMUR_MSGS_H
 #define MURMUR_MSGS_H
@@ -65,7 +71,7 @@ typedef struct murmur_dist_msg {
 typedef struct murmur_command {
     uint32_t version;
     uint32_t robot;
-    uint64_t step;          /* UINT64_MAX: hello, the agent is ready */
+    uint64_t step;          /* UINT64_MAX: hello, the agent is ready (recv_ns = its incarnation) */
     float accel[2];         /* m/s^2 */
     uint64_t frame_stamp_ns;
     uint64_t recv_ns;
