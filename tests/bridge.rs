@@ -478,6 +478,44 @@ fn lockstep_six_agents_follow_the_python_bridge() {
     );
 }
 
+/// The bridge's double integrator is murmur's world: with the default policy, whose sampled
+/// discrete actions do not feel the last bits of a LiDAR sector, a lock-step run behind the
+/// bridge is `murmur run`'s trajectory bit for bit (walls, polygons, a path target: course).
+/// (A continuous controller such as Vásárhelyi's feels the LiDAR's rounding — murmur's is
+/// float32, the bridge's float64 — and drifts apart by ulps.)
+#[test]
+fn lockstep_behind_the_bridge_is_murmur_runs_trajectory() {
+    let _s = serial();
+    for (tag, flags) in [
+        (
+            "bridge-hash-grid",
+            &[
+                "--robots",
+                "6",
+                "--obstacles",
+                "6",
+                "--seed",
+                "1",
+                "--steps",
+                "300",
+            ][..],
+        ),
+        (
+            "bridge-hash-course",
+            &["--scenario", "course", "--steps", "300"][..],
+        ),
+    ] {
+        let run = run_id(tag);
+        let (r, statuses, _) = swarm(&run, flags, &|_| Vec::new(), &[]);
+        assert!(statuses.iter().all(|s| s.success()), "{statuses:?}");
+        let expected = common::json(&[&["run", "--json"][..], flags].concat());
+        assert_eq!(
+            r["trajectory_hash"], expected["trajectory_hash"],
+            "{tag}: the bridge's run is not murmur run's"
+        );
+    }
+}
+
 #[test]
 fn realtime_six_agents_follow_the_python_bridge() {
     let _s = serial();

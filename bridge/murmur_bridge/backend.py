@@ -26,6 +26,7 @@ from .protocol import STATUS_COLLIDED, STATUS_STOPPED
 from .scenario import Run
 
 f32 = np.float32
+_FNV_OFFSET, _FNV_PRIME = 0xCBF29CE484222325, 0x100000001B3
 
 
 @dataclass
@@ -94,7 +95,7 @@ class DoubleIntegrator(Backend):
         self.status = (run.status & (STATUS_STOPPED | STATUS_COLLIDED)).astype(np.uint8)
         self.stop_left = np.where(self.status & STATUS_STOPPED, self.stop_steps, 0)
         self.touching = np.zeros(len(self.p), bool)
-        self.contacts: set[tuple[int, int]] = set()
+        self._hash = _FNV_OFFSET
         self._sense(initial=True)
 
     def _sense(self, initial: bool = False) -> None:
@@ -115,6 +116,16 @@ class DoubleIntegrator(Backend):
         self.status = (self.status & ~np.uint8(STATUS_STOPPED)) | np.where(
             self.stop_left > 0, STATUS_STOPPED, 0
         ).astype(np.uint8)
+        # murmur's trajectory hash: FNV-1a 64 over every state's p, v bits (robot order).
+        h = self._hash
+        for b in np.concatenate([self.p, self.v], axis=1).astype("<f4").tobytes():
+            h = ((h ^ b) * _FNV_PRIME) & 0xFFFFFFFFFFFFFFFF
+        self._hash = h
+
+    def trajectory_hash(self) -> str:
+        """murmur's ``trajectory_hash`` of the states so far (the initial one included):
+        equal to ``murmur run``'s exactly when the trajectories are equal bit for bit."""
+        return f"{self._hash:016x}"
 
     def read_state(self) -> State:
         return State(self.p.copy(), self.v.copy(), self.lidar.copy(), self.status.copy())

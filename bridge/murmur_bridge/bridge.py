@@ -296,7 +296,12 @@ class Bridge:
             },
             "failed_robots": [f.as_json() for f in self.failures],
             "interrupted": interrupted,
+            "trajectory_hash": self._trajectory_hash(),
         }
+
+    def _trajectory_hash(self) -> str | None:
+        h = getattr(self.backend, "trajectory_hash", None)
+        return h() if callable(h) else None
 
     # -- real time -----------------------------------------------------------------------
 
