@@ -159,33 +159,39 @@ radius = 0.4
     )
 }
 
-/// Two flocks that see each other, a robot spawned inside an obstacle (collided and
-/// stopped from the start), a closed path target and a non-convex obstacle.
+/// Two flocks that see each other, spawned moving, a closed path target and a non-convex
+/// obstacle. With every control cycle lost (`--drop 0.99 --drop-burst 1000`) the robots
+/// keep their first command and some hit each other or an obstacle: collided and stopped.
 fn two_flock_scenario() -> String {
     write_scenario(
         "bridge-two-flocks",
         r#"name = "bridge-two-flocks"
-description = "two flocks side by side, one robot inside an obstacle"
+description = "two flocks side by side that drift into each other and into obstacles"
 steps = 50
 
 [[flocks]]
 robots = 5
-spawn = { kind = "cluster", center = [0.0, 0.0], spacing = 1.0, jitter = 0.05, speed_max = 0.3 }
+spawn = { kind = "cluster", center = [0.0, 0.0], spacing = 1.0, jitter = 0.05, speed_max = 0.8 }
 target = { kind = "line", start = [0.0, 0.0], velocity = [0.2, 0.1] }
 
 [[flocks]]
 robots = 4
-spawn = { kind = "cluster", center = [2.0, 0.3], spacing = 0.9, jitter = 0.05, speed_max = 0.3 }
+spawn = { kind = "cluster", center = [1.6, 0.3], spacing = 0.9, jitter = 0.05, speed_max = 0.8 }
 target = { kind = "path", waypoints = [[2.0, 0.3], [2.0, 3.0], [5.0, 3.0]], speed = 0.3, closed = true }
 
 [[obstacles.fixed]]
 kind = "circle"
-center = [0.0, 0.0]
-radius = 0.2
+center = [0.0, 1.6]
+radius = 0.3
+
+[[obstacles.fixed]]
+kind = "circle"
+center = [0.5, -1.4]
+radius = 0.3
 
 [[obstacles.fixed]]
 kind = "polygon"
-points = [[-2.5, -1.5], [-0.5, -1.5], [-0.5, 0.5], [-1.0, 0.5], [-1.0, -1.0], [-2.0, -1.0], [-2.0, 0.5], [-2.5, 0.5]]
+points = [[-3.0, -1.5], [-1.2, -1.5], [-1.2, 0.5], [-1.6, 0.5], [-1.6, -1.1], [-2.6, -1.1], [-2.6, 0.5], [-3.0, 0.5]]
 "#,
     )
 }
@@ -262,13 +268,19 @@ fn bridge_frames_are_murmurs_bytes() {
     // Walls, non-convex obstacles, a closed path target, 4 s into the run.
     let d = check_frame("course", &["--scenario", "course"], &["--advance", "40"]);
     assert_eq!(d["frame"]["header"]["step"], 40);
-    // Two flocks, status bits: collided and stopped (a robot spawns inside a disk), failed.
+    // Two flocks, status bits: collided and stopped, failed.
     let s = two_flock_scenario();
-    let d = check_frame(
-        "two-flocks",
-        &["--scenario", &s, "--policy", "olfati-saber"],
-        &["--advance", "7", "--fail", "3,6"],
-    );
+    let flags = [
+        "--scenario",
+        &s,
+        "--policy",
+        "olfati-saber",
+        "--drop",
+        "0.99",
+        "--drop-burst",
+        "1000",
+    ];
+    let d = check_frame("two-flocks", &flags, &["--advance", "30", "--fail", "1,7"]);
     let status: Vec<u64> = d["state"]["status"]
         .as_array()
         .unwrap()
@@ -278,9 +290,9 @@ fn bridge_frames_are_murmurs_bytes() {
     assert_eq!(d["n_flocks"], 2);
     assert!(
         status.iter().any(|s| s & 3 == 3),
-        "the robot spawned in the disk is collided and stopped: {status:?}"
+        "a robot collided and stopped: {status:?}"
     );
-    assert!(status[3] & 4 != 0 && status[6] & 4 != 0, "{status:?}");
+    assert!(status[1] & 4 != 0 && status[7] & 4 != 0, "{status:?}");
 
     // And what `murmur describe` reports is what a running `murmur world` publishes, byte
     // for byte (the stamp aside): for one flock, and for two with status bits set.

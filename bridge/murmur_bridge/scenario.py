@@ -1,7 +1,7 @@
 """A run as ``murmur describe --json`` reports it: config hash, parameters, initial state,
 each flock's target motion, obstacles.
 
-Only murmur can compute the ``config_hash`` (an FNV-1a fingerprint of the scenario flags
+Only murmur can compute the ``config_hash`` (an FNV-1a fingerprint of the resolved scenario
 the agents are started with) and draw a scenario's random obstacles and spawns for a seed,
 so the bridge takes them from ``murmur describe`` (see ``docs/protocol.md``, "What the
 world must know"). A lab with real robots needs only ``config_hash``, ``n_robots``,

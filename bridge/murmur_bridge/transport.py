@@ -46,7 +46,8 @@ def prefix(run_id: str) -> str:
 
 def config(run_id: str) -> "iox2.config.Config":
     """iceoryx2's defaults (never a config file: a run must not depend on the host's
-    iceoryx2.toml) with the run's prefix and dead-node scans off, as murmur's processes."""
+    iceoryx2.toml) with the run's prefix and dead-node scans off, as murmur's processes
+    (``iceoryx2_config`` in ``runtime/src/runs.rs``)."""
     cfg = iox2.config.default()
     cfg.global_cfg.prefix = iox2.FileName.new(prefix(run_id))
     cfg.global_cfg.service.cleanup_dead_nodes_on_open = False
@@ -281,7 +282,7 @@ class WorldPort:
 
 def cleanup(run_id: str) -> int:
     """Remove every shared-memory and iceoryx2 file of run ``run_id`` (when its processes
-    are gone), as ``murmur_runtime::transport::ipc::cleanup`` does: ``/dev/shm/<prefix>*``
+    are gone), as ``murmur_runtime::runs::cleanup`` does: ``/dev/shm/<prefix>*``
     (data segments, connections, dynamic configs, the doorbell page), ``/tmp/iceoryx2/
     <prefix>*`` (the per-prefix management file that iceoryx2 leaves even after a clean
     exit), ``/tmp/iceoryx2/*/<prefix>*`` (static service configs, node monitors, event
