@@ -22,7 +22,7 @@ from . import scenario
 from .backend import Backend, DoubleIntegrator
 from .bridge import Bridge, Options
 from .protocol import MSG_VERSION, FrameLayout, header, header_bytes
-from .transport import WorldPort, cleanup
+from .transport import RunClaim, WorldPort, cleanup
 
 
 def _load_run(args: argparse.Namespace) -> scenario.Run:
@@ -153,7 +153,16 @@ def main(argv: list[str] | None = None) -> int:
     dt = run.params.dt if args.mode == "lockstep" else 1.0 / args.rate_hz
     backend = _backend(args.backend, run, dt)
     layout = FrameLayout(run.n_robots, run.n_flocks)
-    port = WorldPort(args.run, run.n_robots, layout.words, doorbell=not args.no_doorbell)
+    try:
+        claim = RunClaim(args.run)
+    except RuntimeError as e:
+        print(f"murmur_bridge: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        port = WorldPort(args.run, run.n_robots, layout.words, doorbell=not args.no_doorbell)
+    except Exception:
+        claim.release()
+        raise
     log = open(args.log, "w") if args.log else None
     b = Bridge(run, port, backend, opts, log=log)
     b.interrupt.install()
@@ -176,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         removed = None
         if not args.keep_files and not still:
             removed = cleanup(args.run)
+        claim.release()
     report.update(
         {
             "run": args.run,

@@ -115,6 +115,51 @@ class Doorbell:
         self._mm.close()
 
 
+class RunClaim:
+    """Own run ``run_id`` while this object lives, as murmur's world and launcher do
+    (``runs::claim`` in ``runtime/src/runs.rs``): an exclusive ``flock`` on
+    ``/dev/shm/murmur-claim-<run>`` holding the owner's pid. The kernel drops the lock however
+    the process dies; a second world of a live run's id fails at once, naming the owner."""
+
+    def __init__(self, run_id: str):
+        import fcntl
+
+        self.path = f"/dev/shm/murmur-claim-{run_id}"
+        for _ in range(100):
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                owner = os.read(fd, 32).decode(errors="replace").strip()
+                os.close(fd)
+                raise RuntimeError(
+                    f"run id `{run_id}` is in use by a live run" + (f" (pid {owner})" if owner else "")
+                ) from None
+            # A previous owner unlinks the file as it lets go: if it did so between our open
+            # and our lock, we hold a lock nobody else can see; open again.
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                os.ftruncate(fd, 0)
+                os.write(fd, str(os.getpid()).encode())
+                self._fd = fd
+                return
+            os.close(fd)
+        raise RuntimeError(f"run id `{run_id}`: the claim file {self.path} keeps being replaced")
+
+    def release(self) -> None:
+        """Unlink while the lock is held; the lock goes with the descriptor."""
+        fd, self._fd = getattr(self, "_fd", None), None
+        if fd is not None:
+            try:
+                os.remove(self.path)
+            except OSError:
+                pass
+            os.close(fd)
+
+
 class WorldPort:
     """The world's ports of run ``run_id`` for ``n_robots`` robots and frames of
     ``frame_words`` payload words."""
