@@ -15,9 +15,7 @@
 //!   500 steps × 30 robots of the `train` scenario), simulator in the loop; reports
 //!   world-steps per hour and the rollout/update split.
 
-use murmur_policies::nn::{
-    ActorConfig, ActorNet, Adam, CriticConfig, CriticNet, FeatureScales, N_OWN,
-};
+use murmur_policies::nn::{ActorConfig, ActorNet, Adam, CriticConfig, FeatureScales, N_OWN};
 use murmur_policies::ppo::update::{update, Learner, UpdateParams};
 use murmur_policies::ppo::{train, Episode, TrainConfig};
 use murmur_policies::{policy_rng, ActionSelection, LearnedPolicy, Policy};
@@ -132,7 +130,7 @@ fn synthetic_episode(samples: usize, nbrs: usize) -> Episode {
 
 fn minibatch() {
     let actor = ActorNet::new(&ActorConfig::default()).unwrap();
-    let critic = CriticNet::new(&CriticConfig::default()).unwrap();
+    let critic = murmur_policies::ppo::ValueFn::new(&CriticConfig::default(), 1).unwrap();
     let mut ap = actor.init(1);
     let mut cp = critic.init(2);
     let mut aa = Adam::new(actor.n_params(), Default::default());

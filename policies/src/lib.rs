@@ -29,4 +29,5 @@ pub use step::Decider;
 pub mod learned;
 pub mod nn;
 pub mod ppo;
+pub mod qmix;
 pub use learned::{ActionSelection, LearnedPolicy};

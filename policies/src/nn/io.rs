@@ -11,11 +11,14 @@
 //! | `n_actions`, `n_sectors`, `n_own`, `n_nbr` | `130`, `32`, `59`, `4` |
 //! | `variant` | `ppo-aa` or `ppo` (actor only) |
 //! | `nbr_embed`, `value_dim` (actor), `own_embed`, `hidden` | `64`, `64`, `64`, `128,128` |
+//! | `state_embed` (centralized critic only), `copies` (critic, absent = 1) | `64`, `50` |
 //! | `scale_pos`, `scale_d_in`, `scale_v_max`, `scale_d_o_max` | the [`FeatureScales`] |
 //! | `checksum` | FNV-1a 64 of every tensor's little-endian bytes, in layout order |
 //!
 //! Tensors are F32, named as the layers register them (`nbr_embed.weight` `[64, 4]`,
-//! `attn.query.weight` `[130, 64]`, `head.2.bias` `[130]`, ...).
+//! `attn.query.weight` `[130, 64]`, `head.2.bias` `[130]`, ...); a critic file with several
+//! copies (`ippo`) names copy k's tensors `{k}.nbr_embed.weight`, ... Other keys (training
+//! counters, `algorithm`) are metadata the loader keeps and does not check.
 //!
 //! Files of the previous layout `murmur-v1` (`n_own` 39, no other-flock slots) still load:
 //! their `own_embed.weight` `[rows, 39]` gains zero columns for the slots
@@ -55,12 +58,17 @@ pub struct TensorFile {
 }
 
 /// FNV-1a, 64 bit, over the little-endian bytes of `values`, continuing from `h`.
-pub fn fnv1a(mut h: u64, values: &[f32]) -> u64 {
-    for v in values {
-        for b in v.to_le_bytes() {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
-        }
+pub fn fnv1a(h: u64, values: &[f32]) -> u64 {
+    values
+        .iter()
+        .fold(h, |h, v| fnv1a_bytes(h, &v.to_le_bytes()))
+}
+
+/// FNV-1a, 64 bit, over `bytes`, continuing from `h`.
+pub fn fnv1a_bytes(mut h: u64, bytes: &[u8]) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
     }
     h
 }
@@ -246,6 +254,12 @@ impl MetaReader<'_> {
         let s = self.get(key)?;
         s.parse()
             .map_err(|_| self.err(format!("metadata field `{key}` = `{s}` is not a count")))
+    }
+    fn opt_usize(&self, key: &str) -> Result<Option<usize>, String> {
+        match self.meta.contains_key(key) {
+            true => self.usize(key).map(Some),
+            false => Ok(None),
+        }
     }
     fn f32(&self, key: &str) -> Result<f32, String> {
         let s = self.get(key)?;
@@ -434,10 +448,16 @@ fn load_actor_from(path: &Path, file: TensorFile) -> Result<LoadedActor, String>
     })
 }
 
-/// Save a critic.
+/// Most independent critics one file may hold (`ippo`'s per-robot critics).
+pub const MAX_COPIES: usize = 1024;
+
+/// Save a critic: `copies` independent parameter sets of `net` back to back (`ippo`'s
+/// per-robot critics; 1 otherwise), tensors named `{k}.{name}` when there are several.
+/// Metadata `copies` (absent: 1) and, for a centralized critic, `state_embed`.
 pub fn save_critic(
     path: &Path,
     net: &CriticNet,
+    copies: usize,
     params: &[f32],
     scales: &FeatureScales,
     extra: &Meta,
@@ -446,14 +466,23 @@ pub fn save_critic(
     m.extend(common_meta("critic", scales, &net.cfg.hidden));
     m.insert("nbr_embed".into(), net.cfg.nbr_embed.to_string());
     m.insert("own_embed".into(), net.cfg.own_embed.to_string());
-    m.insert("checksum".into(), checksum(&net.layout, params));
-    write_tensors(path, &named(&net.layout, params), &m)
+    if let Some(w) = net.cfg.state_embed {
+        m.insert("state_embed".into(), w.to_string());
+    }
+    if copies != 1 {
+        m.insert("copies".into(), copies.to_string());
+    }
+    let layout = net.layout.repeated(copies);
+    m.insert("checksum".into(), checksum(&layout, params));
+    write_tensors(path, &named(&layout, params), &m)
 }
 
 /// A loaded critic.
 #[derive(Clone, Debug)]
 pub struct LoadedCritic {
     pub net: CriticNet,
+    /// Independent parameter sets of `net` in `params`.
+    pub copies: usize,
     /// In this build's layout (upgraded from `file_layout`).
     pub params: Vec<f32>,
     pub scales: FeatureScales,
@@ -473,16 +502,56 @@ pub fn load_critic(path: &Path) -> Result<LoadedCritic, String> {
         nbr_embed: r.usize("nbr_embed")?,
         own_embed: r.usize("own_embed")?,
         hidden: r.list("hidden")?,
+        state_embed: r.opt_usize("state_embed")?,
     };
+    let copies = r.opt_usize("copies")?.unwrap_or(1);
+    if !(1..=MAX_COPIES).contains(&copies) {
+        return Err(r.err(format!(
+            "metadata field `copies` must be in 1..={MAX_COPIES}, got {copies}"
+        )));
+    }
     let net = CriticNet::new(&cfg).map_err(|e| r.err(format!("metadata: {e}")))?;
-    let params = params_from(path, &file, &net.layout, file_layout)?;
+    let params = params_from(path, &file, &net.layout.repeated(copies), file_layout)?;
     Ok(LoadedCritic {
         net,
+        copies,
         params,
         scales,
         file_layout,
         metadata: file.metadata,
     })
+}
+
+/// Save the parameters of a network that only training reads (QMIX's mixer, target
+/// networks): metadata `net` = `net` and the layout fields, tensors by `layout`'s names.
+pub fn save_params(
+    path: &Path,
+    net: &str,
+    layout: &ParamLayout,
+    params: &[f32],
+    scales: &FeatureScales,
+    extra: &Meta,
+) -> Result<(), String> {
+    let mut m = extra.clone();
+    m.extend(common_meta(net, scales, &[]));
+    m.insert("checksum".into(), checksum(layout, params));
+    write_tensors(path, &named(layout, params), &m)
+}
+
+/// Load what [`save_params`] wrote for a `net` of `layout` (every tensor's name and shape
+/// must match): the parameters and the file's feature scales.
+pub fn load_params(
+    path: &Path,
+    net: &str,
+    layout: &ParamLayout,
+) -> Result<(Vec<f32>, FeatureScales), String> {
+    let file = read_tensors(path)?;
+    let r = MetaReader {
+        path,
+        meta: &file.metadata,
+    };
+    let (scales, file_layout) = r.common(net)?;
+    Ok((params_from(path, &file, layout, file_layout)?, scales))
 }
 
 #[cfg(test)]
@@ -643,19 +712,40 @@ mod tests {
             nbr_embed: 4,
             own_embed: 5,
             hidden: vec![6, 3],
+            state_embed: None,
         })
         .unwrap();
         let p = net.init(9);
         let path = tmp("critic.safetensors");
         let scales = FeatureScales::from_params(&WorldParams::default());
-        save_critic(&path, &net, &p, &scales, &Meta::new()).unwrap();
+        save_critic(&path, &net, 1, &p, &scales, &Meta::new()).unwrap();
         let l = load_critic(&path).unwrap();
-        assert_eq!((l.net, l.params), (net, p));
+        assert_eq!((&l.net, &l.params, l.copies), (&net, &p, 1));
+        assert!(!l.metadata.contains_key("copies") && !l.metadata.contains_key("state_embed"));
         let e = load_actor(&path).unwrap_err();
         assert!(
             e.contains("`net`") && e.contains("critic.safetensors"),
             "{e}"
         );
+        // A centralized critic, and three independent copies of one.
+        let central = CriticNet::new(&CriticConfig {
+            state_embed: Some(3),
+            ..net.cfg.clone()
+        })
+        .unwrap();
+        let p3: Vec<f32> = (0..3).flat_map(|k| central.init(k)).collect();
+        let path3 = tmp("critic3.safetensors");
+        save_critic(&path3, &central, 3, &p3, &scales, &Meta::new()).unwrap();
+        let l = load_critic(&path3).unwrap();
+        assert_eq!((&l.net, &l.params, l.copies), (&central, &p3, 3));
+        assert_eq!(l.metadata["copies"], "3");
+        // One copy fewer in the metadata: the tensors of copy 2 are unexpected.
+        let dst = tmp("critic3-bad.safetensors");
+        with_meta(&path3, &dst, "copies", "2");
+        let e = load_critic(&dst).unwrap_err();
+        assert!(e.contains("unexpected tensor `2."), "{e}");
+        with_meta(&path3, &dst, "copies", "0");
+        assert!(load_critic(&dst).unwrap_err().contains("`copies`"));
     }
 
     /// Rewrite a saved file with one metadata field changed (checksum kept valid).

@@ -5,7 +5,9 @@
 //! - Layers, forward and backward side by side: [`linear`], [`relu`], [`softmax`]
 //!   (log-softmax and the attention's segment softmax), [`attention`] (the action-attention
 //!   block of §IV-C), [`mlp`].
-//! - [`net`]: the actor (PPO-AA / PPO) and the critic, batched over packed samples.
+//! - [`net`]: the actor (PPO-AA / PPO) and the critic (local, or centralized through the
+//!   [`set`] encoder of the global state), batched over packed samples.
+//! - [`mixer`]: QMIX's monotonic mixing network for any number of robots.
 //! - [`infer`]: the allocation-free single-robot forward path the agents use.
 //! - [`features`]: observation → network inputs (layout `murmur-v1`).
 //! - [`adam`]: the optimiser; [`param`]: flat parameter storage; [`io`]: safetensors files.
@@ -19,11 +21,13 @@ pub mod features;
 pub mod infer;
 pub mod io;
 pub mod linear;
+pub mod mixer;
 pub mod mlp;
 pub mod net;
 pub mod param;
 pub mod real;
 pub mod relu;
+pub mod set;
 pub mod softmax;
 #[cfg(test)]
 pub(crate) mod testutil;
@@ -35,6 +39,7 @@ pub use infer::{ActorInference, InferScratch};
 pub use io::{
     load_actor, load_actor_bytes, load_critic, save_actor, save_critic, LoadedActor, LoadedCritic,
 };
+pub use mixer::{MixerCache, MixerConfig, MixerNet};
 pub use net::{
     ActorCache, ActorConfig, ActorNet, Batch, CriticCache, CriticConfig, CriticNet, Variant,
 };

@@ -23,6 +23,18 @@
 //!   V_i = MLP([h_i, m_i]) → 1                                     hidden    (default 128, 128)
 //! ```
 //!
+//! The centralized critic (`mappo`, `state_embed` set) values the global state as well, seen
+//! from robot i (the agent-specific global state of Yu et al. 2022): the own features x_j of
+//! every robot j of the step — its offset from the flock target, velocity, the target's
+//! velocity, `stopped`, its 32 LiDAR sectors (together a sampling of the obstacle field
+//! around the flock) and its other-flock slots — through a permutation-invariant set encoder
+//! ([`SetPool`]), so that one network serves 10 robots and 50:
+//!
+//! ```text
+//!   G   = [mean_j ReLU(W_g x_j + b_g), max_j ReLU(W_g x_j + b_g)]  2 · state_embed
+//!   V_i = MLP([h_i, m_i, G]) → 1
+//! ```
+//!
 //! Samples are packed: a [`Batch`] holds each sample's own features, and only the real
 //! neighbours of all samples back to back, with an offset per sample (no padding).
 
@@ -33,6 +45,7 @@ use super::mlp::{Mlp, MlpCache};
 use super::param::ParamLayout;
 use super::real::{resize, Real};
 use super::relu;
+use super::set::{SetPool, SetPoolCache};
 use super::softmax::{log_softmax_rows, log_softmax_rows_backward};
 use murmur_world::N_ACTIONS;
 use rand::SeedableRng;
@@ -106,6 +119,10 @@ pub struct CriticConfig {
     pub nbr_embed: usize,
     pub own_embed: usize,
     pub hidden: Vec<usize>,
+    /// Width of the global-state set encoder (`mappo`'s centralized critic); None: the
+    /// critic values the local observation only (DTDE).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub state_embed: Option<usize>,
 }
 
 impl Default for CriticConfig {
@@ -114,6 +131,7 @@ impl Default for CriticConfig {
             nbr_embed: 32,
             own_embed: 64,
             hidden: vec![128, 128],
+            state_embed: None,
         }
     }
 }
@@ -157,6 +175,9 @@ impl CriticConfig {
     pub fn validate(&self) -> Result<(), String> {
         check_width("critic.nbr_embed", self.nbr_embed)?;
         check_width("critic.own_embed", self.own_embed)?;
+        if let Some(w) = self.state_embed {
+            check_width("critic.state_embed", w)?;
+        }
         check_hidden("critic.hidden", &self.hidden)
     }
 }
@@ -172,6 +193,13 @@ pub struct Batch<T> {
     pub keys: Vec<T>,
     /// B + 1 offsets into the neighbour rows; sample b has rows offsets[b]..offsets[b+1].
     pub offsets: Vec<u32>,
+    /// Global states (the centralized critic's input only; empty otherwise): every robot's
+    /// own features at one step, rows × [`N_OWN`], one group per distinct state.
+    pub states: Vec<T>,
+    /// Groups + 1 offsets into the state rows.
+    pub state_offsets: Vec<u32>,
+    /// Per sample: its state group (empty when there are no states).
+    pub state_of: Vec<u32>,
 }
 
 impl<T: Real> Default for Batch<T> {
@@ -181,6 +209,9 @@ impl<T: Real> Default for Batch<T> {
             nbr: Vec::new(),
             keys: Vec::new(),
             offsets: vec![0],
+            states: Vec::new(),
+            state_offsets: vec![0],
+            state_of: Vec::new(),
         }
     }
 }
@@ -202,6 +233,21 @@ impl<T: Real> Batch<T> {
         self.keys.clear();
         self.offsets.clear();
         self.offsets.push(0);
+        self.states.clear();
+        self.state_offsets.clear();
+        self.state_offsets.push(0);
+        self.state_of.clear();
+    }
+    /// Number of state groups.
+    pub fn state_groups(&self) -> usize {
+        self.state_offsets.len() - 1
+    }
+    /// Add a global state (rows × [`N_OWN`]) and return its group index.
+    pub fn push_state(&mut self, rows: &[T]) -> u32 {
+        debug_assert_eq!(rows.len() % N_OWN, 0);
+        self.states.extend_from_slice(rows);
+        self.state_offsets.push((self.states.len() / N_OWN) as u32);
+        (self.state_offsets.len() - 2) as u32
     }
     /// Append the neighbour rows of the sample being built (call before [`Self::end_sample`]).
     pub fn push_neighbor(&mut self, feat: &[T], key: Option<&[T]>) {
@@ -218,6 +264,19 @@ impl<T: Real> Batch<T> {
         self.own.extend_from_slice(own);
         self.offsets.push((self.nbr.len() / N_NBR) as u32);
     }
+    /// Append every sample of `other` (its keys only if `keys`; it must hold no states).
+    pub fn append(&mut self, other: &Batch<T>, keys: bool) {
+        debug_assert!(other.states.is_empty());
+        let base = self.neighbors() as u32;
+        self.own.extend_from_slice(&other.own);
+        self.nbr.extend_from_slice(&other.nbr);
+        if keys {
+            self.keys.extend_from_slice(&other.keys);
+        }
+        self.offsets
+            .extend(other.offsets[1..].iter().map(|&o| base + o));
+    }
+
     /// The same batch in another scalar type.
     pub fn cast<U: Real>(&self) -> Batch<U> {
         Batch {
@@ -225,6 +284,9 @@ impl<T: Real> Batch<T> {
             nbr: super::real::cast(&self.nbr),
             keys: super::real::cast(&self.keys),
             offsets: self.offsets.clone(),
+            states: super::real::cast(&self.states),
+            state_offsets: self.state_offsets.clone(),
+            state_of: self.state_of.clone(),
         }
     }
 }
@@ -260,24 +322,30 @@ pub struct ActorCache<T> {
     den: Vec<T>,
 }
 
-/// Concatenate rows of `a` (width wa) and `b` (width wb) into `out`.
-fn concat_rows<T: Real>(a: &[T], wa: usize, b: &[T], wb: usize, rows: usize, out: &mut Vec<T>) {
+/// Concatenate, row by row, matrices `parts` of (values, width) into `out`.
+pub(crate) fn concat_cols<T: Real>(parts: &[(&[T], usize)], rows: usize, out: &mut Vec<T>) {
     out.clear();
-    out.reserve(rows * (wa + wb));
+    out.reserve(rows * parts.iter().map(|p| p.1).sum::<usize>());
     for r in 0..rows {
-        out.extend_from_slice(&a[r * wa..(r + 1) * wa]);
-        out.extend_from_slice(&b[r * wb..(r + 1) * wb]);
+        for &(m, w) in parts {
+            out.extend_from_slice(&m[r * w..(r + 1) * w]);
+        }
     }
 }
 
-/// Split rows of `z` (width wa + wb) into `a` and `b`.
-fn split_rows<T: Real>(z: &[T], wa: usize, wb: usize, rows: usize, a: &mut Vec<T>, b: &mut Vec<T>) {
-    a.clear();
-    b.clear();
-    for r in 0..rows {
-        let row = &z[r * (wa + wb)..(r + 1) * (wa + wb)];
-        a.extend_from_slice(&row[..wa]);
-        b.extend_from_slice(&row[wa..]);
+/// Split the rows of `z` into column blocks, one per (output, width) of `parts`.
+pub(crate) fn split_cols<T: Real>(z: &[T], parts: &mut [(&mut Vec<T>, usize)], rows: usize) {
+    let total: usize = parts.iter().map(|p| p.1).sum();
+    debug_assert_eq!(z.len(), rows * total);
+    for (out, _) in parts.iter_mut() {
+        out.clear();
+    }
+    for row in z.chunks_exact(total).take(rows) {
+        let mut at = 0;
+        for (out, w) in parts.iter_mut() {
+            out.extend_from_slice(&row[at..at + *w]);
+            at += *w;
+        }
     }
 }
 
@@ -346,7 +414,7 @@ impl ActorNet {
         self.own_embed.forward(p, &batch.own, b, &mut cache.es);
         relu::forward(&mut cache.es);
         let (ws, wl) = (self.cfg.own_embed, self.cfg.value_dim);
-        concat_rows(&cache.es, ws, &cache.attn.c, wl, b, &mut cache.z);
+        concat_cols(&[(&cache.es, ws), (&cache.attn.c, wl)], b, &mut cache.z);
         self.head.forward(p, &cache.z, b, &mut cache.head);
         resize(&mut cache.logp, b * N_ACTIONS);
         log_softmax_rows(cache.head.output(), N_ACTIONS, &mut cache.logp);
@@ -361,9 +429,6 @@ impl ActorNet {
         dlogp: &[T],
         g: &mut [T],
     ) {
-        let b = batch.len();
-        let m = batch.neighbors();
-        let keys: &[T] = if self.uses_keys() { &batch.keys } else { &[] };
         let ActorCache {
             en,
             attn,
@@ -380,9 +445,61 @@ impl ActorNet {
         dlogits.clear();
         dlogits.extend_from_slice(dlogp);
         log_softmax_rows_backward(logp, N_ACTIONS, dlogits);
+        self.backward_below_logits(
+            p, batch, en, attn, es, z, head, dlogits, dz, des, dc, den, g,
+        );
+    }
+
+    /// Accumulate dL/dθ into `g` given dL/dz for the logits z (B × 130, `cache.head`'s
+    /// output) after [`Self::forward`]: QMIX reads the logits as Q-values.
+    pub fn backward_logits<T: Real>(
+        &self,
+        p: &[T],
+        batch: &Batch<T>,
+        cache: &mut ActorCache<T>,
+        dlogits: &[T],
+        g: &mut [T],
+    ) {
+        let ActorCache {
+            en,
+            attn,
+            es,
+            z,
+            head,
+            dz,
+            des,
+            dc,
+            den,
+            ..
+        } = cache;
+        self.backward_below_logits(
+            p, batch, en, attn, es, z, head, dlogits, dz, des, dc, den, g,
+        );
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn backward_below_logits<T: Real>(
+        &self,
+        p: &[T],
+        batch: &Batch<T>,
+        en: &[T],
+        attn: &mut AttentionCache<T>,
+        es: &[T],
+        z: &[T],
+        head: &mut MlpCache<T>,
+        dlogits: &[T],
+        dz: &mut Vec<T>,
+        des: &mut Vec<T>,
+        dc: &mut Vec<T>,
+        den: &mut Vec<T>,
+        g: &mut [T],
+    ) {
+        let b = batch.len();
+        let m = batch.neighbors();
+        let keys: &[T] = if self.uses_keys() { &batch.keys } else { &[] };
         self.head.backward(p, z, b, head, dlogits, g, Some(dz));
         let (ws, wl) = (self.cfg.own_embed, self.cfg.value_dim);
-        split_rows(dz, ws, wl, b, des, dc);
+        split_cols(dz, &mut [(des, ws), (dc, wl)], b);
         relu::backward(es, des);
         self.own_embed.backward(p, &batch.own, des, b, g, None);
         self.attn
@@ -399,6 +516,8 @@ pub struct CriticNet {
     pub layout: ParamLayout,
     pub nbr_embed: Linear,
     pub own_embed: Linear,
+    /// The global-state encoder (`mappo`), if the config has `state_embed`.
+    pub state: Option<SetPool>,
     pub head: Mlp,
 }
 
@@ -409,12 +528,17 @@ pub struct CriticCache<T> {
     /// Mean-pooled neighbour embedding, B × nbr_embed.
     pub pooled: Vec<T>,
     pub es: Vec<T>,
+    /// The global-state encoding per state group, and gathered per sample (B × 2 state_embed).
+    pub set: SetPoolCache<T>,
+    pub gs: Vec<T>,
     pub z: Vec<T>,
     pub head: MlpCache<T>,
     dz: Vec<T>,
     des: Vec<T>,
     dpool: Vec<T>,
     den: Vec<T>,
+    dgs: Vec<T>,
+    dset: Vec<T>,
 }
 
 impl<T: Real> CriticCache<T> {
@@ -430,10 +554,13 @@ impl CriticNet {
         let mut layout = ParamLayout::default();
         let nbr_embed = Linear::new(&mut layout, "nbr_embed", N_NBR, cfg.nbr_embed);
         let own_embed = Linear::new(&mut layout, "own_embed", N_OWN, cfg.own_embed);
+        let state = cfg
+            .state_embed
+            .map(|w| SetPool::new(&mut layout, "state_embed", N_OWN, w));
         let head = Mlp::new(
             &mut layout,
             "head",
-            cfg.own_embed + cfg.nbr_embed,
+            cfg.own_embed + cfg.nbr_embed + state.as_ref().map_or(0, |s| s.out_width()),
             &cfg.hidden,
             1,
         );
@@ -442,12 +569,18 @@ impl CriticNet {
             layout,
             nbr_embed,
             own_embed,
+            state,
             head,
         })
     }
 
     pub fn n_params(&self) -> usize {
         self.layout.len()
+    }
+
+    /// Whether the critic reads the batch's global states (`mappo`).
+    pub fn is_central(&self) -> bool {
+        self.state.is_some()
     }
 
     /// Initial parameters from `seed` (PyTorch-default uniform).
@@ -457,6 +590,10 @@ impl CriticNet {
         self.nbr_embed.init(&mut p, 1.0, &mut rng);
         self.own_embed.init(&mut p, 1.0, &mut rng);
         self.head.init(&mut p, 1.0, &mut rng);
+        // Last, so a local critic draws exactly what it always drew.
+        if let Some(s) = &self.state {
+            s.init(&mut p, &mut rng);
+        }
         p
     }
 
@@ -465,11 +602,17 @@ impl CriticNet {
         self.head.layers.last().expect("at least one layer")
     }
 
-    /// V for every sample into `cache.values()`. Keys are not used.
+    fn widths(&self) -> (usize, usize, usize) {
+        let ws = self.state.as_ref().map_or(0, |s| s.out_width());
+        (self.cfg.own_embed, self.cfg.nbr_embed, ws)
+    }
+
+    /// V for every sample into `cache.values()`. Keys are not used; a central critic reads
+    /// the batch's states (one group per sample, `batch.state_of`).
     pub fn forward<T: Real>(&self, p: &[T], batch: &Batch<T>, cache: &mut CriticCache<T>) {
         let b = batch.len();
         let m = batch.neighbors();
-        let wn = self.cfg.nbr_embed;
+        let (wo, wn, wg) = self.widths();
         self.nbr_embed.forward(p, &batch.nbr, m, &mut cache.en);
         relu::forward(&mut cache.en);
         cache.pooled.clear();
@@ -490,14 +633,29 @@ impl CriticNet {
         }
         self.own_embed.forward(p, &batch.own, b, &mut cache.es);
         relu::forward(&mut cache.es);
-        concat_rows(
-            &cache.es,
-            self.cfg.own_embed,
-            &cache.pooled,
-            wn,
-            b,
-            &mut cache.z,
-        );
+        match &self.state {
+            None => concat_cols(&[(&cache.es, wo), (&cache.pooled, wn)], b, &mut cache.z),
+            Some(set) => {
+                assert_eq!(
+                    batch.state_of.len(),
+                    b,
+                    "a central critic needs one state group per sample"
+                );
+                set.forward(p, &batch.states, &batch.state_offsets, &mut cache.set);
+                cache.gs.clear();
+                for &k in &batch.state_of {
+                    let k = k as usize;
+                    cache
+                        .gs
+                        .extend_from_slice(&cache.set.pooled[k * wg..(k + 1) * wg]);
+                }
+                concat_cols(
+                    &[(&cache.es, wo), (&cache.pooled, wn), (&cache.gs, wg)],
+                    b,
+                    &mut cache.z,
+                );
+            }
+        }
         self.head.forward(p, &cache.z, b, &mut cache.head);
     }
 
@@ -512,20 +670,45 @@ impl CriticNet {
     ) {
         let b = batch.len();
         let m = batch.neighbors();
-        let wn = self.cfg.nbr_embed;
+        let (wo, wn, wg) = self.widths();
         let CriticCache {
             en,
             es,
+            set: set_cache,
             z,
             head,
             dz,
             des,
             dpool,
             den,
+            dgs,
+            dset,
             ..
         } = cache;
         self.head.backward(p, z, b, head, dv, g, Some(dz));
-        split_rows(dz, self.cfg.own_embed, wn, b, des, dpool);
+        split_cols(dz, &mut [(des, wo), (dpool, wn), (dgs, wg)], b);
+        if let Some(set) = &self.state {
+            dset.clear();
+            resize(dset, batch.state_groups() * wg);
+            for (bi, &k) in batch.state_of.iter().enumerate() {
+                let k = k as usize;
+                for (d, &x) in dset[k * wg..(k + 1) * wg]
+                    .iter_mut()
+                    .zip(&dgs[bi * wg..(bi + 1) * wg])
+                {
+                    *d += x;
+                }
+            }
+            set.backward(
+                p,
+                &batch.states,
+                &batch.state_offsets,
+                set_cache,
+                dset,
+                None,
+                g,
+            );
+        }
         relu::backward(es, des);
         self.own_embed.backward(p, &batch.own, des, b, g, None);
         den.clear();
@@ -653,13 +836,36 @@ mod tests {
 
     #[test]
     fn critic_value_loss_gradient_matches_finite_differences() {
+        check_critic(None);
+    }
+
+    #[test]
+    fn central_critic_value_loss_gradient_matches_finite_differences() {
+        check_critic(Some(4));
+    }
+
+    /// A central critic's batch: the samples of [`batch`] split over two states of 3 and 4
+    /// robots (the sample order mixes them).
+    fn with_states(mut b: Batch<f64>) -> Batch<f64> {
+        let s0 = b.push_state(&rand_vec(3 * N_OWN, 71));
+        let s1 = b.push_state(&rand_vec(4 * N_OWN, 72));
+        b.state_of = vec![s0, s1, s1, s0, s1];
+        b
+    }
+
+    fn check_critic(state_embed: Option<usize>) {
         let net = CriticNet::new(&CriticConfig {
             nbr_embed: 5,
             own_embed: 6,
             hidden: vec![7, 4],
+            state_embed,
         })
         .unwrap();
-        let b = batch(false);
+        let b = if state_embed.is_some() {
+            with_states(batch(false))
+        } else {
+            batch(false)
+        };
         let p = params(&net.layout, 6);
         let returns = rand_vec(COUNTS.len(), 88);
         let loss = |q: &[f64]| {
@@ -678,7 +884,7 @@ mod tests {
         for spec in net.layout.specs() {
             let r = spec.range();
             assert_grad_close(
-                &format!("value loss wrt {}", spec.name),
+                &format!("value loss ({state_embed:?}) wrt {}", spec.name),
                 &g[r.clone()],
                 &fd[r],
             );

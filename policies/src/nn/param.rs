@@ -72,6 +72,21 @@ impl ParamLayout {
     pub fn zeros<T: Real>(&self) -> Vec<T> {
         vec![T::ZERO; self.len]
     }
+
+    /// `copies` independent parameter sets of this layout back to back, tensors named
+    /// `{k}.{name}` (this layout itself for one copy).
+    pub fn repeated(&self, copies: usize) -> ParamLayout {
+        if copies == 1 {
+            return self.clone();
+        }
+        let mut out = ParamLayout::default();
+        for k in 0..copies {
+            for s in &self.specs {
+                out.add(&format!("{k}.{}", s.name), &s.shape);
+            }
+        }
+        out
+    }
 }
 
 /// Fill `dst` with U(-bound, bound).
@@ -114,6 +129,10 @@ mod tests {
         assert_eq!(b, 12..15);
         assert_eq!(l.len(), 15);
         assert_eq!(l.get("a.bias").unwrap().shape, vec![3]);
+        let r = l.repeated(2);
+        assert_eq!(r.len(), 30);
+        assert_eq!(r.get("1.a.weight").unwrap().offset, 15);
+        assert_eq!(l.repeated(1), l);
     }
 
     #[test]

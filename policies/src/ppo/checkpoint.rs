@@ -11,13 +11,21 @@
 //! - `config.toml`: the config the run was trained with (a resume without `--config`
 //!   continues with it).
 //!
+//! QMIX writes `mixer.safetensors` instead of `critic.safetensors` (its moments are the
+//! `critic.*` tensors), and its own state besides: `target_actor.safetensors`,
+//! `target_mixer.safetensors` (the target networks), `replay.bin` (the replay buffer,
+//! [`crate::qmix::Replay`]) and the gradient-step count in `state.json`.
+//!
 //! It is written to `NAME.tmp` and renamed, so a checkpoint directory is always complete.
 
+use super::config::Algorithm;
+use super::critic::Critic;
 use super::update::ValueNorm;
-use crate::nn::io::{read_tensors, write_tensors, FileLayout, Meta};
+use crate::nn::io::{load_params, read_tensors, save_params, write_tensors, FileLayout, Meta};
 use crate::nn::param::ParamLayout;
-use crate::nn::{load_actor, load_critic, save_actor, save_critic};
-use crate::nn::{ActorNet, Adam, AdamConfig, CriticNet, FeatureScales};
+use crate::nn::{load_actor, save_actor};
+use crate::nn::{ActorNet, Adam, AdamConfig, FeatureScales};
+use crate::qmix::{QmixState, Replay};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -37,6 +45,16 @@ pub struct Counters {
     pub actor_adam_t: u64,
     pub critic_adam_t: u64,
     pub value_norm: ValueNorm,
+    /// The algorithm (absent in checkpoints written before there were several: `ppo`).
+    #[serde(default = "ppo")]
+    pub algorithm: Algorithm,
+    /// QMIX's gradient steps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_steps: Option<u64>,
+}
+
+fn ppo() -> Algorithm {
+    Algorithm::Ppo
 }
 
 /// The mutable state of a training run.
@@ -52,11 +70,15 @@ pub struct TrainState {
     pub episodes: u64,
     pub world_steps: u64,
     pub wall_secs: f64,
+    pub algorithm: Algorithm,
+    /// QMIX's target networks, gradient steps and replay buffer.
+    pub qmix: Option<QmixState>,
 }
 
 /// Metadata naming the training progress, added to the weights files.
 pub fn progress_meta(s: &TrainState) -> Meta {
     let mut m = Meta::new();
+    m.insert("algorithm".into(), s.algorithm.name().into());
     m.insert("trained_batches".into(), s.batches.to_string());
     m.insert("trained_episodes".into(), s.episodes.to_string());
     m.insert("trained_world_steps".into(), s.world_steps.to_string());
@@ -71,7 +93,7 @@ impl TrainState {
         &self,
         dir: &Path,
         actor: &ActorNet,
-        critic: &CriticNet,
+        critic: &Critic,
         scales: &FeatureScales,
         run: &Path,
         config: &super::TrainConfig,
@@ -93,13 +115,31 @@ impl TrainState {
             scales,
             &meta,
         )?;
-        save_critic(
-            &tmp.join("critic.safetensors"),
-            critic,
+        critic.save(
+            &tmp.join(critic.file_name()),
             &self.critic_params,
             scales,
             &meta,
         )?;
+        if let Some(q) = &self.qmix {
+            save_params(
+                &tmp.join("target_actor.safetensors"),
+                "target-actor",
+                &actor.layout,
+                &q.target_actor,
+                scales,
+                &meta,
+            )?;
+            save_params(
+                &tmp.join("target_mixer.safetensors"),
+                "target-mixer",
+                &critic.layout(),
+                &q.target_mixer,
+                scales,
+                &meta,
+            )?;
+            q.replay.save(&tmp.join("replay.bin"))?;
+        }
         let mut om = Meta::new();
         om.insert("format".into(), "murmur-optim-v1".into());
         write_tensors(
@@ -138,6 +178,8 @@ impl TrainState {
             actor_adam_t: self.actor_adam.t,
             critic_adam_t: self.critic_adam.t,
             value_norm: self.value_norm,
+            algorithm: self.algorithm,
+            grad_steps: self.qmix.as_ref().map(|q| q.grad_steps),
         };
         let json = serde_json::to_string_pretty(&counters).expect("counters serialise");
         std::fs::write(tmp.join("state.json"), json).map_err(err)?;
@@ -151,12 +193,13 @@ impl TrainState {
         std::fs::rename(&tmp, dir).map_err(err)
     }
 
-    /// Read a checkpoint for networks `actor` / `critic` (their shapes must match the
-    /// checkpoint's) and feature scales `scales`.
+    /// Read a checkpoint of `algorithm` for networks `actor` / `critic` (their shapes must
+    /// match the checkpoint's) and feature scales `scales`.
     pub fn load(
         dir: &Path,
+        algorithm: Algorithm,
         actor: &ActorNet,
-        critic: &CriticNet,
+        critic: &Critic,
         scales: &FeatureScales,
         adam: AdamConfig,
     ) -> Result<Self, String> {
@@ -172,6 +215,13 @@ impl TrainState {
                 c.version
             )));
         }
+        if c.algorithm != algorithm {
+            return Err(err(format!(
+                "it was trained with algorithm = \"{}\" but the config says \"{}\"",
+                c.algorithm.name(),
+                algorithm.name()
+            )));
+        }
         let a = load_actor(&dir.join("actor.safetensors"))?;
         if a.net.cfg != actor.cfg {
             return Err(err(format!(
@@ -179,13 +229,9 @@ impl TrainState {
                 a.net.cfg, actor.cfg
             )));
         }
-        let k = load_critic(&dir.join("critic.safetensors"))?;
-        if k.net.cfg != critic.cfg {
-            return Err(err(format!(
-                "critic shape {:?} differs from the config's {:?}",
-                k.net.cfg, critic.cfg
-            )));
-        }
+        let (critic_params, critic_layout) = critic
+            .load(&dir.join(critic.file_name()), scales)
+            .map_err(err)?;
         if a.scales != *scales {
             return Err(err(format!(
                 "feature scales {:?} differ from this scenario's {:?}",
@@ -204,7 +250,7 @@ impl TrainState {
                     None => Err(err(format!("optim.safetensors: `{name}` is missing"))),
                 }
             };
-        let (la, lc) = (&actor.layout, &critic.layout);
+        let (la, lc) = (&actor.layout, &critic.layout());
         let actor_adam = Adam {
             cfg: adam,
             m: moment("actor.m", la, a.file_layout)?,
@@ -213,13 +259,34 @@ impl TrainState {
         };
         let critic_adam = Adam {
             cfg: adam,
-            m: moment("critic.m", lc, k.file_layout)?,
-            v: moment("critic.v", lc, k.file_layout)?,
+            m: moment("critic.m", lc, critic_layout)?,
+            v: moment("critic.v", lc, critic_layout)?,
             t: c.critic_adam_t,
+        };
+        let qmix = match critic {
+            Critic::Mixer(_) => Some(QmixState {
+                target_actor: load_params(
+                    &dir.join("target_actor.safetensors"),
+                    "target-actor",
+                    la,
+                )?
+                .0,
+                target_mixer: load_params(
+                    &dir.join("target_mixer.safetensors"),
+                    "target-mixer",
+                    lc,
+                )?
+                .0,
+                grad_steps: c
+                    .grad_steps
+                    .ok_or_else(|| err("state.json has no `grad_steps`".into()))?,
+                replay: Replay::load(&dir.join("replay.bin"))?,
+            }),
+            Critic::Value(_) => None,
         };
         Ok(Self {
             actor_params: a.params,
-            critic_params: k.params,
+            critic_params,
             actor_adam,
             critic_adam,
             value_norm: c.value_norm,
@@ -228,6 +295,8 @@ impl TrainState {
             episodes: c.episodes,
             world_steps: c.world_steps,
             wall_secs: c.wall_secs,
+            algorithm,
+            qmix,
         })
     }
 }

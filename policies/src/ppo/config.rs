@@ -25,8 +25,64 @@
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
+use crate::qmix::QmixConfig;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// The training algorithm. Every one trains the same shared actor (the action-attention
+/// network of `[actor]`) and deploys it the same way: greedy, decentralized, from local
+/// observations. What differs is what it learns from (the credit assignment) and what its
+/// critic sees.
+///
+/// | algorithm | reward | critic / learner |
+/// |-----------|--------|------------------|
+/// | `ppo` | `local` r_i (DTDE, the paper's) or `global` exp(-H) | one critic shared by all robots, V(o_i) of the local observation |
+/// | `mappo` | `global` | one centralized critic V(s, o_i): the local observation and the global state through a set encoder (Yu et al. 2022, agent-specific global state) |
+/// | `ippo` | `global` | independent per-robot critics V_k(o_i), k = i mod `ippo.critics`, each trained on its robot's samples only (Yu et al. 2022's IPPO without critic sharing) |
+/// | `qmix` | `global` | the actor's logits are Q-values, mixed monotonically by a hypernetwork on the global state; off-policy TD from a replay buffer (Rashid et al. 2018; [`crate::qmix`]) |
+///
+/// `ppo` with `reward = "global"` and `ippo` differ exactly in critic sharing: one critic
+/// learns from every robot's samples, against one critic per robot.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    Ppo,
+    Mappo,
+    Ippo,
+    Qmix,
+}
+
+impl Algorithm {
+    pub fn name(self) -> &'static str {
+        match self {
+            Algorithm::Ppo => "ppo",
+            Algorithm::Mappo => "mappo",
+            Algorithm::Ippo => "ippo",
+            Algorithm::Qmix => "qmix",
+        }
+    }
+}
+
+/// `ippo`'s critics.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IppoConfig {
+    /// Independent critics; robot i uses critic i mod `critics`. 50 covers the paper grid's
+    /// largest flock, so no two robots of one episode share a critic.
+    pub critics: usize,
+}
+
+impl Default for IppoConfig {
+    fn default() -> Self {
+        Self { critics: 50 }
+    }
+}
+
+impl IppoConfig {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
 
 /// One entry of the episode mixture: episodes of `scenario` with robot and obstacle counts
 /// drawn uniformly from the inclusive ranges, picked with probability ∝ `weight`.
@@ -54,6 +110,8 @@ pub struct TrainConfig {
     /// Seeds the initial weights, every episode's world and policy streams, and the
     /// minibatch order: the whole run is a function of the config.
     pub seed: u64,
+    /// `ppo` (default), `mappo`, `ippo` or `qmix` ([`Algorithm`]).
+    pub algorithm: Algorithm,
     /// Built-in scenario name or path to a scenario TOML.
     pub scenario: String,
     /// Override the scenario's robots per flock (None: the scenario's, 30 for `train`).
@@ -89,7 +147,12 @@ pub struct TrainConfig {
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
     pub actor: ActorConfig,
+    /// The PPO family's critic (`mappo`: with `state_embed`).
     pub critic: CriticConfig,
+    #[serde(skip_serializing_if = "IppoConfig::is_default")]
+    pub ippo: IppoConfig,
+    #[serde(skip_serializing_if = "QmixConfig::is_default")]
+    pub qmix: QmixConfig,
     pub grad_shards: usize,
     /// Write a checkpoint every this many batches (and after the last).
     pub checkpoint_every: u64,
@@ -103,6 +166,7 @@ impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             seed: 0,
+            algorithm: Algorithm::Ppo,
             scenario: "train".into(),
             robots: None,
             obstacles: None,
@@ -125,6 +189,8 @@ impl Default for TrainConfig {
             mix: Vec::new(),
             actor: ActorConfig::default(),
             critic: CriticConfig::default(),
+            ippo: IppoConfig::default(),
+            qmix: QmixConfig::default(),
             grad_shards: 2,
             checkpoint_every: 20,
             keep_checkpoints: 3,
@@ -204,7 +270,66 @@ impl TrainConfig {
         }
         self.actor.validate()?;
         self.critic.validate()?;
+        self.validate_algorithm()
+    }
+
+    /// The algorithm's own fields, and what it needs of the others.
+    fn validate_algorithm(&self) -> Result<(), String> {
+        let name = self.algorithm.name();
+        if self.algorithm != Algorithm::Ppo && self.reward != RewardMode::Global {
+            return Err(format!(
+                "algorithm = \"{name}\" learns from the team reward: set reward = \"global\" \
+                 (the credit-assigned local reward is `ppo`'s)"
+            ));
+        }
+        let central = self.algorithm == Algorithm::Mappo;
+        match (central, self.critic.state_embed) {
+            (true, None) => {
+                return Err(
+                    "algorithm = \"mappo\" needs critic.state_embed (the global-state encoder's \
+                     width)"
+                        .into(),
+                )
+            }
+            (false, Some(_)) => {
+                return Err(format!(
+                    "critic.state_embed is the centralized critic of algorithm = \"mappo\", \
+                     not of \"{name}\""
+                ))
+            }
+            _ => {}
+        }
+        if self.algorithm == Algorithm::Ippo
+            && !(2..=crate::nn::io::MAX_COPIES).contains(&self.ippo.critics)
+        {
+            return Err(format!(
+                "ippo.critics must be in 2..={} (1 is algorithm = \"ppo\" with the global \
+                 reward), got {}",
+                crate::nn::io::MAX_COPIES,
+                self.ippo.critics
+            ));
+        }
+        if self.algorithm != Algorithm::Ippo && !self.ippo.is_default() {
+            return Err(format!(
+                "[ippo] is for algorithm = \"ippo\", not \"{name}\""
+            ));
+        }
+        if self.algorithm == Algorithm::Qmix {
+            self.qmix.validate()?;
+        } else if !self.qmix.is_default() {
+            return Err(format!(
+                "[qmix] is for algorithm = \"qmix\", not \"{name}\""
+            ));
+        }
         Ok(())
+    }
+
+    /// Independent critics the PPO family trains (1: shared).
+    pub fn critic_copies(&self) -> usize {
+        match self.algorithm {
+            Algorithm::Ippo => self.ippo.critics,
+            _ => 1,
+        }
     }
 
     /// Parse TOML text; `source_name` is what errors call it. Unknown fields are errors.
@@ -278,5 +403,50 @@ mod tests {
         assert!(e.contains("actor.nbr_embed"), "{e}");
         let e = TrainConfig::load(Path::new("/nonexistent/x.toml")).unwrap_err();
         assert!(e.contains("cannot read"), "{e}");
+    }
+
+    #[test]
+    fn each_algorithm_checks_what_it_needs() {
+        let ok = |t: &str| TrainConfig::from_toml("a.toml", t).unwrap();
+        let err = |t: &str| TrainConfig::from_toml("a.toml", t).unwrap_err();
+        assert_eq!(ok("").algorithm, Algorithm::Ppo);
+        let m = ok("algorithm = \"mappo\"\nreward = \"global\"\n[critic]\nstate_embed = 16");
+        assert_eq!(
+            (m.algorithm, m.critic.state_embed),
+            (Algorithm::Mappo, Some(16))
+        );
+        assert_eq!(TrainConfig::from_toml("again", &m.to_toml()).unwrap(), m);
+        let i = ok("algorithm = \"ippo\"\nreward = \"global\"");
+        assert_eq!(i.critic_copies(), 50);
+        let q = ok("algorithm = \"qmix\"\nreward = \"global\"\n[qmix]\nbuffer_episodes = 7");
+        assert_eq!(q.qmix.buffer_episodes, 7);
+        assert_eq!(TrainConfig::from_toml("again", &q.to_toml()).unwrap(), q);
+        // A default run's config.toml names no [ippo] or [qmix] table.
+        assert!(!ok("").to_toml().contains("qmix") && !ok("").to_toml().contains("ippo"));
+        for (text, want) in [
+            (
+                "algorithm = \"mappo\"\n[critic]\nstate_embed = 16",
+                "reward = \"global\"",
+            ),
+            (
+                "algorithm = \"mappo\"\nreward = \"global\"",
+                "critic.state_embed",
+            ),
+            ("[critic]\nstate_embed = 16", "critic.state_embed"),
+            (
+                "algorithm = \"ippo\"\nreward = \"global\"\n[ippo]\ncritics = 1",
+                "ippo.critics",
+            ),
+            ("[ippo]\ncritics = 5", "[ippo]"),
+            ("[qmix]\nbuffer_episodes = 5", "[qmix]"),
+            (
+                "algorithm = \"qmix\"\nreward = \"global\"\n[qmix]\nminibatch_steps = 0",
+                "qmix.minibatch_steps",
+            ),
+            ("algorithm = \"sac\"", "algorithm"),
+        ] {
+            let e = err(text);
+            assert!(e.contains(want), "{text}: {e}");
+        }
     }
 }

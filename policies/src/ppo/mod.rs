@@ -1,4 +1,8 @@
-//! Decentralised PPO (§IV-D) on the in-process simulator.
+//! The trainer: decentralised PPO (§IV-D) on the in-process simulator, and the
+//! credit-assignment ablations (§V-C) beside it ([`Algorithm`]): `ppo` with the local or the
+//! global reward, `mappo` (a centralized critic, [`critic`]), `ippo` (per-robot critics) and
+//! `qmix` ([`crate::qmix`]). All train the same shared actor and write it in the same
+//! weights format; below, what `ppo` does — the others differ where [`Algorithm`] says.
 //!
 //! - Parameter sharing: one actor and one critic for all robots; every robot is its own
 //!   sample stream. DTDE: the critic values robot i's local observation only, and robot i
@@ -20,25 +24,29 @@
 //! | `curve.csv` | one row per episode: [`CURVE_HEADER`] |
 //! | `updates.csv` | one row per batch: [`UPDATES_HEADER`] |
 //! | `policy.safetensors` | the actor (a [`crate::LearnedPolicy`] weights file), at every checkpoint and at the end |
-//! | `critic.safetensors` | the critic |
+//! | `critic.safetensors` | the critic (QMIX: `mixer.safetensors`, the mixing network) |
 //! | `checkpoints/batch-NNNNNN/` | the last `keep_checkpoints` checkpoints, each with the `config.toml` it was trained with (what `--resume` without `--config` continues with) |
 //!
 //! Seeds: episode e (counted over the whole run) builds its world with
 //! `mix(seed, 2e)` and seeds its robots' policy streams with `mix(seed, 2e + 1)`; batch k
-//! shuffles with `mix(seed ^ SHUFFLE, k)`; the initial weights use `mix(seed, INIT_*)`.
+//! shuffles with `mix(seed ^ SHUFFLE, k)` (QMIX: draws its transitions with
+//! `mix(seed ^ REPLAY, k)`); the initial weights use `mix(seed, INIT_*)`.
 
 pub mod checkpoint;
 pub mod config;
+pub mod critic;
 pub mod loss;
 pub mod rollout;
 pub mod update;
 
 pub use checkpoint::TrainState;
-pub use config::TrainConfig;
-pub use rollout::{Episode, RewardMode};
+pub use config::{Algorithm, TrainConfig};
+pub use critic::{Critic, ValueFn};
+pub use rollout::{Behaviour, Episode, RewardMode};
 pub use update::{UpdateStats, ValueNorm};
 
-use crate::nn::{ActorNet, Adam, CriticCache, CriticNet, FeatureScales};
+use crate::nn::{ActorNet, Adam, FeatureScales};
+use crate::qmix::{self, QmixState};
 use murmur_world::{Overrides, Scenario};
 use rayon::prelude::*;
 use std::fs::{File, OpenOptions};
@@ -60,6 +68,7 @@ policy_loss,value_loss,entropy,approx_kl,clip_frac,grad_norm_actor,grad_norm_cri
 value_mean,value_std,rollout_s,update_s,wall_s";
 
 const SHUFFLE: u64 = 0x5348_5546_464c_4521;
+const REPLAY: u64 = 0x5245_504c_4159_2121;
 const INIT_ACTOR: u64 = u64::MAX;
 const INIT_CRITIC: u64 = u64::MAX - 1;
 
@@ -156,7 +165,7 @@ struct Setup {
     mix: Vec<(Scenario, config::MixEntry)>,
     scales: FeatureScales,
     actor: ActorNet,
-    critic: CriticNet,
+    critic: Critic,
 }
 
 impl Setup {
@@ -238,7 +247,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, String> {
         ));
     }
     let actor = ActorNet::new(&config.actor)?;
-    let critic = CriticNet::new(&config.critic)?;
+    let critic = Critic::new(config)?;
     Ok(Setup {
         mix: mixed,
         scales,
@@ -248,10 +257,14 @@ fn setup(config: &TrainConfig) -> Result<Setup, String> {
 }
 
 /// The initial state of a run.
-pub fn initial_state(config: &TrainConfig, actor: &ActorNet, critic: &CriticNet) -> TrainState {
+pub fn initial_state(config: &TrainConfig, actor: &ActorNet, critic: &Critic) -> TrainState {
+    let actor_params = actor.init(mix(config.seed, INIT_ACTOR));
+    let critic_params = critic.init(mix(config.seed, INIT_CRITIC));
+    let qmix = matches!(critic, Critic::Mixer(_))
+        .then(|| QmixState::new(&actor_params, &critic_params, config.qmix.buffer_episodes));
     TrainState {
-        actor_params: actor.init(mix(config.seed, INIT_ACTOR)),
-        critic_params: critic.init(mix(config.seed, INIT_CRITIC)),
+        actor_params,
+        critic_params,
         actor_adam: Adam::new(actor.n_params(), config.adam),
         critic_adam: Adam::new(critic.n_params(), config.adam),
         value_norm: ValueNorm::new(config.value_norm_beta),
@@ -260,6 +273,8 @@ pub fn initial_state(config: &TrainConfig, actor: &ActorNet, critic: &CriticNet)
         episodes: 0,
         world_steps: 0,
         wall_secs: 0.0,
+        algorithm: config.algorithm,
+        qmix,
     }
 }
 
@@ -321,8 +336,26 @@ fn train_inner(
     std::fs::create_dir_all(out.join("checkpoints")).map_err(io)?;
     let mut state = match resume {
         Some(dir) => {
-            let mut st = TrainState::load(dir, &s.actor, &s.critic, &s.scales, config.adam)?;
+            let mut st = TrainState::load(
+                dir,
+                config.algorithm,
+                &s.actor,
+                &s.critic,
+                &s.scales,
+                config.adam,
+            )?;
             st.value_norm.beta = config.value_norm_beta;
+            if let Some(q) = &st.qmix {
+                if q.replay.capacity != config.qmix.buffer_episodes {
+                    return Err(format!(
+                        "checkpoint `{}` has a replay buffer of {} episodes but the config \
+                         says qmix.buffer_episodes = {}",
+                        dir.display(),
+                        q.replay.capacity,
+                        config.qmix.buffer_episodes
+                    ));
+                }
+            }
             if st.seed != config.seed {
                 return Err(format!(
                     "checkpoint `{}` was trained with seed {} but the config says {}",
@@ -346,7 +379,10 @@ fn train_inner(
     )?;
     let mut updates = Csv::open(
         updates_path.clone(),
-        UPDATES_HEADER,
+        match config.algorithm {
+            Algorithm::Qmix => qmix::UPDATES_HEADER,
+            _ => UPDATES_HEADER,
+        },
         snap("updates.csv").as_deref(),
     )?;
     let up = update::UpdateParams {
@@ -367,6 +403,10 @@ fn train_inner(
     while state.episodes < config.episodes {
         let n_eps = (config.episodes - state.episodes).min(config.episodes_per_batch as u64);
         let t0 = Instant::now();
+        let behaviour = match config.algorithm {
+            Algorithm::Qmix => Behaviour::EpsGreedy(config.qmix.epsilon(state.world_steps)),
+            _ => Behaviour::Sample,
+        };
         let mut episodes: Vec<Episode> = par.run(|| {
             (0..n_eps)
                 .into_par_iter()
@@ -383,36 +423,107 @@ fn train_inner(
                             mode: config.reward,
                             collision_penalty: config.collision_penalty as f32,
                         },
+                        behaviour,
                         mix(config.seed, 2 * e + 1),
                     ))
                 })
                 .collect::<Result<_, String>>()
         })?;
-        let norm = state.value_norm.stats();
-        par.run(|| {
-            episodes.par_iter_mut().for_each(|ep| {
-                let mut cache = CriticCache::default();
-                ep.evaluate(&s.critic, &state.critic_params, norm, &mut cache);
-                ep.gae(config.gamma, config.gae_lambda);
-            })
-        });
-        let rollout_secs = t0.elapsed().as_secs_f64();
-        let t1 = Instant::now();
-        state
-            .value_norm
-            .update(episodes.iter().flat_map(|e| e.returns.iter().copied()));
-        let new_norm = state.value_norm.stats();
-        update::popart_rescale(&s.critic, &mut state.critic_params, norm, new_norm);
-        let shuffle_seed = mix(config.seed ^ SHUFFLE, state.batches);
-        let learner = update::Learner {
-            actor: &s.actor,
-            actor_params: &mut state.actor_params,
-            actor_adam: &mut state.actor_adam,
-            critic: &s.critic,
-            critic_params: &mut state.critic_params,
-            critic_adam: &mut state.critic_adam,
+        // The learner: its stats and its columns of updates.csv (between success_rate and
+        // rollout_s), and the seconds of its work that belong to the rollout (PPO's values).
+        let (stats, columns, rollout_secs, t1) = match &s.critic {
+            Critic::Value(critic) => {
+                let norm = state.value_norm.stats();
+                par.run(|| {
+                    episodes.par_iter_mut().for_each(|ep| {
+                        let mut scratch = critic::ValueScratch::default();
+                        ep.evaluate(critic, &state.critic_params, norm, &mut scratch);
+                        ep.gae(config.gamma, config.gae_lambda);
+                    })
+                });
+                let rollout_secs = t0.elapsed().as_secs_f64();
+                let t1 = Instant::now();
+                state
+                    .value_norm
+                    .update(episodes.iter().flat_map(|e| e.returns.iter().copied()));
+                let new_norm = state.value_norm.stats();
+                critic.popart_rescale(&mut state.critic_params, norm, new_norm);
+                let shuffle_seed = mix(config.seed ^ SHUFFLE, state.batches);
+                let learner = update::Learner {
+                    actor: &s.actor,
+                    actor_params: &mut state.actor_params,
+                    actor_adam: &mut state.actor_adam,
+                    critic,
+                    critic_params: &mut state.critic_params,
+                    critic_adam: &mut state.critic_adam,
+                };
+                let st =
+                    par.run(|| update::update(learner, &episodes, new_norm, &up, shuffle_seed));
+                let columns = format!(
+                    "{:.6},{:.6},{:.4},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4}",
+                    st.policy_loss,
+                    st.value_loss,
+                    st.entropy,
+                    st.approx_kl,
+                    st.clip_frac,
+                    st.grad_norm_actor,
+                    st.grad_norm_critic,
+                    new_norm.0,
+                    new_norm.1,
+                );
+                (st, columns, rollout_secs, t1)
+            }
+            Critic::Mixer(mixer) => {
+                let rollout_secs = t0.elapsed().as_secs_f64();
+                let t1 = Instant::now();
+                let q = state.qmix.as_mut().expect("a QMIX run has its state");
+                for ep in &episodes {
+                    q.replay.push(ep);
+                }
+                let new_steps = episodes.iter().map(|e| e.steps).sum();
+                let learner = qmix::QLearner {
+                    nets: qmix::Nets {
+                        actor: &s.actor,
+                        mixer,
+                    },
+                    actor_params: &mut state.actor_params,
+                    actor_adam: &mut state.actor_adam,
+                    mixer_params: &mut state.critic_params,
+                    mixer_adam: &mut state.critic_adam,
+                    state: q,
+                };
+                let qp = qmix::UpdateParams {
+                    cfg: &config.qmix,
+                    gamma: config.gamma,
+                    lr: config.lr,
+                    shards: config.grad_shards,
+                };
+                let seed = mix(config.seed ^ REPLAY, state.batches);
+                let st = par.run(|| qmix::update(learner, qp, new_steps, seed));
+                let q = state.qmix.as_ref().expect("a QMIX run has its state");
+                let columns = format!(
+                    "{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{:.4},{},{},{}",
+                    st.td_loss,
+                    st.q_tot,
+                    st.target,
+                    behaviour_epsilon(behaviour),
+                    qmix::key_entropy(&episodes),
+                    st.grad_norm_q,
+                    st.grad_norm_mixer,
+                    st.updates,
+                    q.grad_steps,
+                    q.replay.episodes.len(),
+                );
+                let stats = UpdateStats {
+                    value_loss: st.td_loss,
+                    grad_norm_actor: st.grad_norm_q,
+                    grad_norm_critic: st.grad_norm_mixer,
+                    minibatches: st.updates,
+                    ..Default::default()
+                };
+                (stats, columns, rollout_secs, t1)
+            }
         };
-        let stats = par.run(|| update::update(learner, &episodes, new_norm, &up, shuffle_seed));
         let update_secs = t1.elapsed().as_secs_f64();
         state.batches += 1;
         let wall = wall_before + start.elapsed().as_secs_f64();
@@ -441,21 +552,12 @@ fn train_inner(
         let mean_reward = mean(&|e| e.mean_reward);
         let success_rate = mean(&|e| e.metrics.success_rate);
         updates.row(&format!(
-            "{},{},{},{:.6},{:.4},{:.6},{:.6},{:.4},{:.6},{:.4},{:.4},{:.4},{:.4},{:.4},{:.2},{:.2},{:.1}",
+            "{},{},{},{:.6},{:.4},{columns},{:.2},{:.2},{:.1}",
             state.batches,
             state.episodes,
             state.world_steps,
             mean_reward,
             success_rate,
-            stats.policy_loss,
-            stats.value_loss,
-            stats.entropy,
-            stats.approx_kl,
-            stats.clip_frac,
-            stats.grad_norm_actor,
-            stats.grad_norm_critic,
-            new_norm.0,
-            new_norm.1,
             rollout_secs,
             update_secs,
             wall
@@ -505,7 +607,7 @@ fn train_inner(
         wall_secs: state.wall_secs,
         world_steps_per_hour: (state.world_steps - steps_before) as f64 / elapsed * 3600.0,
         weights: out.join("policy.safetensors"),
-        critic: out.join("critic.safetensors"),
+        critic: out.join(s.critic.file_name()),
         curve: curve_path,
         last_checkpoint,
         last_mean_reward: last.map(|l| l.0),
@@ -513,7 +615,16 @@ fn train_inner(
     })
 }
 
-/// `out/policy.safetensors` and `out/critic.safetensors` from the current state.
+/// ε of a QMIX batch's behaviour (0 for PPO's sampling).
+fn behaviour_epsilon(b: Behaviour) -> f32 {
+    match b {
+        Behaviour::EpsGreedy(e) => e,
+        Behaviour::Sample => 0.0,
+    }
+}
+
+/// `out/policy.safetensors` and `out/critic.safetensors` (QMIX: `mixer.safetensors`) from
+/// the current state.
 fn save_final(out: &Path, s: &Setup, state: &TrainState) -> Result<(), String> {
     let meta = checkpoint::progress_meta(state);
     crate::nn::save_actor(
@@ -523,9 +634,8 @@ fn save_final(out: &Path, s: &Setup, state: &TrainState) -> Result<(), String> {
         &s.scales,
         &meta,
     )?;
-    crate::nn::save_critic(
-        &out.join("critic.safetensors"),
-        &s.critic,
+    s.critic.save(
+        &out.join(s.critic.file_name()),
         &state.critic_params,
         &s.scales,
         &meta,

@@ -14,11 +14,13 @@
 //! (bootstrapping the 500-step time limit, which is a truncation, not a terminal state),
 //! and [`Episode::gae`] computes the advantages.
 
-use crate::learned::sample_index;
-use crate::nn::{ActorCache, ActorNet, Batch, CriticCache, CriticNet, FeatureScales, N_NBR, N_OWN};
+use super::critic::{ValueFn, ValueScratch};
+use crate::learned::{argmax, sample_index};
+use crate::nn::{ActorCache, ActorNet, Batch, FeatureScales, N_NBR, N_OWN};
 use crate::policy::policy_rng;
 use murmur_world::action::{self, ActionDist};
 use murmur_world::{Metrics, Observation, Vec2, World, N_ACTIONS};
+use rand::RngExt;
 
 /// Which reward a robot learns from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -28,6 +30,19 @@ pub enum RewardMode {
     Local,
     /// The global reward exp(-H) for every robot (the ablation).
     Global,
+}
+
+/// How the robots choose their actions while an episode is collected. Either way a robot
+/// publishes π(·|o_i, {A_j}) = softmax of the network's logits to its neighbours, as the
+/// deployed policy does.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Behaviour {
+    /// k ~ π (PPO's on-policy sampling).
+    Sample,
+    /// ε-greedy on the logits read as Q-values (QMIX): with probability ε a uniformly random
+    /// action, else argmax (ties to the lowest index). One uniform draw from the robot's
+    /// policy rng decides, a second picks the random action.
+    EpsGreedy(f32),
 }
 
 /// The reward a robot learns from: the mode and the collision penalty (see
@@ -48,7 +63,7 @@ impl From<RewardMode> for RewardSpec {
 }
 
 /// One episode's transitions, sample s = t · n + i for step t and robot i.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Episode {
     pub robots: usize,
     pub steps: usize,
@@ -69,7 +84,8 @@ pub struct Episode {
     pub rewards: Vec<f32>,
     /// The robot was not stopped (its command took effect).
     pub active: Vec<bool>,
-    /// The observation after the last step (n samples, for bootstrapping).
+    /// The observation after the last step (n samples, for bootstrapping; keys: the
+    /// distributions of the last step).
     pub last: Batch<f32>,
     /// Critic values V(o) in return units, samples; then V of `last`.
     pub values: Vec<f32>,
@@ -110,18 +126,46 @@ impl Episode {
         }
     }
 
+    /// Every robot's observation at step t (t = `steps`: the one after the last step) into
+    /// `batch`, with keys if asked.
+    pub fn push_frame(&self, t: usize, keys: bool, batch: &mut Batch<f32>) {
+        if t == self.steps {
+            batch.append(&self.last, keys);
+        } else {
+            let n = self.robots;
+            self.push_samples(t * n..(t + 1) * n, keys, batch);
+        }
+    }
+
+    /// Every robot's own features at step t (t = `steps`: after the last step), the global
+    /// state a centralized critic or the QMIX mixer reads.
+    pub fn state_rows(&self, t: usize) -> &[f32] {
+        if t == self.steps {
+            &self.last.own
+        } else {
+            &self.own[t * self.robots * N_OWN..(t + 1) * self.robots * N_OWN]
+        }
+    }
+
+    /// The robot of sample s.
+    pub fn robot_of(&self, s: usize) -> u32 {
+        (s % self.robots) as u32
+    }
+
     /// Critic values of every sample and of the final observation, in return units
     /// (V = mean + std · critic output).
     pub fn evaluate(
         &mut self,
-        critic: &CriticNet,
+        critic: &ValueFn,
         params: &[f32],
         norm: (f64, f64),
-        cache: &mut CriticCache<f32>,
+        scratch: &mut ValueScratch<f32>,
     ) {
         const CHUNK: usize = 512;
         let denorm = |v: f32| (norm.0 + norm.1 * v as f64) as f32;
+        let central = critic.net.is_central();
         let mut batch = Batch::default();
+        let mut robots = Vec::new();
         self.values.clear();
         let n = self.samples();
         let mut start = 0;
@@ -129,13 +173,30 @@ impl Episode {
             let end = (start + CHUNK).min(n);
             batch.clear();
             self.push_samples(start..end, false, &mut batch);
-            critic.forward(params, &batch, cache);
-            self.values
-                .extend(cache.values().iter().map(|&v| denorm(v)));
+            if central {
+                let t0 = start / self.robots;
+                for t in t0..=(end - 1) / self.robots {
+                    batch.push_state(self.state_rows(t));
+                }
+                batch.state_of = (start..end)
+                    .map(|s| (s / self.robots - t0) as u32)
+                    .collect();
+            }
+            robots.clear();
+            robots.extend((start..end).map(|s| self.robot_of(s)));
+            let v = critic.forward(params, &batch, &robots, scratch);
+            self.values.extend(v.iter().map(|&v| denorm(v)));
             start = end;
         }
-        critic.forward(params, &self.last, cache);
-        self.last_values = cache.values().iter().map(|&v| denorm(v)).collect();
+        let mut last = self.last.clone();
+        last.keys.clear();
+        if central {
+            let g = last.push_state(&self.last.own);
+            last.state_of = vec![g; self.robots];
+        }
+        let robots: Vec<u32> = (0..self.robots as u32).collect();
+        let v = critic.forward(params, &last, &robots, scratch);
+        self.last_values = v.iter().map(|&v| denorm(v)).collect();
     }
 
     /// Generalised advantage estimation per robot (Schulman et al. 2016):
@@ -164,7 +225,7 @@ impl Episode {
 /// Run one episode of `world` with the actor `params`, sampling with policy streams seeded by
 /// `policy_seed`.
 // Robot-indexed parallel arrays (rngs, kin, accels, prev) read better indexed by robot id.
-#[allow(clippy::needless_range_loop)]
+#[allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 pub fn collect(
     mut world: World,
     steps: usize,
@@ -172,6 +233,7 @@ pub fn collect(
     params: &[f32],
     scales: &FeatureScales,
     reward: impl Into<RewardSpec>,
+    behaviour: Behaviour,
     policy_seed: u64,
 ) -> Episode {
     let reward = reward.into();
@@ -236,7 +298,16 @@ pub fn collect(
             for (p, &l) in probs.iter_mut().zip(lp) {
                 *p = l.exp();
             }
-            let k = sample_index(&probs, &mut rngs[i]);
+            let k = match behaviour {
+                Behaviour::Sample => sample_index(&probs, &mut rngs[i]),
+                Behaviour::EpsGreedy(eps) => {
+                    if rngs[i].random::<f32>() < eps {
+                        rngs[i].random_range(0..N_ACTIONS)
+                    } else {
+                        argmax(lp)
+                    }
+                }
+            };
             ep.actions.push(k as u8);
             ep.logp.push(lp[k]);
             accels[i] = action::decode(k, kin[i].0, kin[i].1).clamp_length_max(a_max);
@@ -276,12 +347,13 @@ pub fn collect(
             ep.rewards.push(r);
         }
     }
-    // The final observation (keys are unused by the critic).
+    // The final observation, keys included (QMIX's targets read them; the critic does not).
     for i in 0..n {
         world.observe(i, &mut obs);
         for nb in &obs.neighbors {
             scales.neighbor(nb, &mut feat);
-            ep.last.push_neighbor(&feat, None);
+            ep.last
+                .push_neighbor(&feat, Some(&prev[nb.id as usize][..]));
         }
         scales.own(&obs, &mut own);
         ep.last.end_sample(&own);
@@ -323,6 +395,7 @@ mod tests {
             &params,
             &scales,
             RewardMode::Local,
+            Behaviour::Sample,
             9,
         );
         let b = collect(
@@ -332,6 +405,7 @@ mod tests {
             &params,
             &scales,
             RewardMode::Local,
+            Behaviour::Sample,
             9,
         );
         assert_eq!(a.actions, b.actions);
@@ -362,6 +436,7 @@ mod tests {
             &params,
             &scales,
             RewardMode::Local,
+            Behaviour::Sample,
             10,
         );
         assert_ne!(a.actions, c.actions);
@@ -373,6 +448,7 @@ mod tests {
             &params,
             &scales,
             RewardMode::Global,
+            Behaviour::Sample,
             9,
         );
         assert_eq!(g.actions, a.actions);
@@ -408,7 +484,7 @@ mod tests {
     #[test]
     fn evaluate_values_every_sample() {
         let actor = ActorNet::new(&ActorConfig::default()).unwrap();
-        let critic = CriticNet::new(&CriticConfig::default()).unwrap();
+        let critic = ValueFn::new(&CriticConfig::default(), 1).unwrap();
         let scales = FeatureScales::from_params(&WorldParams::default());
         let mut ep = collect(
             world(5, 1),
@@ -417,17 +493,79 @@ mod tests {
             &actor.init(2),
             &scales,
             RewardMode::Local,
+            Behaviour::Sample,
             1,
         );
         let cp = critic.init(3);
-        let mut cache = CriticCache::default();
-        ep.evaluate(&critic, &cp, (10.0, 2.0), &mut cache);
+        let mut scratch = ValueScratch::default();
+        ep.evaluate(&critic, &cp, (10.0, 2.0), &mut scratch);
         assert_eq!(ep.values.len(), 40);
         assert_eq!(ep.last_values.len(), 5);
         // Same as valuing sample by sample.
         let mut one = Batch::default();
+        let mut cache = crate::nn::CriticCache::default();
         ep.push_samples(17..18, false, &mut one);
-        critic.forward(&cp, &one, &mut cache);
+        critic.net.forward(&cp, &one, &mut cache);
         assert!((10.0 + 2.0 * cache.values()[0] - ep.values[17]).abs() < 1e-4);
+        // A central critic values sample 17 (step 3, robot 2) with step 3's global state,
+        // and the last observation with the state after the last step.
+        let central = ValueFn::new(
+            &CriticConfig {
+                state_embed: Some(8),
+                ..Default::default()
+            },
+            1,
+        )
+        .unwrap();
+        let cp = central.init(4);
+        ep.evaluate(&central, &cp, (10.0, 2.0), &mut scratch);
+        one.push_state(ep.state_rows(3));
+        one.state_of = vec![0];
+        central.net.forward(&cp, &one, &mut cache);
+        assert!((10.0 + 2.0 * cache.values()[0] - ep.values[17]).abs() < 1e-4);
+        let mut last = ep.last.clone();
+        last.push_state(ep.state_rows(8));
+        last.state_of = vec![0; 5];
+        central.net.forward(&cp, &last, &mut cache);
+        for (a, &b) in cache.values().iter().zip(&ep.last_values) {
+            assert!((10.0 + 2.0 * a - b).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn eps_greedy_takes_the_argmax_and_explores_at_rate_eps() {
+        let actor = ActorNet::new(&ActorConfig::default()).unwrap();
+        let params = actor.init(2);
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        let run = |eps: f32| {
+            collect(
+                world(5, 1),
+                20,
+                &actor,
+                &params,
+                &scales,
+                RewardMode::Global,
+                Behaviour::EpsGreedy(eps),
+                3,
+            )
+        };
+        let greedy = run(0.0);
+        // ε = 0: every action is the most probable one of its (published) distribution.
+        for (s, &a) in greedy.actions.iter().enumerate() {
+            let n = greedy.robots;
+            let (t, i) = (s / n, s % n);
+            let row = ((t + 1) * n + i) * N_ACTIONS;
+            if t + 1 < 20 {
+                let d = &greedy.dists[row..row + N_ACTIONS];
+                assert!(d.iter().all(|&x| x <= d[a as usize]), "sample {s}");
+            }
+        }
+        // ε = 1: uniform actions, so many distinct ones.
+        let random = run(1.0);
+        let mut seen = [false; N_ACTIONS];
+        random.actions.iter().for_each(|&a| seen[a as usize] = true);
+        assert!(seen.iter().filter(|&&x| x).count() > 40);
+        // The final observation carries the last step's distributions as keys.
+        assert_eq!(greedy.last.keys.len(), greedy.last.neighbors() * N_ACTIONS);
     }
 }

@@ -35,6 +35,7 @@ fn tiny() -> TrainConfig {
             nbr_embed: 8,
             own_embed: 16,
             hidden: vec![32],
+            state_embed: None,
         },
         ..Default::default()
     }
@@ -99,7 +100,7 @@ fn tiny_run_learns_writes_its_curve_and_a_loadable_policy() {
     };
     let (m, n) = moved(&s.actor.layout, &trained.params, &init.actor_params);
     assert!(m > n / 2, "actor: {m} of {n} moved");
-    let (m, n) = moved(&s.critic.layout, &critic.params, &init.critic_params);
+    let (m, n) = moved(&s.critic.layout(), &critic.params, &init.critic_params);
     assert!(m > n / 2, "critic: {m} of {n} moved");
     assert_eq!(trained.metadata["trained_episodes"], "4");
     // Curve: header + one row per episode with increasing world steps.
@@ -168,6 +169,7 @@ fn resuming_continues_bit_identically_whatever_the_thread_count() {
     let load = |d: &Path| {
         let mut st = TrainState::load(
             &d.join("checkpoints").join("batch-000002"),
+            cfg_b.algorithm,
             &s.actor,
             &s.critic,
             &s.scales,
@@ -335,6 +337,7 @@ fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
                 mode: RewardMode::Local,
                 collision_penalty: penalty,
             },
+            rollout::Behaviour::Sample,
             9,
         )
     };
@@ -379,4 +382,137 @@ fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
         }
     }
     assert!(hits > 0, "the test scene must produce contacts");
+}
+
+/// [`tiny`] for `algorithm`, with its algorithm's parts as small.
+fn tiny_for(algorithm: Algorithm) -> TrainConfig {
+    let mut c = tiny();
+    c.algorithm = algorithm;
+    if algorithm != Algorithm::Ppo {
+        c.reward = RewardMode::Global;
+    }
+    match algorithm {
+        Algorithm::Mappo => c.critic.state_embed = Some(8),
+        Algorithm::Ippo => c.ippo.critics = 3,
+        Algorithm::Qmix => {
+            c.qmix = crate::qmix::QmixConfig {
+                mixer: crate::nn::MixerConfig {
+                    state_embed: 8,
+                    embed: 8,
+                },
+                buffer_episodes: 3,
+                minibatch_steps: 4,
+                target_update: 5,
+                epsilon_anneal_steps: 60,
+                ..Default::default()
+            }
+        }
+        Algorithm::Ppo => {}
+    }
+    c
+}
+
+#[test]
+fn every_algorithm_trains_a_loadable_policy_and_resumes_bit_identically() {
+    for algorithm in [
+        Algorithm::Ppo,
+        Algorithm::Mappo,
+        Algorithm::Ippo,
+        Algorithm::Qmix,
+    ] {
+        let name = algorithm.name();
+        let cfg = TrainConfig {
+            threads: 2,
+            ..tiny_for(algorithm)
+        };
+        let a = tmp(&format!("algo-{name}-a"));
+        let sa = train(&cfg, &a, None, &|p| {
+            let u = &p.update;
+            assert!(
+                u.value_loss.is_finite() && u.policy_loss.is_finite() && u.minibatches > 0,
+                "{name}: {u:?}"
+            );
+            assert!(
+                u.grad_norm_actor > 0.0 && u.grad_norm_critic > 0.0,
+                "{name}: {u:?}"
+            );
+        })
+        .unwrap();
+        assert_eq!(sa.episodes, 4, "{name}");
+        let l = load_actor(&sa.weights).unwrap();
+        assert_eq!(l.metadata["algorithm"], name);
+        assert!(sa.critic.exists(), "{name}: {}", sa.critic.display());
+        // The written policy plays (greedy, decentralized, from local observations).
+        let mut pol = LearnedPolicy::load(&sa.weights, ActionSelection::Greedy).unwrap();
+        let s = setup(&cfg).unwrap();
+        assert_eq!(
+            s.critic.load(&sa.critic, &s.scales).unwrap().0.len(),
+            s.critic.n_params()
+        );
+        let world = s.mix[0].0.build(5).unwrap();
+        let mut obs = murmur_world::Observation::default();
+        world.observe(0, &mut obs);
+        let dists = vec![murmur_world::action::uniform(); obs.neighbors.len()];
+        let refs: Vec<_> = dists.iter().collect();
+        let d = crate::decide(&mut pol, &obs, &refs, &mut crate::policy_rng(0, 0), 1.0);
+        assert!((d.dist.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{name}");
+        // Resume from the first checkpoint on one thread: the same run.
+        let b = tmp(&format!("algo-{name}-b"));
+        let cfg_b = TrainConfig { threads: 1, ..cfg };
+        let ckpt = a.join("checkpoints").join("batch-000001");
+        let sb = train(&cfg_b, &b, Some(&ckpt), &|_| {}).unwrap();
+        assert_eq!(
+            load_actor(&sa.weights).unwrap().params,
+            load_actor(&sb.weights).unwrap().params,
+            "{name}: actor weights differ after resuming"
+        );
+        let critic_params = |p: &Path| s.critic.load(p, &s.scales).unwrap().0;
+        assert!(
+            critic_params(&sa.critic) == critic_params(&sb.critic),
+            "{name}: {} differs after resuming",
+            sa.critic.display()
+        );
+        let load = |d: &Path| {
+            let mut st = TrainState::load(
+                &d.join("checkpoints").join("batch-000002"),
+                algorithm,
+                &s.actor,
+                &s.critic,
+                &s.scales,
+                cfg_b.adam,
+            )
+            .unwrap();
+            st.wall_secs = 0.0;
+            st
+        };
+        let (la, lb) = (load(&a), load(&b));
+        assert_eq!(la.qmix.is_some(), algorithm == Algorithm::Qmix);
+        assert!(la == lb, "{name}: checkpoints differ");
+        for file in ["curve.csv", "updates.csv"] {
+            let strip = |d: &Path| -> Vec<String> {
+                rows(&d.join(file))
+                    .iter()
+                    .map(|r| {
+                        // Drop the timing columns (rollout_s, update_s, wall_s / wall_s).
+                        let f: Vec<&str> = r.split(',').collect();
+                        let keep = if file == "curve.csv" {
+                            f.len() - 1
+                        } else {
+                            f.len() - 3
+                        };
+                        f[..keep].join(",")
+                    })
+                    .collect()
+            };
+            assert_eq!(strip(&a), strip(&b), "{name}: {file}");
+        }
+        // Another algorithm's checkpoint is refused.
+        if algorithm != Algorithm::Ppo {
+            let e = train(&tiny(), &tmp("algo-x"), Some(&ckpt), &|_| {}).unwrap_err();
+            assert!(e.contains(&format!("algorithm = \"{name}\"")), "{e}");
+        }
+        for d in [a, b, tmp("algo-x")] {
+            std::fs::remove_dir_all(d).ok();
+        }
+    }
 }

@@ -11,14 +11,16 @@
 //! with spreads of a few units: without normalisation the critic would spend its capacity on
 //! the constant.
 
+use super::critic::{ValueFn, ValueScratch};
 use super::loss::{policy_loss, value_loss, PolicyStats, PolicyTarget};
 use super::rollout::Episode;
 use crate::nn::param::clip_global_norm;
-use crate::nn::{ActorCache, ActorNet, Adam, Batch, CriticCache, CriticNet};
+use crate::nn::{ActorCache, ActorNet, Adam, Batch};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
 
 /// Running return statistics (EMA with debiasing).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -71,19 +73,6 @@ impl ValueNorm {
     }
 }
 
-/// Rescale the critic's output layer from normaliser `old` to `new` so that
-/// μ_new + σ_new V'_norm = μ_old + σ_old V_norm for every input.
-pub fn popart_rescale(critic: &CriticNet, params: &mut [f32], old: (f64, f64), new: (f64, f64)) {
-    let l = critic.out_layer();
-    let r = old.1 / new.1;
-    for w in &mut params[l.w.clone()] {
-        *w = (*w as f64 * r) as f32;
-    }
-    for b in &mut params[l.b.clone()] {
-        *b = ((old.1 * *b as f64 + old.0 - new.0) / new.1) as f32;
-    }
-}
-
 /// Hyper-parameters of one update (from the training config).
 #[derive(Clone, Copy, Debug)]
 pub struct UpdateParams {
@@ -117,7 +106,10 @@ struct Shard {
     targets: Vec<PolicyTarget<f32>>,
     returns: Vec<f32>,
     actor_cache: ActorCache<f32>,
-    critic_cache: CriticCache<f32>,
+    critic: ValueScratch<f32>,
+    /// Per sample its robot; per (episode, step) its state group (central critic).
+    robots: Vec<u32>,
+    groups: HashMap<(u32, usize), u32>,
     dlogp: Vec<f32>,
     dv: Vec<f32>,
     g_actor: Vec<f32>,
@@ -134,7 +126,7 @@ struct Ctx<'a> {
     episodes: &'a [Episode],
     actor: &'a ActorNet,
     actor_params: &'a [f32],
-    critic: &'a CriticNet,
+    critic: &'a ValueFn,
     critic_params: &'a [f32],
     adv_norm: (f64, f64),
     value_norm: (f64, f64),
@@ -147,13 +139,26 @@ struct Ctx<'a> {
 impl Shard {
     fn run(&mut self, idx: &[SampleRef], c: &Ctx) {
         let keys = c.actor.uses_keys();
+        let central = c.critic.net.is_central();
         self.batch.clear();
         self.targets.clear();
         self.returns.clear();
+        self.robots.clear();
+        self.groups.clear();
         for &(e, s) in idx {
             let ep = &c.episodes[e as usize];
             let s = s as usize;
             ep.push_samples(s..s + 1, keys, &mut self.batch);
+            self.robots.push(ep.robot_of(s));
+            if central {
+                let t = s / ep.robots;
+                let batch = &mut self.batch;
+                let g = *self
+                    .groups
+                    .entry((e, t))
+                    .or_insert_with(|| batch.push_state(ep.state_rows(t)));
+                self.batch.state_of.push(g);
+            }
             self.targets.push(PolicyTarget {
                 action: ep.actions[s] as usize,
                 old_logp: ep.logp[s],
@@ -184,20 +189,16 @@ impl Shard {
             &self.dlogp,
             &mut self.g_actor,
         );
-        c.critic
-            .forward(c.critic_params, &self.batch, &mut self.critic_cache);
-        self.value_loss = value_loss(
-            self.critic_cache.values(),
-            &self.returns,
-            c.n_total,
-            &mut self.dv,
-        );
+        let values = c
+            .critic
+            .forward(c.critic_params, &self.batch, &self.robots, &mut self.critic);
+        self.value_loss = value_loss(values, &self.returns, c.n_total, &mut self.dv);
         let vc = c.up.value_coef as f32;
         self.dv.iter_mut().for_each(|d| *d *= vc);
         c.critic.backward(
             c.critic_params,
             &self.batch,
-            &mut self.critic_cache,
+            &mut self.critic,
             &self.dv,
             &mut self.g_critic,
         );
@@ -217,7 +218,7 @@ pub struct Learner<'a> {
     pub actor: &'a ActorNet,
     pub actor_params: &'a mut Vec<f32>,
     pub actor_adam: &'a mut Adam,
-    pub critic: &'a CriticNet,
+    pub critic: &'a ValueFn,
     pub critic_params: &'a mut Vec<f32>,
     pub critic_adam: &'a mut Adam,
 }
@@ -329,7 +330,6 @@ pub fn update(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::CriticConfig;
 
     #[test]
     fn value_norm_tracks_mean_and_std() {
@@ -341,33 +341,5 @@ mod tests {
             (m - 100.0).abs() < 1e-9 && (s - 2.0).abs() < 1e-6,
             "{m} {s}"
         );
-    }
-
-    #[test]
-    fn popart_preserves_outputs() {
-        let critic = CriticNet::new(&CriticConfig {
-            nbr_embed: 3,
-            own_embed: 4,
-            hidden: vec![5],
-        })
-        .unwrap();
-        let mut p = critic.init(1);
-        let mut b = Batch::default();
-        b.push_neighbor(&[0.1, 0.2, -0.3, 0.4], None);
-        b.end_sample(&[0.3; crate::nn::N_OWN]);
-        b.end_sample(&[-0.2; crate::nn::N_OWN]);
-        let mut c = CriticCache::default();
-        critic.forward(&p, &b, &mut c);
-        let (old, new) = ((100.0, 2.0), (97.0, 5.0));
-        let before: Vec<f64> = c
-            .values()
-            .iter()
-            .map(|&v| old.0 + old.1 * v as f64)
-            .collect();
-        popart_rescale(&critic, &mut p, old, new);
-        critic.forward(&p, &b, &mut c);
-        for (k, &v) in c.values().iter().enumerate() {
-            assert!((new.0 + new.1 * v as f64 - before[k]).abs() < 1e-4);
-        }
     }
 }
