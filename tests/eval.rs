@@ -1,7 +1,7 @@
 //! `murmur eval` as a user runs it: files, their contents, determinism, bad input.
 
 mod common;
-use common::{fails_with, json};
+use common::{fails_with, json, murmur, tiny_train_config};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -352,7 +352,7 @@ fn bad_eval_input_is_one_line_and_non_zero() {
     let bc: &'static str = Box::leak(bc.into_boxed_str());
     fails_with(
         &with(&["--suite", "ablation", "--curves", bc]),
-        "no column `success_rate`",
+        "no column `world_steps`",
     );
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -402,4 +402,103 @@ fn quick_faults_suite_writes_curves_per_policy_and_level() {
     assert_eq!(csv.lines().count(), 1 + 8, "{csv}");
     assert_png(&dir.join("faults-drop.png"));
     assert_png(&dir.join("faults-latency.png"));
+}
+
+#[test]
+fn the_credit_assignment_study_plots_bands_runs_every_seed_and_states_the_claims() {
+    let dir = tmp("study");
+    // Two variants × two seeds, tiny: 6 episodes of 20 steps each.
+    let mut spec = Vec::new();
+    for variant in ["ppo-local", "qmix"] {
+        let cfg = dir.join(format!("{variant}.toml"));
+        std::fs::write(&cfg, tiny_train_config(variant)).unwrap();
+        let mut dirs = Vec::new();
+        for seed in ["1", "2"] {
+            let out = dir.join(variant).join(format!("seed-{seed}"));
+            let (c, o) = (cfg.to_str().unwrap(), out.to_str().unwrap());
+            let r = murmur(&[
+                "train",
+                "--config",
+                c,
+                "--seed",
+                seed,
+                "--episodes",
+                "6",
+                "--out",
+                o,
+            ]);
+            assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+            dirs.push(o.to_string());
+        }
+        spec.push(format!("{variant}={}", dirs.join(",")));
+    }
+    let spec = spec.join(";");
+    let out = dir.join("study");
+    let o = out.to_str().unwrap();
+    let s = json(&[
+        "eval", "--suite", "ablation", "--quick", "--seeds", "1", "--steps", "20", "--runs", &spec,
+        "--out", o, "--json",
+    ]);
+    // 4 policies × 9 cells × 1 seed, labelled VARIANT/RUN.
+    assert_eq!(s["episodes"], 36);
+    let labels: Vec<&str> = s["policies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["policy"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        labels,
+        [
+            "ppo-local/seed-1",
+            "ppo-local/seed-2",
+            "qmix/seed-1",
+            "qmix/seed-2"
+        ]
+    );
+    assert_png(&out.join("curves.png"));
+    let curves = std::fs::read_to_string(out.join("curves.csv")).unwrap();
+    assert_eq!(
+        curves.lines().next(),
+        Some("variant,metric,world_steps,seeds,mean,std")
+    );
+    // 2 variants × 5 metrics × 100 grid points.
+    assert_eq!(curves.lines().count(), 1 + 2 * 5 * 100);
+    assert!(curves
+        .lines()
+        .skip(1)
+        .all(|l| l.split(',').nth(3) == Some("2")));
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    for want in [
+        "Credit-assignment study: training",
+        "DTDE, local rewards r_i",
+        "CTDE: QMIX-AA",
+        "Against the paper's claims",
+        "CTDE frameworks (MAPPO, IPPO, QMIX) struggle",
+        "data efficiency",
+    ] {
+        assert!(md.contains(want), "`{want}` not in summary.md:\n{md}");
+    }
+    // Equal budgets: no warning.
+    assert!(!md.contains("not equal"), "{md}");
+    // Bad study input is one clean line.
+    fails_with(
+        &["eval", "--suite", "paper", "--quick", "--runs", &spec],
+        "--runs is only for --suite ablation",
+    );
+    fails_with(
+        &[
+            "eval",
+            "--suite",
+            "ablation",
+            "--quick",
+            "--runs",
+            "x=/nonexistent/run",
+        ],
+        "/nonexistent/run",
+    );
+    fails_with(
+        &["eval", "--suite", "ablation", "--quick", "--runs", "oops"],
+        "LABEL=DIR",
+    );
 }

@@ -4,7 +4,8 @@
 
 mod common;
 use common::{
-    assert_left_nothing, files_of, hash_of, murmur, run_id, Guard, EVERY_FAULT, SCENARIO,
+    assert_left_nothing, files_of, hash_of, murmur, run_id, tiny_train_config, Guard, EVERY_FAULT,
+    SCENARIO, VARIANTS,
 };
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -912,4 +913,57 @@ fn an_id_whose_launch_was_killed_can_be_launched_again_at_once() {
         assert_eq!(hash_of(&murmur(&args)), reference, "round {round}");
     }
     assert_left_nothing(&run, "relaunch");
+}
+
+#[test]
+fn every_training_variant_writes_a_policy_that_runs_in_process_and_in_lockstep_alike() {
+    let dir = std::env::temp_dir().join(format!("murmur-variants-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut weights = Vec::new();
+    for variant in VARIANTS {
+        let cfg = dir.join(format!("{variant}.toml"));
+        std::fs::write(&cfg, tiny_train_config(variant)).unwrap();
+        let out = dir.join(variant);
+        let (c, o) = (cfg.to_str().unwrap(), out.to_str().unwrap());
+        let r = murmur(&["train", "--config", c, "--episodes", "5", "--out", o]);
+        assert!(
+            r.status.success(),
+            "{variant}: {}",
+            String::from_utf8_lossy(&r.stderr)
+        );
+        let updates = std::fs::read_to_string(out.join("updates.csv")).unwrap();
+        // Batches of 2, 2 and 1 episodes, each with a finite loss.
+        assert_eq!(updates.lines().count(), 4, "{variant}: {updates}");
+        let header: Vec<&str> = updates.lines().next().unwrap().split(',').collect();
+        let loss = header
+            .iter()
+            .position(|h| *h == "value_loss" || *h == "td_loss")
+            .unwrap();
+        for row in updates.lines().skip(1) {
+            let v: f64 = row.split(',').nth(loss).unwrap().parse().unwrap();
+            assert!(v.is_finite(), "{variant}: {row}");
+        }
+        let policy = out.join("policy.safetensors");
+        let p = policy.to_str().unwrap();
+        let mut args = vec!["run", "--json", "--policy", p];
+        args.extend(SCENARIO);
+        let reference = hash_of(&murmur(&args));
+        let run = run_id(&format!("variant-{variant}"));
+        let _guard = Guard(run.clone());
+        let mut args = vec!["launch", "--json", "--run", &run, "--policy", p];
+        args.extend(SCENARIO);
+        assert_eq!(hash_of(&murmur(&args)), reference, "{variant}");
+        assert_left_nothing(&run, variant);
+        weights.push(murmur_policies::nn::load_actor(&policy).unwrap().params);
+    }
+    // Five algorithms, five different policies (same seed, same first episodes).
+    for (k, w) in weights.iter().enumerate() {
+        assert!(
+            !weights[..k].contains(w),
+            "{} learned like an earlier one",
+            VARIANTS[k]
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -7,6 +7,7 @@
 
 use super::plot::{self, BarPanel, Curve, Line, LinePanel};
 use super::run::progress_bar;
+use super::study;
 use super::EvalArgs;
 use anyhow::{bail, Context, Result};
 use murmur::eval::{
@@ -37,12 +38,19 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if steps == Some(0) {
         bail!("--steps must be at least 1, got 0");
     }
+    if args.runs.is_some() && suite != Suite::Ablation {
+        bail!("--runs is only for --suite ablation");
+    }
     if suite == Suite::Faults {
         return super::eval_faults::run(&args, seeds, steps);
     }
     if args.curves.is_some() && suite != Suite::Ablation {
         bail!("--curves is only for --suite ablation");
     }
+    if args.runs.is_some() && (args.policies.is_some() || args.curves.is_some()) {
+        bail!("--runs names the policies and curves itself: drop --policies and --curves");
+    }
+    let study = args.runs.as_deref().map(study::parse_runs).transpose()?;
     let curves = match &args.curves {
         Some(list) => list
             .split(',')
@@ -51,10 +59,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
             .context("--curves")?,
         None => Vec::new(),
     };
-    let list = args
-        .policies
-        .clone()
-        .unwrap_or_else(|| suite.default_policies());
+    let list = match &study {
+        Some(variants) => study::policy_list(variants),
+        None => args
+            .policies
+            .clone()
+            .unwrap_or_else(|| suite.default_policies()),
+    };
     let policies = parse_policy_list(&list, suite.scenario())?;
     let cells = suite.cells();
     let jobs: Vec<(usize, RunSpec)> = policies
@@ -112,6 +123,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         plot::learning_curves(&args.out.join("curves.png"), &curves)?;
         files.push("curves.png".into());
     }
+    if let Some(variants) = &study {
+        files.extend(study::write_curves(&args.out, variants)?);
+    }
     files.push("summary.json".into());
     let out = EvalSummary {
         suite: suite.name().into(),
@@ -128,7 +142,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
         cells: summary.0,
         policies: summary.1,
     };
-    let md = markdown(&out);
+    let mut md = markdown(&out);
+    if let Some(variants) = &study {
+        md.push_str(&study::markdown(variants, &reports));
+    }
     write(&args.out, "summary.md", &md)?;
     let json = serde_json::to_string(&out)?;
     write(&args.out, "summary.json", &json)?;
@@ -263,6 +280,7 @@ fn plots(out: &Path, labels: &[String], cells: &[CellSummary]) -> Result<Vec<Str
             .iter()
             .map(|l| Line {
                 label: l.clone(),
+                band: Vec::new(),
                 points: robots
                     .iter()
                     .map(|&n| {

@@ -176,6 +176,7 @@ fn plot_fault(path: &Path, x_label: &str, fault: Fault, points: &[Point]) -> Res
             .iter()
             .map(|l| Line {
                 label: l.to_string(),
+                band: Vec::new(),
                 points: points
                     .iter()
                     .filter(|p| p.fault == fault && p.policy == *l)

@@ -8,6 +8,7 @@ pub mod plot;
 pub mod render;
 pub mod replay;
 pub mod run;
+pub mod study;
 pub mod swarm;
 pub mod train;
 
@@ -52,4 +53,11 @@ pub struct EvalArgs {
     /// Ablation: training curves (curve.csv from murmur train), comma-separated, plotted in curves.png.
     #[arg(long)]
     pub curves: Option<String>,
+    /// Ablation, the credit-assignment study: LABEL=RUN_DIR[,RUN_DIR...] per variant,
+    /// variants separated by `;` (run directories of `murmur train`, one per seed). Plots
+    /// their learning curves (curves.png, curves.csv: mean ± std over seeds against
+    /// world-steps), runs every final policy through the grid (as LABEL/DIRNAME) and adds
+    /// the study and its statement against the paper to summary.md.
+    #[arg(long)]
+    pub runs: Option<String>,
 }

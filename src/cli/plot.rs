@@ -195,6 +195,8 @@ where
 pub struct Line {
     pub label: String,
     pub points: Vec<(f64, f64)>,
+    /// (low, high) at each point, drawn as a translucent band (empty: none).
+    pub band: Vec<(f64, f64)>,
 }
 
 /// One panel of a line chart.
@@ -220,7 +222,12 @@ fn line_panel(path: &Path, area: &Area, x_label: &str, p: &LinePanel) -> Result<
     let pts = || p.lines.iter().flat_map(|l| &l.points);
     let finite = |v: &f64| v.is_finite() && (!p.log_y || *v > 0.0);
     let xs: Vec<f64> = pts().map(|q| q.0).filter(|v| v.is_finite()).collect();
-    let ys: Vec<f64> = pts().map(|q| q.1).filter(finite).collect();
+    let band = p
+        .lines
+        .iter()
+        .flat_map(|l| &l.band)
+        .flat_map(|b| [b.0, b.1]);
+    let ys: Vec<f64> = pts().map(|q| q.1).chain(band).filter(finite).collect();
     if xs.is_empty() || ys.is_empty() {
         bail!("plot {}: panel `{}` has no data", path.display(), p.title);
     }
@@ -299,6 +306,15 @@ where
         .map_err(&err)?;
     for (k, l) in p.lines.iter().enumerate() {
         let c = colour(k);
+        let ok = |x: f64, y: f64| x.is_finite() && y.is_finite() && (!p.log_y || y > 0.0);
+        let upper = l.points.iter().zip(&l.band).map(|(q, b)| (q.0, b.1));
+        let lower = l.points.iter().zip(&l.band).map(|(q, b)| (q.0, b.0)).rev();
+        let outline: Vec<(f64, f64)> = upper.chain(lower).filter(|&(x, y)| ok(x, y)).collect();
+        if outline.len() > 2 {
+            chart
+                .draw_series(std::iter::once(Polygon::new(outline, c.mix(0.18).filled())))
+                .map_err(&err)?;
+        }
         let pts: Vec<(f64, f64)> = l
             .points
             .iter()
@@ -323,10 +339,14 @@ where
 pub struct Curve {
     pub label: String,
     pub episode: Vec<f64>,
+    pub world_steps: Vec<f64>,
     pub mean_reward: Vec<f64>,
+    pub mean_local_reward: Vec<f64>,
+    pub global_reward: Vec<f64>,
     pub success_rate: Vec<f64>,
     pub order: Vec<f64>,
     pub tracking: Vec<f64>,
+    pub wall_s: Vec<f64>,
 }
 
 impl Curve {
@@ -344,12 +364,16 @@ impl Curve {
         };
         let cols = [
             col("episode")?,
+            col("world_steps")?,
             col("mean_reward")?,
+            col("mean_local_reward")?,
+            col("global_reward")?,
             col("success_rate")?,
             col("order")?,
             col("tracking")?,
+            col("wall_s")?,
         ];
-        let mut v: [Vec<f64>; 5] = Default::default();
+        let mut v: [Vec<f64>; 9] = Default::default();
         for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
             let fields: Vec<&str> = line.split(',').collect();
             for (k, &c) in cols.iter().enumerate() {
@@ -368,20 +392,25 @@ impl Curve {
         if v[0].is_empty() {
             bail!("{}: no rows", path.display());
         }
-        let [episode, mean_reward, success_rate, order, tracking] = v;
+        let [episode, world_steps, mean_reward, mean_local_reward, global_reward, success_rate, order, tracking, wall_s] =
+            v;
         Ok(Curve {
             label: label.to_string(),
             episode,
+            world_steps,
             mean_reward,
+            mean_local_reward,
+            global_reward,
             success_rate,
             order,
             tracking,
+            wall_s,
         })
     }
 }
 
 /// Moving mean over `w` samples (trailing window).
-fn smooth(x: &[f64], y: &[f64], w: usize) -> Vec<(f64, f64)> {
+pub(crate) fn smooth(x: &[f64], y: &[f64], w: usize) -> Vec<(f64, f64)> {
     let mut out = Vec::with_capacity(y.len());
     let mut sum = 0.0;
     for i in 0..y.len() {
@@ -412,6 +441,7 @@ pub fn learning_curves(path: &Path, curves: &[Curve]) -> Result<()> {
             .map(|c| Line {
                 label: c.label.clone(),
                 points: smooth(&c.episode, f(c), w),
+                band: Vec::new(),
             })
             .collect()
     };

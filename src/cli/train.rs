@@ -1,4 +1,5 @@
-//! `murmur train`: decentralized PPO (PPO-AA by default) on the in-process simulator.
+//! `murmur train`: decentralized PPO (PPO-AA by default) on the in-process simulator, or
+//! one of the credit-assignment ablations (`algorithm = "mappo" | "ippo" | "qmix"`).
 
 use anyhow::{anyhow, bail, Result};
 use clap::Args;
@@ -79,13 +80,19 @@ pub fn run(args: TrainArgs) -> Result<()> {
     .map_err(|e| anyhow!(e))?;
     bar.finish_and_clear();
     println!(
-        "murmur train: {} episodes, {} world-steps in {:.0} s ({:.2} M world-steps/h)",
+        "murmur train: {} ({} reward): {} episodes, {} world-steps in {:.0} s ({:.2} M world-steps/h)",
+        cfg.algorithm.name(),
+        match cfg.reward {
+            murmur_policies::ppo::RewardMode::Local => "local",
+            murmur_policies::ppo::RewardMode::Global => "global",
+        },
         summary.episodes,
         summary.world_steps,
         summary.wall_secs,
         summary.world_steps_per_hour / 1e6
     );
     println!("  weights   {}", summary.weights.display());
+    println!("  critic    {}", summary.critic.display());
     println!("  curve     {}", summary.curve.display());
     let png = args.out.join("curve.png");
     let label = super::plot::Curve::load("train", &summary.curve)?;

@@ -150,3 +150,41 @@ pub const EVERY_FAULT: [&str; 12] = [
     "--lidar-noise",
     "0.05",
 ];
+
+/// The five training variants of the credit-assignment study (issue #16).
+pub const VARIANTS: [&str; 5] = ["ppo-local", "ppo-global", "mappo", "ippo", "qmix"];
+
+/// A `murmur train` config of `variant` at test size: 4 robots, 20-step episodes, tiny
+/// networks, a checkpoint after every batch of 2 episodes.
+pub fn tiny_train_config(variant: &str) -> String {
+    let (head, tables) = match variant {
+        "ppo-local" => ("algorithm = \"ppo\"\nreward = \"local\"\n", ""),
+        "ppo-global" => ("algorithm = \"ppo\"\nreward = \"global\"\n", ""),
+        "mappo" => (
+            "algorithm = \"mappo\"\nreward = \"global\"\n",
+            "state_embed = 8\n",
+        ),
+        "ippo" => (
+            "algorithm = \"ippo\"\nreward = \"global\"\n",
+            "[ippo]\ncritics = 4\n",
+        ),
+        "qmix" => (
+            "algorithm = \"qmix\"\nreward = \"global\"\n",
+            "[qmix]\nbuffer_episodes = 3\nminibatch_steps = 4\ntarget_update = 5\n\
+             epsilon_anneal_steps = 60\n[qmix.mixer]\nstate_embed = 8\nembed = 8\n",
+        ),
+        other => panic!("no variant {other}"),
+    };
+    // mappo's line belongs to [critic]; the others' tables come after it.
+    let (critic_extra, after) = if variant == "mappo" {
+        (tables, "")
+    } else {
+        ("", tables)
+    };
+    format!(
+        "{head}robots = 4\nobstacles = 3\nsteps = 20\nepisodes_per_batch = 2\nminibatch = 32\n\
+         checkpoint_every = 1\n[actor]\nnbr_embed = 8\nvalue_dim = 8\nown_embed = 8\n\
+         hidden = [16]\n[critic]\nnbr_embed = 8\nown_embed = 8\nhidden = [16]\n\
+         {critic_extra}{after}"
+    )
+}
