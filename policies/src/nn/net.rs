@@ -429,25 +429,12 @@ impl ActorNet {
         dlogp: &[T],
         g: &mut [T],
     ) {
-        let ActorCache {
-            en,
-            attn,
-            es,
-            z,
-            head,
-            logp,
-            dlogits,
-            dz,
-            des,
-            dc,
-            den,
-        } = cache;
+        let mut dlogits = std::mem::take(&mut cache.dlogits);
         dlogits.clear();
         dlogits.extend_from_slice(dlogp);
-        log_softmax_rows_backward(logp, N_ACTIONS, dlogits);
-        self.backward_below_logits(
-            p, batch, en, attn, es, z, head, dlogits, dz, des, dc, den, g,
-        );
+        log_softmax_rows_backward(&cache.logp, N_ACTIONS, &mut dlogits);
+        self.backward_logits(p, batch, cache, &dlogits, g);
+        cache.dlogits = dlogits;
     }
 
     /// Accumulate dL/dθ into `g` given dL/dz for the logits z (B × 130, `cache.head`'s
@@ -460,6 +447,9 @@ impl ActorNet {
         dlogits: &[T],
         g: &mut [T],
     ) {
+        let b = batch.len();
+        let m = batch.neighbors();
+        let keys: &[T] = if self.uses_keys() { &batch.keys } else { &[] };
         let ActorCache {
             en,
             attn,
@@ -472,31 +462,6 @@ impl ActorNet {
             den,
             ..
         } = cache;
-        self.backward_below_logits(
-            p, batch, en, attn, es, z, head, dlogits, dz, des, dc, den, g,
-        );
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn backward_below_logits<T: Real>(
-        &self,
-        p: &[T],
-        batch: &Batch<T>,
-        en: &[T],
-        attn: &mut AttentionCache<T>,
-        es: &[T],
-        z: &[T],
-        head: &mut MlpCache<T>,
-        dlogits: &[T],
-        dz: &mut Vec<T>,
-        des: &mut Vec<T>,
-        dc: &mut Vec<T>,
-        den: &mut Vec<T>,
-        g: &mut [T],
-    ) {
-        let b = batch.len();
-        let m = batch.neighbors();
-        let keys: &[T] = if self.uses_keys() { &batch.keys } else { &[] };
         self.head.backward(p, z, b, head, dlogits, g, Some(dz));
         let (ws, wl) = (self.cfg.own_embed, self.cfg.value_dim);
         split_cols(dz, &mut [(des, ws), (dc, wl)], b);
