@@ -25,17 +25,19 @@ pub(crate) fn register_font() {
     });
 }
 
-/// Colour of series `k` (the same policy gets the same colour in every plot of a run).
-fn colour(k: usize) -> RGBColor {
+/// Colour of series `k` (the same policy gets the same colour in every plot of a run; the
+/// same flock in every `render`): Okabe–Ito, told apart with colour-blindness too, cycled past
+/// eight.
+pub(crate) fn colour(k: usize) -> RGBColor {
     const C: [RGBColor; 8] = [
-        RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
-        RGBColor(44, 160, 44),
-        RGBColor(214, 39, 40),
-        RGBColor(148, 103, 189),
-        RGBColor(140, 86, 75),
-        RGBColor(227, 119, 194),
-        RGBColor(127, 127, 127),
+        RGBColor(0, 114, 178),
+        RGBColor(213, 94, 0),
+        RGBColor(0, 158, 115),
+        RGBColor(204, 121, 167),
+        RGBColor(230, 159, 0),
+        RGBColor(86, 180, 233),
+        RGBColor(120, 120, 20),
+        RGBColor(60, 60, 60),
     ];
     C[k % C.len()]
 }

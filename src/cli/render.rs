@@ -200,18 +200,6 @@ fn load(file: &Path) -> Result<Scene> {
     Ok(scene)
 }
 
-/// Flock colours (Okabe–Ito, distinguishable with colour-blindness), cycled past eight.
-const FLOCK_COLOURS: [RGBColor; 8] = [
-    RGBColor(0, 114, 178),
-    RGBColor(213, 94, 0),
-    RGBColor(0, 158, 115),
-    RGBColor(204, 121, 167),
-    RGBColor(230, 159, 0),
-    RGBColor(86, 180, 233),
-    RGBColor(120, 120, 20),
-    RGBColor(60, 60, 60),
-];
-
 impl Scene {
     fn flocks(&self) -> usize {
         self.targets.len()
@@ -220,7 +208,7 @@ impl Scene {
     /// Robot i's colour: a hue of its own with one flock, its flock's colour with several.
     fn colour(&self, i: usize) -> RGBColor {
         if self.flocks() > 1 {
-            return FLOCK_COLOURS[self.flock[i] as usize % FLOCK_COLOURS.len()];
+            return super::plot::colour(self.flock[i] as usize);
         }
         let n = self.paths.len().max(1) as f64;
         let (r, g, b) = HSLColor(0.9 * i as f64 / n, 0.8, 0.42).rgb();
