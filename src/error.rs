@@ -95,7 +95,7 @@ pub enum Error {
     /// A recording could not be written or read.
     #[error("{0}")]
     Recording(String),
-    /// A run ended early on request (SIGINT/SIGTERM, or a cancelled token).
+    /// A run ended early on request (SIGINT, SIGTERM, SIGQUIT, SIGHUP, or a cancelled token).
     #[error("interrupted: {0}")]
     Interrupted(String),
     #[error("{context}")]

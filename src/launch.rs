@@ -158,9 +158,11 @@ impl Launcher {
     pub fn run(&self) -> Result<RunReport> {
         self.swarm.check()?;
         let run = self.spec.resolve()?;
+        self.swarm.check_steps(run.scenario.steps)?;
         check_policy(&run)?;
         if let Some(p) = &self.swarm.record {
             // Fail here, in one line, rather than in the world process after the agents started.
+            run.check_output(Setting::Record, p)?;
             std::fs::File::create(p).map_err(Error::io(format!(
                 "--record {}: cannot create",
                 p.display()
@@ -401,6 +403,13 @@ impl Launcher {
             .join()
             .map_err(|_| Error::Other("world output reader panicked".into()))?
             .map_err(Error::io("cannot read the world's report"))?;
+        if !world_status.success() && stopping.is_some() {
+            // Stopped before its first step (while it opened the transport or waited for
+            // the agents): there is no report, but the run was asked to end, not broken.
+            return Err(Error::Interrupted(format!(
+                "the run was stopped before it started (the world exited with {world_status})"
+            )));
+        }
         if !world_status.success() {
             fail!(
                 "the world process failed ({world_status}) after {:.1} s",

@@ -92,7 +92,11 @@ fn main() -> ExitCode {
         Err(e) => {
             let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
             eprintln!("murmur: error: {}", chain.join(": ").replace('\n', " "));
-            ExitCode::from(2)
+            // 1: a run a signal ended early (its report printed); 2: everything else.
+            match e.downcast_ref::<murmur::Error>() {
+                Some(murmur::Error::Interrupted(_)) => ExitCode::from(1),
+                _ => ExitCode::from(2),
+            }
         }
     }
 }

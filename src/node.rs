@@ -68,7 +68,7 @@ impl NodeSpec {
     pub fn serve(&self, progress: &mut dyn FnMut(u64, u64)) -> Result<()> {
         match &self.role {
             Role::World(w) => {
-                // SIGINT/SIGTERM end the run at the next step boundary, with its report.
+                // SIGINT, SIGTERM, SIGQUIT and SIGHUP end the run at the next step boundary, with its report.
                 let cancel = Cancel::on_signals();
                 match run_world(&self.spec, &self.swarm, w, &cancel, progress)? {
                     WorldOutcome::Run(r) => println!(

@@ -11,7 +11,7 @@
 //! and checks that the recorded acceleration and distribution are the same bits. [`stats`]
 //! gives the latency percentiles per stage from the recorded command stamps.
 
-use crate::error::{fail, Error, Result};
+use crate::error::{fail, Error, Result, Setting};
 use crate::spec::{config_hash, Resolved};
 use murmur_policies::Decider;
 use murmur_runtime::latency::{LatencyReport, StepLatency};
@@ -34,6 +34,7 @@ pub fn create(
     planned_steps: u64,
     rates: Option<(f64, f64)>,
 ) -> Result<Recorder> {
+    run.check_output(Setting::Record, path)?;
     let spec = &run.spec;
     let mut meta = Meta::new(
         env!("CARGO_PKG_VERSION"),

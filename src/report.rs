@@ -47,7 +47,7 @@ pub struct RunReport {
     /// Real-time runs: tick jitter, deadline misses, command age, failsafe braking.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub realtime: Option<serde_json::Value>,
-    /// Swarm runs ended early by SIGINT/SIGTERM (at a step boundary).
+    /// Swarm runs ended early by a signal (at a step boundary).
     #[serde(skip_serializing_if = "std::ops::Not::not", default)]
     pub interrupted: bool,
     /// `launch`: agents restarted after they died (`[{"robot":..,"after_s":..,"status":..}]`).

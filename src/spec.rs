@@ -6,9 +6,11 @@
 
 use crate::error::{Error, Setting};
 use murmur_policies::DEFAULT_POLICY;
+use murmur_world::limits::same_file;
 use murmur_world::{FaultSpec, Overrides, Scenario};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::path::Path;
 
 /// Values that override the scenario's `[faults]` table (None: the scenario's).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -241,6 +243,23 @@ impl Resolved {
 
     pub fn robots(&self) -> usize {
         self.scenario.robots()
+    }
+
+    /// Refuse to write `out` (given as `setting`) when it is one of the run's input files,
+    /// the scenario TOML or the policy's weights: a run never overwrites its own input.
+    pub fn check_output(&self, setting: Setting, out: &Path) -> Result<(), Error> {
+        for (what, input) in [("scenario", &self.spec.scenario), ("policy", &self.policy)] {
+            if same_file(out, Path::new(input)) {
+                return Err(Error::setting(
+                    setting,
+                    format!(
+                        "{} is the run's {what} file ({input}); it would be overwritten",
+                        out.display()
+                    ),
+                ));
+            }
+        }
+        Ok(())
     }
 }
 

@@ -111,6 +111,11 @@ impl Default for SwarmSpec {
     }
 }
 
+/// Real time: the slowest decision rate (Hz) a run may ask for.
+pub const MIN_CONTROL_HZ: f64 = 0.1;
+/// Real time: the longest run (s of wall time).
+pub const MAX_REALTIME_S: f64 = 86_400.0;
+
 /// `s` seconds as a duration, if it is in (0, 86400].
 pub fn seconds(setting: Setting, s: f64) -> Result<Duration> {
     if !(s.is_finite() && s > 0.0 && s <= 86_400.0) {
@@ -143,11 +148,11 @@ impl SwarmSpec {
             fail!("--rate-hz must be in 1..=2000, got {}", self.rate_hz);
         }
         if !(self.control_hz.is_finite()
-            && self.control_hz > 0.0
+            && self.control_hz >= MIN_CONTROL_HZ
             && self.control_hz <= self.rate_hz)
         {
             fail!(
-                "--control-hz must be > 0 and ≤ --rate-hz ({}), got {}",
+                "--control-hz must be in [{MIN_CONTROL_HZ}, --rate-hz ({})], got {}",
                 self.rate_hz,
                 self.control_hz
             );
@@ -162,6 +167,32 @@ impl SwarmSpec {
             );
         }
         Ok(())
+    }
+
+    /// Check that a run of `steps` steps fits this mode: in real time `steps` control periods
+    /// take `steps / control_hz` seconds of wall time, at most [`MAX_REALTIME_S`].
+    pub fn check_steps(&self, steps: u64) -> Result<()> {
+        if self.mode == Mode::Realtime {
+            let secs = steps as f64 / self.control_hz;
+            if secs > MAX_REALTIME_S {
+                fail!(
+                    "--steps {steps} at --control-hz {} is {secs:.0} s of real time, more than \
+                     the {MAX_REALTIME_S} s a real-time run may take",
+                    self.control_hz
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Real time: the number of world ticks of a run of `steps` control periods.
+    pub fn ticks(&self, steps: u64) -> u64 {
+        (steps as f64 * self.rate_hz / self.control_hz).round() as u64
+    }
+
+    /// Real time: the control periods `ticks` world ticks cover (what a report calls steps).
+    pub fn periods(&self, ticks: u64) -> u64 {
+        (ticks as f64 * self.control_hz / self.rate_hz).round() as u64
     }
 
     pub fn control_period(&self) -> Duration {
@@ -277,6 +308,9 @@ pub fn run_world(
         TransportKind::Zenoh => Some(endpoint(Setting::Listen, node.listen.as_deref())?),
         _ => None,
     };
+    // Before any file of the run exists; dropped after the port, so the run's last process
+    // removes its files.
+    let _member = join_run(&node.run)?;
     let cfg = swarm.transport_config(&node.run, n + 1, listen);
     let mut port = cfg.open_world(n, layout.words()).map_err(Error::Runtime)?;
     let startup = seconds(Setting::StartupTimeout, node.startup_timeout)?;
@@ -381,7 +415,8 @@ pub(crate) fn world_realtime(
     let mut s = run.scenario.clone();
     s.params.physics.dt = (1.0 / swarm.rate_hz) as f32;
     let mut world = s.build(run.seed)?;
-    let ticks = (run.scenario.steps as f64 * swarm.rate_hz / swarm.control_hz).round() as u64;
+    swarm.check_steps(run.scenario.steps)?;
+    let ticks = swarm.ticks(run.scenario.steps);
     let opts = RealtimeOptions {
         ticks,
         rate_hz: swarm.rate_hz,
@@ -400,6 +435,8 @@ pub(crate) fn world_realtime(
     .map_err(Error::Runtime)?;
     finish(rec)?;
     let mut r = RunReport::from_world(run, &world, Duration::from_secs_f64(rt.wall_s));
+    // `--steps` counts control periods; the world's own steps are ticks (in `realtime`).
+    r.steps = swarm.periods(r.steps);
     r.transport = Some(swarm.transport.to_string());
     r.mode = Some(Mode::Realtime.name().into());
     r.startup_s = Some(rt.startup_s);
@@ -486,6 +523,11 @@ pub(crate) fn agent_options(
     })
 }
 
+/// This process's membership of run `run` ([`runs::RunMember`]).
+fn join_run(run: &str) -> Result<runs::RunMember> {
+    runs::join(run).map_err(Error::io(format!("--run {run}: cannot join the run")))
+}
+
 /// Run one agent node until its world ends the run.
 pub fn run_agent_node(spec: &RunSpec, swarm: &SwarmSpec, node: &AgentNode) -> Result<()> {
     check_run_id(&node.run)?;
@@ -504,6 +546,7 @@ pub fn run_agent_node(spec: &RunSpec, swarm: &SwarmSpec, node: &AgentNode) -> Re
         TransportKind::Zenoh => Some(endpoint(Setting::Connect, node.connect.as_deref())?),
         _ => None,
     };
+    let _member = join_run(&node.run)?;
     let cfg = swarm.transport_config(&node.run, opts.n_robots + 1, connect);
     let mut port: Box<dyn AgentPort> = cfg
         .open_agent(node.id, opts.n_robots, frame_timeout)

@@ -160,6 +160,90 @@ fn bad_input_is_one_line_and_non_zero() {
 }
 
 #[test]
+fn real_time_rates_that_would_never_end_are_refused_up_front() {
+    fails_with(
+        &["launch", "--mode", "realtime", "--control-hz", "1e-9"],
+        "--control-hz must be in [0.1,",
+    );
+    fails_with(
+        &[
+            "launch",
+            "--mode",
+            "realtime",
+            "--control-hz",
+            "0.1",
+            "--steps",
+            "100000",
+        ],
+        "more than the 86400 s a real-time run may take",
+    );
+}
+
+#[test]
+fn no_command_writes_over_its_own_input() {
+    let dir = std::env::temp_dir().join(format!("murmur-cli-inputs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let scenario = dir.join("my.toml");
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenarios/paper-grid.toml"
+    ))
+    .unwrap();
+    std::fs::write(&scenario, &text).unwrap();
+    let s = scenario.to_str().unwrap();
+    // The same file under another spelling, and through a hard link.
+    let other = format!(
+        "{}/../{}/my.toml",
+        dir.display(),
+        dir.file_name().unwrap().to_str().unwrap()
+    );
+    let link = dir.join("link.toml");
+    std::fs::hard_link(&scenario, &link).unwrap();
+    for (cmd, out) in [
+        ("run", s),
+        ("run", other.as_str()),
+        ("launch", link.to_str().unwrap()),
+    ] {
+        fails_with(
+            &[cmd, "--scenario", s, "--steps", "5", "--record", out],
+            "is the run's scenario file",
+        );
+        assert_eq!(
+            std::fs::read_to_string(&scenario).unwrap(),
+            text,
+            "{cmd} {out}"
+        );
+    }
+    let weights = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/policies/weights/ppo-aa.safetensors"
+    );
+    let before = std::fs::read(weights).unwrap();
+    fails_with(
+        &[
+            "run", "--policy", weights, "--steps", "5", "--record", weights,
+        ],
+        "is the run's policy file",
+    );
+    assert_eq!(std::fs::read(weights).unwrap(), before);
+    // A picture over the recording it draws; a picture where nothing can be written.
+    let rec = dir.join("r.svg");
+    let r = rec.to_str().unwrap();
+    let out = murmur(&["run", "--robots", "3", "--steps", "3", "--record", r]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    fails_with(&["render", r, "--out", r], "is the recording being drawn");
+    fails_with(
+        &["render", r, "--out", "/proc/murmur-x.png"],
+        "--out /proc/murmur-x.png: cannot write",
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn bad_scenario_files_name_file_line_and_field() {
     let dir = std::env::temp_dir().join(format!("murmur-cli-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

@@ -191,26 +191,68 @@ fn two_concurrent_launches_do_not_interfere() {
 }
 
 #[test]
-fn an_agent_without_a_world_gives_up_with_a_clear_message() {
-    let run = run_id("no-world");
-    let _guard = Guard(run.clone());
-    let start = Instant::now();
-    let out = murmur(&[
-        "agent",
-        "--run",
-        &run,
-        "--id",
-        "0",
-        "--robots",
-        "4",
-        "--frame-timeout",
-        "0.5",
-    ]);
-    assert!(!out.status.success());
-    assert!(start.elapsed() < Duration::from_secs(20));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no frame from the world"), "{err}");
-    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+fn an_agent_without_a_world_gives_up_with_a_clear_message_and_leaves_nothing() {
+    for transport in ["iceoryx2", "uds"] {
+        let run = run_id(&format!("no-world-{transport}"));
+        let _guard = Guard(run.clone());
+        let start = Instant::now();
+        let out = murmur(&[
+            "agent",
+            "--run",
+            &run,
+            "--transport",
+            transport,
+            "--id",
+            "0",
+            "--robots",
+            "4",
+            "--frame-timeout",
+            "0.5",
+        ]);
+        assert!(!out.status.success());
+        assert!(start.elapsed() < Duration::from_secs(20));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("no frame from the world"), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert_left_nothing(&run, transport);
+    }
+}
+
+#[test]
+fn a_world_and_agents_started_by_hand_give_the_in_process_run_and_leave_nothing() {
+    for transport in ["iceoryx2", "uds"] {
+        let run = run_id(&format!("by-hand-{transport}"));
+        let _guard = Guard(run.clone());
+        let flags = ["--robots", "3", "--obstacles", "2", "--steps", "20"];
+        let spawn = |args: &[&str]| {
+            Command::new(env!("CARGO_BIN_EXE_murmur"))
+                .args(args)
+                .args(["--run", &run, "--transport", transport])
+                .args(flags)
+                .stdout(std::process::Stdio::piped())
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        };
+        let world = spawn(&["world", "--json"]);
+        let agents: Vec<_> = (0..3)
+            .map(|i| spawn(&["agent", "--id", &i.to_string()]))
+            .collect();
+        let out = world.wait_with_output().unwrap();
+        for a in agents {
+            let o = a.wait_with_output().unwrap();
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        }
+        assert!(
+            out.status.success(),
+            "{transport}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let mut args = vec!["run", "--json"];
+        args.extend(flags);
+        assert_eq!(hash_of(&out), hash_of(&murmur(&args)), "{transport}");
+        assert_left_nothing(&run, transport);
+    }
 }
 
 #[test]
@@ -235,6 +277,7 @@ fn a_world_without_agents_names_the_missing_ones() {
         "{err}"
     );
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert_left_nothing(&run, "world");
 }
 
 #[test]
@@ -295,6 +338,8 @@ fn realtime_mode_holds_commands_and_brakes_robots_whose_commands_are_stale() {
     let _guard = Guard(run.clone());
     let v = realtime(&run, &["--steps", "15"]);
     assert_eq!(v["mode"], "realtime");
+    // `steps` counts control periods, as --steps does; the world's ticks are their own field.
+    assert_eq!(v["steps"], 15);
     let rt = &v["realtime"];
     assert_eq!(rt["ticks"], 180);
     let commands = rt["commands"].as_u64().unwrap();
@@ -462,6 +507,34 @@ fn stale_files_of_a_killed_run_are_cleaned_at_the_next_start_but_a_live_run_is_l
 /// `times` times (panics after `limit`), then SIGINT it. Returns its stdout and whole stderr. The child is
 /// killed if the test panics.
 fn interrupt_when(args: &[&str], needle: &str, times: usize, limit: Duration) -> (String, String) {
+    let (out, err, _) = signal_when(args, needle, times, limit, libc::SIGINT);
+    (out, err)
+}
+
+/// [`interrupt_when`] with signal `sig`; also returns the exit status.
+fn signal_when(
+    args: &[&str],
+    needle: &str,
+    times: usize,
+    limit: Duration,
+    sig: i32,
+) -> (String, String, std::process::ExitStatus) {
+    let mut seen = 0;
+    drive(args, limit, sig, &mut |line| {
+        seen += line.contains(needle) as usize;
+        seen >= times
+    })
+}
+
+/// Start `murmur` with `args` (and RUST_LOG=info), hand each line of its stderr to `script`
+/// until it says done (panics after `limit`), then send it `sig`. Returns its stdout, whole
+/// stderr and exit status. The child is killed if the test panics.
+fn drive(
+    args: &[&str],
+    limit: Duration,
+    sig: i32,
+    script: &mut dyn FnMut(&str) -> bool,
+) -> (String, String, std::process::ExitStatus) {
     use std::io::{BufRead, BufReader, Read};
     use std::process::Stdio;
     let mut child = Command::new(env!("CARGO_BIN_EXE_murmur"))
@@ -490,7 +563,6 @@ fn interrupt_when(args: &[&str], needle: &str, times: usize, limit: Duration) ->
         }
     });
     let mut err = String::new();
-    let mut seen = 0;
     let until = Instant::now() + limit;
     loop {
         let left = until.saturating_duration_since(Instant::now());
@@ -498,16 +570,15 @@ fn interrupt_when(args: &[&str], needle: &str, times: usize, limit: Duration) ->
             Ok(line) => {
                 err.push_str(&line);
                 err.push('\n');
-                seen += line.contains(needle) as usize;
-                if seen >= times {
+                if script(&line) {
                     break;
                 }
             }
-            Err(_) => panic!("no `{needle}` within {limit:?}; stderr so far:\n{err}"),
+            Err(_) => panic!("not done within {limit:?}; stderr so far:\n{err}"),
         }
     }
     // SAFETY: plain kill(2) on our child.
-    unsafe { libc::kill(pid, libc::SIGINT) };
+    unsafe { libc::kill(pid, sig) };
     let mut out = String::new();
     child
         .stdout
@@ -515,12 +586,104 @@ fn interrupt_when(args: &[&str], needle: &str, times: usize, limit: Duration) ->
         .unwrap()
         .read_to_string(&mut out)
         .unwrap();
-    child.wait().unwrap();
+    let status = child.wait().unwrap();
     for line in rx.iter() {
         err.push_str(&line);
         err.push('\n');
     }
-    (out, err)
+    (out, err, status)
+}
+
+/// Pids of run `run`'s agent processes.
+fn agent_pids(run: &str) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse().ok()) else {
+            continue;
+        };
+        if let Ok(cmd) = std::fs::read(e.path().join("cmdline")) {
+            let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+            if cmd.contains(run) && cmd.contains(" agent ") {
+                pids.push(pid);
+            }
+        }
+    }
+    pids
+}
+
+#[test]
+fn agents_killed_at_the_same_instant_are_all_found_by_the_dead_check_not_the_timeout() {
+    let run = run_id("kill-all");
+    let _guard = Guard(run.clone());
+    let n = 6;
+    let mut killed = false;
+    let mut failed = 0;
+    let (out, err, _) = drive(
+        &[
+            "launch",
+            "--json",
+            "--run",
+            &run,
+            "--robots",
+            "6",
+            "--restarts",
+            "0",
+            "--steps",
+            "1000000",
+        ],
+        Duration::from_secs(60),
+        libc::SIGINT,
+        &mut |line| {
+            if line.contains("every agent said hello") && !killed {
+                std::thread::sleep(Duration::from_millis(300));
+                let pids = agent_pids(&run);
+                assert_eq!(pids.len(), n, "agents of {run}: {pids:?}");
+                for pid in pids {
+                    // SAFETY: plain kill(2) on this test's own agents.
+                    unsafe { libc::kill(pid, libc::SIGKILL) };
+                }
+                killed = true;
+            }
+            failed += line.contains("robot marked failed") as usize;
+            failed >= n
+        },
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: `{out}`\n{err}"));
+    let failed = v["failed_robots"].as_array().unwrap();
+    assert_eq!(failed.len(), n, "{v}");
+    for f in failed {
+        assert_eq!(f["detected_by"], "dead", "{f}");
+        // The dead check runs every ~60 ms; the step timeout is 5 s.
+        assert!(f["detected_ms"].as_f64().unwrap() < 2000.0, "{f}");
+    }
+}
+
+#[test]
+fn term_hup_and_quit_end_a_launch_with_its_report_status_1_and_nothing_left() {
+    for (sig, name) in [
+        (libc::SIGTERM, "term"),
+        (libc::SIGHUP, "hup"),
+        (libc::SIGQUIT, "quit"),
+    ] {
+        let run = run_id(&format!("sig-{name}"));
+        let _guard = Guard(run.clone());
+        let (out, err, status) = signal_when(
+            &[
+                "launch", "--json", "--run", &run, "--robots", "3", "--steps", "1000000",
+            ],
+            "every agent said hello",
+            1,
+            Duration::from_secs(60),
+            sig,
+        );
+        assert_eq!(status.code(), Some(1), "{name}: {status}\n{err}");
+        let v: serde_json::Value = serde_json::from_str(out.trim())
+            .unwrap_or_else(|e| panic!("{name}: {e}: `{out}`\n{err}"));
+        assert_eq!(v["interrupted"], true, "{name}: {v}");
+        assert!(err.contains("interrupted"), "{name}: {err}");
+        assert_left_nothing(&run, name);
+    }
 }
 
 #[test]

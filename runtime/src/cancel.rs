@@ -1,5 +1,6 @@
 //! Cancellation: a token a run checks at its step boundaries, handed in with its options
-//! (not a global). [`Cancel::on_signals`] makes SIGINT and SIGTERM cancel a token.
+//! (not a global). [`Cancel::on_signals`] makes SIGINT, SIGTERM, SIGQUIT and SIGHUP cancel a
+//! token.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -8,7 +9,7 @@ use std::sync::{Arc, OnceLock};
 #[derive(Clone, Debug, Default)]
 pub struct Cancel(Arc<AtomicBool>);
 
-/// The flag SIGINT/SIGTERM set (see [`Cancel::on_signals`]).
+/// The flag the signals set (see [`Cancel::on_signals`]).
 static SIGNALLED: OnceLock<Arc<AtomicBool>> = OnceLock::new();
 
 extern "C" fn on_signal(_: libc::c_int) {
@@ -32,14 +33,22 @@ impl Cancel {
         self.0.load(Ordering::SeqCst)
     }
 
-    /// The process's signal token: SIGINT and SIGTERM cancel it from now on. The same token
-    /// on every call (one per process).
+    /// The process's signal token: SIGINT, SIGTERM, SIGQUIT and SIGHUP cancel it from now on
+    /// (the run ends at its next step boundary and cleans up, instead of dying and leaving its
+    /// shared memory behind). SIGHUP is left alone when it is ignored already, so `nohup` keeps
+    /// its meaning. The same token on every call (one per process).
     pub fn on_signals() -> Self {
         let flag = SIGNALLED.get_or_init(Default::default).clone();
-        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        let handler = on_signal as *const () as libc::sighandler_t;
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe; the
+        // dispositions are read and set with the plain libc calls.
         unsafe {
-            libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-            libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+            for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGQUIT] {
+                libc::signal(sig, handler);
+            }
+            if libc::signal(libc::SIGHUP, handler) == libc::SIG_IGN {
+                libc::signal(libc::SIGHUP, libc::SIG_IGN);
+            }
         }
         Cancel(flag)
     }

@@ -3,7 +3,7 @@
 //! start of the next for runs killed before they could clean up (never a live run's).
 
 use iceoryx2::prelude::*;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 type Svc = ipc::Service;
 
@@ -57,54 +57,128 @@ pub fn claim_path(run_id: &str) -> PathBuf {
     PathBuf::from("/dev/shm").join(format!("murmur-claim-{run_id}"))
 }
 
+/// Open (creating it) and `flock(2)` `path` with `op` (`LOCK_EX` or `LOCK_SH`, always
+/// non-blocking). None: another process holds a conflicting lock. A holder that lets go
+/// unlinks the file under its lock; if that happened between our open and our lock, we
+/// would hold a lock on a file nobody else can see, so the lock is taken on the file the
+/// path names afterwards, opened again if need be.
+fn lock_file(path: &Path, op: libc::c_int) -> std::io::Result<Option<std::fs::File>> {
+    use std::os::fd::AsRawFd;
+    for _ in 0..100 {
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(path)?;
+        // SAFETY: flock on a descriptor this function owns.
+        if unsafe { libc::flock(file.as_raw_fd(), op | libc::LOCK_NB) } != 0 {
+            let e = std::io::Error::last_os_error();
+            if e.raw_os_error() == Some(libc::EWOULDBLOCK) {
+                return Ok(None);
+            }
+            return Err(e);
+        }
+        if same_open_file(&file, path) {
+            return Ok(Some(file));
+        }
+    }
+    Err(std::io::Error::other("the lock file keeps being replaced"))
+}
+
+/// Is the open `file` the one `path` names now?
+fn same_open_file(file: &std::fs::File, path: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (file.metadata(), std::fs::metadata(path)) {
+        (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
+        _ => false,
+    }
+}
+
 /// Claim run `run_id` for this process (see [`RunClaim`]).
 pub fn claim(run_id: &str) -> Result<RunClaim, ClaimError> {
     use std::io::{Read, Seek, Write};
-    use std::os::fd::AsRawFd;
-    use std::os::unix::fs::MetadataExt;
     let path = claim_path(run_id);
     let io = |source| ClaimError::Io {
         run: run_id.to_string(),
         path: path.clone(),
         source,
     };
-    // A previous owner unlinks the file as it lets go: if it did so between our open and our
-    // lock, we hold a lock on a file nobody else can see; open again.
-    for _ in 0..100 {
-        let mut file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(io)?;
-        // SAFETY: flock on a descriptor this function owns.
-        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-            let e = std::io::Error::last_os_error();
-            if e.raw_os_error() == Some(libc::EWOULDBLOCK) {
-                let mut text = String::new();
-                let _ = file.read_to_string(&mut text);
-                return Err(ClaimError::InUse {
-                    run: run_id.to_string(),
-                    owner: text.trim().parse().ok(),
-                });
-            }
-            return Err(io(e));
-        }
-        let same = match (file.metadata(), std::fs::metadata(&path)) {
-            (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
-            _ => false,
-        };
-        if same {
+    match lock_file(&path, libc::LOCK_EX).map_err(io)? {
+        Some(mut file) => {
             file.set_len(0).map_err(io)?;
             file.rewind().map_err(io)?;
             write!(file, "{}", std::process::id()).map_err(io)?;
-            return Ok(RunClaim { _file: file, path });
+            Ok(RunClaim { _file: file, path })
+        }
+        None => {
+            let mut text = String::new();
+            if let Ok(mut f) = std::fs::File::open(&path) {
+                let _ = f.read_to_string(&mut text);
+            }
+            Err(ClaimError::InUse {
+                run: run_id.to_string(),
+                owner: text.trim().parse().ok(),
+            })
         }
     }
-    Err(io(std::io::Error::other(
-        "the claim file keeps being replaced",
-    )))
+}
+
+/// This process's membership of run `run_id`: a shared `flock(2)` on
+/// `/dev/shm/murmur-members-<run>`, taken before the process creates any file of the run.
+/// Dropping it (after the process's ports are closed) lets go of it and tries for the lock
+/// alone: whoever gets it is the run's last process and removes every file of the run. So
+/// a world and agents started by hand leave nothing behind, however they end, except by
+/// SIGKILL of the last one (whose files the next launch on the host removes). The kernel
+/// drops a killed member's lock, so a crashed process never keeps the others from cleaning.
+pub struct RunMember {
+    file: Option<std::fs::File>,
+    run: String,
+    path: PathBuf,
+}
+
+/// The membership file of run `run_id`.
+pub fn members_path(run_id: &str) -> PathBuf {
+    PathBuf::from("/dev/shm").join(format!("murmur-members-{run_id}"))
+}
+
+/// Join run `run_id` (see [`RunMember`]). Waits while the run's last process is cleaning up.
+pub fn join(run_id: &str) -> std::io::Result<RunMember> {
+    let path = members_path(run_id);
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    loop {
+        if let Some(file) = lock_file(&path, libc::LOCK_SH)? {
+            return Ok(RunMember {
+                file: Some(file),
+                run: run_id.to_string(),
+                path,
+            });
+        }
+        if std::time::Instant::now() > until {
+            return Err(std::io::Error::other(format!(
+                "{}: locked for more than 5 s by a process cleaning up run {run_id}",
+                path.display()
+            )));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+impl Drop for RunMember {
+    fn drop(&mut self) {
+        use std::os::fd::AsRawFd;
+        let Some(file) = self.file.take() else { return };
+        // Converting a shared lock to an exclusive one is not atomic (flock(2)): another
+        // member letting go at the same moment may then find the lock free too, and both
+        // clean — which is harmless. A member still there keeps its shared lock, so no one
+        // cleans while it runs.
+        // SAFETY: flock on the descriptor this value owns.
+        let last = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0;
+        if last && same_open_file(&file, &self.path) {
+            cleanup(&self.run);
+            let _ = std::fs::remove_file(&self.path);
+        }
+    }
 }
 
 impl Drop for RunClaim {
@@ -296,7 +370,8 @@ pub fn cleanup_stale_runs() -> Vec<String> {
     stale
 }
 
-/// Remove the claim files that no live process holds (left by owners killed with SIGKILL).
+/// Remove the claim and membership files that no live process holds (left by processes
+/// killed with SIGKILL).
 fn remove_stale_claims() {
     let entries = std::fs::read_dir("/dev/shm")
         .into_iter()
@@ -308,6 +383,15 @@ fn remove_stale_claims() {
             // Claiming it proves nobody holds it; the claim's drop removes the file.
             if valid_run_id(run) {
                 let _ = claim(run);
+            }
+        }
+        if let Some(run) = name.strip_prefix("murmur-members-") {
+            // Locked alone: no member is left (they were SIGKILLed).
+            if let Ok(Some(_alone)) = lock_file(&e.path(), libc::LOCK_EX) {
+                if valid_run_id(run) && !run_is_alive(run) {
+                    cleanup(run);
+                }
+                let _ = std::fs::remove_file(e.path());
             }
         }
     }

@@ -61,7 +61,7 @@ pub struct LockstepReport {
     pub startup: Duration,
     /// Robots whose agent stopped answering, and the step it was noticed at.
     pub failed: Vec<FailedRobot>,
-    /// The run ended early on SIGINT/SIGTERM (at a step boundary).
+    /// The run ended early on a signal (a cancelled token) (at a step boundary).
     pub interrupted: bool,
 }
 
@@ -217,10 +217,13 @@ pub fn wait_for_agents(
             )?;
         }
     }
-    Ok(Startup {
-        took: start.elapsed(),
-        incarnation,
-    })
+    let took = start.elapsed();
+    tracing::info!(
+        robots = n,
+        startup_ms = took.as_secs_f64() * 1e3,
+        "every agent said hello"
+    );
+    Ok(Startup { took, incarnation })
 }
 
 /// The header of a frame of `world`'s current state.
@@ -260,6 +263,11 @@ pub fn run_lockstep(
     let mut got: Vec<Option<Command>> = vec![None; n];
     let mut fl = Failures::new(n);
     let mut dead = Vec::new();
+    // Agents seen dead after they had sent this step's command. The transport may report a
+    // death once only (iceoryx2: the probe removes the dead node's resources, so it is not
+    // listed again), so they are failed at the start of the next step instead of being
+    // found by the step timeout.
+    let mut died_after_command = vec![false; n];
     let mut accels = vec![Vec2::ZERO; n];
     let start = Instant::now();
     let result = (|| {
@@ -282,6 +290,11 @@ pub fn run_lockstep(
             let published = Instant::now();
             sink.frame(&h, &world.view())?;
             got.iter_mut().for_each(|g| *g = None);
+            for (i, died) in died_after_command.iter_mut().enumerate() {
+                if std::mem::take(died) && !fl.failed[i] {
+                    fl.fail(world, i, step, "dead", published);
+                }
+            }
             let mut expected = fl.active();
             let mut count = 0;
             let deadline = published + opts.step_timeout;
@@ -298,6 +311,7 @@ pub fn run_lockstep(
                     let restarted = c.step == HELLO_STEP && c.recv_ns != incarnation[i];
                     if restarted {
                         incarnation[i] = c.recv_ns;
+                        died_after_command[i] = false;
                         // Before its first frame: a recording must see its distributions.
                         sink.restarted(port)?;
                         if !fl.failed[i] && got[i].is_none() {
@@ -342,8 +356,11 @@ pub fn run_lockstep(
                     dead.dedup();
                     for &i in &dead {
                         let i = i as usize;
-                        if i < n && !fl.failed[i] && got[i].is_none() {
-                            fl.fail(world, i, step, "dead", published);
+                        if i < n && !fl.failed[i] {
+                            match got[i] {
+                                None => fl.fail(world, i, step, "dead", published),
+                                Some(_) => died_after_command[i] = true,
+                            }
                         }
                     }
                     expected = fl.active();

@@ -47,6 +47,28 @@ fn plot_err(path: &Path) -> impl Fn(DrawError) -> anyhow::Error + '_ {
 }
 
 /// A canvas of `w`×`h` pixels split into `rows` panels, drawn by `draw` and saved as PNG.
+/// Make sure `path` (named `what` in the message) can be written before drawing into it: its
+/// directory is created and the file opened, so a bad path is one line naming it and the OS's
+/// reason, not a drawing backend's error chain.
+pub fn writable(path: &Path, what: &str) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| {
+            anyhow::anyhow!(
+                "{what} {}: cannot create {}: {e}",
+                path.display(),
+                dir.display()
+            )
+        })?;
+    }
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .map_err(|e| anyhow::anyhow!("{what} {}: cannot write: {e}", path.display()))?;
+    Ok(())
+}
+
 fn canvas(
     path: &Path,
     (w, h): (u32, u32),
@@ -54,9 +76,7 @@ fn canvas(
     draw: impl FnOnce(&[Area]) -> Result<()>,
 ) -> Result<()> {
     register_font();
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    writable(path, "plot")?;
     let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
     let err = plot_err(path);
     root.fill(&WHITE).map_err(&err)?;

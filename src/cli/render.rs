@@ -84,15 +84,13 @@ pub fn run(args: RenderArgs) -> Result<()> {
     let plot_w = args.width.saturating_sub(110) as f64;
     let h = ((plot_w * (y1 - y0) / (x1 - x0)) as u32 + 120).clamp(300, 3 * args.width);
     let size = (args.width, h);
-    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| {
-            anyhow!(
-                "--out {}: cannot create {}: {e}",
-                args.out.display(),
-                dir.display()
-            )
-        })?;
+    if murmur_world::limits::same_file(&args.out, &args.file) {
+        bail!(
+            "--out {}: is the recording being drawn; it would be overwritten",
+            args.out.display()
+        );
     }
+    super::plot::writable(&args.out, "--out")?;
     register_font();
     if ext.as_deref() == Some("png") {
         draw(

@@ -152,27 +152,25 @@ fn print_summary(r: &RunReport) {
         println!("  decide            {d:.2} µs per robot");
     }
     if let Some(lat) = &r.latency_us {
-        println!("  latency (µs)      p50      p90      p99    p99.9      max");
+        println!(
+            "  latency (µs)  {}",
+            columns(&["p50", "p90", "p99", "p99.9", "max"].map(String::from))
+        );
         for stage in ["to_agent", "decide", "to_world", "step"] {
             let s = &lat[stage];
-            let f = |k: &str| s[k].as_f64().unwrap_or(f64::NAN);
-            println!(
-                "    {stage:<10} {:>9.1}{:>9.1}{:>9.1}{:>9.1}{:>9.1}",
-                f("p50"),
-                f("p90"),
-                f("p99"),
-                f("p999"),
-                f("max")
-            );
+            let row = ["p50", "p90", "p99", "p999", "max"].map(|k| number(&s[k]));
+            println!("    {stage:<12}{}", columns(&row));
         }
     }
     if let Some(rt) = &r.realtime {
-        let p = |k: &str, q: &str| rt[k][q].as_f64().unwrap_or(f64::NAN);
         println!(
             "  real time         {} ticks at {} Hz, {} deadline misses, {} commands, {} failsafe robot-ticks",
             rt["ticks"], rt["rate_hz"], rt["deadline_misses"], rt["commands"], rt["failsafe_robot_ticks"]
         );
-        println!("    (µs)              p50      p99      max");
+        println!(
+            "    (µs)        {}",
+            columns(&["p50", "p99", "max"].map(String::from))
+        );
         for (k, label) in [
             ("tick_jitter_us", "tick jitter"),
             ("tick_work_us", "tick work"),
@@ -180,12 +178,8 @@ fn print_summary(r: &RunReport) {
             ("to_world_us", "to world"),
             ("command_interval_us", "cmd interval"),
         ] {
-            println!(
-                "    {label:<14}{:>9.1}{:>9.1}{:>9.1}",
-                p(k, "p50"),
-                p(k, "p99"),
-                p(k, "max")
-            );
+            let row = ["p50", "p99", "max"].map(|q| number(&rt[k][q]));
+            println!("    {label:<12}{}", columns(&row));
         }
     }
     if let Some(f) = r
@@ -241,7 +235,7 @@ fn print_summary(r: &RunReport) {
     }
     if r.interrupted {
         println!(
-            "  interrupted       ended early at step {} (SIGINT/SIGTERM)",
+            "  interrupted       ended early at step {} (signal)",
             r.steps
         );
     }
@@ -250,4 +244,14 @@ fn print_summary(r: &RunReport) {
     }
     println!("  wall time         {:.3} s", r.wall_s);
     println!("  trajectory hash   {}", r.trajectory_hash);
+}
+
+/// A latency number as the tables print it (one decimal; `-` where the report has none).
+fn number(v: &serde_json::Value) -> String {
+    v.as_f64().map_or_else(|| "-".into(), |x| format!("{x:.1}"))
+}
+
+/// Right-aligned columns, 9 wide, and never run together: a wider value keeps one space.
+fn columns(cells: &[String]) -> String {
+    cells.iter().map(|c| format!(" {c:>9}")).collect()
 }

@@ -5,7 +5,7 @@ use super::run::{print, step_bar, ScenarioArgs};
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use murmur::swarm::{run_agent_node, run_world, AgentNode, WorldNode, WorldOutcome};
-use murmur::{Cancel, Launcher, Mode, RestartPolicy, SwarmSpec, WaitMode, Wake};
+use murmur::{Cancel, Launcher, Mode, RestartPolicy, RunReport, SwarmSpec, WaitMode, Wake};
 use murmur_runtime::TransportKind;
 use std::time::Duration;
 
@@ -201,7 +201,7 @@ pub fn world(args: WorldArgs) -> Result<()> {
         listen: args.listen.clone(),
         floor: args.floor,
     };
-    // SIGINT/SIGTERM end the run at the next step boundary, with its report.
+    // SIGINT, SIGTERM, SIGQUIT and SIGHUP end the run at the next step boundary, with its report.
     let cancel = Cancel::on_signals();
     let spec = args.swarm.scenario.spec();
     let mut bar = None;
@@ -214,7 +214,7 @@ pub fn world(args: WorldArgs) -> Result<()> {
         b.finish_and_clear();
     }
     match out {
-        WorldOutcome::Run(r) => print(&r, args.json),
+        WorldOutcome::Run(r) => print_ended(&r, args.json),
         WorldOutcome::Floor(v) => {
             println!("{v}");
             Ok(())
@@ -267,12 +267,19 @@ pub fn launch(args: LaunchArgs) -> Result<()> {
         l = l.kill(robot, args.kill_at_step);
     }
     let report = l.run()?;
-    print(&report, args.json)?;
+    print_ended(&report, args.json)
+}
+
+/// Print a swarm run's report; a run a signal ended early is then an
+/// [`murmur::Error::Interrupted`] (exit status 1, after its report).
+fn print_ended(report: &RunReport, json: bool) -> Result<()> {
+    print(report, json)?;
     if report.interrupted {
-        bail!(
-            "interrupted: the run ended early at step {} (summary above)",
+        return Err(murmur::Error::Interrupted(format!(
+            "the run ended early at step {} (summary above)",
             report.steps
-        );
+        ))
+        .into());
     }
     Ok(())
 }

@@ -73,6 +73,7 @@ pub fn files_of(run: &str) -> Vec<String> {
             if name.starts_with(&prefix)
                 || name == format!("murmur-uds-{run}")
                 || name == format!("murmur-claim-{run}")
+                || name == format!("murmur-members-{run}")
             {
                 found.push(format!("{dir}/{name}"));
             }

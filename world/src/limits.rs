@@ -82,3 +82,13 @@ pub fn read_bounded_text(path: &std::path::Path, max_bytes: u64) -> Result<Strin
     String::from_utf8(read_bounded(path, max_bytes)?)
         .map_err(|e| format!("is not UTF-8 text (byte {})", e.utf8_error().valid_up_to()))
 }
+
+/// Whether `a` and `b` name the same existing file (the same inode: through another
+/// spelling, a symlink or a hard link); false when either does not exist.
+pub fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (std::fs::metadata(a), std::fs::metadata(b)) {
+        (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
+        _ => false,
+    }
+}
