@@ -56,6 +56,25 @@ pub struct RunReport {
 }
 
 impl RunReport {
+    /// The metrics that are not finite numbers, by name (a report never carries a NaN: JSON
+    /// would print it as `null`). Validation refuses the scenarios that could give one; this
+    /// is the last guard.
+    pub fn non_finite(&self) -> Vec<&'static str> {
+        [
+            ("success_rate", self.success_rate),
+            ("order", self.order),
+            ("tracking", self.tracking),
+            ("final_order", self.final_order),
+            ("final_tracking", self.final_tracking),
+            ("control_effort", self.control_effort),
+            ("min_distance", self.min_distance.unwrap_or(0.0)),
+        ]
+        .into_iter()
+        .filter(|(_, v)| !v.is_finite())
+        .map(|(k, _)| k)
+        .collect()
+    }
+
     /// The metrics part, from a finished world.
     pub fn from_world(run: &Resolved, w: &World, wall: Duration) -> Self {
         let m = w.metrics();
@@ -89,5 +108,22 @@ impl RunReport {
             interrupted: false,
             restarts: None,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_nan_metric_is_named() {
+        let spec = crate::RunSpec::new("paper-grid").robots(3).steps(2);
+        let run = spec.resolve().unwrap();
+        let w = run.scenario.build(run.seed).unwrap();
+        let mut r = RunReport::from_world(&run, &w, Duration::ZERO);
+        assert!(r.non_finite().is_empty(), "{:?}", r.non_finite());
+        r.tracking = f64::NAN;
+        r.min_distance = Some(f64::INFINITY);
+        assert_eq!(r.non_finite(), ["tracking", "min_distance"]);
     }
 }

@@ -1,6 +1,6 @@
 //! `murmur run`: one scenario, in-process; the scenario flags every command shares.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use murmur::{FaultOverrides, RunOptions, RunReport, RunSpec};
@@ -98,6 +98,16 @@ pub fn step_bar(what: &str, steps: u64) -> ProgressBar {
 
 /// `--json`: one object on stdout; otherwise the readable summary.
 pub fn print(r: &RunReport, json: bool) -> Result<()> {
+    let bad = r.non_finite();
+    if !bad.is_empty() {
+        bail!(
+            "scenario {}: the run's {} came out as no finite number (trajectory {}); the \
+             scenario's values are too large or too small to simulate",
+            r.scenario,
+            bad.join(", "),
+            r.trajectory_hash
+        );
+    }
     if json {
         println!("{}", serde_json::to_string(r)?);
     } else {
