@@ -118,7 +118,7 @@ const SANE: [(f64, f64); 30] = [
     (0.1, 0.3),
     (0.3, 0.6),
     (0.0, 1.0),
-    (0.2, 1.0), // obstacles
+    (0.2, 1.0),  // obstacles
     (0.35, 0.6), // flock 1 min_separation
 ];
 
