@@ -65,7 +65,7 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
         }
     }
     if let Some(r) = rec {
-        r.finish().map_err(Error::Recording)?;
+        r.finish()?;
     }
     let mut report = RunReport::from_world(&run, rollout.world(), start.elapsed());
     report.decide_us_per_robot = Some(rollout.mean_decide_time().as_secs_f64() * 1e6);

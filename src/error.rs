@@ -92,9 +92,9 @@ pub enum Error {
     /// The run id is another live run's (or its claim could not be taken).
     #[error(transparent)]
     Claim(#[from] murmur_runtime::runs::ClaimError),
-    /// A recording could not be written or read.
-    #[error("{0}")]
-    Recording(String),
+    /// A recording could not be written or read, or does not replay.
+    #[error(transparent)]
+    Recording(#[from] murmur_record::RecordError),
     /// A run ended early on request (SIGINT, SIGTERM, SIGQUIT, SIGHUP, or a cancelled token).
     #[error("interrupted: {0}")]
     Interrupted(String),

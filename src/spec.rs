@@ -236,7 +236,8 @@ impl RunSpec {
 impl Resolved {
     /// FNV-1a 32 over the canonical form of everything that determines the trajectory: the
     /// resolved scenario's JSON (field order fixed by the types, floats in shortest
-    /// round-trip form, the file name left out), the seed and the policy.
+    /// round-trip form, the file name left out), the seed and the policy
+    /// ([`murmur_runtime::fingerprint::config_hash`]).
     pub fn config_hash(&self) -> u32 {
         config_hash(&self.scenario, self.seed, &self.policy)
     }
@@ -263,24 +264,9 @@ impl Resolved {
     }
 }
 
-/// [`Resolved::config_hash`] of a scenario, seed and policy.
-pub fn config_hash(scenario: &Scenario, seed: u64, policy: &str) -> u32 {
-    #[derive(Serialize)]
-    struct Canonical<'a> {
-        scenario: &'a Scenario,
-        seed: u64,
-        policy: &'a str,
-    }
-    let text = serde_json::to_string(&Canonical {
-        scenario,
-        seed,
-        policy,
-    })
-    .expect("a scenario serializes");
-    text.bytes().fold(0x811c_9dc5u32, |h, b| {
-        (h ^ b as u32).wrapping_mul(0x0100_0193)
-    })
-}
+/// [`Resolved::config_hash`] of a scenario, seed and policy (the runtime's: the fingerprint
+/// that worlds, agents and recordings compare).
+pub use murmur_runtime::fingerprint::config_hash;
 
 #[cfg(test)]
 mod tests {

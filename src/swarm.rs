@@ -474,7 +474,7 @@ fn recorder(
 
 fn finish(rec: Option<recording::Recorder>) -> Result<()> {
     if let Some(r) = rec {
-        r.finish().map_err(Error::Recording)?;
+        r.finish()?;
     }
     Ok(())
 }

@@ -5,7 +5,7 @@
 
 mod common;
 use common::{fails_with, json, murmur, EVERY_FAULT};
-use murmur_runtime::record::{Ending, Recorder, RecordingReader};
+use murmur::recording::{Ending, Recorder, RecordingReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};

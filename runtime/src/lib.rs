@@ -4,6 +4,8 @@
 
 pub mod cancel;
 pub mod clock;
+pub mod fingerprint;
+pub mod kind;
 pub mod latency;
 pub mod msg;
 pub mod transport;
@@ -12,7 +14,6 @@ pub use cancel::Cancel;
 pub use transport::{AgentPort, TransportKind, Wait, WorldPort};
 pub mod floor;
 pub mod realtime;
-pub mod record;
 pub mod runs;
 pub mod sink;
 pub mod supervise;
