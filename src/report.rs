@@ -1,6 +1,8 @@
 //! What a run reports, in-process or through the swarm runtime (the object `--json` prints).
 
 use crate::spec::Resolved;
+use crate::swarm::Mode;
+use murmur_runtime::TransportKind;
 use murmur_world::World;
 use serde::{Deserialize, Serialize};
 use std::time::Duration;
@@ -33,9 +35,9 @@ pub struct RunReport {
     pub decide_us_per_robot: Option<f64>,
     pub wall_s: f64,
     #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub transport: Option<String>,
+    pub transport: Option<TransportKind>,
     #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub mode: Option<String>,
+    pub mode: Option<Mode>,
     /// Swarm runs: time until every agent was connected.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub startup_s: Option<f64>,

@@ -47,6 +47,12 @@ impl Mode {
     }
 }
 
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// How waiting sides wait.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -392,8 +398,8 @@ fn lockstep_report(
     ls: &LockstepReport,
 ) -> RunReport {
     let mut r = RunReport::from_world(run, world, ls.wall);
-    r.transport = Some(swarm.transport.to_string());
-    r.mode = Some(Mode::Lockstep.name().into());
+    r.transport = Some(swarm.transport);
+    r.mode = Some(Mode::Lockstep);
     r.startup_s = Some(ls.startup.as_secs_f64());
     r.latency_us = Some(serde_json::to_value(ls.latency.report()).expect("plain numbers"));
     r.failed_robots = Some(serde_json::to_value(&ls.failed).expect("plain numbers"));
@@ -437,8 +443,8 @@ pub(crate) fn world_realtime(
     let mut r = RunReport::from_world(run, &world, Duration::from_secs_f64(rt.wall_s));
     // `--steps` counts control periods; the world's own steps are ticks (in `realtime`).
     r.steps = swarm.periods(r.steps);
-    r.transport = Some(swarm.transport.to_string());
-    r.mode = Some(Mode::Realtime.name().into());
+    r.transport = Some(swarm.transport);
+    r.mode = Some(Mode::Realtime);
     r.startup_s = Some(rt.startup_s);
     r.interrupted = rt.interrupted;
     r.realtime = Some(serde_json::to_value(&rt).expect("plain numbers"));

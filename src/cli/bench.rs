@@ -60,7 +60,7 @@ struct Pcts {
 
 #[derive(Serialize)]
 struct Entry {
-    transport: String,
+    transport: TransportKind,
     /// iceoryx2 only: what its processes sleep on (`futex` or `event`).
     #[serde(skip_serializing_if = "Option::is_none")]
     wake: Option<String>,
@@ -179,7 +179,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 None
             };
             results.push(Entry {
-                transport: t.to_string(),
+                transport: t,
                 wake: wake.map(|w| SwarmArgs::name_of(&w)),
                 robots: n,
                 step_over_floor: floor.as_ref().map(|f| step.p50 / f.p50),
@@ -226,10 +226,10 @@ fn latency(a: LatencyArgs) -> Result<()> {
         // Against the first iceoryx2 entry of the same N (the default wake-up first).
         let ice = results
             .iter()
-            .find(|x| x.robots == e.robots && x.transport == "iceoryx2");
+            .find(|x| x.robots == e.robots && x.transport == TransportKind::Iceoryx2);
         let label = match &e.wake {
             Some(w) => format!("{}/{w}", e.transport),
-            None => e.transport.clone(),
+            None => e.transport.to_string(),
         };
         let evratio = e
             .step_over_event_floor
