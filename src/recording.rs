@@ -1,5 +1,5 @@
 //! Recordings from the library side: the `murmur-record` crate (format, writer, reader,
-//! replay's [`verify`] and [`stats`]), re-exported, and [`create`], which opens a recording of
+//! replay's [`verify()`] and [`stats()`]), re-exported, and [`create`], which opens a recording of
 //! a resolved run (`--record FILE`).
 
 use crate::error::{Result, Setting};

@@ -1,11 +1,11 @@
 //! murmur-record: recordings of murmur runs. Every step of a run in an MCAP file
 //! (<https://mcap.dev>; Foxglove and the ROS tools read it), written so that a killed writer
-//! leaves a file that reads up to its last complete step; and replay: [`verify`] re-runs every
-//! recorded decision, [`stats`] summarizes the recorded latency.
+//! leaves a file that reads up to its last complete step; and replay: [`verify()`] re-runs every
+//! recorded decision, [`stats()`] summarizes the recorded latency.
 //!
-//! Modules: [`format`] (names, schemas, metadata, the pod encoding), [`writer`]
+//! Modules: [`mod@format`] (names, schemas, metadata, the pod encoding), [`writer`]
 //! ([`Recorder`]), [`reader`] ([`RecordingReader`], [`Ending`], [`Step`], [`open`]),
-//! [`verify`], [`stats`]; errors are [`RecordError`]. The world node of `murmur-runtime`
+//! [`mod@verify`], [`mod@stats`]; errors are [`RecordError`]. The world node of `murmur-runtime`
 //! writes through its `StepSink` trait, which [`Recorder`] implements; the runtime knows
 //! nothing of this crate.
 //!
@@ -40,6 +40,10 @@
 //! how it ends ([`Ending`]) and which step was the last complete one. The `mcap` crate's own
 //! readers stop such a file with `UnexpectedEof` and no word of where the good part ends, hence
 //! the reader here.
+//!
+//! [`Recorder::create`] writes the steps' chunks on a thread of its own (the world's step only
+//! encodes and sends; see [`writer`]): a killed process loses the chunks still queued (at most
+//! [`writer::QUEUED_STEPS`]), and its file still reads up to the last complete step in it.
 //!
 //! Recording needs the agents' distributions, which the world does not otherwise see: see
 //! `murmur_runtime::WorldPort::read_dist`.

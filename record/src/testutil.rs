@@ -1,6 +1,7 @@
 //! What the crate's tests share: an output that can fill up, a small world, a recording of
 //! a few steps and the steps it should read back as.
 
+use crate::error::RecordError;
 use crate::format::*;
 use crate::reader::{RecordingReader, Stamped, Step};
 use crate::writer::Recorder;
@@ -105,8 +106,16 @@ pub(crate) fn dist(i: u32, k: u64) -> DistMsg {
 /// Record `steps` steps (robot 2 sends nothing at step 2); returns the recorder, the
 /// output, the offsets where each step's bytes end, and the steps as they should read.
 pub(crate) fn record(out: Shared, steps: u64) -> (Recorder, Vec<u64>, Vec<Step>) {
+    record_with(Recorder::with_output, out, steps)
+}
+
+/// A recorder's constructor ([`Recorder::with_output`], [`Recorder::with_writer_thread`]).
+pub(crate) type Make = fn(&str, Box<dyn Write + Send>, &Meta) -> Result<Recorder, RecordError>;
+
+/// [`record`] with the recorder `make` makes (the offsets are only right without a thread).
+pub(crate) fn record_with(make: Make, out: Shared, steps: u64) -> (Recorder, Vec<u64>, Vec<Step>) {
     let mut w = world();
-    let mut rec = Recorder::with_output("test.mcap", Box::new(out), &meta()).unwrap();
+    let mut rec = make("test.mcap", Box::new(out), &meta()).unwrap();
     let mut ends = vec![rec.bytes_written()];
     let mut want = Vec::new();
     for k in 0..steps {

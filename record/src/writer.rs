@@ -1,6 +1,15 @@
 //! Writing a recording step by step ([`Recorder`]): one MCAP chunk per step, handed to the
 //! output in one `write_all` as soon as the step is complete (see the crate's documentation
 //! on crash safety).
+//!
+//! A recorder made by [`Recorder::create`] (or [`Recorder::with_writer_thread`]) writes on a
+//! thread of its own: the world's step only encodes its chunk into a reused buffer and sends
+//! it down a bounded channel ([`QUEUED_STEPS`] chunks; a slower output holds the world back
+//! there), and the thread writes the chunks in order. The metadata chunk is written before the
+//! recorder is returned, so a file that cannot be written is an error at once; a later write
+//! error is reported by the next [`Recorder::end_step`] or by [`Recorder::finish`], naming the
+//! step that failed and the last one in the file. [`Recorder::with_output`] writes on the
+//! caller's thread instead.
 
 use crate::error::{mcap_err, RecordError, StepAt};
 use crate::format::*;
@@ -14,16 +23,114 @@ use murmur_world::StateView;
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::thread::JoinHandle;
 
-/// The bytes under the mcap writer: collected in memory and written to the output in one
+/// Chunks a recorder's writer thread may have queued before the step that sends one more
+/// waits.
+pub const QUEUED_STEPS: usize = 64;
+
+/// `Pipe::step` when the bytes being flushed are no step's (metadata, summary).
+const NO_STEP: u64 = u64::MAX;
+
+/// What the recorder, its step buffer and its writer thread share.
+struct Pipe {
+    name: String,
+    /// Bytes handed to the output.
+    written: AtomicU64,
+    /// The step whose chunk the next flush hands over (NO_STEP: none).
+    step: AtomicU64,
+    /// Write on a thread from the next flush on (set once the metadata chunk is out).
+    threaded: AtomicBool,
+    /// The writer thread's first error (it writes nothing after one).
+    error: OnceLock<Arc<RecordError>>,
+    thread: Mutex<Option<JoinHandle<()>>>,
+}
+
+/// A chunk for the writer thread: its step (NO_STEP: none) and its bytes.
+struct Job {
+    step: u64,
+    bytes: Vec<u8>,
+}
+
+/// Where a step buffer's bytes go.
+enum Out {
+    /// Written by the caller, in `flush`.
+    Inline(Box<dyn Write + Send>),
+    /// Sent to the writer thread; its emptied buffers come back on `free`.
+    Thread {
+        jobs: SyncSender<Job>,
+        free: Receiver<Vec<u8>>,
+    },
+    /// Between the two (only while the thread starts).
+    Gone,
+}
+
+/// The bytes under the mcap writer: collected in memory and handed to the output in one
 /// `write_all` when the writer flushes (the end of each chunk).
 struct StepBuffer {
-    out: Box<dyn Write + Send>,
+    out: Out,
     buf: Vec<u8>,
-    written: Arc<AtomicU64>,
+    pipe: Arc<Pipe>,
     failed: bool,
+}
+
+impl StepBuffer {
+    /// Move the output to a writer thread.
+    fn start_thread(&mut self) {
+        let Out::Inline(out) = std::mem::replace(&mut self.out, Out::Gone) else {
+            return;
+        };
+        let (jobs, queue) = sync_channel::<Job>(QUEUED_STEPS);
+        // Every job's buffer comes back, so this channel never holds more than the queue.
+        let (give_back, free) = sync_channel::<Vec<u8>>(QUEUED_STEPS + 1);
+        let pipe = Arc::clone(&self.pipe);
+        let handle = std::thread::Builder::new()
+            .name("murmur-record".into())
+            .spawn(move || write_chunks(out, queue, give_back, &pipe))
+            .expect("a thread starts");
+        *self.pipe.thread.lock().expect("not poisoned") = Some(handle);
+        self.out = Out::Thread { jobs, free };
+    }
+}
+
+/// The writer thread: every chunk in order, until the recorder hangs up; after a failed
+/// write it writes nothing more (and keeps taking chunks, so the sender never waits).
+fn write_chunks(
+    mut out: Box<dyn Write + Send>,
+    queue: Receiver<Job>,
+    give_back: SyncSender<Vec<u8>>,
+    pipe: &Pipe,
+) {
+    let mut last: Option<u64> = None;
+    let mut failed = false;
+    for Job { step, mut bytes } in queue {
+        if !failed {
+            match out.write_all(&bytes).and_then(|()| out.flush()) {
+                Ok(()) => {
+                    pipe.written
+                        .fetch_add(bytes.len() as u64, Ordering::Relaxed);
+                    if step != NO_STEP {
+                        last = Some(step);
+                    }
+                }
+                Err(source) => {
+                    failed = true;
+                    let at = (step != NO_STEP).then_some(StepAt { step, last });
+                    let _ = pipe.error.set(Arc::new(RecordError::Io {
+                        name: pipe.name.clone(),
+                        what: "write",
+                        at,
+                        source,
+                    }));
+                }
+            }
+        }
+        bytes.clear();
+        let _ = give_back.try_send(bytes);
+    }
 }
 
 impl Write for StepBuffer {
@@ -32,19 +139,44 @@ impl Write for StepBuffer {
         Ok(b.len())
     }
     fn flush(&mut self) -> std::io::Result<()> {
-        if self.failed {
+        if self.failed || self.pipe.error.get().is_some() {
             return Err(std::io::Error::other("an earlier write failed"));
         }
-        if !self.buf.is_empty() {
-            if let Err(e) = self.out.write_all(&self.buf) {
-                self.failed = true;
-                return Err(e);
-            }
-            self.written
-                .fetch_add(self.buf.len() as u64, Ordering::Relaxed);
-            self.buf.clear();
+        if matches!(self.out, Out::Inline(_)) && self.pipe.threaded.load(Ordering::Relaxed) {
+            self.start_thread();
         }
-        self.out.flush()
+        match &mut self.out {
+            Out::Inline(out) => {
+                if !self.buf.is_empty() {
+                    if let Err(e) = out.write_all(&self.buf) {
+                        self.failed = true;
+                        return Err(e);
+                    }
+                    self.pipe
+                        .written
+                        .fetch_add(self.buf.len() as u64, Ordering::Relaxed);
+                    self.buf.clear();
+                }
+                out.flush()
+            }
+            Out::Thread { jobs, free } => {
+                if !self.buf.is_empty() {
+                    let spare = free
+                        .try_recv()
+                        .unwrap_or_else(|_| Vec::with_capacity(self.buf.capacity()));
+                    let job = Job {
+                        step: self.pipe.step.load(Ordering::Relaxed),
+                        bytes: std::mem::replace(&mut self.buf, spare),
+                    };
+                    if jobs.send(job).is_err() {
+                        self.failed = true;
+                        return Err(std::io::Error::other("the writer thread is gone"));
+                    }
+                }
+                Ok(())
+            }
+            Out::Gone => Err(std::io::Error::other("no output")),
+        }
     }
 }
 
@@ -79,31 +211,59 @@ pub struct Recorder {
     steps: u64,
     last_step: Option<u64>,
     error: Option<Arc<RecordError>>,
-    written: Arc<AtomicU64>,
+    pipe: Arc<Pipe>,
 }
 
 impl Recorder {
-    /// Create (truncate) `path` and write the metadata chunk.
+    /// Create (truncate) `path` and write the metadata chunk; the steps are written on a
+    /// thread ([`Self::with_writer_thread`]).
     pub fn create(path: &Path, meta: &Meta) -> Result<Self, RecordError> {
         let name = path.display().to_string();
         let file = std::fs::File::create(path).map_err(|source| RecordError::Create {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::with_output(&name, Box::new(file), meta)
+        Self::with_writer_thread(&name, Box::new(file), meta)
     }
 
-    /// Write to any output; `name` is what errors call it.
+    /// Write to any output, on the caller's thread: [`Self::end_step`] returns once its
+    /// chunk is in the output. `name` is what errors call it.
     pub fn with_output(
         name: &str,
         out: Box<dyn Write + Send>,
         meta: &Meta,
     ) -> Result<Self, RecordError> {
-        let written = Arc::new(AtomicU64::new(0));
+        Self::start(name, out, meta, false)
+    }
+
+    /// Write to any output: the metadata chunk now, the steps on a thread of the recorder's
+    /// (see the module's documentation). `name` is what errors call it.
+    pub fn with_writer_thread(
+        name: &str,
+        out: Box<dyn Write + Send>,
+        meta: &Meta,
+    ) -> Result<Self, RecordError> {
+        Self::start(name, out, meta, true)
+    }
+
+    fn start(
+        name: &str,
+        out: Box<dyn Write + Send>,
+        meta: &Meta,
+        threaded: bool,
+    ) -> Result<Self, RecordError> {
+        let pipe = Arc::new(Pipe {
+            name: name.to_string(),
+            written: AtomicU64::new(0),
+            step: AtomicU64::new(NO_STEP),
+            threaded: AtomicBool::new(false),
+            error: OnceLock::new(),
+            thread: Mutex::new(None),
+        });
         let sink = StepBuffer {
-            out,
+            out: Out::Inline(out),
             buf: Vec::with_capacity(1 << 16),
-            written: Arc::clone(&written),
+            pipe: Arc::clone(&pipe),
             failed: false,
         };
         let opts = mcap::WriteOptions::new()
@@ -157,6 +317,8 @@ impl Recorder {
         )
         .map_err(err("metadata"))?;
         w.flush().map_err(err("write"))?;
+        // The metadata chunk is in the output: the steps may go to a thread.
+        pipe.threaded.store(threaded, Ordering::Relaxed);
         Ok(Recorder {
             name: name.to_string(),
             writer: Some(w),
@@ -169,7 +331,7 @@ impl Recorder {
             steps: 0,
             last_step: None,
             error: None,
-            written,
+            pipe,
         })
     }
 
@@ -183,9 +345,26 @@ impl Recorder {
         self.steps
     }
 
-    /// Bytes handed to the output so far.
+    /// Bytes handed to the output so far (by the writer thread, if there is one).
     pub fn bytes_written(&self) -> u64 {
-        self.written.load(Ordering::Relaxed)
+        self.pipe.written.load(Ordering::Relaxed)
+    }
+
+    /// The recorder's first error, the writer thread's included.
+    fn failure(&mut self) -> Option<Arc<RecordError>> {
+        if self.error.is_none() {
+            self.error = self.pipe.error.get().cloned();
+        }
+        self.error.clone()
+    }
+
+    /// Wait for the writer thread (if any) to write what it was sent; the recorder's
+    /// `McapWriter` must be gone (it holds the sending end).
+    fn join(&mut self) {
+        let handle = self.pipe.thread.lock().expect("not poisoned").take();
+        if let Some(h) = handle {
+            let _ = h.join();
+        }
     }
 
     /// The frame of the current step (`header` and the state it carries). Commands and
@@ -223,8 +402,8 @@ impl Recorder {
     /// and the last step that is safely in it; the recorder refuses to write after one
     /// ([`RecordError::Failed`]: the same error again).
     pub fn end_step(&mut self) -> Result<(), RecordError> {
-        if let Some(e) = &self.error {
-            return Err(RecordError::Failed(Arc::clone(e)));
+        if let Some(e) = self.failure() {
+            return Err(RecordError::Failed(e));
         }
         if !self.has_frame {
             self.commands.clear();
@@ -244,9 +423,15 @@ impl Recorder {
         }
         self.commands.sort_by_key(|(c, _)| c.robot);
         self.dists.sort_by_key(|(d, _)| d.robot);
+        self.pipe.step.store(h.step, Ordering::Relaxed);
         let result = self.write_step(&h);
+        self.pipe.step.store(NO_STEP, Ordering::Relaxed);
         self.commands.clear();
         self.dists.clear();
+        if let Some(e) = self.failure() {
+            // The writer thread failed (this step's error would only say so).
+            return Err(RecordError::Failed(e));
+        }
         if let Err(e) = result {
             let e = Arc::new(e.at(StepAt {
                 step: h.step,
@@ -305,29 +490,44 @@ impl Recorder {
         w.flush().map_err(err("write"))
     }
 
-    /// End the file with the MCAP summary and footer. Returns the steps written.
+    /// End the file with the MCAP summary and footer (and wait for the writer thread to
+    /// write everything). Returns the steps written.
     pub fn finish(mut self) -> Result<u64, RecordError> {
-        if let Some(e) = self.error.take() {
+        if let Some(e) = self.failure() {
             return Err(RecordError::Failed(e));
         }
         let name = self.name.clone();
-        if let Some(mut w) = self.writer.take() {
-            w.finish().map_err(mcap_err(&name, "finish"))?;
-            let mut sink = w.into_inner().into_inner();
-            sink.flush().map_err(|source| RecordError::Io {
-                name: name.clone(),
-                what: "write",
-                at: None,
-                source,
-            })?;
+        let result = match self.writer.take() {
+            None => Ok(()),
+            Some(mut w) => w.finish().map_err(mcap_err(&name, "finish")).and_then(|_| {
+                let mut sink = w.into_inner().into_inner();
+                sink.flush().map_err(|source| RecordError::Io {
+                    name: name.clone(),
+                    what: "write",
+                    at: None,
+                    source,
+                })
+            }),
+        };
+        // The sending end is gone with the mcap writer: the thread ends once it has written.
+        self.join();
+        if let Some(e) = self.failure() {
+            return Err(RecordError::Failed(e));
         }
-        Ok(self.steps)
+        result.map(|()| self.steps)
     }
 }
 
 // Dropped unfinished (an error path of the run), the mcap writer's own drop writes its
-// summary and StepBuffer's drop hands it to the file; after a failed write StepBuffer refuses
-// to write anything more, so the file stays readable up to its last good step.
+// summary and StepBuffer's drop hands it to the file (or the writer thread, which the
+// recorder's drop waits for); after a failed write nothing more is written, so the file stays
+// readable up to its last good step.
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        drop(self.writer.take());
+        self.join();
+    }
+}
 
 /// The world node's sink. The runtime's `StepSink` speaks text: errors go over as one line
 /// ([`RecordError::one_line`]).
@@ -458,6 +658,74 @@ mod tests {
             .one_line();
         assert!(
             e.contains("/dev/full") && e.contains("No space left"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_recording_written_on_a_thread_reads_back_the_same() {
+        let out = Shared::new(usize::MAX);
+        let (rec, _, want) = record_with(Recorder::with_writer_thread, out.clone(), 4);
+        assert_eq!(rec.finish().unwrap(), 4);
+        let bytes = out.get();
+        let (r, steps) = read(&bytes).unwrap();
+        assert_eq!(r.meta(), &meta());
+        assert_eq!(steps, want);
+        assert_eq!(r.ending(), Some(&Ending::Complete));
+        // The same bytes as written on the caller's thread but for the metadata's time.
+        let inline = Shared::new(usize::MAX);
+        record(inline.clone(), 4).0.finish().unwrap();
+        assert_eq!(inline.get().len(), bytes.len());
+        // Dropped unfinished, it still hands every step to the file before it goes.
+        let out = Shared::new(usize::MAX);
+        drop(record_with(Recorder::with_writer_thread, out.clone(), 4).0);
+        let (_, steps) = read(&out.get()).unwrap();
+        assert_eq!(steps, want);
+    }
+
+    #[test]
+    fn a_full_disk_under_the_writer_thread_is_reported_naming_the_step_and_the_file_stays_readable()
+    {
+        // Room for the metadata, two steps and part of the third.
+        let probe = Shared::new(usize::MAX);
+        let (_, ends, want) = record(probe, 4);
+        let out = Shared::new(ends[2] as usize + 100);
+        let (mut rec, _, _) = record_with(Recorder::with_writer_thread, out.clone(), 2);
+        let mut w = world();
+        w.step(&[Vec2::new(0.2, 0.0); 3]);
+        w.step(&[Vec2::new(0.2, 0.0); 3]);
+        // Steps 2 and 3 and the end: the error comes at one of them, or at the end.
+        let mut errors = Vec::new();
+        for k in 2..4 {
+            let h = murmur_runtime::world_node::header(&w, k, 0xabcd, false);
+            rec.frame(&h, &w.view());
+            if let Err(e) = rec.end_step() {
+                errors.push(e.one_line());
+            }
+            w.step(&[Vec2::new(0.2, 0.0); 3]);
+        }
+        if let Err(e) = rec.finish() {
+            errors.push(e.one_line());
+        }
+        assert!(!errors.is_empty());
+        for e in &errors {
+            assert!(
+                e.contains("test.mcap")
+                    && e.contains("No space left on device")
+                    && e.contains("at step 2; step 1 is the last one in the file"),
+                "{e}"
+            );
+        }
+        let (r, steps) = read(&out.get()).unwrap();
+        assert_eq!(steps, want[..2]);
+        assert!(matches!(r.ending(), Some(Ending::Truncated { .. })));
+        // A file that cannot take the metadata is an error at once.
+        let e = Recorder::with_writer_thread("none.mcap", Box::new(Shared::new(10)), &meta())
+            .err()
+            .expect("no room for the metadata")
+            .one_line();
+        assert!(
+            e.contains("none.mcap") && e.contains("No space left"),
             "{e}"
         );
     }
