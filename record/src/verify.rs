@@ -229,3 +229,129 @@ impl VerifyReport {
         Ok(warning)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::format::{Meta, ScenarioMeta, Transport};
+    use crate::testutil::{record, Shared};
+    use crate::writer::Recorder;
+    use murmur_policies::Rollout;
+    use murmur_runtime::fingerprint::config_hash;
+    use murmur_runtime::msg::{Command, DistMsg, MSG_VERSION};
+    use murmur_runtime::world_node::header;
+    use murmur_world::{Overrides, Scenario};
+
+    fn temp(name: &str) -> std::path::PathBuf {
+        std::env::temp_dir().join(format!("murmur-record-{}-{name}", std::process::id()))
+    }
+
+    /// An in-process run of 4 robots for 12 steps, recorded as `murmur run` records it, with
+    /// robot 1's acceleration at step 5 nudged by one bit if `tamper`.
+    fn recorded_run(path: &Path, tamper: bool) {
+        let (seed, policy) = (3, "olfati-saber");
+        let mut s = Scenario::load("paper-grid").unwrap();
+        s.apply(&Overrides {
+            robots: Some(4),
+            obstacles: Some(3),
+            steps: Some(12),
+        })
+        .unwrap();
+        s.resolve(seed).unwrap();
+        let hash = config_hash(&s, seed, policy);
+        let world = s.build(seed).unwrap();
+        let meta = Meta::new(
+            "test",
+            RunMode::Run,
+            Transport::InProcess,
+            hash,
+            world.len(),
+            world.num_flocks(),
+            s.steps,
+            ScenarioMeta {
+                scenario: "paper-grid".into(),
+                seed,
+                policy: policy.into(),
+                ..Default::default()
+            },
+            Some(s.clone()),
+        );
+        let mut rollout = Rollout::with_faults(world, policy, seed, &s.faults).unwrap();
+        let mut rec = Recorder::create(path, &meta).unwrap();
+        for _ in 0..s.steps {
+            let w = rollout.world();
+            rec.frame(&header(w, w.step_index(), hash, false), &w.view());
+            rollout.step();
+            let step = rollout.world().step_index() - 1;
+            let decided = rollout.accelerations().iter().zip(rollout.distributions());
+            for (i, (a, d)) in decided.enumerate() {
+                let mut accel: [f32; 2] = (*a).into();
+                if tamper && step == 5 && i == 1 {
+                    accel[0] = f32::from_bits(accel[0].to_bits() ^ 1);
+                }
+                let (robot, version) = (i as u32, MSG_VERSION);
+                let cmd = Command {
+                    version,
+                    robot,
+                    step,
+                    accel,
+                    ..Default::default()
+                };
+                rec.command(&cmd, 0);
+                let probs = d.expect("no robot fails");
+                let dist = DistMsg {
+                    version,
+                    robot,
+                    step,
+                    stamp_ns: 0,
+                    probs,
+                };
+                rec.dist(&dist, 0);
+            }
+            rec.end_step().unwrap();
+        }
+        rec.finish().unwrap();
+    }
+
+    #[test]
+    fn a_recorded_run_verifies_and_a_changed_decision_does_not() {
+        let good = temp("verify-good.mcap");
+        recorded_run(&good, false);
+        let r = verify(&good).unwrap();
+        assert!(r.ok, "{r:?}");
+        assert_eq!((r.steps_checked, r.decisions_checked), (12, 48));
+        assert_eq!(r.verdict().unwrap(), None);
+
+        let bad = temp("verify-bad.mcap");
+        recorded_run(&bad, true);
+        let r = verify(&bad).unwrap();
+        let m = r.first_mismatch.as_ref().expect("a mismatch");
+        assert_eq!((m.robot, m.step, r.mismatches), (1, 5, 1), "{r:?}");
+        let e = r.verdict().unwrap_err();
+        assert!(matches!(
+            e,
+            RecordError::Mismatch {
+                robot: 1,
+                step: 5,
+                ..
+            }
+        ));
+        assert!(
+            e.to_string().contains("robot 1 at step 5: acceleration"),
+            "{e}"
+        );
+        std::fs::remove_file(good).ok();
+        std::fs::remove_file(bad).ok();
+    }
+
+    #[test]
+    fn a_recording_without_its_scenario_is_refused() {
+        let out = Shared::new(usize::MAX);
+        record(out.clone(), 2).0.finish().unwrap();
+        let path = temp("verify-none.mcap");
+        std::fs::write(&path, out.get()).unwrap();
+        let e = verify(&path).unwrap_err();
+        assert!(matches!(e, RecordError::NoScenario { .. }), "{e}");
+        std::fs::remove_file(path).ok();
+    }
+}

@@ -1,6 +1,8 @@
 //! murmur-runtime: the swarm runtime. Messages, transports, the world node, clocks and
-//! latency measurement. It knows nothing of policies: agents plug their decision in through
-//! the `agents` crate.
+//! latency measurement, a run's fingerprint (`config_hash`) and kind (mode, transport). It
+//! knows nothing of policies: agents plug their decision in through the `agents` crate; nor of
+//! recordings: the world node tells a [`sink::StepSink`] (the `murmur-record` crate's
+//! `Recorder`) every step.
 
 pub mod cancel;
 pub mod clock;
