@@ -1,9 +1,13 @@
 //! murmur-runtime: the swarm runtime. Messages, transports, the world node, clocks and
-//! latency measurement. It knows nothing of policies: agents plug their decision in through
-//! the `agents` crate.
+//! latency measurement, a run's fingerprint (`config_hash`) and kind (mode, transport). It
+//! knows nothing of policies: agents plug their decision in through the `agents` crate; nor of
+//! recordings: the world node tells a [`sink::StepSink`] (the `murmur-record` crate's
+//! `Recorder`) every step.
 
 pub mod cancel;
 pub mod clock;
+pub mod fingerprint;
+pub mod kind;
 pub mod latency;
 pub mod msg;
 pub mod transport;
@@ -12,7 +16,6 @@ pub use cancel::Cancel;
 pub use transport::{AgentPort, TransportKind, Wait, WorldPort};
 pub mod floor;
 pub mod realtime;
-pub mod record;
 pub mod runs;
 pub mod sink;
 pub mod supervise;
