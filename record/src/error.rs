@@ -121,12 +121,19 @@ pub enum RecordError {
 
     #[error("recording {name}: no scenario in its metadata")]
     NoScenario { name: String },
-    #[error("recording {name}: its scenario does not match its fingerprint (config hash {hash:08x}, recorded {recorded:08x})")]
+    /// The metadata's run (embedded scenario, seed, policy) hashes to another fingerprint
+    /// than the one recorded with it: the metadata was edited after it was written.
+    #[error("recording {name}: its metadata (the embedded scenario, seed {seed} and policy `{}`) does not match the fingerprint it was recorded with (config hash {hash:08x}, recorded {recorded:08x}): it was changed after it was written", short(policy))]
     Fingerprint {
         name: String,
+        seed: u64,
+        policy: String,
         hash: u32,
         recorded: u32,
     },
+    /// Not a regular file (a FIFO would block, a device never end).
+    #[error("recording {}: is not a regular file", path.display())]
+    NotAFile { path: std::path::PathBuf },
     #[error("recording {name}: {recorded} robots recorded, its scenario has {scenario}")]
     Robots {
         name: String,
@@ -138,7 +145,7 @@ pub enum RecordError {
          distributions, which cannot be re-run exactly; `murmur replay --stats` reads it"
     )]
     Realtime { name: String },
-    #[error("recording {name}: policy `{policy}`: {reason}")]
+    #[error("recording {name}: policy `{}`: {}", short(policy), short(reason))]
     Policy {
         name: String,
         policy: String,
@@ -209,5 +216,13 @@ pub(crate) fn mcap_err(name: &str, what: &'static str) -> impl Fn(mcap::McapErro
             at: None,
             source,
         },
+    }
+}
+
+/// `s`, cut to 200 characters: a forged name must not fill the terminal.
+fn short(s: &str) -> String {
+    match s.char_indices().nth(200) {
+        Some((i, _)) => format!("{}… ({} bytes)", &s[..i], s.len()),
+        None => s.to_string(),
     }
 }

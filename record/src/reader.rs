@@ -100,6 +100,12 @@ impl RecordingReader {
     /// recording, another format version) name the file.
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         let name = path.display().to_string();
+        // Before opening: opening a FIFO blocks until someone writes to it.
+        if std::fs::metadata(path).is_ok_and(|m| !m.is_file()) {
+            return Err(RecordError::NotAFile {
+                path: path.to_path_buf(),
+            });
+        }
         let file = std::fs::File::open(path).map_err(|source| RecordError::Open {
             path: path.to_path_buf(),
             source,
@@ -516,6 +522,8 @@ pub fn open(file: &Path) -> Result<(RecordingReader, Scenario), RecordError> {
     if hash != m.config_hash {
         return Err(RecordError::Fingerprint {
             name: name(),
+            seed: m.scenario.seed,
+            policy: m.scenario.policy.clone(),
             hash,
             recorded: m.config_hash,
         });

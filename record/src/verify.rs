@@ -344,6 +344,77 @@ mod tests {
         std::fs::remove_file(bad).ok();
     }
 
+    /// A recording of one step whose metadata names `policy`, fingerprinted as if the run's
+    /// policy were `hashed`.
+    fn forged(path: &Path, policy: &str, hashed: &str) {
+        let seed = 3;
+        let mut s = Scenario::load("paper-grid").unwrap();
+        s.apply(&Overrides {
+            robots: Some(3),
+            obstacles: Some(2),
+            steps: Some(1),
+        })
+        .unwrap();
+        let hash = config_hash(&s, seed, hashed);
+        let world = s.build(seed).unwrap();
+        let meta = Meta::new(
+            "test",
+            RunMode::Run,
+            Transport::InProcess,
+            hash,
+            world.len(),
+            world.num_flocks(),
+            1,
+            ScenarioMeta {
+                scenario: "paper-grid".into(),
+                seed,
+                policy: policy.into(),
+                ..Default::default()
+            },
+            Some(s.clone()),
+        );
+        let mut rec = Recorder::create(path, &meta).unwrap();
+        rec.frame(&header(&world, 0, hash, false), &world.view());
+        rec.end_step().unwrap();
+        rec.finish().unwrap();
+    }
+
+    #[test]
+    fn a_forged_policy_is_named_as_forged_metadata_and_never_read_as_a_file() {
+        let path = temp("verify-forged.mcap");
+        // Edited after writing: the fingerprint says so, naming what the metadata claims.
+        forged(&path, "/etc/passwd", "olfati-saber");
+        let e = verify(&path).unwrap_err();
+        assert!(matches!(e, RecordError::Fingerprint { .. }), "{e}");
+        let text = e.to_string();
+        assert!(
+            text.contains("policy `/etc/passwd`") && text.contains("changed after it was written"),
+            "{text}"
+        );
+        // Forged with a matching fingerprint: a path that is no weights file is refused
+        // by name, its contents never echoed; a huge name is cut short.
+        forged(&path, "/etc/passwd", "/etc/passwd");
+        let text = verify(&path).unwrap_err().to_string();
+        assert!(text.contains("unknown policy"), "{text}");
+        assert!(!text.contains("root:"), "{text}");
+        let long = "x".repeat(100_000);
+        forged(&path, &long, "olfati-saber");
+        let text = verify(&path).unwrap_err().to_string();
+        assert!(text.len() < 600, "{} bytes", text.len());
+        std::fs::remove_file(path).ok();
+    }
+
+    #[test]
+    fn a_recording_that_is_not_a_regular_file_is_refused_without_blocking() {
+        let fifo = temp("verify-fifo.mcap");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        // SAFETY: plain mkfifo(3) on a path this test owns.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let e = verify(&fifo).unwrap_err();
+        assert!(matches!(e, RecordError::NotAFile { .. }), "{e}");
+        std::fs::remove_file(fifo).ok();
+    }
+
     #[test]
     fn a_recording_without_its_scenario_is_refused() {
         let out = Shared::new(usize::MAX);
