@@ -536,14 +536,25 @@ fn drive(
     script: &mut dyn FnMut(&str) -> bool,
 ) -> (String, String, std::process::ExitStatus) {
     use std::io::{BufRead, BufReader, Read};
+    use std::os::unix::process::CommandExt;
     use std::process::Stdio;
-    let mut child = Command::new(env!("CARGO_BIN_EXE_murmur"))
-        .args(args)
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_murmur"));
+    cmd.args(args)
         .env("RUST_LOG", "info")
         .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("murmur starts");
+        .stderr(Stdio::piped());
+    // SAFETY: only async-signal-safe calls between fork and exec. The test runs under
+    // whatever signal dispositions it was started with (`nohup` ignores SIGHUP, a background
+    // job SIGINT and SIGQUIT); the child must start from the defaults, as in a terminal.
+    unsafe {
+        cmd.pre_exec(|| {
+            for sig in [libc::SIGHUP, libc::SIGINT, libc::SIGQUIT, libc::SIGTERM] {
+                libc::signal(sig, libc::SIG_DFL);
+            }
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn().expect("murmur starts");
     struct Kill(i32);
     impl Drop for Kill {
         fn drop(&mut self) {
@@ -670,7 +681,7 @@ fn term_hup_and_quit_end_a_launch_with_its_report_status_1_and_nothing_left() {
         let _guard = Guard(run.clone());
         let (out, err, status) = signal_when(
             &[
-                "launch", "--json", "--run", &run, "--robots", "3", "--steps", "1000000",
+                "launch", "--json", "--run", &run, "--robots", "3", "--steps", "10000000",
             ],
             "every agent said hello",
             1,
