@@ -22,7 +22,7 @@ from . import scenario
 from .backend import Backend, DoubleIntegrator
 from .bridge import Bridge, Options
 from .protocol import MSG_VERSION, FrameLayout, header, header_bytes
-from .transport import RunClaim, WorldPort, cleanup
+from .transport import RunClaim, RunMember, WorldPort, cleanup
 
 
 def _load_run(args: argparse.Namespace) -> scenario.Run:
@@ -155,12 +155,14 @@ def main(argv: list[str] | None = None) -> int:
     layout = FrameLayout(run.n_robots, run.n_flocks)
     try:
         claim = RunClaim(args.run)
+        member = RunMember(args.run)
     except RuntimeError as e:
         print(f"murmur_bridge: error: {e}", file=sys.stderr)
         return 2
     try:
         port = WorldPort(args.run, run.n_robots, layout.words, doorbell=not args.no_doorbell)
     except Exception:
+        member.release()
         claim.release()
         raise
     log = open(args.log, "w") if args.log else None
@@ -185,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         removed = None
         if not args.keep_files and not still:
             removed = cleanup(args.run)
+        member.release()
         claim.release()
     report.update(
         {

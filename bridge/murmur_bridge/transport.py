@@ -160,6 +160,55 @@ class RunClaim:
             os.close(fd)
 
 
+class RunMember:
+    """Membership of run ``run_id`` while this object lives, as murmur's world and agents hold
+    it (``runs::RunMember`` in ``runtime/src/runs.rs``): a shared ``flock`` on
+    ``/dev/shm/murmur-members-<run>``, taken before any file of the run is created. murmur's
+    processes remove a run's files on the way out only when they can lock that file alone, so
+    agents that leave first never clean up under a live bridge world."""
+
+    def __init__(self, run_id: str):
+        import fcntl
+        import time
+
+        self.path = f"/dev/shm/murmur-members-{run_id}"
+        deadline = time.monotonic() + 5.0
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                # The run's last process is cleaning up: wait for it.
+                os.close(fd)
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"run id `{run_id}`: {self.path} stays locked") from None
+                time.sleep(0.005)
+                continue
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                self._fd = fd
+                return
+            os.close(fd)
+
+    def release(self) -> None:
+        """Let go; the last member out removes the membership file (the bridge removes the
+        run's own files itself, see ``cleanup``)."""
+        import fcntl
+
+        fd, self._fd = getattr(self, "_fd", None), None
+        if fd is None:
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            os.remove(self.path)
+        except OSError:
+            pass
+        os.close(fd)
+
+
 class WorldPort:
     """The world's ports of run ``run_id`` for ``n_robots`` robots and frames of
     ``frame_words`` payload words."""
