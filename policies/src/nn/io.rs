@@ -38,7 +38,7 @@ use super::param::{ParamLayout, ParamSpec};
 use murmur_world::{N_ACTIONS, N_SECTORS};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::{BTreeMap, HashMap};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Largest weights file read (bytes): the default networks take 0.4 MB, the largest sizes a
 /// config allows a few tens.
@@ -73,6 +73,61 @@ pub fn fnv1a_bytes(mut h: u64, bytes: &[u8]) -> u64 {
     h
 }
 
+/// A weights file that cannot be read, checked or written: the file, and what is wrong with
+/// it as the source (printed as one chain: ``weights file `F`: not a valid safetensors file
+/// (truncated or corrupt?): header too small``).
+#[derive(Debug, thiserror::Error)]
+#[error("weights file `{}`", path.display())]
+pub struct WeightsError {
+    pub path: PathBuf,
+    #[source]
+    pub problem: WeightsProblem,
+}
+
+/// What is wrong with a weights file.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsProblem {
+    /// Not a regular file, too large or unreadable (the bounded read's reason).
+    #[error("{0}")]
+    Read(String),
+    #[error("cannot write")]
+    Write(#[source] std::io::Error),
+    /// Not safetensors, or cut off.
+    #[error("not a valid safetensors file (truncated or corrupt?)")]
+    Format(#[source] safetensors::SafeTensorError),
+    /// A metadata field, a tensor, a value or the checksum does not fit this build (the text
+    /// names it).
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl WeightsError {
+    fn invalid(path: &Path, message: String) -> Self {
+        WeightsError {
+            path: path.to_path_buf(),
+            problem: WeightsProblem::Invalid(message),
+        }
+    }
+
+    /// The error and its sources on one line.
+    pub fn one_line(&self) -> String {
+        let mut parts = vec![self.to_string()];
+        let mut cur = std::error::Error::source(self);
+        while let Some(e) = cur {
+            parts.push(e.to_string());
+            cur = e.source();
+        }
+        parts.join(": ")
+    }
+}
+
+/// For the callers that still speak in strings: the whole chain on one line.
+impl From<WeightsError> for String {
+    fn from(e: WeightsError) -> String {
+        e.one_line()
+    }
+}
+
 /// FNV-1a offset basis.
 pub const FNV_START: u64 = 0xcbf2_9ce4_8422_2325;
 
@@ -82,7 +137,7 @@ pub fn write_tensors(
     path: &Path,
     tensors: &[(String, Vec<usize>, &[f32])],
     metadata: &Meta,
-) -> Result<(), String> {
+) -> Result<(), WeightsError> {
     let bytes: Vec<Vec<u8>> = tensors
         .iter()
         .map(|(_, _, d)| d.iter().flat_map(|v| v.to_le_bytes()).collect())
@@ -93,38 +148,45 @@ pub fn write_tensors(
         .map(|((name, shape, _), b)| {
             TensorView::new(Dtype::F32, shape.clone(), b)
                 .map(|v| (name.clone(), v))
-                .map_err(|e| format!("weights file `{}`: tensor `{name}`: {e}", path.display()))
+                .map_err(|e| WeightsError::invalid(path, format!("tensor `{name}`: {e}")))
         })
         .collect::<Result<Vec<_>, _>>()?;
     let meta: std::collections::HashMap<String, String> = metadata
         .iter()
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
-    let buf = safetensors::serialize(views, Some(meta))
-        .map_err(|e| format!("weights file `{}`: {e}", path.display()))?;
+    let buf = safetensors::serialize(views, Some(meta)).map_err(|e| WeightsError {
+        path: path.to_path_buf(),
+        problem: WeightsProblem::Format(e),
+    })?;
     let tmp = path.with_extension("safetensors.tmp");
     std::fs::write(&tmp, &buf)
         .and_then(|_| std::fs::rename(&tmp, path))
-        .map_err(|e| format!("weights file `{}`: cannot write: {e}", path.display()))
+        .map_err(|e| WeightsError {
+            path: path.to_path_buf(),
+            problem: WeightsProblem::Write(e),
+        })
 }
 
 /// Read every tensor (F32 only) and the metadata of `path`.
-pub fn read_tensors(path: &Path) -> Result<TensorFile, String> {
-    let buf = murmur_world::limits::read_bounded(path, MAX_WEIGHTS_BYTES)
-        .map_err(|e| format!("weights file `{}`: {e}", path.display()))?;
+pub fn read_tensors(path: &Path) -> Result<TensorFile, WeightsError> {
+    let buf =
+        murmur_world::limits::read_bounded(path, MAX_WEIGHTS_BYTES).map_err(|e| WeightsError {
+            path: path.to_path_buf(),
+            problem: WeightsProblem::Read(e),
+        })?;
     read_tensors_from(path, &buf)
 }
 
 /// Parse the bytes of a weights file; `path` only names it in errors.
-pub fn read_tensors_from(path: &Path, buf: &[u8]) -> Result<TensorFile, String> {
-    let err = |m: String| format!("weights file `{}`: {m}", path.display());
-    let st = SafeTensors::deserialize(buf).map_err(|e| {
-        err(format!(
-            "not a valid safetensors file (truncated or corrupt?): {e}"
-        ))
-    })?;
-    let (_, header) = SafeTensors::read_metadata(buf)
-        .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
+pub fn read_tensors_from(path: &Path, buf: &[u8]) -> Result<TensorFile, WeightsError> {
+    let err = |m: String| WeightsError::invalid(path, m);
+    let format = |e| WeightsError {
+        path: path.to_path_buf(),
+        problem: WeightsProblem::Format(e),
+    };
+    let st = SafeTensors::deserialize(buf).map_err(format)?;
+    let (_, header) = SafeTensors::read_metadata(buf).map_err(format)?;
     let metadata: Meta = header
         .metadata()
         .as_ref()
@@ -231,16 +293,16 @@ struct MetaReader<'a> {
 }
 
 impl MetaReader<'_> {
-    fn err(&self, m: String) -> String {
-        format!("weights file `{}`: {m}", self.path.display())
+    fn err(&self, m: String) -> WeightsError {
+        WeightsError::invalid(self.path, m)
     }
-    fn get(&self, key: &str) -> Result<&str, String> {
+    fn get(&self, key: &str) -> Result<&str, WeightsError> {
         self.meta
             .get(key)
             .map(|s| s.as_str())
             .ok_or_else(|| self.err(format!("metadata field `{key}` is missing")))
     }
-    fn expect(&self, key: &str, want: &str) -> Result<(), String> {
+    fn expect(&self, key: &str, want: &str) -> Result<(), WeightsError> {
         let got = self.get(key)?;
         if got == want {
             Ok(())
@@ -250,23 +312,23 @@ impl MetaReader<'_> {
             )))
         }
     }
-    fn usize(&self, key: &str) -> Result<usize, String> {
+    fn usize(&self, key: &str) -> Result<usize, WeightsError> {
         let s = self.get(key)?;
         s.parse()
             .map_err(|_| self.err(format!("metadata field `{key}` = `{s}` is not a count")))
     }
-    fn opt_usize(&self, key: &str) -> Result<Option<usize>, String> {
+    fn opt_usize(&self, key: &str) -> Result<Option<usize>, WeightsError> {
         match self.meta.contains_key(key) {
             true => self.usize(key).map(Some),
             false => Ok(None),
         }
     }
-    fn f32(&self, key: &str) -> Result<f32, String> {
+    fn f32(&self, key: &str) -> Result<f32, WeightsError> {
         let s = self.get(key)?;
         s.parse()
             .map_err(|_| self.err(format!("metadata field `{key}` = `{s}` is not a number")))
     }
-    fn list(&self, key: &str) -> Result<Vec<usize>, String> {
+    fn list(&self, key: &str) -> Result<Vec<usize>, WeightsError> {
         let s = self.get(key)?;
         if s.is_empty() {
             return Ok(Vec::new());
@@ -282,7 +344,7 @@ impl MetaReader<'_> {
     }
 
     /// Check the layout fields shared by every file and read the feature scales.
-    fn common(&self, net: &str) -> Result<(FeatureScales, FileLayout), String> {
+    fn common(&self, net: &str) -> Result<(FeatureScales, FileLayout), WeightsError> {
         self.expect("format", FORMAT)?;
         self.expect("net", net)?;
         let layout = self.get("obs_layout")?;
@@ -335,8 +397,8 @@ fn params_from(
     file: &TensorFile,
     layout: &ParamLayout,
     file_layout: FileLayout,
-) -> Result<Vec<f32>, String> {
-    let err = |m: String| format!("weights file `{}`: {m}", path.display());
+) -> Result<Vec<f32>, WeightsError> {
+    let err = |m: String| WeightsError::invalid(path, m);
     let mut p = Vec::with_capacity(layout.len());
     for spec in layout.specs() {
         let (shape, data) = file
@@ -386,7 +448,7 @@ pub fn save_actor(
     params: &[f32],
     scales: &FeatureScales,
     extra: &Meta,
-) -> Result<(), String> {
+) -> Result<(), WeightsError> {
     let mut m = extra.clone();
     m.extend(common_meta("actor", scales, &net.cfg.hidden));
     m.insert("variant".into(), net.cfg.variant.name().into());
@@ -409,16 +471,16 @@ pub struct LoadedActor {
 }
 
 /// Load and check an actor file.
-pub fn load_actor(path: &Path) -> Result<LoadedActor, String> {
+pub fn load_actor(path: &Path) -> Result<LoadedActor, WeightsError> {
     load_actor_from(path, read_tensors(path)?)
 }
 
 /// Check an actor from bytes already in memory (e.g. weights embedded in the binary).
-pub fn load_actor_bytes(path: &Path, bytes: &[u8]) -> Result<LoadedActor, String> {
+pub fn load_actor_bytes(path: &Path, bytes: &[u8]) -> Result<LoadedActor, WeightsError> {
     load_actor_from(path, read_tensors_from(path, bytes)?)
 }
 
-fn load_actor_from(path: &Path, file: TensorFile) -> Result<LoadedActor, String> {
+fn load_actor_from(path: &Path, file: TensorFile) -> Result<LoadedActor, WeightsError> {
     let r = MetaReader {
         path,
         meta: &file.metadata,
@@ -461,7 +523,7 @@ pub fn save_critic(
     params: &[f32],
     scales: &FeatureScales,
     extra: &Meta,
-) -> Result<(), String> {
+) -> Result<(), WeightsError> {
     let mut m = extra.clone();
     m.extend(common_meta("critic", scales, &net.cfg.hidden));
     m.insert("nbr_embed".into(), net.cfg.nbr_embed.to_string());
@@ -491,7 +553,7 @@ pub struct LoadedCritic {
 }
 
 /// Load and check a critic file.
-pub fn load_critic(path: &Path) -> Result<LoadedCritic, String> {
+pub fn load_critic(path: &Path) -> Result<LoadedCritic, WeightsError> {
     let file = read_tensors(path)?;
     let r = MetaReader {
         path,
@@ -531,7 +593,7 @@ pub fn save_params(
     params: &[f32],
     scales: &FeatureScales,
     extra: &Meta,
-) -> Result<(), String> {
+) -> Result<(), WeightsError> {
     let mut m = extra.clone();
     m.extend(common_meta(net, scales, &[]));
     m.insert("checksum".into(), checksum(layout, params));
@@ -544,7 +606,7 @@ pub fn load_params(
     path: &Path,
     net: &str,
     layout: &ParamLayout,
-) -> Result<(Vec<f32>, FeatureScales), String> {
+) -> Result<(Vec<f32>, FeatureScales), WeightsError> {
     let file = read_tensors(path)?;
     let r = MetaReader {
         path,
@@ -682,7 +744,7 @@ mod tests {
         let mut bytes = std::fs::read(&path).unwrap();
         let last = bytes.len() - 1;
         bytes[last] ^= 1;
-        let e = load_actor_bytes(&path, &bytes).unwrap_err();
+        let e = load_actor_bytes(&path, &bytes).unwrap_err().one_line();
         assert!(e.contains("checksum"), "{e}");
         // Optimiser moments (flat, in file layout) upgrade the same way.
         let flat: Vec<f32> = (0..net.layout.len() - (N_OWN - N_OWN_V1) * small_cfg().own_embed)
@@ -699,7 +761,7 @@ mod tests {
 
     #[test]
     fn devices_and_fifos_are_not_read() {
-        let e = load_actor(Path::new("/dev/zero")).unwrap_err();
+        let e = load_actor(Path::new("/dev/zero")).unwrap_err().one_line();
         assert!(
             e.contains("/dev/zero") && e.contains("not a regular file"),
             "{e}"
@@ -722,7 +784,7 @@ mod tests {
         let l = load_critic(&path).unwrap();
         assert_eq!((&l.net, &l.params, l.copies), (&net, &p, 1));
         assert!(!l.metadata.contains_key("copies") && !l.metadata.contains_key("state_embed"));
-        let e = load_actor(&path).unwrap_err();
+        let e = load_actor(&path).unwrap_err().one_line();
         assert!(
             e.contains("`net`") && e.contains("critic.safetensors"),
             "{e}"
@@ -742,10 +804,13 @@ mod tests {
         // One copy fewer in the metadata: the tensors of copy 2 are unexpected.
         let dst = tmp("critic3-bad.safetensors");
         with_meta(&path3, &dst, "copies", "2");
-        let e = load_critic(&dst).unwrap_err();
+        let e = load_critic(&dst).unwrap_err().one_line();
         assert!(e.contains("unexpected tensor `2."), "{e}");
         with_meta(&path3, &dst, "copies", "0");
-        assert!(load_critic(&dst).unwrap_err().contains("`copies`"));
+        assert!(load_critic(&dst)
+            .unwrap_err()
+            .one_line()
+            .contains("`copies`"));
     }
 
     /// Rewrite a saved file with one metadata field changed (checksum kept valid).
@@ -779,7 +844,7 @@ mod tests {
         for (key, value, want) in cases {
             let dst = tmp(&format!("mismatch-{key}.safetensors"));
             with_meta(&path, &dst, key, value);
-            let e = load_actor(&dst).unwrap_err();
+            let e = load_actor(&dst).unwrap_err().one_line();
             assert!(
                 e.contains(want) && e.contains(&format!("mismatch-{key}.safetensors")),
                 "{key}: {e}"
@@ -788,7 +853,7 @@ mod tests {
         // Switching the variant drops the query layer: an unexpected tensor.
         let dst = tmp("mismatch-variant-ppo.safetensors");
         with_meta(&path, &dst, "variant", "ppo");
-        let e = load_actor(&dst).unwrap_err();
+        let e = load_actor(&dst).unwrap_err().one_line();
         assert!(e.contains("unexpected tensor `attn.query.bias`"), "{e}");
     }
 
@@ -804,7 +869,7 @@ mod tests {
             .collect();
         for n in lens {
             std::fs::write(&dst, &bytes[..n]).unwrap();
-            let e = load_actor(&dst).unwrap_err();
+            let e = load_actor(&dst).unwrap_err().one_line();
             assert!(e.contains("corrupt.safetensors"), "len {n}: {e}");
         }
         // Flip one byte anywhere: header or data. Either the header no longer parses or
@@ -828,11 +893,14 @@ mod tests {
                 );
             }
         }
-        let e = load_actor(&tmp("does-not-exist.safetensors")).unwrap_err();
+        let e = load_actor(&tmp("does-not-exist.safetensors"))
+            .unwrap_err()
+            .one_line();
         assert!(e.contains("does-not-exist.safetensors") && e.contains("cannot read"));
         std::fs::write(&dst, b"not a weights file at all").unwrap();
         assert!(load_actor(&dst)
             .unwrap_err()
+            .one_line()
             .contains("not a valid safetensors"));
     }
 }

@@ -70,6 +70,7 @@ impl Critic {
             Critic::Value(v) => save_critic(path, &v.net, v.copies, params, scales, meta),
             Critic::Mixer(m) => save_params(path, "mixer", &m.layout, params, scales, meta),
         }
+        .map_err(String::from)
     }
 
     /// Load its parameters from `path`, which must hold a network of exactly this shape,
