@@ -852,7 +852,7 @@ fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
         "--warmup",
         "2",
         "--transport",
-        "iceoryx2,uds",
+        "iceoryx2,uds,threads",
         "--policy",
         "olfati-saber",
         "--json",
@@ -873,7 +873,12 @@ fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
             )
         })
         .collect();
-    let want = [("iceoryx2", "futex"), ("iceoryx2", "event"), ("uds", "-")];
+    let want = [
+        ("iceoryx2", "futex"),
+        ("iceoryx2", "event"),
+        ("uds", "-"),
+        ("threads", "-"),
+    ];
     assert_eq!(
         kinds,
         want.map(|(t, w)| (t.to_string(), w.to_string())),
@@ -891,6 +896,15 @@ fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
             assert!(e.get("floor_us").is_none(), "{e}");
         }
     }
+    // Against what the machine allows: the futex floor plus the threads step of this run.
+    let floor = r[0]["floor_us"]["p50"].as_f64().unwrap();
+    let threads = r[3]["step_us"]["p50"].as_f64().unwrap();
+    for e in &r[..3] {
+        let want = e["step_us"]["p50"].as_f64().unwrap() / (floor + threads);
+        let got = e["over_machine"].as_f64().expect("over_machine");
+        assert!((got - want).abs() < 1e-9, "{e}");
+    }
+    assert!(r[3].get("over_machine").is_none(), "{v}");
 }
 
 #[test]

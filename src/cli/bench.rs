@@ -75,6 +75,11 @@ struct Entry {
     /// (iceoryx2's own events).
     #[serde(skip_serializing_if = "Option::is_none")]
     step_over_event_floor: Option<f64>,
+    /// Processes only, when this run measured the threads transport and an iceoryx2 floor at
+    /// this N: step p50 over (iceoryx2 floor p50 + threads step p50) — the transport's bare
+    /// round trip plus the same decisions in one process, which is what the machine allows.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    over_machine: Option<f64>,
     trajectory_hash: String,
 }
 
@@ -184,6 +189,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 robots: n,
                 step_over_floor: floor.as_ref().map(|f| step.p50 / f.p50),
                 step_over_event_floor: None,
+                over_machine: None,
                 step_us: step,
                 floor_us: floor,
                 trajectory_hash: r.trajectory_hash,
@@ -199,6 +205,23 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 e.step_over_event_floor = Some(e.step_us.p50 / f);
             }
         }
+        // What the machine allows at this N: the (default wake-up's) floor plus the threads
+        // transport's step, both measured in this run.
+        let floor = results[first..]
+            .iter()
+            .find_map(|e| e.floor_us.as_ref().map(|f| f.p50));
+        let threads = results[first..]
+            .iter()
+            .find(|e| e.transport == TransportKind::Threads)
+            .map(|e| e.step_us.p50);
+        if let (Some(f), Some(t)) = (floor, threads) {
+            for e in results[first..]
+                .iter_mut()
+                .filter(|e| e.transport != TransportKind::Threads)
+            {
+                e.over_machine = Some(e.step_us.p50 / (f + t));
+            }
+        }
     }
     bar.finish_and_clear();
     if a.json {
@@ -210,7 +233,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
         a.steps, a.wait
     );
     println!(
-        "{:>6} {:<15} {:>9} {:>9} {:>9} {:>11} {:>11} {:>10} {:>12} {:>12}",
+        "{:>6} {:<15} {:>9} {:>9} {:>9} {:>11} {:>11} {:>10} {:>12} {:>12} {:>12}",
         "robots",
         "transport",
         "p50",
@@ -220,7 +243,8 @@ fn latency(a: LatencyArgs) -> Result<()> {
         "floor p99",
         "p50/floor",
         "p50/evfloor",
-        "vs iceoryx2"
+        "vs iceoryx2",
+        "over_machine"
     );
     for e in &results {
         // Against the first iceoryx2 entry of the same N (the default wake-up first).
@@ -245,8 +269,11 @@ fn latency(a: LatencyArgs) -> Result<()> {
         let vs = ice.map_or("-".to_string(), |i| {
             format!("{:.2}×", e.step_us.p50 / i.step_us.p50)
         });
+        let machine = e
+            .over_machine
+            .map_or("-".to_string(), |r| format!("{r:.2}"));
         println!(
-            "{:>6} {:<15} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>11} {:>10} {:>12} {:>12}",
+            "{:>6} {:<15} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>11} {:>10} {:>12} {:>12} {:>12}",
             e.robots,
             label,
             e.step_us.p50,
@@ -256,7 +283,8 @@ fn latency(a: LatencyArgs) -> Result<()> {
             fp99,
             ratio,
             evratio,
-            vs
+            vs,
+            machine
         );
     }
     Ok(())
