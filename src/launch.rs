@@ -407,7 +407,7 @@ impl Launcher {
             // Stopped before its first step (while it opened the transport or waited for
             // the agents): there is no report, but the run was asked to end, not broken.
             return Err(Error::Interrupted(format!(
-                "the run was stopped before it started (the world exited with {world_status})"
+                "the run was stopped before its first step (the world exited with {world_status})"
             )));
         }
         if !world_status.success() {

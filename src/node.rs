@@ -70,7 +70,13 @@ impl NodeSpec {
             Role::World(w) => {
                 // SIGINT, SIGTERM, SIGQUIT and SIGHUP end the run at the next step boundary, with its report.
                 let cancel = Cancel::on_signals();
-                match run_world(&self.spec, &self.swarm, w, &cancel, progress)? {
+                let out = run_world(&self.spec, &self.swarm, w, &cancel, progress);
+                if out.is_err() && cancel.is_cancelled() {
+                    // Stopped while it opened the transport or waited for the agents (the
+                    // transport's calls see the signal too): the launcher reports that.
+                    return Err(Error::Interrupted("stopped before the first step".into()));
+                }
+                match out? {
                     WorldOutcome::Run(r) => println!(
                         "{}",
                         serde_json::to_string(&r).expect("a report serializes")
@@ -98,6 +104,8 @@ pub fn serve_if_node_with(progress: &mut dyn FnMut(u64, u64)) {
     };
     let code = match node.and_then(|n| n.serve(progress)) {
         Ok(()) => 0,
+        // The launcher that asked it to stop says so; the child stays quiet.
+        Err(Error::Interrupted(_)) => 1,
         Err(e) => {
             eprintln!("murmur: error: {}", crate::error::one_line(&e));
             2

@@ -698,6 +698,29 @@ fn term_hup_and_quit_end_a_launch_with_its_report_status_1_and_nothing_left() {
 }
 
 #[test]
+fn a_launch_stopped_while_it_starts_exits_1_in_one_line_and_leaves_nothing() {
+    for tag in ["a", "b", "c"] {
+        let run = run_id(&format!("sig-start-{tag}"));
+        let _guard = Guard(run.clone());
+        // At "launched" the world is opening its ports or waiting for the agents' hellos.
+        let (_, err, status) = signal_when(
+            &[
+                "launch", "--run", &run, "--robots", "6", "--steps", "10000000",
+            ],
+            "launched",
+            1,
+            Duration::from_secs(60),
+            libc::SIGTERM,
+        );
+        assert_eq!(status.code(), Some(1), "{status}\n{err}");
+        let errors: Vec<&str> = err.lines().filter(|l| l.contains("error")).collect();
+        assert_eq!(errors.len(), 1, "{err}");
+        assert!(errors[0].contains("interrupted"), "{err}");
+        assert_left_nothing(&run, tag);
+    }
+}
+
+#[test]
 fn killed_agents_are_restarted_and_rejoin_and_sigint_ends_the_run_with_its_report() {
     for transport in ["iceoryx2", "uds"] {
         let run = run_id(&format!("rejoin-{transport}"));

@@ -240,6 +240,15 @@ pub fn uds_dir(run_id: &str) -> PathBuf {
 /// the run is over).
 pub fn cleanup(run_id: &str) {
     let _ = std::fs::remove_dir_all(uds_dir(run_id));
+    // The membership file, when no member holds it any more (a member SIGKILLed before it
+    // could clean up leaves it; a live member keeps it, and a member cleaning up removes it
+    // itself).
+    let members = members_path(run_id);
+    if members.exists() {
+        if let Ok(Some(_alone)) = lock_file(&members, libc::LOCK_EX) {
+            let _ = std::fs::remove_file(&members);
+        }
+    }
     let prefix = prefix(run_id);
     // How many entries of the run it removed from `dir`.
     let remove_matching = |dir: &std::path::Path| -> usize {
