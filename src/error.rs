@@ -155,12 +155,4 @@ pub(crate) use fail;
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// An error and its sources on one line, joined by ": " (what the CLI prints).
-pub fn one_line(e: &(dyn std::error::Error + 'static)) -> String {
-    let mut parts = vec![e.to_string()];
-    let mut cur = e.source();
-    while let Some(s) = cur {
-        parts.push(s.to_string());
-        cur = s.source();
-    }
-    parts.join(": ").replace('\n', " ")
-}
+pub use murmur_policies::one_line;

@@ -189,13 +189,7 @@ impl RecordError {
     /// The error and its sources on one line, joined by ": " (for callers that take text,
     /// like the runtime's `StepSink`).
     pub fn one_line(&self) -> String {
-        let mut parts = vec![self.to_string()];
-        let mut cur = std::error::Error::source(self);
-        while let Some(s) = cur {
-            parts.push(s.to_string());
-            cur = s.source();
-        }
-        parts.join(": ").replace('\n', " ")
+        murmur_policies::one_line(self)
     }
 }
 

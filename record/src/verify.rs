@@ -240,42 +240,58 @@ mod tests {
     use murmur_runtime::fingerprint::config_hash;
     use murmur_runtime::msg::{Command, DistMsg, MSG_VERSION};
     use murmur_runtime::world_node::header;
-    use murmur_world::{Overrides, Scenario};
+    use murmur_world::{Overrides, Scenario, World};
 
     fn temp(name: &str) -> std::path::PathBuf {
         std::env::temp_dir().join(format!("murmur-record-{}-{name}", std::process::id()))
     }
 
-    /// An in-process run of 4 robots for 12 steps, recorded as `murmur run` records it, with
-    /// robot 1's acceleration at step 5 nudged by one bit if `tamper`.
-    fn recorded_run(path: &Path, tamper: bool) {
-        let (seed, policy) = (3, "olfati-saber");
+    const SEED: u64 = 3;
+
+    /// Paper-grid with `robots`, `obstacles` and `steps` at seed [`SEED`], its world, and
+    /// the metadata of its in-process recording: naming `policy`, fingerprinted as if the
+    /// run's policy were `hashed` (the same for an honest recording).
+    fn run_meta(
+        robots: usize,
+        obstacles: usize,
+        steps: u64,
+        policy: &str,
+        hashed: &str,
+    ) -> (Scenario, World, Meta) {
         let mut s = Scenario::load("paper-grid").unwrap();
         s.apply(&Overrides {
-            robots: Some(4),
-            obstacles: Some(3),
-            steps: Some(12),
+            robots: Some(robots),
+            obstacles: Some(obstacles),
+            steps: Some(steps),
         })
         .unwrap();
-        s.resolve(seed).unwrap();
-        let hash = config_hash(&s, seed, policy);
-        let world = s.build(seed).unwrap();
+        s.resolve(SEED).unwrap();
+        let world = s.build(SEED).unwrap();
         let meta = Meta::new(
             "test",
             RunMode::Run,
             Transport::InProcess,
-            hash,
+            config_hash(&s, SEED, hashed),
             world.len(),
             world.num_flocks(),
             s.steps,
             ScenarioMeta {
                 scenario: "paper-grid".into(),
-                seed,
+                seed: SEED,
                 policy: policy.into(),
                 ..Default::default()
             },
             Some(s.clone()),
         );
+        (s, world, meta)
+    }
+
+    /// An in-process run of 4 robots for 12 steps, recorded as `murmur run` records it, with
+    /// robot 1's acceleration at step 5 nudged by one bit if `tamper`.
+    fn recorded_run(path: &Path, tamper: bool) {
+        let (seed, policy) = (SEED, "olfati-saber");
+        let (s, world, meta) = run_meta(4, 3, 12, policy, policy);
+        let hash = meta.config_hash;
         let mut rollout = Rollout::with_faults(world, policy, seed, &s.faults).unwrap();
         let mut rec = Recorder::create(path, &meta).unwrap();
         for _ in 0..s.steps {
@@ -347,32 +363,8 @@ mod tests {
     /// A recording of one step whose metadata names `policy`, fingerprinted as if the run's
     /// policy were `hashed`.
     fn forged(path: &Path, policy: &str, hashed: &str) {
-        let seed = 3;
-        let mut s = Scenario::load("paper-grid").unwrap();
-        s.apply(&Overrides {
-            robots: Some(3),
-            obstacles: Some(2),
-            steps: Some(1),
-        })
-        .unwrap();
-        let hash = config_hash(&s, seed, hashed);
-        let world = s.build(seed).unwrap();
-        let meta = Meta::new(
-            "test",
-            RunMode::Run,
-            Transport::InProcess,
-            hash,
-            world.len(),
-            world.num_flocks(),
-            1,
-            ScenarioMeta {
-                scenario: "paper-grid".into(),
-                seed,
-                policy: policy.into(),
-                ..Default::default()
-            },
-            Some(s.clone()),
-        );
+        let (_, world, meta) = run_meta(3, 2, 1, policy, hashed);
+        let hash = meta.config_hash;
         let mut rec = Recorder::create(path, &meta).unwrap();
         rec.frame(&header(&world, 0, hash, false), &world.view());
         rec.end_step().unwrap();

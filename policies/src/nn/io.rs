@@ -109,15 +109,9 @@ impl WeightsError {
         }
     }
 
-    /// The error and its sources on one line.
+    /// The error and its sources on one line ([`crate::one_line`]).
     pub fn one_line(&self) -> String {
-        let mut parts = vec![self.to_string()];
-        let mut cur = std::error::Error::source(self);
-        while let Some(e) = cur {
-            parts.push(e.to_string());
-            cur = e.source();
-        }
-        parts.join(": ")
+        crate::one_line(self)
     }
 }
 
