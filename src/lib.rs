@@ -32,4 +32,4 @@ pub use launch::{ChildId, Launcher, RestartPolicy};
 pub use murmur_runtime::{Cancel, TransportKind};
 pub use report::RunReport;
 pub use spec::{FaultOverrides, RunSpec};
-pub use swarm::{Mode, SwarmSpec, WaitMode, Wake};
+pub use swarm::{AgentClock, Mode, SwarmSpec, WaitMode, Wake};

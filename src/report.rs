@@ -52,6 +52,9 @@ pub struct RunReport {
     /// Swarm runs ended early by a signal (at a step boundary).
     #[serde(skip_serializing_if = "std::ops::Not::not", default)]
     pub interrupted: bool,
+    /// Swarm runs with `--rt`: the priority the world's thread got.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub world_priority: Option<murmur_runtime::sched::Priority>,
     /// `launch`: agents restarted after they died (`[{"robot":..,"after_s":..,"status":..}]`).
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub restarts: Option<serde_json::Value>,
@@ -108,6 +111,7 @@ impl RunReport {
             realtime: None,
             failed_robots: None,
             interrupted: false,
+            world_priority: None,
             restarts: None,
         }
     }

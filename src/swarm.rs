@@ -11,7 +11,9 @@ use murmur_runtime::msg::FrameLayout;
 use murmur_runtime::realtime::{run_realtime, RealtimeOptions};
 use murmur_runtime::transport::{ipc, TransportConfig};
 use murmur_runtime::world_node::{run_lockstep, LockstepOptions, LockstepReport};
-use murmur_runtime::{floor, runs, supervise, AgentPort, Cancel, TransportKind, Wait, WorldPort};
+use murmur_runtime::{
+    floor, runs, sched, supervise, AgentPort, Cancel, TransportKind, Wait, WorldPort,
+};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -78,6 +80,18 @@ pub enum Wake {
     Event,
 }
 
+/// Real time: when in the control period the agents decide.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AgentClock {
+    /// Robot i decides at i/N of the period: the world takes a few commands per tick and the
+    /// machine a few decisions at a time.
+    #[default]
+    Spread,
+    /// Every agent decides at the same instant of the period (a burst of N decisions).
+    Aligned,
+}
+
 /// How a swarm run is carried out (its trajectory is the [`RunSpec`]'s).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -98,6 +112,13 @@ pub struct SwarmSpec {
     pub agent_timeout: f64,
     /// Record every step to this MCAP file (the world writes it).
     pub record: Option<PathBuf>,
+    /// Raise the world's thread: SCHED_FIFO with memory locked where permitted, else the
+    /// lowest nice level granted ([`murmur_runtime::sched`]). Agents stay at normal priority.
+    pub rt: bool,
+    /// Pin the world's thread to this CPU (0-based, of the CPUs the process may use).
+    pub cpu: Option<usize>,
+    /// Real time: when in the control period the agents decide.
+    pub agent_clock: AgentClock,
 }
 
 impl Default for SwarmSpec {
@@ -113,6 +134,9 @@ impl Default for SwarmSpec {
             max_command_age: 3.0,
             agent_timeout: 5.0,
             record: None,
+            rt: false,
+            cpu: None,
+            agent_clock: AgentClock::Spread,
         }
     }
 }
@@ -142,6 +166,15 @@ impl SwarmSpec {
     /// Check the settings (before anything starts).
     pub fn check(&self) -> Result<()> {
         check_transport_built(self.transport)?;
+        if let Some(cpu) = self.cpu {
+            let usable = sched::usable_cpus().len();
+            if cpu >= usable {
+                fail!(
+                    "--cpu {cpu}: murmur may use {usable} CPU(s) here (0..{})",
+                    usable.saturating_sub(1)
+                );
+            }
+        }
         seconds(Setting::AgentTimeout, self.agent_timeout)?;
         if self.mode == Mode::Realtime {
             self.check_realtime()?;
@@ -382,13 +415,19 @@ pub(crate) fn world_lockstep(
     let opts = lockstep_options(run, swarm, startup, cancel);
     let steps = run.scenario.steps;
     let mut rec = recorder(run, swarm, world, Mode::Lockstep, steps, port)?;
+    // After the recorder: its writer thread stays at normal priority.
+    let thread = WorldThread::new(swarm)?;
     let ls = match rec.as_mut() {
         Some(r) => run_lockstep(world, port, &opts, r, &mut |k| progress(k, steps)),
         None => run_lockstep(world, port, &opts, &mut (), &mut |k| progress(k, steps)),
     }
     .map_err(Error::Runtime)?;
+    let priority = thread.priority();
+    drop(thread);
     finish(rec)?;
-    Ok(lockstep_report(run, swarm, world, &ls))
+    let mut r = lockstep_report(run, swarm, world, &ls);
+    r.world_priority = priority;
+    Ok(r)
 }
 
 fn lockstep_report(
@@ -432,6 +471,7 @@ pub(crate) fn world_realtime(
         cancel: cancel.clone(),
     };
     let mut rec = recorder(run, swarm, &world, Mode::Realtime, ticks, port)?;
+    let thread = WorldThread::new(swarm)?;
     let rt = match rec.as_mut() {
         Some(r) => run_realtime(&mut world, port, &opts, r, &mut |k| progress(k, ticks)),
         None => run_realtime(&mut world, port, &opts, &mut (), &mut |k| {
@@ -439,8 +479,11 @@ pub(crate) fn world_realtime(
         }),
     }
     .map_err(Error::Runtime)?;
+    let priority = thread.priority();
+    drop(thread);
     finish(rec)?;
     let mut r = RunReport::from_world(run, &world, Duration::from_secs_f64(rt.wall_s));
+    r.world_priority = priority;
     // `--steps` counts control periods; the world's own steps are ticks (in `realtime`).
     r.steps = swarm.periods(r.steps);
     r.transport = Some(swarm.transport);
@@ -449,6 +492,39 @@ pub(crate) fn world_realtime(
     r.interrupted = rt.interrupted;
     r.realtime = Some(serde_json::to_value(&rt).expect("plain numbers"));
     Ok(r)
+}
+
+/// The world's thread as `--rt` and `--cpu` ask, for one run: dropping it puts the thread
+/// back (a library caller's thread does not stay real-time or pinned).
+struct WorldThread {
+    raised: Option<sched::Raised>,
+    _pinned: Option<sched::Pinned>,
+}
+
+impl WorldThread {
+    fn new(swarm: &SwarmSpec) -> Result<Self> {
+        let pinned = match swarm.cpu {
+            Some(cpu) => Some(sched::pin(cpu).map_err(Error::Other)?),
+            None => None,
+        };
+        let raised = swarm.rt.then(sched::raise);
+        if let Some(r) = &raised {
+            match &r.warning {
+                Some(w) => tracing::warn!("{w}"),
+                None => {
+                    tracing::info!(priority = %r.priority, "--rt: the world's thread is raised")
+                }
+            }
+        }
+        Ok(WorldThread {
+            raised,
+            _pinned: pinned,
+        })
+    }
+
+    fn priority(&self) -> Option<sched::Priority> {
+        self.raised.as_ref().map(|r| r.priority)
+    }
 }
 
 /// The recording of a world run, opened before the first frame; the port is told to let
@@ -524,6 +600,10 @@ pub(crate) fn agent_options(
         frame_timeout,
         push_peers: swarm.transport != TransportKind::Iceoryx2,
         realtime_period: (swarm.mode == Mode::Realtime).then(|| swarm.control_period()),
+        clock_phase: match swarm.agent_clock {
+            AgentClock::Spread => murmur_agents::spread_phase(id, n),
+            AgentClock::Aligned => 0.0,
+        },
         fault_exit_at_step: None,
         faults: run.scenario.faults.clone(),
     })

@@ -177,6 +177,15 @@ fn real_time_rates_that_would_never_end_are_refused_up_front() {
         ],
         "more than the 86400 s a real-time run may take",
     );
+    // A CPU the process may not use: refused before anything starts.
+    fails_with(
+        &["launch", "--mode", "realtime", "--rt", "--cpu", "4096"],
+        "--cpu 4096: murmur may use",
+    );
+    fails_with(
+        &["bench", "realtime", "--rt", "maybe"],
+        "`maybe`: say on or off",
+    );
 }
 
 #[test]

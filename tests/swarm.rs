@@ -37,27 +37,35 @@ fn lockstep_is_bit_identical_to_the_in_process_run_on_every_transport() {
     let mut args = vec!["run", "--json"];
     args.extend(SCENARIO);
     let reference = hash_of(&murmur(&args));
-    // iceoryx2 twice: sleeping on the futex doorbell (default) and on iceoryx2's events.
-    for (transport, wake) in [
-        ("iceoryx2", "futex"),
-        ("iceoryx2", "event"),
-        ("uds", "futex"),
-        ("threads", "futex"),
+    // iceoryx2 twice: sleeping on the futex doorbell (default) and on iceoryx2's events;
+    // a raised (`--rt`) and pinned world changes timing only.
+    for (transport, wake, world) in [
+        ("iceoryx2", "futex", &[][..]),
+        ("iceoryx2", "event", &["--rt"][..]),
+        ("uds", "futex", &[][..]),
+        ("threads", "futex", &["--rt", "--cpu", "0"][..]),
     ] {
         let run = run_id(&format!("det-{transport}-{wake}"));
         let _guard = Guard(run.clone());
         let mut args = vec!["launch", "--json", "--transport", transport, "--run", &run];
         args.extend(["--wake", wake]);
+        args.extend(world);
         args.extend(SCENARIO);
         let out = murmur(&args);
         assert_eq!(
             hash_of(&out),
             reference,
-            "transport {transport}, wake {wake}"
+            "transport {transport}, wake {wake}, {world:?}"
         );
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(v["transport"], transport);
         assert_eq!(v["mode"], "lockstep");
+        // What --rt got (SCHED_FIFO or a nice level) is in the report, and only with --rt.
+        assert_eq!(
+            v["world_priority"]["kind"].is_string(),
+            world.contains(&"--rt"),
+            "{v}"
+        );
         for stage in ["to_agent", "decide", "to_world", "step"] {
             for q in ["p50", "p90", "p99", "p999", "max"] {
                 assert!(
@@ -347,11 +355,16 @@ fn realtime_mode_holds_commands_and_brakes_robots_whose_commands_are_stale() {
         (60..=120).contains(&commands),
         "6 agents at 10 Hz for 1.5 s sent {commands}: {rt}"
     );
-    // Held commands are fresh: only the ticks before the first commands brake.
+    // The clock starts once every robot has its first command: no robot ever brakes in a
+    // healthy run, not even at the start.
+    assert_eq!(rt["failsafe_robot_ticks"], 0, "{rt}");
     assert!(
-        rt["failsafe_robot_ticks"].as_u64().unwrap() < 6 * 180 / 4,
+        rt["first_commands_s"].as_f64().is_some_and(|s| s > 0.0),
         "{rt}"
     );
+    // Spread clocks (the default): 6 agents over 12 ticks per control period never all
+    // land in one tick.
+    assert!(rt["max_commands_per_tick"].as_u64().unwrap() < 6, "{rt}");
     for k in [
         "tick_jitter_us",
         "command_age_us",
@@ -928,6 +941,72 @@ fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
         assert!((got - want).abs() < 1e-9, "{e}");
     }
     assert!(r[3].get("over_machine").is_none(), "{v}");
+}
+
+#[test]
+fn bench_realtime_measures_each_world_priority_and_agent_clock_against_lockstep() {
+    let out = murmur(&[
+        "bench",
+        "realtime",
+        "--robots",
+        "4",
+        "--steps",
+        "4",
+        "--obstacles",
+        "3",
+        "--rt",
+        "on,off",
+        "--agent-clock",
+        "spread,aligned",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    let r = v["results"].as_array().expect("results");
+    let kinds: Vec<(bool, &str)> = r
+        .iter()
+        .map(|e| {
+            (
+                e["rt"].as_bool().unwrap(),
+                e["agent_clock"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            (true, "spread"),
+            (true, "aligned"),
+            (false, "spread"),
+            (false, "aligned")
+        ],
+        "{v}"
+    );
+    // The in-process run of the same seed, once per robot count.
+    let lockstep = &r[0]["lockstep_success_rate"];
+    assert!(lockstep.as_f64().is_some(), "{v}");
+    for e in r {
+        assert_eq!(e["robots"], 4, "{e}");
+        // 4 control periods at 10 Hz of a 120 Hz world.
+        assert_eq!(e["ticks"], 48, "{e}");
+        assert_eq!(&e["lockstep_success_rate"], lockstep, "{e}");
+        assert_eq!(e["world_priority"].is_string(), e["rt"] == true, "{e}");
+        for k in ["tick_jitter_us", "tick_work_us", "command_age_us"] {
+            assert!(e[k]["p99"].as_f64().is_some_and(|x| x >= 0.0), "{k}: {e}");
+        }
+        let periods = e["command_age_p99_periods"].as_f64().unwrap();
+        let age = e["command_age_us"]["p99"].as_f64().unwrap();
+        assert!((periods - age * 1e-5).abs() < 1e-9, "{e}");
+        assert!(e["startup_s"].as_f64().is_some_and(|s| s > 0.0), "{e}");
+        assert!(
+            e["first_commands_s"].as_f64().is_some_and(|s| s > 0.0),
+            "{e}"
+        );
+    }
 }
 
 #[test]

@@ -35,6 +35,10 @@ pub struct AgentOptions {
     /// Real-time mode: decide on this period on the agent's own clock from the newest frame
     /// and the neighbours' newest distributions. None: lock-step, one decision per frame.
     pub realtime_period: Option<Duration>,
+    /// Real time: where in the control period this agent decides, as a fraction in [0, 1) of
+    /// the period after the first frame it saw ([`spread_phase`] spreads a swarm's agents
+    /// over the period; 0 for all aligns them).
+    pub clock_phase: f64,
     /// Fault injection: crash (abort, no clean-up, like a SIGKILL) on the first frame of this
     /// step or later.
     pub fault_exit_at_step: Option<u64>,
@@ -99,6 +103,53 @@ fn peer_reach(params: &WorldParams) -> f32 {
     params.open.d_in + 2.0 * params.physics.v_max * params.physics.dt + 0.05
 }
 
+/// Robot `id`'s clock phase when a swarm of `n` spreads its decisions evenly over the
+/// control period (the world takes about n / (control periods per tick) commands per tick
+/// instead of n at once).
+pub fn spread_phase(id: u32, n: usize) -> f64 {
+    id as f64 / n.max(1) as f64
+}
+
+/// An agent's real-time decision clock: slots at `epoch + (k + phase) · period`. A slot
+/// missed by less than a period is taken at once; one missed by more is dropped (not made
+/// up), so a late agent does not decide twice in a row.
+#[derive(Clone, Copy, Debug)]
+struct ControlClock {
+    period: Duration,
+    /// The slot of the last decision.
+    last: Instant,
+}
+
+impl ControlClock {
+    /// The clock of an agent whose first frame came at `epoch` (its first decision is then,
+    /// its next at the first slot after).
+    fn new(epoch: Instant, period: Duration, phase: f64) -> Self {
+        let offset = period.mul_f64(phase.clamp(0.0, 1.0));
+        // The slot before the first one after the epoch (phase 0: the epoch itself).
+        let last = if offset.is_zero() {
+            epoch
+        } else {
+            (epoch + offset).checked_sub(period).unwrap_or(epoch)
+        };
+        ControlClock { period, last }
+    }
+
+    /// When to decide next, given that it is `now`.
+    fn next(&mut self, now: Instant) -> Instant {
+        let mut due = self.last + self.period;
+        if due + self.period < now {
+            // More than a period late: the next slot after now.
+            let behind = (now - due).as_nanos() / self.period.as_nanos().max(1);
+            due += self.period * behind as u32;
+            if due < now {
+                due += self.period;
+            }
+        }
+        self.last = due;
+        due
+    }
+}
+
 /// Run one agent until the world says the run is over.
 pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentSummary, String> {
     let mut decider = Decider::new(&opts.policy, &opts.params, opts.seed, opts.id)?;
@@ -114,14 +165,15 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
     // (messages sent before its subscriber exists are not kept).
     let mut first = true;
     let mut waited = Duration::ZERO;
-    let mut next_tick = Instant::now();
+    let mut clock: Option<ControlClock> = None;
+    let mut last_frame = Instant::now();
     let mut faults = AgentFaults::new(opts);
     // Which robots the last two frames marked failed.
     let (mut failed_before, mut failed_now): (Vec<bool>, Vec<bool>) = (Vec::new(), Vec::new());
     loop {
-        if let (Some(period), false) = (opts.realtime_period, first) {
-            // The agent's own 10 Hz clock; a late tick is taken at once, not made up.
-            next_tick += period;
+        if let Some(clock) = clock.as_mut() {
+            // The agent's own 10 Hz clock.
+            let next_tick = clock.next(Instant::now());
             loop {
                 if let Some(f) = faults.as_mut() {
                     f.send_due(port)?;
@@ -137,10 +189,6 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                     .min(next_tick);
                 std::thread::sleep(due.saturating_duration_since(now));
             }
-            let now = Instant::now();
-            if next_tick + period < now {
-                next_tick = now;
-            }
         }
         let mut step = 0u64;
         let mut shutdown = false;
@@ -150,8 +198,12 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         if first {
             port.send_command(&hello)?;
         }
+        // Real time: the newest frame at this slot, without waiting for one (agents waiting
+        // for the world's next frame would all wake at once on it and decide in a burst).
         let timeout = if first {
             Duration::from_millis(50)
+        } else if clock.is_some() {
+            Duration::ZERO
         } else {
             opts.frame_timeout
         };
@@ -192,6 +244,26 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         if !got && first && waited < opts.frame_timeout {
             waited += timeout;
             continue;
+        }
+        if got {
+            last_frame = Instant::now();
+        } else if clock.is_some() && last_frame.elapsed() < opts.frame_timeout {
+            // No new frame at this slot (the world's clock has not started yet, or the world
+            // is late): the world holds our last command; decide at the next slot.
+            continue;
+        }
+        if let (Some(period), true, true) = (opts.realtime_period, first, got) {
+            // The epoch is when the world published this frame (CLOCK_MONOTONIC is the
+            // host's), the same instant for every agent however late each woke up; a stamp
+            // from another clock (or none) falls back to now.
+            let now = Instant::now();
+            let age = Duration::from_nanos(monotonic_ns().saturating_sub(frame_stamp));
+            let epoch = if frame_stamp > 0 && age < opts.frame_timeout {
+                now.checked_sub(age).unwrap_or(now)
+            } else {
+                now
+            };
+            clock = Some(ControlClock::new(epoch, period, opts.clock_phase));
         }
         first = false;
         if !got {
@@ -313,5 +385,51 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         }
         port.prepare_peers(&around.near)?;
         summary.steps += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const T: Duration = Duration::from_millis(100);
+
+    #[test]
+    fn spread_clocks_decide_once_per_period_at_their_own_phase() {
+        let epoch = Instant::now();
+        for (id, n) in [(0, 4), (1, 4), (3, 4)] {
+            let phase = spread_phase(id, n);
+            let offset = T.mul_f64(phase);
+            let mut c = ControlClock::new(epoch, T, phase);
+            // On time: one slot per period, at the phase (the first within a period of the
+            // first frame).
+            let mut now = epoch;
+            for k in 0..5u32 {
+                let due = c.next(now);
+                let want = if phase == 0.0 {
+                    epoch + T * (k + 1)
+                } else {
+                    epoch + offset + T * k
+                };
+                assert_eq!(due, want, "robot {id}/{n}, slot {k}");
+                now = due + Duration::from_millis(3);
+            }
+        }
+    }
+
+    #[test]
+    fn a_late_agent_takes_a_slot_at_once_but_never_makes_up_missed_ones() {
+        let epoch = Instant::now();
+        let mut c = ControlClock::new(epoch, T, 0.0);
+        assert_eq!(c.next(epoch), epoch + T);
+        // 40 ms late for the next slot: it is due already (taken at once).
+        let due = c.next(epoch + T * 2 + Duration::from_millis(40));
+        assert_eq!(due, epoch + T * 2);
+        // 2.5 periods late: the slots missed are dropped, the next one after now is due.
+        let now = epoch + T * 5 + Duration::from_millis(50);
+        let due = c.next(now);
+        assert_eq!(due, epoch + T * 6);
+        assert!(due >= now);
+        assert_eq!(c.next(due), epoch + T * 7);
     }
 }

@@ -17,6 +17,7 @@ pub use transport::{AgentPort, TransportKind, Wait, WorldPort};
 pub mod floor;
 pub mod realtime;
 pub mod runs;
+pub mod sched;
 pub mod sink;
 pub mod supervise;
 pub mod world_node;

@@ -4,6 +4,17 @@
 //! hold). A command older than `max_command_age` (default 3 control periods) means failsafe
 //! braking (a = -v) for that robot, as a drone firmware would do when its link drops.
 //! Not deterministic: the point is to measure timing as it happens.
+//!
+//! Start-up comes before the clock: the world waits for every agent's hello, publishes the
+//! initial state (a frame of step 0) and waits for every robot's first command on it (each
+//! agent's first decision, its caches warm). Only then does tick 0 start, so a punctual run
+//! has no deadline miss and no braking robot at its start; both phases are reported
+//! (`startup_s`, `first_commands_s`). A world that skips the ready frame (the Python bridge
+//! does) still works: agents decide on whatever frame comes first.
+//!
+//! Nothing on the tick path allocates, writes a file or logs: an outage's log line is
+//! written after the tick's work, in the slack before the next tick; a recording's chunk
+//! goes to its writer thread.
 
 use crate::clock::monotonic_ns;
 use crate::latency::{Percentiles, Stage};
@@ -48,7 +59,13 @@ pub struct RealtimeReport {
     pub commands: u64,
     /// Robot-ticks spent braking because the held command was too old (or never came).
     pub failsafe_robot_ticks: u64,
+    /// The most commands the world took in one tick (how bursty the agents' clocks are:
+    /// spread clocks give about N · rate / control rate).
+    pub max_commands_per_tick: u64,
+    /// Hellos of every agent (s).
     pub startup_s: f64,
+    /// After the hellos: the ready frame until every robot's first command (s).
+    pub first_commands_s: f64,
     pub wall_s: f64,
     /// Robots whose held command went stale after they had driven (agent dead or late),
     /// and when commands came back.
@@ -85,6 +102,8 @@ pub fn run_realtime(
     let mut accels = vec![Vec2::ZERO; n];
     // Index into r.outages of a robot's open outage.
     let mut out_idx: Vec<Option<usize>> = vec![None; n];
+    // Outage changes of the current tick, logged after its work: (robot, began).
+    let mut events: Vec<(u32, bool)> = Vec::with_capacity(n);
     let (mut jitter, mut work, mut age, mut to_world, mut interval) = (
         Stage::default(),
         Stage::default(),
@@ -97,7 +116,63 @@ pub fn run_realtime(
         startup_s: startup.as_secs_f64(),
         ..Default::default()
     };
+    r.outages.reserve(n);
+    // Ready: the initial state, and every robot's first command on it.
+    let ready = Instant::now();
+    let h = header(world, world.step_index(), opts.config_hash, false);
+    port.publish_frame(&h, layout.words(), &mut |w| layout.write(&world.view(), w))?;
+    let mut first_cmds = Vec::with_capacity(n);
+    let mut have = 0;
+    while have < n {
+        while let Some(c) = port.try_recv_command()? {
+            let i = c.robot as usize;
+            if i >= n || c.step == crate::world_node::HELLO_STEP {
+                continue;
+            }
+            let t = monotonic_ns();
+            if held[i].is_none() {
+                have += 1;
+            }
+            held[i] = Some((Vec2::from(c.accel), t));
+            last_sent[i] = Some(c.sent_ns);
+            first_cmds.push((c, t));
+        }
+        if have == n {
+            break;
+        }
+        let waited = ready.elapsed();
+        if opts.cancel.is_cancelled() {
+            return Err(format!(
+                "interrupted while waiting for the first command of robot(s) {}",
+                crate::world_node::list_ids((0..n).filter(|&i| held[i].is_none()))
+            ));
+        }
+        if waited >= opts.startup_timeout {
+            return Err(format!(
+                "no first command within {:.1} s of the ready frame from robot(s) {}",
+                opts.startup_timeout.as_secs_f64(),
+                crate::world_node::list_ids((0..n).filter(|&i| held[i].is_none()))
+            ));
+        }
+        port.wait_command(
+            n - have,
+            (opts.startup_timeout - waited).min(Duration::from_millis(50)),
+        )?;
+    }
+    r.first_commands_s = ready.elapsed().as_secs_f64();
+    r.commands = first_cmds.len() as u64;
+    tracing::info!(
+        robots = n,
+        first_commands_ms = r.first_commands_s * 1e3,
+        "every robot has a command: the clock starts"
+    );
+    // The world stood still while they came: every first command is as fresh as the state
+    // it was decided on, whose clock starts now.
     let start = Instant::now();
+    let t0 = monotonic_ns();
+    for (_, at) in held.iter_mut().flatten() {
+        *at = t0;
+    }
     let result = (|| {
         for tick in 0..opts.ticks {
             if opts.cancel.is_cancelled() {
@@ -116,7 +191,12 @@ pub fn run_realtime(
             if late > period {
                 r.deadline_misses += 1;
             }
+            // The ready phase's commands go in the first tick's record.
+            for (c, t) in first_cmds.drain(..) {
+                sink.command(&c, t);
+            }
             // Commands that came since the last tick.
+            let before = r.commands;
             while let Some(c) = port.try_recv_command()? {
                 let i = c.robot as usize;
                 if i >= n || c.step == crate::world_node::HELLO_STEP {
@@ -133,9 +213,10 @@ pub fn run_realtime(
                 r.commands += 1;
                 if let Some(k) = out_idx[i].take() {
                     r.outages[k].to_s = Some(start.elapsed().as_secs_f64());
-                    tracing::info!(robot = i, "commands are back");
+                    events.push((c.robot, false));
                 }
             }
+            r.max_commands_per_tick = r.max_commands_per_tick.max(r.commands - before);
             // Zero-order hold, or failsafe braking.
             let t = monotonic_ns();
             for i in 0..n {
@@ -152,7 +233,7 @@ pub fn run_realtime(
                                 from_s: start.elapsed().as_secs_f64(),
                                 to_s: None,
                             });
-                            tracing::warn!(robot = i, "stale command: failsafe braking");
+                            events.push((i as u32, true));
                         }
                         r.failsafe_robot_ticks += 1;
                         -world.velocities()[i]
@@ -166,6 +247,14 @@ pub fn run_realtime(
             sink.end_step(port)?;
             work.record_ns(began.elapsed().as_nanos() as u64);
             r.ticks = tick + 1;
+            // Off the tick's work: its log lines and the progress bar.
+            for (robot, began) in events.drain(..) {
+                if began {
+                    tracing::warn!(robot, "stale command: failsafe braking");
+                } else {
+                    tracing::info!(robot, "commands are back");
+                }
+            }
             progress(tick + 1);
         }
         Ok(())

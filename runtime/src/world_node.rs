@@ -159,7 +159,7 @@ impl Failures {
     }
 }
 
-fn list_ids(ids: impl Iterator<Item = usize>) -> String {
+pub(crate) fn list_ids(ids: impl Iterator<Item = usize>) -> String {
     let ids: Vec<String> = ids.map(|i| i.to_string()).collect();
     if ids.len() > 20 {
         format!("{} … ({} in all)", ids[..20].join(", "), ids.len())

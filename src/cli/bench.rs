@@ -4,7 +4,7 @@
 //! the runtime uses by default, and iceoryx2's own events (the stock iceoryx2 floor).
 
 use super::run::ScenarioArgs;
-use super::swarm::{launcher, ModeArg, SwarmArgs, WaitArg, WakeArg};
+use super::swarm::{launcher, AgentClockArg, ModeArg, SwarmArgs, WaitArg, WakeArg};
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -16,6 +16,55 @@ use serde_json::Value;
 pub enum BenchCommand {
     /// Step latency of lock-step runs against the bare transport floor.
     Latency(LatencyArgs),
+    /// Punctuality of real-time runs (the hardware-in-the-loop stand-in) per robot count:
+    /// deadline misses, tick jitter, command age after start-up, start-up time; with and
+    /// without `--rt`, each against lock-step's success on the same seed.
+    Realtime(RealtimeArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct RealtimeArgs {
+    /// Robot counts, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "50,100,200")]
+    pub robots: Vec<usize>,
+    /// Control periods per run (at --control-hz).
+    #[arg(long, default_value_t = 300)]
+    pub steps: u64,
+    /// Random obstacles of each run.
+    #[arg(long, default_value_t = 30)]
+    pub obstacles: usize,
+    #[arg(long, default_value = "paper-grid")]
+    pub scenario: String,
+    #[arg(long, default_value = murmur_policies::DEFAULT_POLICY)]
+    pub policy: String,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Transport between the world and the agents.
+    #[arg(long, default_value = "iceoryx2", value_parser = parse_transport)]
+    pub transport: TransportKind,
+    /// World priorities to measure, comma separated: `on` is `--rt`, `off` the default.
+    #[arg(long, value_delimiter = ',', default_value = "on,off", value_parser = parse_on_off)]
+    pub rt: Vec<bool>,
+    /// Agent clocks to measure, comma separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "spread")]
+    pub agent_clock: Vec<AgentClockArg>,
+    /// Pin the world's thread to this CPU.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    #[arg(long, default_value_t = 120.0)]
+    pub rate_hz: f64,
+    #[arg(long, default_value_t = 10.0)]
+    pub control_hz: f64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn parse_on_off(s: &str) -> Result<bool, String> {
+    match s {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        _ => Err(format!("`{s}`: say on or off")),
+    }
 }
 
 #[derive(Args, Debug)]
@@ -98,7 +147,184 @@ fn pcts(v: &Value) -> Result<Pcts> {
 pub fn bench(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Latency(a) => latency(a),
+        BenchCommand::Realtime(a) => realtime(a),
     }
+}
+
+/// One real-time run of `bench realtime`.
+#[derive(Serialize)]
+struct RealtimeEntry {
+    robots: usize,
+    rt: bool,
+    agent_clock: String,
+    /// What `--rt` got (SCHED_FIFO or a nice level), when asked.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    world_priority: Option<String>,
+    ticks: u64,
+    deadline_misses: u64,
+    tick_jitter_us: Pcts,
+    tick_work_us: Pcts,
+    command_age_us: Pcts,
+    /// Command age p99 in control periods.
+    command_age_p99_periods: f64,
+    max_commands_per_tick: u64,
+    failsafe_robot_ticks: u64,
+    /// Every agent's hello (s).
+    startup_s: f64,
+    /// The ready frame until every robot's first command (s).
+    first_commands_s: f64,
+    success_rate: f64,
+    /// `murmur run` (= lock-step launch) on the same seed.
+    lockstep_success_rate: f64,
+}
+
+fn realtime(a: RealtimeArgs) -> Result<()> {
+    if a.robots.is_empty() || a.robots.iter().any(|&n| n == 0 || n > 1024) {
+        bail!(
+            "--robots: every count must be in 1..=1024, got {:?}",
+            a.robots
+        );
+    }
+    if a.rt.is_empty() || a.agent_clock.is_empty() {
+        bail!("--rt and --agent-clock each need at least one value");
+    }
+    let scenario = |n: usize| ScenarioArgs {
+        scenario: a.scenario.clone(),
+        robots: Some(n),
+        obstacles: Some(a.obstacles),
+        seed: a.seed,
+        steps: Some(a.steps),
+        policy: a.policy.clone(),
+        drop: None,
+        drop_burst: None,
+        latency_ms: None,
+        jitter_ms: None,
+        position_noise: None,
+        lidar_noise: None,
+    };
+    let runs = a.robots.len() * (1 + a.rt.len() * a.agent_clock.len());
+    let bar = ProgressBar::new(runs as u64).with_style(
+        ProgressStyle::with_template(
+            "{spinner} bench realtime {pos}/{len} runs [{elapsed_precise}] {msg}",
+        )
+        .expect("static template"),
+    );
+    let mut results = Vec::new();
+    for &n in &a.robots {
+        bar.set_message(format!("lock-step N={n}"));
+        let lockstep = murmur::run_in_process(
+            &scenario(n).spec(),
+            &murmur::RunOptions {
+                record: None,
+                progress: None,
+                cancel: murmur::Cancel::on_signals(),
+            },
+        )?;
+        bar.inc(1);
+        for &rt in &a.rt {
+            for &clock in &a.agent_clock {
+                let swarm = SwarmArgs {
+                    scenario: scenario(n),
+                    transport: a.transport,
+                    wait: WaitArg::Auto,
+                    wake: WakeArg::Futex,
+                    latency_warmup: 0,
+                    mode: ModeArg::Realtime,
+                    rate_hz: a.rate_hz,
+                    control_hz: a.control_hz,
+                    max_command_age: 3.0,
+                    agent_timeout: 5.0,
+                    record: None,
+                    rt,
+                    cpu: a.cpu,
+                    agent_clock: clock,
+                };
+                swarm.swarm().check()?;
+                let clock = SwarmArgs::name_of(&clock);
+                bar.set_message(format!("N={n} rt={rt} clock={clock}"));
+                let r = launcher(&swarm, None).run()?;
+                bar.inc(1);
+                let v = r
+                    .realtime
+                    .as_ref()
+                    .ok_or_else(|| anyhow!("no real-time timing in the report"))?;
+                let u = |k: &str| {
+                    v[k].as_u64()
+                        .ok_or_else(|| anyhow!("real-time report lacks `{k}`: {v}"))
+                };
+                let f = |k: &str| {
+                    v[k].as_f64()
+                        .ok_or_else(|| anyhow!("real-time report lacks `{k}`: {v}"))
+                };
+                let age = pcts(&v["command_age_us"])?;
+                results.push(RealtimeEntry {
+                    robots: n,
+                    rt,
+                    agent_clock: clock,
+                    world_priority: r.world_priority.map(|p| p.to_string()),
+                    ticks: u("ticks")?,
+                    deadline_misses: u("deadline_misses")?,
+                    tick_jitter_us: pcts(&v["tick_jitter_us"])?,
+                    tick_work_us: pcts(&v["tick_work_us"])?,
+                    command_age_p99_periods: age.p99 * 1e-6 * a.control_hz,
+                    command_age_us: age,
+                    max_commands_per_tick: u("max_commands_per_tick")?,
+                    failsafe_robot_ticks: u("failsafe_robot_ticks")?,
+                    startup_s: f("startup_s")?,
+                    first_commands_s: f("first_commands_s")?,
+                    success_rate: r.success_rate,
+                    lockstep_success_rate: lockstep.success_rate,
+                });
+            }
+        }
+    }
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::json!({ "results": results }));
+        return Ok(());
+    }
+    println!(
+        "murmur bench realtime: {} control periods at {} Hz, world at {} Hz, {} ({})",
+        a.steps, a.control_hz, a.rate_hz, a.transport, a.scenario
+    );
+    println!(
+        "{:>6} {:>4} {:<8} {:>7} {:>11} {:>11} {:>11} {:>9} {:>9} {:>9} {:>9} {:>8} {:>8}",
+        "robots",
+        "rt",
+        "clock",
+        "misses",
+        "jitter p99",
+        "jitter max",
+        "work max",
+        "age p99",
+        "cmd/tick",
+        "failsafe",
+        "startup",
+        "success",
+        "lockstep"
+    );
+    for e in &results {
+        println!(
+            "{:>6} {:>4} {:<8} {:>7} {:>9.0}µs {:>9.0}µs {:>9.0}µs {:>8.2}T {:>9} {:>9} {:>8.2}s {:>8.3} {:>8.3}",
+            e.robots,
+            if e.rt { "on" } else { "off" },
+            e.agent_clock,
+            e.deadline_misses,
+            e.tick_jitter_us.p99,
+            e.tick_jitter_us.max,
+            e.tick_work_us.max,
+            e.command_age_p99_periods,
+            e.max_commands_per_tick,
+            e.failsafe_robot_ticks,
+            e.startup_s + e.first_commands_s,
+            e.success_rate,
+            e.lockstep_success_rate
+        );
+    }
+    if let Some(p) = results.iter().find_map(|e| e.world_priority.as_ref()) {
+        println!("--rt: the world ran at {p}");
+    }
+    Ok(())
 }
 
 fn latency(a: LatencyArgs) -> Result<()> {
@@ -160,6 +386,9 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 max_command_age: 3.0,
                 agent_timeout: 5.0,
                 record: None,
+                rt: false,
+                cpu: None,
+                agent_clock: AgentClockArg::Spread,
             };
             let label = match wake {
                 Some(w) => format!("{t}/{}", SwarmArgs::name_of(&w)),

@@ -5,7 +5,9 @@ use super::run::{print, step_bar, ScenarioArgs};
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use murmur::swarm::{run_agent_node, run_world, AgentNode, WorldNode, WorldOutcome};
-use murmur::{Cancel, Launcher, Mode, RestartPolicy, RunReport, SwarmSpec, WaitMode, Wake};
+use murmur::{
+    AgentClock, Cancel, Launcher, Mode, RestartPolicy, RunReport, SwarmSpec, WaitMode, Wake,
+};
 use murmur_runtime::TransportKind;
 use std::time::Duration;
 
@@ -27,6 +29,14 @@ pub enum WaitArg {
     Block,
     /// Spin 50 µs before sleeping.
     Spin,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum AgentClockArg {
+    /// Robot i decides at i/N of the control period (a few decisions at a time).
+    Spread,
+    /// Every agent decides at the same instant of the period (a burst of N decisions).
+    Aligned,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -74,6 +84,17 @@ pub struct SwarmArgs {
     /// process writes it.
     #[arg(long, value_name = "FILE")]
     pub record: Option<std::path::PathBuf>,
+    /// Raise the world's thread: SCHED_FIFO with memory locked where permitted, else the
+    /// lowest nice level granted (a one-line warning says which). Agents stay at normal
+    /// priority.
+    #[arg(long)]
+    pub rt: bool,
+    /// Pin the world's thread to this CPU (0-based, of the CPUs murmur may use).
+    #[arg(long, value_name = "CPU")]
+    pub cpu: Option<usize>,
+    /// Real-time mode: when in the control period the agents decide.
+    #[arg(long, value_enum, default_value_t = AgentClockArg::Spread)]
+    pub agent_clock: AgentClockArg,
 }
 
 fn parse_transport(s: &str) -> Result<TransportKind, String> {
@@ -104,6 +125,12 @@ impl SwarmArgs {
             max_command_age: self.max_command_age,
             agent_timeout: self.agent_timeout,
             record: self.record.clone(),
+            rt: self.rt,
+            cpu: self.cpu,
+            agent_clock: match self.agent_clock {
+                AgentClockArg::Spread => AgentClock::Spread,
+                AgentClockArg::Aligned => AgentClock::Aligned,
+            },
         }
     }
 

@@ -423,7 +423,11 @@ impl AgentPort for ZenohAgent {
             let sample = match clock.next() {
                 Next::Poll => self.frames.try_recv().map_err(zerr("receive frame"))?,
                 Next::Sleep(d) => self.frames.recv_timeout(d).map_err(zerr("receive frame"))?,
-                Next::TimedOut => return Ok(false),
+                // Past the deadline (at once for a zero timeout): what is there already.
+                Next::TimedOut => match self.frames.try_recv().map_err(zerr("receive frame"))? {
+                    Some(s) => Some(s),
+                    None => return Ok(false),
+                },
             };
             let Some(s) = sample else {
                 continue;
