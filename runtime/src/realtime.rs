@@ -50,6 +50,8 @@ pub struct RealtimeReport {
     pub tick_jitter_us: Percentiles,
     /// Work per tick: integrate, publish, drain commands (µs).
     pub tick_work_us: Percentiles,
+    /// The tick's work by stage (µs).
+    pub tick_stages_us: TickStages,
     /// Age of each robot's held command when a tick used it (µs).
     pub command_age_us: Percentiles,
     /// Command sent by the agent → received by the world (µs).
@@ -72,6 +74,17 @@ pub struct RealtimeReport {
     pub outages: Vec<Outage>,
     /// Ended early on SIGINT/SIGTERM (at a tick boundary).
     pub interrupted: bool,
+}
+
+/// Where a tick's work goes (µs).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct TickStages {
+    /// Taking the commands that came and choosing each robot's acceleration.
+    pub commands: Percentiles,
+    /// Integrating the world one tick.
+    pub integrate: Percentiles,
+    /// Publishing the frame (and handing it to a recording).
+    pub publish: Percentiles,
 }
 
 /// A robot braking on a stale command, from `from_s` (run time) to `to_s` (None: the end).
@@ -104,6 +117,8 @@ pub fn run_realtime(
     let mut out_idx: Vec<Option<usize>> = vec![None; n];
     // Outage changes of the current tick, logged after its work: (robot, began).
     let mut events: Vec<(u32, bool)> = Vec::with_capacity(n);
+    let (mut drain, mut integrate, mut publish) =
+        (Stage::default(), Stage::default(), Stage::default());
     let (mut jitter, mut work, mut age, mut to_world, mut interval) = (
         Stage::default(),
         Stage::default(),
@@ -240,12 +255,18 @@ pub fn run_realtime(
                     }
                 };
             }
+            let drained = Instant::now();
             world.step(&accels);
+            let stepped = Instant::now();
             let h = header(world, world.step_index(), opts.config_hash, false);
             port.publish_frame(&h, layout.words(), &mut |w| layout.write(&world.view(), w))?;
             sink.frame(&h, &world.view())?;
             sink.end_step(port)?;
-            work.record_ns(began.elapsed().as_nanos() as u64);
+            let done = Instant::now();
+            work.record_ns((done - began).as_nanos() as u64);
+            drain.record_ns((drained - began).as_nanos() as u64);
+            integrate.record_ns((stepped - drained).as_nanos() as u64);
+            publish.record_ns((done - stepped).as_nanos() as u64);
             r.ticks = tick + 1;
             // Off the tick's work: its log lines and the progress bar.
             for (robot, began) in events.drain(..) {
@@ -264,6 +285,11 @@ pub fn run_realtime(
     let _ = port.publish_frame(&h, layout.words(), &mut |w| layout.write(&world.view(), w));
     r.tick_jitter_us = jitter.percentiles();
     r.tick_work_us = work.percentiles();
+    r.tick_stages_us = TickStages {
+        commands: drain.percentiles(),
+        integrate: integrate.percentiles(),
+        publish: publish.percentiles(),
+    };
     r.command_age_us = age.percentiles();
     r.to_world_us = to_world.percentiles();
     r.command_interval_us = interval.percentiles();
