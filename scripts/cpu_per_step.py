@@ -25,6 +25,9 @@ def cpu_ticks():
     for pid in filter(str.isdigit, os.listdir("/proc")):
         try:
             cmd = open(f"/proc/{pid}/cmdline", "rb").read().split(b"\0")
+            # `murmur world|agent ...` by hand, `murmur murmur-node world|agent ...` by launch.
+            if len(cmd) > 2 and cmd[1] == b"murmur-node":
+                cmd = cmd[:1] + cmd[2:]
             if len(cmd) < 2 or not cmd[0].endswith(b"murmur") or cmd[1] not in (b"world", b"agent"):
                 continue
             ticks = 0

@@ -606,6 +606,7 @@ pub(crate) fn agent_options(
         },
         fault_exit_at_step: None,
         faults: run.scenario.faults.clone(),
+        share_weights_in: None,
     })
 }
 
@@ -628,6 +629,8 @@ pub fn run_agent_node(spec: &RunSpec, swarm: &SwarmSpec, node: &AgentNode) -> Re
     let frame_timeout = seconds(Setting::FrameTimeout, node.frame_timeout)?;
     let mut opts = agent_options(&run, swarm, node.id, frame_timeout)?;
     opts.fault_exit_at_step = node.fault_exit_at_step;
+    // One copy of a learned policy's weights for every agent process of the run.
+    opts.share_weights_in = Some(node.run.clone());
     let connect = match swarm.transport {
         TransportKind::Zenoh => Some(endpoint(Setting::Connect, node.connect.as_deref())?),
         _ => None,

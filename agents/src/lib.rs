@@ -7,14 +7,17 @@
 //! publishes its new distribution and sends its command. Given the same seed this reproduces
 //! the in-process run bit for bit.
 
+use murmur_policies::nn::PackedStore;
 use murmur_policies::Decider;
 use murmur_runtime::clock::monotonic_ns;
 use murmur_runtime::msg::{Command, DistMsg, FrameLayout, MSG_VERSION};
+use murmur_runtime::shared::{self, Segment};
 use murmur_runtime::world_node::hello;
 use murmur_runtime::AgentPort;
 use murmur_world::observation::{neighbors_and_near_into, others_range, Around, STATUS_FAILED};
 use murmur_world::{FaultSpec, FaultySensing, Observation, WorldParams};
 use std::collections::VecDeque;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// What an agent needs to know about its run.
@@ -46,6 +49,34 @@ pub struct AgentOptions {
     /// in-process simulator applies them (see `murmur_world::faults`); in real time, lost
     /// cycles send no command and latency holds the command back on the agent's clock.
     pub faults: FaultSpec,
+    /// A learned policy's prepared weights in run `R`'s shared segment (one copy in memory
+    /// for every agent process of the run, [`murmur_runtime::shared`]); None: this process's
+    /// own copy (in-process swarms share theirs already).
+    pub share_weights_in: Option<String>,
+}
+
+/// Packed weights as floats, mapped from a run's shared segment.
+struct SharedFloats(Segment);
+
+impl AsRef<[f32]> for SharedFloats {
+    fn as_ref(&self) -> &[f32] {
+        // A segment is page-aligned and was made from floats.
+        bytemuck::cast_slice(self.0.bytes())
+    }
+}
+
+/// Run `run`'s segment holding `packed` (made by the first agent to ask).
+fn shared_weights(run: &str, packed: &[f32]) -> Result<PackedStore, String> {
+    let bytes: &[u8] = bytemuck::cast_slice(packed);
+    let name = format!("weights-{:016x}", shared::content_hash(bytes));
+    let seg = Segment::open_or_create(run, &name, bytes)?;
+    tracing::debug!(
+        run,
+        segment = name,
+        inode = seg.inode(),
+        "weights mapped from the run's segment"
+    );
+    Ok(Arc::new(SharedFloats(seg)))
 }
 
 /// The agent's share of the faults.
@@ -152,7 +183,12 @@ impl ControlClock {
 
 /// Run one agent until the world says the run is over.
 pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentSummary, String> {
-    let mut decider = Decider::new(&opts.policy, &opts.params, opts.seed, opts.id)?;
+    let mut decider = match &opts.share_weights_in {
+        Some(run) => Decider::with_home(&opts.policy, &opts.params, opts.seed, opts.id, &|p| {
+            shared_weights(run, p)
+        })?,
+        None => Decider::new(&opts.policy, &opts.params, opts.seed, opts.id)?,
+    };
     let i = opts.id as usize;
     let mut obs = Observation::default();
     let mut around = Around::default();
@@ -415,6 +451,31 @@ mod tests {
                 now = due + Duration::from_millis(3);
             }
         }
+    }
+
+    #[test]
+    fn agents_of_a_run_map_one_copy_of_the_weights() {
+        let run = format!("agents-test-{}", std::process::id());
+        let packed: Vec<f32> = (0..5000).map(|i| i as f32 * 0.25 - 7.0).collect();
+        // Two agents of the run: the first makes the segment, the second maps the same file.
+        let a = shared_weights(&run, &packed).unwrap();
+        let b = shared_weights(&run, &packed).unwrap();
+        assert_eq!((*a).as_ref(), &packed[..]);
+        assert_eq!((*b).as_ref(), &packed[..]);
+        let files: Vec<_> = std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .filter(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .starts_with(&shared::prefix(&run))
+            })
+            .map(|e| e.file_name())
+            .collect();
+        assert_eq!(files.len(), 1, "{files:?}");
+        // The run's clean-up removes it.
+        murmur_runtime::runs::cleanup(&run);
+        assert!(!std::path::Path::new("/dev/shm").join(&files[0]).exists());
     }
 
     #[test]

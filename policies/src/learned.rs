@@ -265,6 +265,32 @@ mod tests {
     }
 
     #[test]
+    fn weights_on_another_store_decide_bit_for_bit_and_a_different_store_is_refused() {
+        let net = ActorNet::new(&ActorConfig::default()).unwrap();
+        let params = random_params(&net, 5);
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        let own = ActorInference::new(&net, &params, scales);
+        // Another owner of the same floats (what an agent maps from its run's segment).
+        let copy: crate::nn::PackedStore = Arc::new(own.packed().to_vec());
+        let moved = own.on_store(copy.clone()).unwrap();
+        assert_eq!(moved.packed().as_ptr(), (*copy).as_ref().as_ptr());
+        let mut a = LearnedPolicy::new(Arc::new(own.clone()), ActionSelection::Greedy);
+        let mut b = LearnedPolicy::new(Arc::new(moved), ActionSelection::Greedy);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for n in [0, 3, 9] {
+            let (obs, dists) = random_obs(n, &mut rng);
+            let refs: Vec<&ActionDist> = dists.iter().collect();
+            let (da, db) = (a.distribution(&obs, &refs), b.distribution(&obs, &refs));
+            assert!(da.iter().zip(&db).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+        let mut other = own.packed().to_vec();
+        other[17] += 1e-3;
+        let e = own.on_store(Arc::new(other)).unwrap_err();
+        assert!(e.contains("differ"), "{e}");
+        assert!(own.on_store(Arc::new(vec![0.0f32; 3])).is_err());
+    }
+
+    #[test]
     fn greedy_and_sampled_actions_decode_to_accelerations() {
         let net = ActorNet::new(&ActorConfig::default()).unwrap();
         let params = random_params(&net, 8);

@@ -2,7 +2,7 @@
 //! files; [`make`] builds one robot's instance.
 
 use crate::learned::{ActionSelection, LearnedPolicy};
-use crate::nn::{load_actor_bytes, ActorInference};
+use crate::nn::{load_actor_bytes, ActorInference, PackedStore};
 use crate::policy::Policy;
 use murmur_world::WorldParams;
 use std::collections::HashMap;
@@ -48,10 +48,28 @@ fn shared_weights(
     Ok(w)
 }
 
+/// Where a process keeps the prepared weights of the learned policies it builds: given the
+/// packed floats ([`ActorInference::packed`]), memory holding the same floats that other
+/// processes share (an agent process: a read-only segment every agent of its run maps).
+pub type WeightsHome<'a> = &'a dyn Fn(&[f32]) -> Result<PackedStore, String>;
+
 /// Build one robot's policy by name. A learned policy (`ppo-aa`, `ppo`, or a path to a weights
 /// file) picks its most probable action (deterministic evaluation).
 pub fn make(name: &str, params: &WorldParams) -> Result<Box<dyn Policy>, String> {
+    make_with(name, params, None)
+}
+
+/// [`make`], a learned policy's weights kept in `home` (same decisions, bit for bit).
+pub fn make_with(
+    name: &str,
+    params: &WorldParams,
+    home: Option<WeightsHome>,
+) -> Result<Box<dyn Policy>, String> {
     let learned = |w: Arc<ActorInference>| -> Result<Box<dyn Policy>, String> {
+        let w = match home {
+            Some(home) => Arc::new(w.on_store(home(w.packed())?)?),
+            None => w,
+        };
         Ok(Box::new(LearnedPolicy::new(w, ActionSelection::Greedy)))
     };
     match name {

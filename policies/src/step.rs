@@ -14,7 +14,7 @@
 //! and republishes its last distribution ([`Decider::hold`]).
 
 use crate::policy::{decide, Decision, Policy, PolicyRng};
-use crate::registry::make;
+use crate::registry::{make, make_with, WeightsHome};
 use murmur_world::action::{self, ActionDist};
 use murmur_world::{Observation, Vec2, WorldParams};
 use std::convert::Infallible;
@@ -35,6 +35,22 @@ impl Decider {
     pub fn new(policy: &str, params: &WorldParams, seed: u64, id: u32) -> Result<Self, String> {
         Ok(Self::with_policy(
             make(policy, params)?,
+            crate::policy::policy_rng(seed, id),
+            params.physics.a_max,
+        ))
+    }
+
+    /// [`Self::new`], a learned policy's weights kept in `home` (see
+    /// [`crate::registry::make_with`]); the decisions are the same bit for bit.
+    pub fn with_home(
+        policy: &str,
+        params: &WorldParams,
+        seed: u64,
+        id: u32,
+        home: WeightsHome,
+    ) -> Result<Self, String> {
+        Ok(Self::with_policy(
+            make_with(policy, params, Some(home))?,
             crate::policy::policy_rng(seed, id),
             params.physics.a_max,
         ))

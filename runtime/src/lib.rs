@@ -18,6 +18,7 @@ pub mod floor;
 pub mod realtime;
 pub mod runs;
 pub mod sched;
+pub mod shared;
 pub mod sink;
 pub mod supervise;
 pub mod world_node;

@@ -240,6 +240,7 @@ pub fn uds_dir(run_id: &str) -> PathBuf {
 /// the run is over).
 pub fn cleanup(run_id: &str) {
     let _ = std::fs::remove_dir_all(uds_dir(run_id));
+    crate::shared::remove_all(run_id);
     // The membership file, when no member holds it any more (a member SIGKILLed before it
     // could clean up leaves it; a live member keeps it, and a member cleaning up removes it
     // itself).
@@ -355,6 +356,7 @@ pub fn runs_with_files() -> Vec<String> {
         }
     };
     scan(std::path::Path::new("/dev/shm"), "murmur_");
+    scan(std::path::Path::new("/dev/shm"), "murmur-shared-");
     for sub in ["", "services", "nodes"] {
         scan(&std::path::Path::new("/tmp/iceoryx2").join(sub), "murmur_");
     }

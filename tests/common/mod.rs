@@ -74,6 +74,7 @@ pub fn files_of(run: &str) -> Vec<String> {
                 || name == format!("murmur-uds-{run}")
                 || name == format!("murmur-claim-{run}")
                 || name == format!("murmur-members-{run}")
+                || name.starts_with(&format!("murmur-shared-{run}."))
             {
                 found.push(format!("{dir}/{name}"));
             }

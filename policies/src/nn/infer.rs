@@ -17,44 +17,57 @@ use super::net::{ActorConfig, ActorNet};
 use super::real::dot;
 use murmur_world::action::ActionDist;
 use murmur_world::{Observation, N_ACTIONS};
+use std::ops::Range;
+use std::sync::Arc;
 
-/// A linear layer with its weights transposed to `[in, out]`.
+/// A linear layer with its weights transposed to `[in, out]`: where they are in the
+/// network's packed parameters.
 #[derive(Clone, Debug)]
 struct Dense {
     n_out: usize,
-    wt: Vec<f32>,
-    b: Vec<f32>,
+    wt: Range<usize>,
+    b: Range<usize>,
 }
 
 impl Dense {
-    fn new(l: &Linear, p: &[f32]) -> Self {
+    /// Appends the layer's transposed weights and its bias to `packed`.
+    fn pack(l: &Linear, p: &[f32], packed: &mut Vec<f32>) -> Self {
         let w = &p[l.w.clone()];
-        let mut wt = vec![0.0; l.n_in * l.n_out];
+        let start = packed.len();
+        packed.resize(start + l.n_in * l.n_out, 0.0);
+        let wt = &mut packed[start..];
         for o in 0..l.n_out {
             for i in 0..l.n_in {
                 wt[i * l.n_out + o] = w[o * l.n_in + i];
             }
         }
+        let mid = packed.len();
+        packed.extend_from_slice(&p[l.b.clone()]);
         Self {
             n_out: l.n_out,
-            wt,
-            b: p[l.b.clone()].to_vec(),
+            wt: start..mid,
+            b: mid..packed.len(),
         }
     }
 
-    /// y = W x + b.
+    /// y = W x + b, with the weights in `packed`.
     #[inline]
-    fn apply(&self, x: &[f32], y: &mut [f32]) {
+    fn apply(&self, packed: &[f32], x: &[f32], y: &mut [f32]) {
         debug_assert_eq!(y.len(), self.n_out);
+        let (wt, b) = (&packed[self.wt.clone()], &packed[self.b.clone()]);
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
-            unsafe { affine_avx2(&self.wt, &self.b, x, y) };
+            unsafe { affine_avx2(wt, b, x, y) };
             return;
         }
-        affine(&self.wt, &self.b, x, y);
+        affine(wt, b, x, y);
     }
 }
+
+/// Where a prepared network's packed parameters live: its own memory, or memory shared with
+/// other processes (a read-only segment every agent of a run maps).
+pub type PackedStore = Arc<dyn AsRef<[f32]> + Send + Sync>;
 
 #[inline(always)]
 fn affine(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
@@ -96,8 +109,9 @@ pub struct InferScratch {
     logits: Vec<f32>,
 }
 
-/// The actor prepared for single-robot inference.
-#[derive(Clone, Debug)]
+/// The actor prepared for single-robot inference: every layer's weights transposed and
+/// packed, in layer order, into one contiguous array of floats ([`Self::packed`]).
+#[derive(Clone)]
 pub struct ActorInference {
     cfg: ActorConfig,
     scales: FeatureScales,
@@ -106,25 +120,73 @@ pub struct ActorInference {
     value: Dense,
     own_embed: Dense,
     head: Vec<Dense>,
+    store: PackedStore,
+}
+
+impl std::fmt::Debug for ActorInference {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ActorInference")
+            .field("cfg", &self.cfg)
+            .field("packed_floats", &self.packed().len())
+            .finish()
+    }
 }
 
 impl ActorInference {
     pub fn new(net: &ActorNet, params: &[f32], scales: FeatureScales) -> Self {
         assert_eq!(params.len(), net.n_params(), "parameter count");
+        let mut packed = Vec::with_capacity(params.len());
+        let nbr_embed = Dense::pack(&net.nbr_embed, params, &mut packed);
+        let query = net
+            .attn
+            .query
+            .as_ref()
+            .map(|q| Dense::pack(q, params, &mut packed));
+        let value = Dense::pack(&net.attn.value, params, &mut packed);
+        let own_embed = Dense::pack(&net.own_embed, params, &mut packed);
+        let head = net
+            .head
+            .layers
+            .iter()
+            .map(|l| Dense::pack(l, params, &mut packed))
+            .collect();
         Self {
             cfg: net.cfg.clone(),
             scales,
-            nbr_embed: Dense::new(&net.nbr_embed, params),
-            query: net.attn.query.as_ref().map(|q| Dense::new(q, params)),
-            value: Dense::new(&net.attn.value, params),
-            own_embed: Dense::new(&net.own_embed, params),
-            head: net
-                .head
-                .layers
-                .iter()
-                .map(|l| Dense::new(l, params))
-                .collect(),
+            nbr_embed,
+            query,
+            value,
+            own_embed,
+            head,
+            store: Arc::new(packed),
         }
+    }
+
+    /// The packed parameters the forward pass reads.
+    pub fn packed(&self) -> &[f32] {
+        (*self.store).as_ref()
+    }
+
+    /// The same network reading its parameters from `store` (memory other processes share),
+    /// which must hold exactly [`Self::packed`]'s floats, bit for bit.
+    pub fn on_store(&self, store: PackedStore) -> Result<Self, String> {
+        let (mine, theirs) = (self.packed(), (*store).as_ref());
+        if mine.len() != theirs.len()
+            || mine
+                .iter()
+                .zip(theirs)
+                .any(|(a, b)| a.to_bits() != b.to_bits())
+        {
+            return Err(format!(
+                "the shared weights differ from the policy's ({} floats against {})",
+                theirs.len(),
+                mine.len()
+            ));
+        }
+        Ok(Self {
+            store,
+            ..self.clone()
+        })
     }
 
     pub fn config(&self) -> &ActorConfig {
@@ -160,6 +222,7 @@ impl ActorInference {
         s: &mut InferScratch,
         out: &mut ActionDist,
     ) {
+        let p = self.packed();
         let (ws, wl) = (self.cfg.own_embed, self.cfg.value_dim);
         let attention = self.query.as_ref();
         assert!(
@@ -174,12 +237,12 @@ impl ActorInference {
         let scale = key_scale::<f32>();
         for (k, n) in obs.neighbors.iter().enumerate() {
             self.scales.neighbor(n, &mut s.nbr);
-            self.nbr_embed.apply(&s.nbr, &mut s.e);
+            self.nbr_embed.apply(p, &s.nbr, &mut s.e);
             relu(&mut s.e);
-            self.value.apply(&s.e, &mut s.l);
+            self.value.apply(p, &s.e, &mut s.l);
             let weight = match attention {
                 Some(query) => {
-                    query.apply(&s.e, &mut s.q);
+                    query.apply(p, &s.e, &mut s.q);
                     let score = dot(&s.q, &keys[k][..]) * scale;
                     if score > max {
                         let r = (max - score).exp(); // 0 for the first neighbour
@@ -203,14 +266,14 @@ impl ActorInference {
         debug_assert_eq!(c.len(), wl);
         // e_i.
         self.scales.own(obs, &mut s.own);
-        self.own_embed.apply(&s.own, own_part);
+        self.own_embed.apply(p, &s.own, own_part);
         relu(own_part);
         // Head.
         let n_hidden = self.head.len() - 1;
         for k in 0..n_hidden {
             let (prev, cur) = s.hidden.split_at_mut(k);
             let input: &[f32] = if k == 0 { &s.z } else { &prev[k - 1] };
-            self.head[k].apply(input, &mut cur[0]);
+            self.head[k].apply(p, input, &mut cur[0]);
             relu(&mut cur[0]);
         }
         let input: &[f32] = if n_hidden == 0 {
@@ -218,7 +281,7 @@ impl ActorInference {
         } else {
             &s.hidden[n_hidden - 1]
         };
-        self.head[n_hidden].apply(input, &mut s.logits);
+        self.head[n_hidden].apply(p, input, &mut s.logits);
         let m = s.logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
         let mut sum = 0.0;
         for (o, &z) in out.iter_mut().zip(&s.logits) {

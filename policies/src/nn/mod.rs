@@ -35,7 +35,7 @@ pub(crate) mod testutil;
 pub use adam::{Adam, AdamConfig};
 pub use attention::Pooling;
 pub use features::{FeatureScales, N_NBR, N_OWN, OBS_LAYOUT};
-pub use infer::{ActorInference, InferScratch};
+pub use infer::{ActorInference, InferScratch, PackedStore};
 pub use io::{
     load_actor, load_actor_bytes, load_critic, save_actor, save_critic, LoadedActor, LoadedCritic,
 };
