@@ -122,7 +122,7 @@ fn launch_record_replays_bit_for_bit_on_every_transport() {
     for transport in ["iceoryx2", "uds", "threads"] {
         let s = Scratch::new(&format!("launch-{transport}"));
         let f = s.file("launch.mcap");
-        let args = [
+        let mut args = vec![
             "launch",
             "--json",
             "--transport",
@@ -132,6 +132,10 @@ fn launch_record_replays_bit_for_bit_on_every_transport() {
             "--record",
             &f,
         ];
+        // A raised world (the recording's writer thread stays at normal priority).
+        if transport == "iceoryx2" {
+            args.push("--rt");
+        }
         let r = json(&with(&args, &SMALL));
         assert_eq!(r["trajectory_hash"], reference, "{transport}");
         let v = verified(&f);
