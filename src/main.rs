@@ -83,13 +83,20 @@ fn main() -> ExitCode {
         {
             e.exit()
         }
-        // A bad flag or value: one line (clap's usage and tips follow on --help).
+        // A bad flag or value: one line, clap's message without its usage and tips (which
+        // --help gives).
         Err(e) => {
             let text = e.to_string();
-            let first = text.lines().next().unwrap_or("bad arguments");
+            let message = text
+                .lines()
+                .map(str::trim)
+                .take_while(|l| !l.starts_with("Usage:") && !l.starts_with("For more information"))
+                .filter(|l| !l.is_empty() && !l.starts_with("tip:"))
+                .collect::<Vec<_>>()
+                .join(" ");
             eprintln!(
                 "murmur: {} (see --help)",
-                first.trim_start_matches("error: ")
+                message.trim_start_matches("error: ")
             );
             return ExitCode::from(2);
         }
