@@ -2,7 +2,7 @@
 //! thread, stepped in lock-step ([`Rollout`]).
 
 use crate::error::{Error, Result, Setting};
-use crate::recording::{self, Recorder, RunMode, Transport};
+use crate::recording::{self, Recorder, RunMode, Transport, ViewMode};
 use crate::report::RunReport;
 use crate::spec::RunSpec;
 use murmur_policies::Rollout;
@@ -18,6 +18,10 @@ use std::time::Instant;
 pub struct RunOptions<'a> {
     /// Record every step (frame, commands, distributions) to this MCAP file.
     pub record: Option<PathBuf>,
+    /// The view channels the recording gets.
+    pub record_view: ViewMode,
+    /// Serve the live view on this address (`HOST:PORT`, see [`recording::start_live`]).
+    pub live: Option<String>,
     /// Called after every control step with (steps done, steps planned).
     pub progress: Option<&'a (dyn Fn(u64, u64) + Sync)>,
     /// Ends the run early, at a step boundary (the report says `interrupted`).
@@ -40,9 +44,11 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
             rollout.world(),
             scenario.steps,
             None,
+            opts.record_view,
         )?),
         None => None,
     };
+    let mut live = recording::start_live(opts.live.as_deref(), rollout.world())?;
     let hash = run.config_hash();
     tracing::info!(scenario = %scenario.name, robots = scenario.robots(), seed = run.seed, "episode");
     let start = Instant::now();
@@ -52,9 +58,15 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
             interrupted = true;
             break;
         }
-        if let Some(r) = rec.as_mut() {
+        if rec.is_some() || live.is_some() {
             let w = rollout.world();
-            r.frame(&header(w, w.step_index(), hash, false), &w.view());
+            let h = header(w, w.step_index(), hash, false);
+            if let Some(l) = live.as_mut() {
+                l.frame(&h, &w.view());
+            }
+            if let Some(r) = rec.as_mut() {
+                r.frame(&h, &w.view());
+            }
         }
         rollout.step();
         if let Some(r) = rec.as_mut() {
@@ -64,6 +76,7 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
             p(k + 1, scenario.steps);
         }
     }
+    drop(live);
     if let Some(r) = rec {
         r.finish()?;
     }

@@ -275,6 +275,7 @@ impl Launcher {
         };
         let mut agent_swarm = swarm.clone();
         agent_swarm.record = None;
+        agent_swarm.live = None;
         let agent = |i: u32, first: bool| {
             let node = NodeSpec {
                 spec: self.spec.clone(),

@@ -3,7 +3,7 @@
 
 mod cli;
 
-use cli::{bench, describe, eval, render, replay, run, swarm, train};
+use cli::{bench, describe, eval, export, render, replay, run, swarm, train};
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -40,6 +40,8 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Draw a recording: obstacles, trajectories, collisions, target path (PNG or SVG).
     Render(render::RenderArgs),
+    /// Copy a recording with the view channels Foxglove and Rerun draw (Foxglove's schemas).
+    Export(export::ExportArgs),
     /// What a bridge that replaces the world needs: config hash, initial state, targets,
     /// obstacles, parameters and the step-0 frame's bytes (JSON with --json).
     Describe(describe::DescribeArgs),
@@ -111,6 +113,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => eval::run(args),
         Command::Replay(args) => replay::run(args),
         Command::Render(args) => render::run(args),
+        Command::Export(args) => export::run(args),
         Command::Describe(args) => describe::run(args),
     };
     match result {

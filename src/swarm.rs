@@ -119,6 +119,10 @@ pub struct SwarmSpec {
     pub cpu: Option<usize>,
     /// Real time: when in the control period the agents decide.
     pub agent_clock: AgentClock,
+    /// The view channels the recording gets.
+    pub record_view: recording::ViewMode,
+    /// Serve the live view on this address (`HOST:PORT`; the world serves it).
+    pub live: Option<String>,
 }
 
 impl Default for SwarmSpec {
@@ -137,6 +141,8 @@ impl Default for SwarmSpec {
             rt: false,
             cpu: None,
             agent_clock: AgentClock::Spread,
+            record_view: recording::ViewMode::Scene,
+            live: None,
         }
     }
 }
@@ -175,6 +181,7 @@ impl SwarmSpec {
                 );
             }
         }
+        recording::check_live(self.live.as_deref())?;
         seconds(Setting::AgentTimeout, self.agent_timeout)?;
         if self.mode == Mode::Realtime {
             self.check_realtime()?;
@@ -415,15 +422,23 @@ pub(crate) fn world_lockstep(
     let opts = lockstep_options(run, swarm, startup, cancel);
     let steps = run.scenario.steps;
     let mut rec = recorder(run, swarm, world, Mode::Lockstep, steps, port)?;
+    // The live view's threads start before the world's thread is raised (they stay at
+    // normal priority, as the recorder's writer thread does).
+    let mut live = recording::start_live(swarm.live.as_deref(), world)?;
     // After the recorder: its writer thread stays at normal priority.
     let thread = WorldThread::new(swarm)?;
-    let ls = match rec.as_mut() {
-        Some(r) => run_lockstep(world, port, &opts, r, &mut |k| progress(k, steps)),
-        None => run_lockstep(world, port, &opts, &mut (), &mut |k| progress(k, steps)),
+    let ls = {
+        let mut watch = recording::Watch {
+            rec: rec.as_mut(),
+            live: live.as_mut(),
+        };
+        run_lockstep(world, port, &opts, &mut watch, &mut |k| progress(k, steps))
     }
     .map_err(Error::Runtime)?;
     let priority = thread.priority();
     drop(thread);
+    // The live view stops with the run, before the recording is finished.
+    live.take();
     finish(rec)?;
     let mut r = lockstep_report(run, swarm, world, &ls);
     r.world_priority = priority;
@@ -471,16 +486,21 @@ pub(crate) fn world_realtime(
         cancel: cancel.clone(),
     };
     let mut rec = recorder(run, swarm, &world, Mode::Realtime, ticks, port)?;
+    let mut live = recording::start_live(swarm.live.as_deref(), &world)?;
     let thread = WorldThread::new(swarm)?;
-    let rt = match rec.as_mut() {
-        Some(r) => run_realtime(&mut world, port, &opts, r, &mut |k| progress(k, ticks)),
-        None => run_realtime(&mut world, port, &opts, &mut (), &mut |k| {
+    let rt = {
+        let mut watch = recording::Watch {
+            rec: rec.as_mut(),
+            live: live.as_mut(),
+        };
+        run_realtime(&mut world, port, &opts, &mut watch, &mut |k| {
             progress(k, ticks)
-        }),
+        })
     }
     .map_err(Error::Runtime)?;
     let priority = thread.priority();
     drop(thread);
+    live.take();
     finish(rec)?;
     let mut r = RunReport::from_world(run, &world, Duration::from_secs_f64(rt.wall_s));
     r.world_priority = priority;
@@ -549,6 +569,7 @@ fn recorder(
         world,
         steps,
         rates,
+        swarm.record_view,
     )?;
     port.want_dists().map_err(Error::Runtime)?;
     Ok(Some(rec))
@@ -624,6 +645,9 @@ pub fn run_agent_node(spec: &RunSpec, swarm: &SwarmSpec, node: &AgentNode) -> Re
         fail!(
             "--record belongs to `murmur world` or `murmur launch` (the world writes the recording)"
         );
+    }
+    if swarm.live.is_some() {
+        fail!("--live belongs to `murmur world` or `murmur launch` (the world serves the view)");
     }
     let run = spec.resolve()?;
     let frame_timeout = seconds(Setting::FrameTimeout, node.frame_timeout)?;

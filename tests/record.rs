@@ -287,7 +287,7 @@ fn a_decision_that_differs_from_the_re_run_fails_verify_naming_robot_and_step() 
     // one bit: the file is sound (CRCs and all), the decision is not the policy's.
     let bad = s.file("tampered.mcap");
     let mut r = RecordingReader::open(Path::new(&good)).unwrap();
-    let mut w = Recorder::create(Path::new(&bad), r.meta()).unwrap();
+    let mut w = Recorder::create(Path::new(&bad), r.meta(), None).unwrap();
     while let Some(step) = r.next_step() {
         let view = step.view();
         w.frame(&step.header, &view);
@@ -330,7 +330,7 @@ fn a_sound_recording_with_an_out_of_range_flock_id_is_refused_in_one_line() {
     // is right, the frame is not.
     let bad = s.file("flock.mcap");
     let mut r = RecordingReader::open(Path::new(&good)).unwrap();
-    let mut w = Recorder::create(Path::new(&bad), r.meta()).unwrap();
+    let mut w = Recorder::create(Path::new(&bad), r.meta(), None).unwrap();
     while let Some(step) = r.next_step() {
         let view = step.view();
         let mut flock = view.flock.to_vec();

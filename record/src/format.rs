@@ -80,6 +80,13 @@ pub struct Meta {
     pub rate_hz: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_hz: Option<f64>,
+    /// Wall clock (Unix ns) minus CLOCK_MONOTONIC when the recording started: every MCAP
+    /// `log_time` and `publish_time` in the file is a CLOCK_MONOTONIC time plus this, so the
+    /// tools' timelines read as Unix time. The stamps inside the messages stay CLOCK_MONOTONIC,
+    /// and the reader ([`crate::Stamped`]) gives the CLOCK_MONOTONIC times back. None: a
+    /// recording from before, whose log times are CLOCK_MONOTONIC.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock_offset_ns: Option<u64>,
 }
 
 impl Meta {
@@ -110,6 +117,7 @@ impl Meta {
             resolved,
             rate_hz: None,
             control_hz: None,
+            clock_offset_ns: None,
         }
     }
 }

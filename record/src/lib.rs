@@ -55,11 +55,14 @@
 
 mod error;
 pub mod format;
+#[cfg(feature = "live")]
+pub mod live;
 pub mod reader;
 pub mod stats;
 #[cfg(test)]
 mod testutil;
 pub mod verify;
+pub mod view;
 pub mod writer;
 
 pub use error::{RecordError, StepAt};
@@ -68,4 +71,5 @@ pub use murmur_runtime::kind::how;
 pub use reader::{open, About, Ending, RecordingReader, Stamped, Step};
 pub use stats::{stats, StatsReport};
 pub use verify::{verify, Mismatch, Skipped, VerifyReport};
+pub use view::{ViewMode, ViewScene};
 pub use writer::Recorder;

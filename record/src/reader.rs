@@ -20,7 +20,7 @@ use std::path::Path;
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Stamped<T> {
     pub msg: T,
-    /// When the world took (command) or read (distribution) it.
+    /// When the world took (command) or read (distribution) it (CLOCK_MONOTONIC ns).
     pub log_time: u64,
     pub publish_time: u64,
 }
@@ -412,6 +412,7 @@ impl RecordingReader {
                 self.channels.insert(c.id, topic);
             }
             Record::Message { header, data } => {
+                let offset = self.meta.clock_offset_ns.unwrap_or(0);
                 let topic = self.channels.get(&header.channel_id).copied();
                 match topic {
                     None => {
@@ -431,12 +432,15 @@ impl RecordingReader {
                         }
                         step.frame = Some(decode_frame(&data)?);
                     }
-                    Some(Topic::Command) => step
-                        .commands
-                        .push(stamped(decode_pod::<Command>(&data, "command")?, &header)),
+                    Some(Topic::Command) => step.commands.push(stamped(
+                        decode_pod::<Command>(&data, "command")?,
+                        &header,
+                        offset,
+                    )),
                     Some(Topic::Dist) => step.dists.push(stamped(
                         decode_pod::<DistMsg>(&data, "distribution")?,
                         &header,
+                        offset,
                     )),
                     Some(Topic::Other) => {}
                 }
@@ -447,11 +451,12 @@ impl RecordingReader {
     }
 }
 
-fn stamped<T>(msg: T, h: &MessageHeader) -> Stamped<T> {
+/// `msg` with its CLOCK_MONOTONIC times: the log times less the recording's clock offset.
+fn stamped<T>(msg: T, h: &MessageHeader, offset: u64) -> Stamped<T> {
     Stamped {
         msg,
-        log_time: h.log_time,
-        publish_time: h.publish_time,
+        log_time: h.log_time.saturating_sub(offset),
+        publish_time: h.publish_time.saturating_sub(offset),
     }
 }
 

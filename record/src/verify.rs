@@ -292,8 +292,10 @@ mod tests {
         let (seed, policy) = (SEED, "olfati-saber");
         let (s, world, meta) = run_meta(4, 3, 12, policy, policy);
         let hash = meta.config_hash;
+        // With the view channels: verify reads past them.
+        let view = crate::ViewScene::from_world(&world);
         let mut rollout = Rollout::with_faults(world, policy, seed, &s.faults).unwrap();
-        let mut rec = Recorder::create(path, &meta).unwrap();
+        let mut rec = Recorder::create(path, &meta, Some(view)).unwrap();
         for _ in 0..s.steps {
             let w = rollout.world();
             rec.frame(&header(w, w.step_index(), hash, false), &w.view());
@@ -365,7 +367,7 @@ mod tests {
     fn forged(path: &Path, policy: &str, hashed: &str) {
         let (_, world, meta) = run_meta(3, 2, 1, policy, hashed);
         let hash = meta.config_hash;
-        let mut rec = Recorder::create(path, &meta).unwrap();
+        let mut rec = Recorder::create(path, &meta, None).unwrap();
         rec.frame(&header(&world, 0, hash, false), &world.view());
         rec.end_step().unwrap();
         rec.finish().unwrap();

@@ -1,18 +1,27 @@
 //! Writing a recording step by step ([`Recorder`]): one MCAP chunk per step, handed to the
 //! output in one `write_all` as soon as the step is complete (see the crate's documentation
-//! on crash safety).
+//! on crash safety), with the view channels ([`crate::view`]) in the same chunk when the
+//! recorder has a [`ViewScene`].
 //!
-//! A recorder made by [`Recorder::create`] (or [`Recorder::with_writer_thread`]) writes on a
-//! thread of its own: the world's step only encodes its chunk into a reused buffer and sends
-//! it down a bounded channel ([`QUEUED_STEPS`] chunks; a slower output holds the world back
-//! there), and the thread writes the chunks in order. The metadata chunk is written before the
-//! recorder is returned, so a file that cannot be written is an error at once; a later write
-//! error is reported by the next [`Recorder::end_step`] or by [`Recorder::finish`], naming the
-//! step that failed and the last one in the file. [`Recorder::with_output`] writes on the
-//! caller's thread instead.
+//! A recorder made by [`Recorder::create`] (or [`Recorder::with_writer_thread`]) encodes and
+//! writes on a thread of its own: the world's step only copies its frame, commands and
+//! distributions into reused buffers and sends them down a bounded channel ([`QUEUED_STEPS`]
+//! steps; a slower output holds the world back there), and the thread builds each step's
+//! chunk (the view messages too) and writes the chunks in order. The metadata chunk is written
+//! before the recorder is returned, so a file that cannot be written is an error at once; a
+//! later error is reported by the next [`Recorder::end_step`] or by [`Recorder::finish`],
+//! naming the step that failed and the last one in the file. [`Recorder::with_output`] writes
+//! on the caller's thread instead.
+//!
+//! Log times: every message's MCAP `log_time` and `publish_time` is its CLOCK_MONOTONIC time
+//! plus [`Meta::clock_offset_ns`] (wall clock minus CLOCK_MONOTONIC when the recorder
+//! started), so they read as Unix time; the stamps inside the messages stay CLOCK_MONOTONIC,
+//! and the reader gives the CLOCK_MONOTONIC times back.
 
 use crate::error::{mcap_err, RecordError, StepAt};
 use crate::format::*;
+use crate::view::{self, ViewScene};
+use foxglove::messages::{FrameTransforms, PosesInFrame, SceneUpdate};
 use mcap::records::MessageHeader;
 use murmur_runtime::clock::monotonic_ns;
 use murmur_runtime::msg::{Command, DistMsg, FrameHeader, FrameLayout};
@@ -23,114 +32,55 @@ use murmur_world::StateView;
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::thread::JoinHandle;
 
-/// Chunks a recorder's writer thread may have queued before the step that sends one more
+/// Steps a recorder's writer thread may have queued before the step that sends one more
 /// waits.
 pub const QUEUED_STEPS: usize = 64;
 
-/// `Pipe::step` when the bytes being flushed are no step's (metadata, summary).
+/// `Pipe::step` when the bytes being flushed are no step's (metadata, summary); `Pipe::last`
+/// before the first step.
 const NO_STEP: u64 = u64::MAX;
 
-/// What the recorder, its step buffer and its writer thread share.
+/// Wall clock (Unix ns) minus CLOCK_MONOTONIC now.
+pub fn clock_offset_now() -> u64 {
+    let wall = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    wall.saturating_sub(monotonic_ns())
+}
+
+/// What the recorder, its encoder and its output share.
 struct Pipe {
     name: String,
     /// Bytes handed to the output.
     written: AtomicU64,
     /// The step whose chunk the next flush hands over (NO_STEP: none).
     step: AtomicU64,
-    /// Write on a thread from the next flush on (set once the metadata chunk is out).
-    threaded: AtomicBool,
-    /// The writer thread's first error (it writes nothing after one).
+    /// The last step in the output (NO_STEP: none).
+    last: AtomicU64,
+    /// The first error (nothing is written after one).
     error: OnceLock<Arc<RecordError>>,
     thread: Mutex<Option<JoinHandle<()>>>,
 }
 
-/// A chunk for the writer thread: its step (NO_STEP: none) and its bytes.
-struct Job {
-    step: u64,
-    bytes: Vec<u8>,
-}
-
-/// Where a step buffer's bytes go.
-enum Out {
-    /// Written by the caller, in `flush`.
-    Inline(Box<dyn Write + Send>),
-    /// Sent to the writer thread; its emptied buffers come back on `free`.
-    Thread {
-        jobs: SyncSender<Job>,
-        free: Receiver<Vec<u8>>,
-    },
-    /// Between the two (only while the thread starts).
-    Gone,
+impl Pipe {
+    fn fail(&self, e: RecordError) -> Arc<RecordError> {
+        let _ = self.error.set(Arc::new(e));
+        Arc::clone(self.error.get().expect("just set"))
+    }
 }
 
 /// The bytes under the mcap writer: collected in memory and handed to the output in one
 /// `write_all` when the writer flushes (the end of each chunk).
 struct StepBuffer {
-    out: Out,
+    out: Box<dyn Write + Send>,
     buf: Vec<u8>,
     pipe: Arc<Pipe>,
     failed: bool,
-}
-
-impl StepBuffer {
-    /// Move the output to a writer thread.
-    fn start_thread(&mut self) {
-        let Out::Inline(out) = std::mem::replace(&mut self.out, Out::Gone) else {
-            return;
-        };
-        let (jobs, queue) = sync_channel::<Job>(QUEUED_STEPS);
-        // Every job's buffer comes back, so this channel never holds more than the queue.
-        let (give_back, free) = sync_channel::<Vec<u8>>(QUEUED_STEPS + 1);
-        let pipe = Arc::clone(&self.pipe);
-        let handle = std::thread::Builder::new()
-            .name("murmur-record".into())
-            .spawn(move || write_chunks(out, queue, give_back, &pipe))
-            .expect("a thread starts");
-        *self.pipe.thread.lock().expect("not poisoned") = Some(handle);
-        self.out = Out::Thread { jobs, free };
-    }
-}
-
-/// The writer thread: every chunk in order, until the recorder hangs up; after a failed
-/// write it writes nothing more (and keeps taking chunks, so the sender never waits).
-fn write_chunks(
-    mut out: Box<dyn Write + Send>,
-    queue: Receiver<Job>,
-    give_back: SyncSender<Vec<u8>>,
-    pipe: &Pipe,
-) {
-    let mut last: Option<u64> = None;
-    let mut failed = false;
-    for Job { step, mut bytes } in queue {
-        if !failed {
-            match out.write_all(&bytes).and_then(|()| out.flush()) {
-                Ok(()) => {
-                    pipe.written
-                        .fetch_add(bytes.len() as u64, Ordering::Relaxed);
-                    if step != NO_STEP {
-                        last = Some(step);
-                    }
-                }
-                Err(source) => {
-                    failed = true;
-                    let at = (step != NO_STEP).then_some(StepAt { step, last });
-                    let _ = pipe.error.set(Arc::new(RecordError::Io {
-                        name: pipe.name.clone(),
-                        what: "write",
-                        at,
-                        source,
-                    }));
-                }
-            }
-        }
-        bytes.clear();
-        let _ = give_back.try_send(bytes);
-    }
 }
 
 impl Write for StepBuffer {
@@ -142,40 +92,38 @@ impl Write for StepBuffer {
         if self.failed || self.pipe.error.get().is_some() {
             return Err(std::io::Error::other("an earlier write failed"));
         }
-        if matches!(self.out, Out::Inline(_)) && self.pipe.threaded.load(Ordering::Relaxed) {
-            self.start_thread();
+        if self.buf.is_empty() {
+            return Ok(());
         }
-        match &mut self.out {
-            Out::Inline(out) => {
-                if !self.buf.is_empty() {
-                    if let Err(e) = out.write_all(&self.buf) {
-                        self.failed = true;
-                        return Err(e);
-                    }
-                    self.pipe
-                        .written
-                        .fetch_add(self.buf.len() as u64, Ordering::Relaxed);
-                    self.buf.clear();
-                }
-                out.flush()
-            }
-            Out::Thread { jobs, free } => {
-                if !self.buf.is_empty() {
-                    let spare = free
-                        .try_recv()
-                        .unwrap_or_else(|_| Vec::with_capacity(self.buf.capacity()));
-                    let job = Job {
-                        step: self.pipe.step.load(Ordering::Relaxed),
-                        bytes: std::mem::replace(&mut self.buf, spare),
-                    };
-                    if jobs.send(job).is_err() {
-                        self.failed = true;
-                        return Err(std::io::Error::other("the writer thread is gone"));
-                    }
-                }
+        match self
+            .out
+            .write_all(&self.buf)
+            .and_then(|()| self.out.flush())
+        {
+            Ok(()) => {
+                self.pipe
+                    .written
+                    .fetch_add(self.buf.len() as u64, Ordering::Relaxed);
+                self.buf.clear();
                 Ok(())
             }
-            Out::Gone => Err(std::io::Error::other("no output")),
+            Err(source) => {
+                self.failed = true;
+                let step = self.pipe.step.load(Ordering::Relaxed);
+                let last = self.pipe.last.load(Ordering::Relaxed);
+                let at = (step != NO_STEP).then_some(StepAt {
+                    step,
+                    last: (last != NO_STEP).then_some(last),
+                });
+                let e = std::io::Error::new(source.kind(), source.to_string());
+                self.pipe.fail(RecordError::Io {
+                    name: self.pipe.name.clone(),
+                    what: "write",
+                    at,
+                    source,
+                });
+                Err(e)
+            }
         }
     }
 }
@@ -197,17 +145,180 @@ struct Channels {
     dist: u16,
 }
 
+/// The view channels of a recording and what they draw.
+struct ViewOut {
+    scene: ViewScene,
+    scene_ch: u16,
+    obstacles_ch: u16,
+    tf_ch: u16,
+    /// By flock.
+    poses_ch: Vec<u16>,
+    obstacles_written: bool,
+    buf: Vec<u8>,
+}
+
+/// One step as the world handed it over: the frame as words (12 header words, then the
+/// payload), its commands and distributions with the times the world took them.
+#[derive(Default)]
+struct StepData {
+    frame: Vec<u32>,
+    commands: Vec<(Command, u64)>,
+    dists: Vec<(DistMsg, u64)>,
+}
+
+impl StepData {
+    fn header(&self) -> FrameHeader {
+        bytemuck::pod_read_unaligned(bytemuck::cast_slice(&self.frame[..HEADER_WORDS]))
+    }
+}
+
+/// Builds the steps' chunks and hands them to the output (on the caller's thread or the
+/// recorder's writer thread).
+struct Encoder {
+    name: String,
+    writer: McapWriter,
+    ch: Channels,
+    view: Option<ViewOut>,
+    /// Added to every CLOCK_MONOTONIC time to make a log time.
+    offset: u64,
+    pipe: Arc<Pipe>,
+    last: Option<u64>,
+}
+
+impl Encoder {
+    /// Write one step's chunk; the first error (this step's or an earlier one) comes back.
+    fn write(&mut self, s: &StepData) -> Result<(), Arc<RecordError>> {
+        if let Some(e) = self.pipe.error.get() {
+            return Err(Arc::clone(e));
+        }
+        let h = s.header();
+        self.pipe.step.store(h.step, Ordering::Relaxed);
+        let result = self.write_step(&h, s);
+        self.pipe.step.store(NO_STEP, Ordering::Relaxed);
+        if let Some(e) = self.pipe.error.get() {
+            // The output failed (this step's error would only say so).
+            return Err(Arc::clone(e));
+        }
+        match result {
+            Ok(()) => {
+                self.last = Some(h.step);
+                self.pipe.last.store(h.step, Ordering::Relaxed);
+                Ok(())
+            }
+            Err(e) => Err(self.pipe.fail(e.at(StepAt {
+                step: h.step,
+                last: self.last,
+            }))),
+        }
+    }
+
+    fn write_step(&mut self, h: &FrameHeader, s: &StepData) -> Result<(), RecordError> {
+        let name = self.name.clone();
+        let err = |what: &'static str| mcap_err(&name, what);
+        let w = &mut self.writer;
+        let off = |t: u64| t.saturating_add(self.offset);
+        let seq = h.step as u32;
+        let at = |channel_id: u16, log: u64, publish: u64| MessageHeader {
+            channel_id,
+            sequence: seq,
+            log_time: off(log),
+            publish_time: off(publish),
+        };
+        w.write_to_known_channel(
+            &at(self.ch.frame, h.stamp_ns, h.stamp_ns),
+            bytemuck::cast_slice(&s.frame),
+        )
+        .map_err(err("write frame"))?;
+        for (c, t) in &s.commands {
+            let publish = if c.sent_ns != 0 { c.sent_ns } else { *t };
+            w.write_to_known_channel(&at(self.ch.command, *t, publish), bytemuck::bytes_of(c))
+                .map_err(err("write command"))?;
+        }
+        for (d, t) in &s.dists {
+            let publish = if d.stamp_ns != 0 { d.stamp_ns } else { *t };
+            w.write_to_known_channel(&at(self.ch.dist, *t, publish), bytemuck::bytes_of(d))
+                .map_err(err("write distribution"))?;
+        }
+        if let Some(v) = &mut self.view {
+            let layout = FrameLayout::new(h.n_robots as usize, h.n_flocks as usize);
+            // The frame was checked where it was made (or read); a frame that does not view
+            // has no view messages.
+            if let Ok(state) = layout.view(&s.frame[HEADER_WORDS..]) {
+                let put = |w: &mut McapWriter, ch: u16, buf: &[u8]| {
+                    w.write_to_known_channel(&at(ch, h.stamp_ns, h.stamp_ns), buf)
+                        .map_err(err("write view"))
+                };
+                if !v.obstacles_written {
+                    view::encode(&v.scene.obstacles(h.stamp_ns), &mut v.buf);
+                    put(w, v.obstacles_ch, &v.buf)?;
+                    v.obstacles_written = true;
+                }
+                let sv = v.scene.step(h, &state);
+                view::encode(&sv.scene, &mut v.buf);
+                put(w, v.scene_ch, &v.buf)?;
+                for (p, ch) in sv.poses.iter().zip(&v.poses_ch) {
+                    view::encode(p, &mut v.buf);
+                    put(w, *ch, &v.buf)?;
+                }
+                view::encode(&sv.tf, &mut v.buf);
+                put(w, v.tf_ch, &v.buf)?;
+            }
+        }
+        w.flush().map_err(err("write"))
+    }
+
+    /// End the file with the MCAP summary and footer.
+    fn finish(mut self) -> Result<(), Arc<RecordError>> {
+        if let Some(e) = self.pipe.error.get() {
+            return Err(Arc::clone(e));
+        }
+        let name = self.name.clone();
+        let result = self
+            .writer
+            .finish()
+            .map_err(mcap_err(&name, "finish"))
+            .map(|_| ());
+        drop(self.writer.into_inner());
+        if let Some(e) = self.pipe.error.get() {
+            return Err(Arc::clone(e));
+        }
+        result.map_err(|e| self.pipe.fail(e))
+    }
+}
+
+/// Where the recorder's steps go.
+enum Backend {
+    /// Encoded and written by the caller, in `end_step`.
+    Inline(Box<Encoder>),
+    /// Sent to the writer thread; its emptied buffers come back on `free`.
+    Thread {
+        jobs: SyncSender<StepData>,
+        free: Receiver<StepData>,
+    },
+    /// Finished.
+    Done,
+}
+
+/// The writer thread: every step in order, until the recorder hangs up, then the summary;
+/// after an error it writes nothing more (and keeps taking steps, so the sender never waits).
+fn encode_steps(mut enc: Encoder, queue: Receiver<StepData>, give_back: SyncSender<StepData>) {
+    for mut s in queue {
+        let _ = enc.write(&s);
+        s.commands.clear();
+        s.dists.clear();
+        let _ = give_back.try_send(s);
+    }
+    let _ = enc.finish();
+}
+
 /// Writes a recording, step by step.
 pub struct Recorder {
     name: String,
-    writer: Option<McapWriter>,
-    ch: Channels,
+    backend: Backend,
     mode_lockstep: bool,
-    /// The current step's frame as words: 12 header words, then the payload.
-    frame: Vec<u32>,
+    /// The current step.
+    cur: StepData,
     has_frame: bool,
-    commands: Vec<(Command, u64)>,
-    dists: Vec<(DistMsg, u64)>,
     steps: u64,
     last_step: Option<u64>,
     error: Option<Arc<RecordError>>,
@@ -215,15 +326,16 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// Create (truncate) `path` and write the metadata chunk; the steps are written on a
-    /// thread ([`Self::with_writer_thread`]).
-    pub fn create(path: &Path, meta: &Meta) -> Result<Self, RecordError> {
+    /// Create (truncate) `path` and write the metadata chunk; the steps are encoded and
+    /// written on a thread ([`Self::with_writer_thread`]). With `view`, the steps' chunks
+    /// also hold the view channels ([`crate::view`]).
+    pub fn create(path: &Path, meta: &Meta, view: Option<ViewScene>) -> Result<Self, RecordError> {
         let name = path.display().to_string();
         let file = std::fs::File::create(path).map_err(|source| RecordError::Create {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::with_writer_thread(&name, Box::new(file), meta)
+        Self::with_options(&name, Box::new(file), meta, true, view)
     }
 
     /// Write to any output, on the caller's thread: [`Self::end_step`] returns once its
@@ -233,7 +345,7 @@ impl Recorder {
         out: Box<dyn Write + Send>,
         meta: &Meta,
     ) -> Result<Self, RecordError> {
-        Self::start(name, out, meta, false)
+        Self::with_options(name, out, meta, false, None)
     }
 
     /// Write to any output: the metadata chunk now, the steps on a thread of the recorder's
@@ -243,25 +355,29 @@ impl Recorder {
         out: Box<dyn Write + Send>,
         meta: &Meta,
     ) -> Result<Self, RecordError> {
-        Self::start(name, out, meta, true)
+        Self::with_options(name, out, meta, true, None)
     }
 
-    fn start(
+    /// Write to any output, on a writer thread (`threaded`) or the caller's, with the view
+    /// channels of `view` (if any). A `meta` without [`Meta::clock_offset_ns`] gets the
+    /// offset of now.
+    pub fn with_options(
         name: &str,
         out: Box<dyn Write + Send>,
         meta: &Meta,
         threaded: bool,
+        view: Option<ViewScene>,
     ) -> Result<Self, RecordError> {
         let pipe = Arc::new(Pipe {
             name: name.to_string(),
             written: AtomicU64::new(0),
             step: AtomicU64::new(NO_STEP),
-            threaded: AtomicBool::new(false),
+            last: AtomicU64::new(NO_STEP),
             error: OnceLock::new(),
             thread: Mutex::new(None),
         });
         let sink = StepBuffer {
-            out: Out::Inline(out),
+            out,
             buf: Vec::with_capacity(1 << 16),
             pipe: Arc::clone(&pipe),
             failed: false,
@@ -301,11 +417,43 @@ impl Recorder {
                 .add_channel(s_dist, TOPIC_DIST, POD_ENCODING, &none)
                 .map_err(err("channel"))?,
         };
-        let json = serde_json::to_vec(meta).map_err(|source| RecordError::MetaJson {
+        let view = match view {
+            None => None,
+            Some(scene) => {
+                let add = |w: &mut McapWriter, (n, e, d): (String, String, Vec<u8>)| {
+                    w.add_schema(&n, &e, &d).map_err(err("schema"))
+                };
+                let s_scene = add(&mut w, view::schema::<SceneUpdate>())?;
+                let s_poses = add(&mut w, view::schema::<PosesInFrame>())?;
+                let s_tf = add(&mut w, view::schema::<FrameTransforms>())?;
+                let chan = |w: &mut McapWriter, s: u16, topic: &str| {
+                    w.add_channel(s, topic, "protobuf", &none)
+                        .map_err(err("channel"))
+                };
+                let scene_ch = chan(&mut w, s_scene, view::TOPIC_SCENE)?;
+                let obstacles_ch = chan(&mut w, s_scene, view::TOPIC_OBSTACLES)?;
+                let tf_ch = chan(&mut w, s_tf, view::TOPIC_TF)?;
+                let poses_ch = (0..scene.flocks())
+                    .map(|f| chan(&mut w, s_poses, &view::topic_poses(f)))
+                    .collect::<Result<Vec<_>, _>>()?;
+                Some(ViewOut {
+                    scene,
+                    scene_ch,
+                    obstacles_ch,
+                    tf_ch,
+                    poses_ch,
+                    obstacles_written: false,
+                    buf: Vec::new(),
+                })
+            }
+        };
+        let mut meta = meta.clone();
+        let offset = *meta.clock_offset_ns.get_or_insert_with(clock_offset_now);
+        let json = serde_json::to_vec(&meta).map_err(|source| RecordError::MetaJson {
             name: name.to_string(),
             source,
         })?;
-        let now = monotonic_ns();
+        let now = monotonic_ns().saturating_add(offset);
         w.write_to_known_channel(
             &MessageHeader {
                 channel_id: meta_ch,
@@ -317,17 +465,43 @@ impl Recorder {
         )
         .map_err(err("metadata"))?;
         w.flush().map_err(err("write"))?;
+        if let Some(e) = pipe.error.get() {
+            return Err(RecordError::Failed(Arc::clone(e)));
+        }
+        let enc = Encoder {
+            name: name.to_string(),
+            writer: w,
+            ch,
+            view,
+            offset,
+            pipe: Arc::clone(&pipe),
+            last: None,
+        };
         // The metadata chunk is in the output: the steps may go to a thread.
-        pipe.threaded.store(threaded, Ordering::Relaxed);
+        let backend = if threaded {
+            let (jobs, queue) = sync_channel::<StepData>(QUEUED_STEPS);
+            // Every job's buffers come back, so this channel never holds more than the queue.
+            let (give_back, free) = sync_channel::<StepData>(QUEUED_STEPS + 1);
+            let handle = std::thread::Builder::new()
+                .name("murmur-record".into())
+                .spawn(move || encode_steps(enc, queue, give_back))
+                .map_err(|source| RecordError::Io {
+                    name: name.to_string(),
+                    what: "start the writer thread",
+                    at: None,
+                    source,
+                })?;
+            *pipe.thread.lock().expect("not poisoned") = Some(handle);
+            Backend::Thread { jobs, free }
+        } else {
+            Backend::Inline(Box::new(enc))
+        };
         Ok(Recorder {
             name: name.to_string(),
-            writer: Some(w),
-            ch,
+            backend,
             mode_lockstep: meta.mode == RunMode::Lockstep,
-            frame: Vec::new(),
+            cur: StepData::default(),
             has_frame: false,
-            commands: Vec::new(),
-            dists: Vec::new(),
             steps: 0,
             last_step: None,
             error: None,
@@ -340,7 +514,7 @@ impl Recorder {
         &self.name
     }
 
-    /// Steps written so far.
+    /// Steps written so far (handed to the writer thread, if there is one).
     pub fn steps(&self) -> u64 {
         self.steps
     }
@@ -358,8 +532,8 @@ impl Recorder {
         self.error.clone()
     }
 
-    /// Wait for the writer thread (if any) to write what it was sent; the recorder's
-    /// `McapWriter` must be gone (it holds the sending end).
+    /// Wait for the writer thread (if any) to write what it was sent and the summary; the
+    /// sending end must be gone.
     fn join(&mut self) {
         let handle = self.pipe.thread.lock().expect("not poisoned").take();
         if let Some(h) = handle {
@@ -371,72 +545,108 @@ impl Recorder {
     /// distributions may come before or after it (real time: the tick's commands come first).
     pub fn frame(&mut self, header: &FrameHeader, view: &StateView) {
         let layout = FrameLayout::new(header.n_robots as usize, header.n_flocks as usize);
-        self.frame.resize(HEADER_WORDS + layout.words(), 0);
+        self.cur.frame.resize(HEADER_WORDS + layout.words(), 0);
+        self.set_header(header);
+        layout.write(view, &mut self.cur.frame[HEADER_WORDS..]);
+        self.has_frame = true;
+    }
+
+    /// The frame of the current step as its payload words ([`FrameLayout`] of the
+    /// header's robots and flocks; a recorded step's [`crate::Step::words`]).
+    pub fn frame_words(&mut self, header: &FrameHeader, words: &[u32]) {
+        self.cur.frame.clear();
+        self.cur.frame.resize(HEADER_WORDS, 0);
+        self.cur.frame.extend_from_slice(words);
+        self.set_header(header);
+        self.has_frame = true;
+    }
+
+    fn set_header(&mut self, header: &FrameHeader) {
         let mut h = *header;
         if h.stamp_ns == 0 {
             // The port stamps its own copy as it sends; a command echoing the stamp corrects
             // this at the end of the step.
             h.stamp_ns = monotonic_ns();
         }
-        bytemuck::cast_slice_mut::<u32, u8>(&mut self.frame[..HEADER_WORDS])
+        bytemuck::cast_slice_mut::<u32, u8>(&mut self.cur.frame[..HEADER_WORDS])
             .copy_from_slice(bytemuck::bytes_of(&h));
-        layout.write(view, &mut self.frame[HEADER_WORDS..]);
-        self.has_frame = true;
     }
 
     fn header(&self) -> FrameHeader {
-        bytemuck::pod_read_unaligned(bytemuck::cast_slice(&self.frame[..HEADER_WORDS]))
+        self.cur.header()
     }
 
     /// A command of the current step, taken at `received_ns`.
     pub fn command(&mut self, cmd: &Command, received_ns: u64) {
-        self.commands.push((*cmd, received_ns));
+        self.cur.commands.push((*cmd, received_ns));
     }
 
     /// A distribution of the current step, read at `read_ns`.
     pub fn dist(&mut self, d: &DistMsg, read_ns: u64) {
-        self.dists.push((*d, read_ns));
+        self.cur.dists.push((*d, read_ns));
     }
 
-    /// Write the current step as one chunk and hand it to the output. An error names the file
-    /// and the last step that is safely in it; the recorder refuses to write after one
-    /// ([`RecordError::Failed`]: the same error again).
+    /// Write the current step as one chunk and hand it to the output (or to the writer
+    /// thread). An error names the file and the last step that is safely in it; the recorder
+    /// refuses to write after one ([`RecordError::Failed`]: the same error again).
     pub fn end_step(&mut self) -> Result<(), RecordError> {
         if let Some(e) = self.failure() {
             return Err(RecordError::Failed(e));
         }
         if !self.has_frame {
-            self.commands.clear();
-            self.dists.clear();
+            self.cur.commands.clear();
+            self.cur.dists.clear();
             return Ok(());
         }
         self.has_frame = false;
-        let mut h = self.header();
+        let h = self.header();
         if let Some((c, _)) = self
+            .cur
             .commands
             .iter()
             .find(|(c, _)| c.step == h.step && c.frame_stamp_ns != 0)
         {
-            h.stamp_ns = c.frame_stamp_ns;
-            bytemuck::cast_slice_mut::<u32, u8>(&mut self.frame[..HEADER_WORDS])
-                .copy_from_slice(bytemuck::bytes_of(&h));
+            let h = FrameHeader {
+                stamp_ns: c.frame_stamp_ns,
+                ..h
+            };
+            self.set_header(&h);
         }
-        self.commands.sort_by_key(|(c, _)| c.robot);
-        self.dists.sort_by_key(|(d, _)| d.robot);
-        self.pipe.step.store(h.step, Ordering::Relaxed);
-        let result = self.write_step(&h);
-        self.pipe.step.store(NO_STEP, Ordering::Relaxed);
-        self.commands.clear();
-        self.dists.clear();
-        if let Some(e) = self.failure() {
-            // The writer thread failed (this step's error would only say so).
-            return Err(RecordError::Failed(e));
-        }
+        self.cur.commands.sort_by_key(|(c, _)| c.robot);
+        self.cur.dists.sort_by_key(|(d, _)| d.robot);
+        let result = match &mut self.backend {
+            Backend::Inline(enc) => {
+                let r = enc.write(&self.cur);
+                self.cur.commands.clear();
+                self.cur.dists.clear();
+                r
+            }
+            Backend::Thread { jobs, free } => {
+                let spare = free.try_recv().unwrap_or_default();
+                let job = std::mem::replace(&mut self.cur, spare);
+                match jobs.send(job) {
+                    Ok(()) => Ok(()),
+                    // The thread is gone only after an error (or a panic).
+                    Err(_) => Err(self.failure().unwrap_or_else(|| {
+                        self.pipe.fail(RecordError::Io {
+                            name: self.name.clone(),
+                            what: "write",
+                            at: Some(StepAt {
+                                step: h.step,
+                                last: self.last_step,
+                            }),
+                            source: std::io::Error::other("the writer thread is gone"),
+                        })
+                    })),
+                }
+            }
+            Backend::Done => {
+                return Err(RecordError::Finished {
+                    name: self.name.clone(),
+                })
+            }
+        };
         if let Err(e) = result {
-            let e = Arc::new(e.at(StepAt {
-                step: h.step,
-                last: self.last_step,
-            }));
             self.error = Some(Arc::clone(&e));
             return Err(RecordError::Failed(e));
         }
@@ -445,87 +655,42 @@ impl Recorder {
         Ok(())
     }
 
-    fn write_step(&mut self, h: &FrameHeader) -> Result<(), RecordError> {
-        let name = self.name.clone();
-        let err = |what: &'static str| mcap_err(&name, what);
-        let w = self
-            .writer
-            .as_mut()
-            .ok_or_else(|| RecordError::Finished { name: name.clone() })?;
-        let seq = h.step as u32;
-        w.write_to_known_channel(
-            &MessageHeader {
-                channel_id: self.ch.frame,
-                sequence: seq,
-                log_time: h.stamp_ns,
-                publish_time: h.stamp_ns,
-            },
-            bytemuck::cast_slice(&self.frame),
-        )
-        .map_err(err("write frame"))?;
-        for (c, at) in &self.commands {
-            w.write_to_known_channel(
-                &MessageHeader {
-                    channel_id: self.ch.command,
-                    sequence: seq,
-                    log_time: *at,
-                    publish_time: if c.sent_ns != 0 { c.sent_ns } else { *at },
-                },
-                bytemuck::bytes_of(c),
-            )
-            .map_err(err("write command"))?;
-        }
-        for (d, at) in &self.dists {
-            w.write_to_known_channel(
-                &MessageHeader {
-                    channel_id: self.ch.dist,
-                    sequence: seq,
-                    log_time: *at,
-                    publish_time: if d.stamp_ns != 0 { d.stamp_ns } else { *at },
-                },
-                bytemuck::bytes_of(d),
-            )
-            .map_err(err("write distribution"))?;
-        }
-        w.flush().map_err(err("write"))
-    }
-
     /// End the file with the MCAP summary and footer (and wait for the writer thread to
     /// write everything). Returns the steps written.
     pub fn finish(mut self) -> Result<u64, RecordError> {
         if let Some(e) = self.failure() {
             return Err(RecordError::Failed(e));
         }
-        let name = self.name.clone();
-        let result = match self.writer.take() {
-            None => Ok(()),
-            Some(mut w) => w.finish().map_err(mcap_err(&name, "finish")).and_then(|_| {
-                let mut sink = w.into_inner().into_inner();
-                sink.flush().map_err(|source| RecordError::Io {
-                    name: name.clone(),
-                    what: "write",
-                    at: None,
-                    source,
-                })
-            }),
-        };
-        // The sending end is gone with the mcap writer: the thread ends once it has written.
-        self.join();
+        self.close();
         if let Some(e) = self.failure() {
             return Err(RecordError::Failed(e));
         }
-        result.map(|()| self.steps)
+        Ok(self.steps)
+    }
+
+    /// Write the summary (or have the writer thread write it) and wait for the thread.
+    fn close(&mut self) {
+        match std::mem::replace(&mut self.backend, Backend::Done) {
+            Backend::Inline(enc) => {
+                let _ = enc.finish();
+            }
+            Backend::Thread { jobs, free } => {
+                // The thread writes what it has, then the summary, and ends.
+                drop(jobs);
+                drop(free);
+                self.join();
+            }
+            Backend::Done => {}
+        }
     }
 }
 
-// Dropped unfinished (an error path of the run), the mcap writer's own drop writes its
-// summary and StepBuffer's drop hands it to the file (or the writer thread, which the
-// recorder's drop waits for); after a failed write nothing more is written, so the file stays
-// readable up to its last good step.
+// Dropped unfinished (an error path of the run), the recorder still writes the summary (or
+// has the writer thread write it after every queued step) and waits for it; after a failed
+// write nothing more is written, so the file stays readable up to its last good step.
 impl Drop for Recorder {
     fn drop(&mut self) {
-        drop(self.writer.take());
-        self.join();
+        self.close();
     }
 }
 
@@ -555,7 +720,7 @@ impl StepSink for Recorder {
             // have published (its neighbours may read it next step).
             let layout = FrameLayout::new(h.n_robots as usize, h.n_flocks as usize);
             let alive: Vec<u32> = {
-                let view = layout.view(&self.frame[HEADER_WORDS..])?;
+                let view = layout.view(&self.cur.frame[HEADER_WORDS..])?;
                 (0..h.n_robots)
                     .filter(|&i| view.status[i as usize] & STATUS_FAILED == 0)
                     .collect()
@@ -563,19 +728,19 @@ impl StepSink for Recorder {
             for i in alive {
                 if let Some(d) = port.read_dist(i, Some(h.step))? {
                     let now = monotonic_ns();
-                    self.dists.push((d, now));
+                    self.cur.dists.push((d, now));
                 }
             }
         } else {
             // Real time: the newest distribution of each robot that sent a command this tick.
-            let robots: Vec<u32> = self.commands.iter().map(|(c, _)| c.robot).collect();
+            let robots: Vec<u32> = self.cur.commands.iter().map(|(c, _)| c.robot).collect();
             for i in robots {
-                if self.dists.iter().any(|(d, _)| d.robot == i) {
+                if self.cur.dists.iter().any(|(d, _)| d.robot == i) {
                     continue;
                 }
                 if let Some(d) = port.read_dist(i, None)? {
                     let now = monotonic_ns();
-                    self.dists.push((d, now));
+                    self.cur.dists.push((d, now));
                 }
             }
         }
@@ -590,6 +755,15 @@ mod tests {
     use crate::testutil::*;
     use murmur_world::Vec2;
 
+    /// `m` without the clock offset its recorder gave it.
+    fn unclocked(m: &Meta) -> Meta {
+        assert!(m.clock_offset_ns.is_some());
+        Meta {
+            clock_offset_ns: None,
+            ..m.clone()
+        }
+    }
+
     #[test]
     fn a_recording_round_trips_and_the_mcap_crate_reads_it() {
         let out = Shared::new(usize::MAX);
@@ -597,7 +771,7 @@ mod tests {
         assert_eq!(rec.finish().unwrap(), 4);
         let bytes = out.get();
         let (r, steps) = read(&bytes).unwrap();
-        assert_eq!(r.meta(), &meta());
+        assert_eq!(&unclocked(r.meta()), &meta());
         assert_eq!(steps, want);
         assert_eq!(r.ending(), Some(&Ending::Complete));
         assert_eq!((r.steps(), r.last_step()), (4, Some(3)));
@@ -652,7 +826,7 @@ mod tests {
         assert_eq!(steps, want[..2]);
         assert!(matches!(r.ending(), Some(Ending::Truncated { .. })));
 
-        let e = Recorder::create(Path::new("/dev/full"), &meta())
+        let e = Recorder::create(Path::new("/dev/full"), &meta(), None)
             .err()
             .expect("/dev/full is full")
             .one_line();
@@ -669,7 +843,7 @@ mod tests {
         assert_eq!(rec.finish().unwrap(), 4);
         let bytes = out.get();
         let (r, steps) = read(&bytes).unwrap();
-        assert_eq!(r.meta(), &meta());
+        assert_eq!(&unclocked(r.meta()), &meta());
         assert_eq!(steps, want);
         assert_eq!(r.ending(), Some(&Ending::Complete));
         // The same bytes as written on the caller's thread but for the metadata's time.
@@ -728,5 +902,104 @@ mod tests {
             e.contains("none.mcap") && e.contains("No space left"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn view_channels_ride_in_each_step_chunk_and_decode_to_the_frames() {
+        use crate::view::{self, ViewScene};
+        use foxglove::messages::{FrameTransforms, PosesInFrame, SceneUpdate};
+        use prost::Message;
+        let out = Shared::new(usize::MAX);
+        let w0 = world();
+        let view = ViewScene::from_world(&w0);
+        let rec = Recorder::with_options(
+            "view.mcap",
+            Box::new(out.clone()),
+            &meta(),
+            true,
+            Some(view),
+        );
+        let mut rec = rec.unwrap();
+        let mut w = world();
+        let mut frames = Vec::new();
+        for k in 0..3 {
+            let h = murmur_runtime::world_node::header(&w, k, 0xabcd, false);
+            rec.frame(&h, &w.view());
+            frames.push(w.positions().to_vec());
+            rec.end_step().unwrap();
+            w.step(&[Vec2::new(0.2, 0.0); 3]);
+        }
+        rec.finish().unwrap();
+        let bytes = out.get();
+        // murmur's reader reads past them, to the same steps.
+        let (r, steps) = read(&bytes).unwrap();
+        assert_eq!(steps.len(), 3);
+        let offset = r.meta().clock_offset_ns.unwrap();
+        // One chunk per step still (and the metadata's).
+        let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+        assert_eq!(summary.chunk_indexes.len(), 4);
+        let mut scenes = Vec::new();
+        let (mut poses, mut tfs, mut obstacles) = (0, 0, 0);
+        let mut frame_times = Vec::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            let topic = m.channel.topic.as_str();
+            if topic == TOPIC_FRAME {
+                frame_times.push(m.log_time);
+                continue;
+            }
+            if !topic.starts_with("/murmur/view/") {
+                continue;
+            }
+            let schema = m.channel.schema.as_ref().unwrap();
+            assert_eq!(m.channel.message_encoding, "protobuf");
+            assert_eq!(schema.encoding, "protobuf");
+            // Log times are wall clock: the frame's stamp plus the offset.
+            assert!(m.log_time > 1_600_000_000_000_000_000, "{}", m.log_time);
+            assert_eq!(Some(&m.log_time), frame_times.last());
+            match topic {
+                view::TOPIC_SCENE => {
+                    assert_eq!(schema.name, "foxglove.SceneUpdate");
+                    scenes.push(SceneUpdate::decode(&m.data[..]).unwrap());
+                }
+                view::TOPIC_OBSTACLES => {
+                    let o = SceneUpdate::decode(&m.data[..]).unwrap();
+                    let n = o.entities.iter().filter(|e| e.id.starts_with("obstacle/"));
+                    assert_eq!(n.count(), w0.scene().obstacles.len());
+                    obstacles += 1;
+                }
+                view::TOPIC_TF => {
+                    let t = FrameTransforms::decode(&m.data[..]).unwrap();
+                    assert_eq!(t.transforms[0].parent_frame_id, view::FRAME);
+                    tfs += 1;
+                }
+                t if t == view::topic_poses(0) => {
+                    assert_eq!(schema.name, "foxglove.PosesInFrame");
+                    let p = PosesInFrame::decode(&m.data[..]).unwrap();
+                    assert_eq!(p.poses.len(), 3);
+                    poses += 1;
+                }
+                t => panic!("unexpected view topic {t}"),
+            }
+        }
+        assert_eq!((poses, tfs, obstacles), (3, 3, 1));
+        assert_eq!(scenes.len(), 3);
+        for (k, (scene, s)) in scenes.iter().zip(&steps).enumerate() {
+            assert_eq!(frame_times[k], s.header.stamp_ns + offset);
+            let robots: Vec<_> = scene
+                .entities
+                .iter()
+                .filter(|e| e.id.starts_with("robot/"))
+                .collect();
+            assert_eq!(robots.len(), 3);
+            for (i, e) in robots.iter().enumerate() {
+                let p = e.cylinders[0].pose.unwrap().position.unwrap();
+                let want = s.view().p[i];
+                assert_eq!((p.x, p.y), (want.x as f64, want.y as f64));
+                assert_eq!(want, frames[k][i]);
+                // The message's own stamp is the frame's CLOCK_MONOTONIC stamp.
+                assert_eq!(e.timestamp.unwrap().total_nanos(), s.header.stamp_ns);
+            }
+        }
     }
 }

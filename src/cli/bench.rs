@@ -3,7 +3,7 @@
 //! measured in the same run — once with each iceoryx2 wake-up (`--wake`): the futex doorbell
 //! the runtime uses by default, and iceoryx2's own events (the stock iceoryx2 floor).
 
-use super::run::ScenarioArgs;
+use super::run::{ScenarioArgs, ViewArgs};
 use super::swarm::{launcher, AgentClockArg, ModeArg, SwarmArgs, WaitArg, WakeArg};
 use anyhow::{anyhow, bail, Result};
 use clap::{Args, Subcommand};
@@ -218,6 +218,7 @@ fn realtime(a: RealtimeArgs) -> Result<()> {
                 record: None,
                 progress: None,
                 cancel: murmur::Cancel::on_signals(),
+                ..Default::default()
             },
         )?;
         bar.inc(1);
@@ -238,6 +239,7 @@ fn realtime(a: RealtimeArgs) -> Result<()> {
                     rt,
                     cpu: a.cpu,
                     agent_clock: clock,
+                    view: ViewArgs::none(),
                 };
                 swarm.swarm().check()?;
                 let clock = SwarmArgs::name_of(&clock);
@@ -389,6 +391,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 rt: false,
                 cpu: None,
                 agent_clock: AgentClockArg::Spread,
+                view: ViewArgs::none(),
             };
             let label = match wake {
                 Some(w) => format!("{t}/{}", SwarmArgs::name_of(&w)),

@@ -4,6 +4,7 @@ pub mod bench;
 pub mod describe;
 pub mod eval;
 pub mod eval_faults;
+pub mod export;
 pub mod plot;
 pub mod render;
 pub mod replay;

@@ -3,6 +3,8 @@
 use anyhow::{bail, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use murmur::recording::view::LIVE_DEFAULT_ADDR;
+use murmur::recording::ViewMode;
 use murmur::{FaultOverrides, RunOptions, RunReport, RunSpec};
 use murmur_policies::DEFAULT_POLICY;
 
@@ -79,6 +81,36 @@ pub struct RunArgs {
     /// Record every step (frame, commands, distributions) to this MCAP file.
     #[arg(long, value_name = "FILE")]
     pub record: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    pub view: ViewArgs,
+}
+
+/// The view flags of `run` and the swarm commands.
+#[derive(Args, Clone, Debug)]
+pub struct ViewArgs {
+    /// The view channels a recording gets: `scene` (robots, obstacles, targets, poses and
+    /// frames in Foxglove's schemas, which Foxglove and Rerun draw) or `none` (murmur's own
+    /// channels only).
+    #[arg(long, value_name = "VIEW", default_value = "scene", value_parser = parse_view)]
+    pub record_view: ViewMode,
+    /// Serve the live view over the Foxglove WebSocket protocol on HOST:PORT (default
+    /// 127.0.0.1:8765): in Foxglove, Open connection, Foxglove WebSocket, ws://HOST:PORT.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = LIVE_DEFAULT_ADDR)]
+    pub live: Option<String>,
+}
+
+impl ViewArgs {
+    /// No view channels, no live view (the benchmarks' runs).
+    pub fn none() -> Self {
+        ViewArgs {
+            record_view: ViewMode::None,
+            live: None,
+        }
+    }
+}
+
+fn parse_view(s: &str) -> Result<ViewMode, String> {
+    s.parse()
 }
 
 /// A progress bar on stderr counting `unit`s (hidden when stderr is not a terminal).
@@ -122,6 +154,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     let progress = |k: u64, _: u64| bar.set_position(k);
     let opts = RunOptions {
         record: args.record.clone(),
+        record_view: args.view.record_view,
+        live: args.view.live.clone(),
         progress: Some(&progress),
         ..Default::default()
     };

@@ -1,7 +1,7 @@
 //! `murmur world`, `murmur agent` and `murmur launch`: flags, and printing what the library's
 //! nodes and launcher report.
 
-use super::run::{print, step_bar, ScenarioArgs};
+use super::run::{print, step_bar, ScenarioArgs, ViewArgs};
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use murmur::swarm::{run_agent_node, run_world, AgentNode, WorldNode, WorldOutcome};
@@ -95,6 +95,8 @@ pub struct SwarmArgs {
     /// Real-time mode: when in the control period the agents decide.
     #[arg(long, value_enum, default_value_t = AgentClockArg::Spread)]
     pub agent_clock: AgentClockArg,
+    #[command(flatten)]
+    pub view: ViewArgs,
 }
 
 fn parse_transport(s: &str) -> Result<TransportKind, String> {
@@ -131,6 +133,8 @@ impl SwarmArgs {
                 AgentClockArg::Spread => AgentClock::Spread,
                 AgentClockArg::Aligned => AgentClock::Aligned,
             },
+            record_view: self.view.record_view,
+            live: self.view.live.clone(),
         }
     }
 

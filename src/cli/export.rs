@@ -1,0 +1,33 @@
+//! `murmur export RECORDING --out FILE.mcap`: the recording with the view channels added
+//! (Foxglove's well-known schemas, see `murmur_record::view`), so Foxglove and Rerun draw it.
+
+use anyhow::Result;
+use clap::Args;
+use murmur::recording;
+use std::path::PathBuf;
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// A recording written with `--record` (MCAP).
+    pub file: PathBuf,
+    /// The recording to write, with the view channels (MCAP).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+}
+
+pub fn run(args: ExportArgs) -> Result<()> {
+    let e = recording::export(&args.file, &args.out)?;
+    if let Some(recording::Ending::Corrupt { .. }) = e.ending {
+        eprintln!(
+            "murmur: warning: {} (exported the steps before it)",
+            e.ending_message
+        );
+    }
+    eprintln!(
+        "exported {} ({} steps) with the view channels to {}",
+        args.file.display(),
+        e.steps,
+        args.out.display()
+    );
+    Ok(())
+}
