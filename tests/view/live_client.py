@@ -2,7 +2,9 @@
 
     python live_client.py HOST:PORT MESSAGES
 
-Connects (retrying while the server starts) with subprotocol `foxglove.websocket.v1`, waits for
+Connects (retrying while the server starts) offering the Foxglove WebSocket protocol under both
+its names, the classic `foxglove.websocket.v1` and the SDK's `foxglove.sdk.v1` (the same
+protocol, renamed; the foxglove SDK's server, which murmur uses, accepts only the latter), waits for
 the advertisement of /murmur/view/scene, subscribes to it and decodes MESSAGES binary message
 frames as foxglove.SceneUpdate (Foxglove's compiled schema). Prints one JSON line per message:
 the step (from the `clock` entity's metadata) and the robots' positions.
@@ -17,12 +19,13 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from websockets.sync.client import connect
 
 TOPIC = "/murmur/view/scene"
+SUBPROTOCOLS = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
 
 
 def open_connection(addr, deadline):
     while True:
         try:
-            return connect(f"ws://{addr}", subprotocols=["foxglove.websocket.v1"], open_timeout=5)
+            return connect(f"ws://{addr}", subprotocols=SUBPROTOCOLS, open_timeout=5)
         except OSError:
             if time.monotonic() > deadline:
                 raise
@@ -31,8 +34,12 @@ def open_connection(addr, deadline):
 
 def main(addr, want):
     deadline = time.monotonic() + 60
-    ws = open_connection(addr, deadline)
-    assert ws.subprotocol == "foxglove.websocket.v1", ws.subprotocol
+    with open_connection(addr, deadline) as ws:
+        receive(ws, want, deadline)
+
+
+def receive(ws, want, deadline):
+    assert ws.subprotocol in SUBPROTOCOLS, ws.subprotocol
     channel = None
     got = 0
     while got < want:
@@ -61,7 +68,6 @@ def main(addr, want):
         p = [[e.cylinders[0].pose.position.x, e.cylinders[0].pose.position.y] for e in robots]
         print(json.dumps({"step": int(meta["step"]), "log_time": log_time, "p": p}), flush=True)
         got += 1
-    ws.close()
 
 
 if __name__ == "__main__":

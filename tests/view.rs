@@ -1,0 +1,327 @@
+//! The view channels (#17): recordings and live runs that Foxglove and Rerun draw, checked with
+//! readers that are not murmur's (tests/view/: the reference `mcap` reader with
+//! `mcap-protobuf-support` and `foxglove-schemas-protobuf`, and a `websockets` client of the
+//! Foxglove WebSocket protocol), and the trajectory unchanged by every view option.
+//!
+//! Python: `MURMUR_VIEW_PYTHON` names an interpreter with `tests/view/requirements.txt`
+//! installed (.ci/run sets it); without it the test makes (or reuses) a virtual environment
+//! under `target/tmp/view-venv` with those pinned packages.
+
+mod common;
+
+use common::{hash_of, murmur};
+use murmur_record::RecordingReader;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::{Mutex, OnceLock};
+use std::time::{Duration, Instant};
+
+const MURMUR: &str = env!("CARGO_BIN_EXE_murmur");
+const SMALL: [&str; 8] = [
+    "--robots",
+    "3",
+    "--obstacles",
+    "2",
+    "--seed",
+    "4",
+    "--steps",
+    "15",
+];
+
+/// One run at a time (2 cores).
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn view_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/view")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("view-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+fn run_ok(cmd: &mut Command, what: &str) -> Result<Output, String> {
+    let out = cmd
+        .output()
+        .map_err(|e| format!("{what}: cannot start: {e}"))?;
+    if !out.status.success() {
+        return Err(format!(
+            "{what} failed ({}): {}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ));
+    }
+    Ok(out)
+}
+
+/// An interpreter with the pinned readers (see the module docs).
+fn python() -> PathBuf {
+    static PY: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    let r = PY.get_or_init(|| {
+        if let Some(p) = std::env::var_os("MURMUR_VIEW_PYTHON") {
+            return Ok(PathBuf::from(p));
+        }
+        let req = view_dir().join("requirements.txt");
+        let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("view-venv");
+        let py = venv.join("bin/python");
+        let stamp = venv.join("requirements.installed");
+        let want = std::fs::read_to_string(&req).map_err(|e| format!("{}: {e}", req.display()))?;
+        if std::fs::read_to_string(&stamp).ok().as_deref() != Some(want.as_str()) {
+            run_ok(
+                Command::new("python3").args(["-m", "venv"]).arg(&venv),
+                "python3 -m venv (the view tests need Python 3.10+ with venv)",
+            )?;
+            run_ok(
+                Command::new(&py)
+                    .args(["-m", "pip", "install", "--quiet", "-r"])
+                    .arg(&req),
+                "pip install -r tests/view/requirements.txt (needs the package index)",
+            )?;
+            std::fs::write(&stamp, &want).map_err(|e| e.to_string())?;
+        }
+        Ok(py)
+    });
+    match r {
+        Ok(p) => p.clone(),
+        Err(e) => panic!("the view tests cannot run: {e} (set MURMUR_VIEW_PYTHON to an interpreter with tests/view/requirements.txt installed)"),
+    }
+}
+
+fn check_recording(file: &Path, robots: usize, obstacles: usize) -> serde_json::Value {
+    let out = run_ok(
+        Command::new(python())
+            .arg(view_dir().join("check_recording.py"))
+            .arg(file)
+            .arg(robots.to_string())
+            .arg(obstacles.to_string()),
+        "check_recording.py",
+    )
+    .unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+    serde_json::from_slice(&out.stdout).expect("one JSON line")
+}
+
+fn ok(args: &[&str]) -> Output {
+    let out = murmur(args);
+    assert!(
+        out.status.success(),
+        "murmur {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+#[test]
+fn recordings_and_exports_decode_with_the_reference_mcap_reader_to_the_recorded_frames() {
+    let _s = serial();
+    let a = scratch("run.mcap");
+    let a = a.to_str().unwrap();
+    ok(&[&["run", "--json", "--record", a][..], &SMALL].concat());
+    let v = check_recording(Path::new(a), 3, 2);
+    assert_eq!(
+        (v["steps"].as_u64(), v["chunks"].as_u64()),
+        (Some(15), Some(16))
+    );
+    ok(&["replay", a, "--verify"]);
+    // A swarm run's recording without view channels, given them by `murmur export`.
+    let b = scratch("launch-none.mcap");
+    let b = b.to_str().unwrap();
+    let c = scratch("launch-exported.mcap");
+    let c = c.to_str().unwrap();
+    let launch = [
+        &["launch", "--transport", "threads", "--json"][..],
+        &["--record", b, "--record-view", "none"],
+        &SMALL,
+    ]
+    .concat();
+    ok(&launch);
+    let topics = |f: &str| {
+        let bytes = std::fs::read(f).unwrap();
+        let s = mcap::Summary::read(&bytes).unwrap().unwrap();
+        let mut t: Vec<String> = s.channels.values().map(|c| c.topic.clone()).collect();
+        t.sort();
+        t
+    };
+    assert!(topics(b).iter().all(|t| !t.starts_with("/murmur/view")));
+    ok(&["export", b, "--out", c]);
+    assert!(topics(c).iter().any(|t| t == "/murmur/view/scene"));
+    check_recording(Path::new(c), 3, 2);
+    ok(&["replay", c, "--verify"]);
+    // The same steps, message for message, in murmur's own reader.
+    let steps = |f: &str| {
+        let mut r = RecordingReader::open(Path::new(f)).unwrap();
+        std::iter::from_fn(move || r.next_step()).collect::<Vec<_>>()
+    };
+    assert_eq!(steps(b), steps(c));
+    // Export refuses to overwrite its input, and a missing input is one line.
+    common::fails_with(&["export", c, "--out", c], "would be overwritten");
+    common::fails_with(&["export", "no-such.mcap", "--out", c], "no-such.mcap");
+}
+
+#[test]
+fn the_trajectory_is_the_same_with_every_view_option() {
+    let _s = serial();
+    let plain = hash_of(&murmur(&[&["run", "--json"][..], &SMALL].concat()));
+    let f = scratch("hash-run.mcap");
+    let f = f.to_str().unwrap();
+    let g = scratch("hash-launch.mcap");
+    let g = g.to_str().unwrap();
+    let mut runs: Vec<Vec<&str>> = vec![
+        vec!["run", "--json", "--record", f, "--record-view", "scene"],
+        vec!["run", "--json", "--record", f, "--record-view", "none"],
+        vec!["launch", "--json", "--record", g, "--record-view", "scene"],
+        vec![
+            "launch",
+            "--json",
+            "--transport",
+            "uds",
+            "--record",
+            g,
+            "--record-view",
+            "none",
+        ],
+    ];
+    if cfg!(feature = "live") {
+        runs.push(vec!["run", "--json", "--live", "127.0.0.1:0"]);
+        runs.push(vec![
+            "launch",
+            "--json",
+            "--transport",
+            "threads",
+            "--record",
+            g,
+            "--live",
+            "127.0.0.1:0",
+        ]);
+    }
+    for args in runs {
+        assert_eq!(
+            hash_of(&murmur(&[&args[..], &SMALL].concat())),
+            plain,
+            "{args:?}"
+        );
+    }
+}
+
+/// Kills the live run if the test fails.
+struct Kill(Child);
+
+impl Drop for Kill {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+#[test]
+#[cfg_attr(not(feature = "live"), ignore = "needs the live feature")]
+fn a_live_run_serves_the_scene_to_a_foxglove_websocket_client_that_is_not_murmur() {
+    let _s = serial();
+    let py = python();
+    let addr = format!("127.0.0.1:{}", free_port());
+    let rec = scratch("live.mcap");
+    // Long enough to outlast the client; ended by SIGINT at a step boundary, which finishes
+    // the recording.
+    let mut child = Command::new(MURMUR)
+        .args([
+            "launch",
+            "--transport",
+            "threads",
+            "--robots",
+            "3",
+            "--obstacles",
+            "2",
+            "--seed",
+            "4",
+            "--steps",
+            "1000000",
+            "--json",
+            "--live",
+            &addr,
+            "--record",
+        ])
+        .arg(&rec)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("murmur starts");
+    let stderr = child.stderr.take().unwrap();
+    let mut child = Kill(child);
+    let client = Command::new(&py)
+        .arg(view_dir().join("live_client.py"))
+        .args([&addr, "3"])
+        .output()
+        .expect("python runs");
+    let pid = child.0.id() as i32;
+    unsafe { libc::kill(pid, libc::SIGINT) };
+    let start = Instant::now();
+    let status = loop {
+        if let Some(s) = child.0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the run did not end on SIGINT"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let err: Vec<String> = BufReader::new(stderr)
+        .lines()
+        .map_while(Result::ok)
+        .collect();
+    assert!(
+        client.status.success(),
+        "live_client.py: {}{}\nmurmur: {err:?}",
+        String::from_utf8_lossy(&client.stdout),
+        String::from_utf8_lossy(&client.stderr)
+    );
+    assert_eq!(status.code(), Some(1), "interrupted: {err:?}");
+    assert!(
+        err.iter()
+            .any(|l| l.contains(&format!("live view on ws://{addr}"))),
+        "{err:?}"
+    );
+    // Every message decodes to the robots' positions: those the recording holds at its step.
+    let mut r = RecordingReader::open(&rec).unwrap();
+    let mut frames = std::collections::HashMap::new();
+    while let Some(s) = r.next_step() {
+        let p: Vec<(f64, f64)> = s
+            .view()
+            .p
+            .iter()
+            .map(|p| (p.x as f64, p.y as f64))
+            .collect();
+        frames.insert(s.header.step, p);
+    }
+    let lines = String::from_utf8_lossy(&client.stdout).to_string();
+    assert_eq!(lines.lines().count(), 3, "{lines}");
+    for line in lines.lines() {
+        let m: serde_json::Value = serde_json::from_str(line).unwrap();
+        let step = m["step"].as_u64().unwrap();
+        let want = frames
+            .get(&step)
+            .unwrap_or_else(|| panic!("step {step} is not in the recording"));
+        let got: Vec<(f64, f64)> = m["p"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| (p[0].as_f64().unwrap(), p[1].as_f64().unwrap()))
+            .collect();
+        assert_eq!(&got, want, "step {step}");
+        assert!(m["log_time"].as_u64().unwrap() > 1_577_836_800_000_000_000);
+    }
+}
