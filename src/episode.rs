@@ -48,11 +48,12 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
         )?),
         None => None,
     };
-    let mut live = recording::start_live(opts.live.as_deref(), rollout.world())?;
     let hash = run.config_hash();
     tracing::info!(scenario = %scenario.name, robots = scenario.robots(), seed = run.seed, "episode");
     let start = Instant::now();
     let mut interrupted = false;
+    // The live view (if any) stops with the loop, before the recording is finished.
+    let mut live = recording::start_live(opts.live.as_deref(), rollout.world())?;
     for k in 0..scenario.steps {
         if opts.cancel.is_cancelled() {
             interrupted = true;
@@ -76,7 +77,7 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
             p(k + 1, scenario.steps);
         }
     }
-    drop(live);
+    live.take();
     if let Some(r) = rec {
         r.finish()?;
     }

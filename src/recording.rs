@@ -3,7 +3,7 @@
 //! opens a recording of a resolved run (`--record FILE`); [`export`] (`murmur export`); the
 //! live view ([`start_live`], `--live ADDR`) and [`Watch`], the world node's sink of both.
 
-use crate::error::{fail, Error, Result, Setting};
+use crate::error::{fail, Result, Setting};
 use crate::spec::Resolved;
 pub use murmur_record::*;
 use murmur_runtime::msg::{Command, FrameHeader};
@@ -40,7 +40,7 @@ pub fn check_live(addr: Option<&str>) -> Result<()> {
     #[cfg(feature = "live")]
     {
         murmur_record::live::parse_addr(addr)
-            .map_err(|e| Error::setting(Setting::Live, format!("{}: {}", e.addr, e.what)))?;
+            .map_err(|e| crate::Error::setting(Setting::Live, format!("{}: {}", e.addr, e.what)))?;
         Ok(())
     }
     #[cfg(not(feature = "live"))]
@@ -56,7 +56,7 @@ pub fn start_live(addr: Option<&str>, world: &World) -> Result<Option<Live>> {
     #[cfg(feature = "live")]
     {
         let live = murmur_record::live::LiveView::start(addr, ViewScene::from_world(world))
-            .map_err(|e| Error::setting(Setting::Live, format!("{}: {}", e.addr, e.what)))?;
+            .map_err(|e| crate::Error::setting(Setting::Live, format!("{}: {}", e.addr, e.what)))?;
         eprintln!(
             "murmur: live view on ws://{} (Foxglove: Open connection, Foxglove WebSocket)",
             live.addr()
@@ -172,6 +172,7 @@ pub fn export(input: &Path, output: &Path) -> Result<Exported> {
 
 /// Open a recording of `run` on `world` (before its first step), with the view channels
 /// `view` says.
+#[allow(clippy::too_many_arguments)]
 pub fn create(
     path: &Path,
     run: &Resolved,

@@ -3,7 +3,9 @@
 //! leaves a file that reads up to its last complete step; and replay: [`verify()`] re-runs every
 //! recorded decision, [`stats()`] summarizes the recorded latency.
 //!
-//! Modules: [`mod@format`] (names, schemas, metadata, the pod encoding), [`writer`]
+//! Modules: [`mod@format`] (names, schemas, metadata, the pod encoding), [`mod@view`] (the
+//! view channels in Foxglove's schemas), `live` (feature `live`: the same over the Foxglove
+//! WebSocket protocol), [`writer`]
 //! ([`Recorder`]), [`reader`] ([`RecordingReader`], [`Ending`], [`Step`], [`open`]),
 //! [`mod@verify`], [`mod@stats`]; errors are [`RecordError`]. The world node of `murmur-runtime`
 //! writes through its `StepSink` trait, which [`Recorder`] implements; the runtime knows
@@ -19,12 +21,15 @@
 //! | `/murmur/frame` | `murmur.Frame.v1` | `murmur-pod-v1` | step: the [`FrameHeader`] then the frame's `[u32]` payload words ([`FrameLayout`]), the exact bytes the agents saw |
 //! | `/murmur/command` | `murmur.Command.v1` | `murmur-pod-v1` | command the world took at that step ([`Command`]) |
 //! | `/murmur/dist` | `murmur.DistMsg.v1` | `murmur-pod-v1` | distribution a robot published at that step ([`DistMsg`]) |
+//! | `/murmur/view/…` | `foxglove.SceneUpdate`, `foxglove.PosesInFrame`, `foxglove.FrameTransforms` | `protobuf` | step, with a [`ViewScene`] (`--record-view scene`): the view channels of [`mod@view`], which Foxglove and Rerun draw |
 //!
 //! `murmur-pod-v1` is the message's own `#[repr(C)]` layout, little-endian, as
 //! `runtime/include/murmur_msgs.h` declares it. Message times: a command's `log_time` is when the
 //! world took it and its `publish_time` its `sent_ns`; a frame's both are its `stamp_ns`; a
 //! distribution's `publish_time` is its `stamp_ns` and `log_time` when the world read it (all
-//! CLOCK_MONOTONIC ns). A step's chunk holds exactly one frame message. The transport stamps
+//! CLOCK_MONOTONIC ns, written plus [`Meta::clock_offset_ns`] so that the file's log times
+//! read as Unix time; the reader takes the offset off again). View messages have their
+//! frame's times. A step's chunk holds exactly one frame message. The transport stamps
 //! its own copy of a frame as it sends it; the recording takes that stamp from the commands,
 //! which echo it (lock-step), or else the time just after the send (real time, in-process).
 //! The metadata embeds the resolved scenario ([`Meta::resolved`]) and its fingerprint

@@ -158,8 +158,7 @@ fn serve(
     give_back: SyncSender<Vec<u32>>,
 ) {
     let offset = clock_offset_now();
-    let mut n: u64 = 0;
-    for words in queue {
+    for (n, words) in (0u64..).zip(queue) {
         let h: FrameHeader =
             bytemuck::pod_read_unaligned(bytemuck::cast_slice(&words[..HEADER_WORDS]));
         let layout = FrameLayout::new(h.n_robots as usize, h.n_flocks as usize);
@@ -180,7 +179,6 @@ fn serve(
                 ch.tf.log_with_time(&sv.tf, wall);
             }
         }
-        n += 1;
         let _ = give_back.try_send(words);
     }
 }
