@@ -1,6 +1,6 @@
 //! The live view (`--live ADDR`): the view channels of [`crate::view`] served over the Foxglove
-//! WebSocket protocol (subprotocol `foxglove.websocket.v1`) by the `foxglove` SDK's server,
-//! while the run goes. Open Foxglove, "Open connection", Foxglove WebSocket, `ws://ADDR`.
+//! WebSocket protocol (subprotocol `foxglove.sdk.v1`, the current name of
+//! `foxglove.websocket.v1`) by the `foxglove` SDK's server, while the run goes. Open Foxglove, "Open connection", Foxglove WebSocket, `ws://ADDR`.
 //!
 //! Off the world's hot path: the world's step copies its frame into a spare buffer and offers
 //! it to the view thread without waiting ([`LiveView::frame`]); a frame the thread is not ready
