@@ -21,7 +21,9 @@
 //!   over a robot's neighbours, so one neighbour in contact among six costs it ≈ 2 % of its
 //!   reward and robot–robot contact goes almost unpunished.
 //! - `[[mix]]`: episodes drawn from several scenarios (each with robot and obstacle count
-//!   ranges and a weight) instead of the single `scenario`.
+//!   ranges and a weight) instead of the single `scenario`; `mix_draw = "stratified"` takes
+//!   the entries in turn instead of at random (every Σweight consecutive episodes hold each
+//!   entry `weight` times), so a batch of Σweight episodes is always the whole mixture.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
@@ -100,6 +102,20 @@ pub struct MixEntry {
     pub obstacles: Option<[usize; 2]>,
 }
 
+/// How an episode's `[[mix]]` entry is chosen.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MixDraw {
+    /// At random, with probability ∝ `weight` (from the episode's seed).
+    #[default]
+    Random,
+    /// In turn: episode e takes slot e mod Σweight of the entries laid out weight by weight,
+    /// so every Σweight consecutive episodes hold each entry exactly `weight` times (with
+    /// `episodes_per_batch` = Σweight, every batch is the whole mixture: no update is driven by
+    /// one kind of episode alone).
+    Stratified,
+}
+
 fn one() -> u32 {
     1
 }
@@ -146,6 +162,8 @@ pub struct TrainConfig {
     pub collision_penalty: f64,
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
+    /// How an episode's mixture entry is chosen.
+    pub mix_draw: MixDraw,
     pub actor: ActorConfig,
     /// The PPO family's critic (`mappo`: with `state_embed`).
     pub critic: CriticConfig,
@@ -187,6 +205,7 @@ impl Default for TrainConfig {
             reward: RewardMode::Local,
             collision_penalty: 0.0,
             mix: Vec::new(),
+            mix_draw: MixDraw::Random,
             actor: ActorConfig::default(),
             critic: CriticConfig::default(),
             ippo: IppoConfig::default(),

@@ -169,15 +169,20 @@ struct Setup {
 }
 
 impl Setup {
-    /// The world of episode `e` (and its step count): the mixture entry and the robot and
-    /// obstacle counts are drawn from `seed`, the world is built from it.
+    /// The world of episode `e` (and its step count): the mixture entry (drawn from `seed`,
+    /// or episode `e`'s turn, as `config.mix_draw` says) and the robot and obstacle counts
+    /// (drawn from `seed`); the world is built from `seed`.
     fn episode(
         &self,
         config: &TrainConfig,
+        e: u64,
         seed: u64,
     ) -> Result<(murmur_world::World, usize), String> {
         let total: u64 = self.mix.iter().map(|(_, m)| m.weight as u64).sum();
-        let mut pick = mix(seed, 1) % total;
+        let mut pick = match config.mix_draw {
+            config::MixDraw::Random => mix(seed, 1) % total,
+            config::MixDraw::Stratified => e % total,
+        };
         let (base, entry) = self
             .mix
             .iter()
@@ -412,7 +417,7 @@ fn train_inner(
                 .into_par_iter()
                 .map(|k| {
                     let e = state.episodes + k;
-                    let (world, steps) = s.episode(config, mix(config.seed, 2 * e))?;
+                    let (world, steps) = s.episode(config, e, mix(config.seed, 2 * e))?;
                     Ok(rollout::collect(
                         world,
                         steps,

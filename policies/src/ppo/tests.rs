@@ -272,7 +272,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     let s = setup(&cfg).unwrap();
     let (mut train_eps, mut grid_eps) = (0, 0);
     for e in 0..40u64 {
-        let (w, steps) = s.episode(&cfg, mix(cfg.seed, 2 * e)).unwrap();
+        let (w, steps) = s.episode(&cfg, e, mix(cfg.seed, 2 * e)).unwrap();
         assert_eq!(steps, 30);
         if w.len() == 6 && w.scene().obstacles.len() == 4 {
             grid_eps += 1;
@@ -283,9 +283,19 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
         }
     }
     assert!(train_eps >= 3 && grid_eps >= 20, "{train_eps} / {grid_eps}");
+    // Stratified: every 4 consecutive episodes (Σweight) are 1 train + 3 paper-grid, in
+    // slot order, whatever their seeds.
+    let mut strat = cfg.clone();
+    strat.mix_draw = config::MixDraw::Stratified;
+    let s2 = setup(&strat).unwrap();
+    for e in 0..12u64 {
+        let (w, _) = s2.episode(&strat, e, mix(cfg.seed, 2 * e)).unwrap();
+        let grid = w.len() == 6 && w.scene().obstacles.len() == 4;
+        assert_eq!(grid, e % 4 != 0, "episode {e}: {} robots", w.len());
+    }
     // The same episode seed gives the same world.
-    let a = s.episode(&cfg, 77).unwrap().0;
-    let b = s.episode(&cfg, 77).unwrap().0;
+    let a = s.episode(&cfg, 5, 77).unwrap().0;
+    let b = s.episode(&cfg, 5, 77).unwrap().0;
     assert_eq!(a.positions(), b.positions());
     // Bad mixtures are errors naming the entry.
     cfg.mix[1].robots = Some([5, 2]);
