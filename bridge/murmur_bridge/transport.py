@@ -380,7 +380,7 @@ def cleanup(run_id: str) -> int:
     (data segments, connections, dynamic configs, the doorbell page), ``/tmp/iceoryx2/
     <prefix>*`` (the per-prefix management file that iceoryx2 leaves even after a clean
     exit), ``/tmp/iceoryx2/*/<prefix>*`` (static service configs, node monitors, event
-    sockets) and the files of this run in ``/tmp/iceoryx2/nodes/<node id>/`` (a killed
+    sockets), ``/dev/shm/murmur-shared-<run>.*`` (segments the agents map) and the files of this run in ``/tmp/iceoryx2/nodes/<node id>/`` (a killed
     node's), removing such a node directory once empty. Returns how many entries it
     removed."""
     pre = prefix(run_id)
@@ -405,6 +405,19 @@ def cleanup(run_id: str) -> int:
         return n
 
     removed = remove_matching("/dev/shm")
+    # The run's read-only segments that its agents map (a learned policy's weights):
+    # ``/dev/shm/murmur-shared-<run>.<name>`` (run ids have no '.').
+    shared = f"murmur-shared-{run_id}."
+    try:
+        for name in os.listdir("/dev/shm"):
+            if name.startswith(shared):
+                try:
+                    os.remove(os.path.join("/dev/shm", name))
+                    removed += 1
+                except OSError:
+                    pass
+    except OSError:
+        pass
     root = "/tmp/iceoryx2"
     removed += remove_matching(root)
     subdirs = []
