@@ -9,10 +9,10 @@
 
 mod common;
 
-use common::{assert_left_nothing, fails_with, files_of, run_id, Guard};
+use common::{assert_left_nothing, fails_with, files_of, run_id, run_ok, venv_python, Guard};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -29,50 +29,17 @@ fn bridge_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("bridge")
 }
 
-fn run_ok(cmd: &mut Command, what: &str) -> Result<Output, String> {
-    let out = cmd
-        .output()
-        .map_err(|e| format!("{what}: cannot start: {e}"))?;
-    if !out.status.success() {
-        return Err(format!(
-            "{what} failed ({}): {}{}",
-            out.status,
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        ));
-    }
-    Ok(out)
-}
-
 /// An interpreter with the bridge's pinned packages (see the module docs).
 fn python() -> PathBuf {
     static PY: OnceLock<Result<PathBuf, String>> = OnceLock::new();
     let r = PY.get_or_init(|| {
         let req = bridge_dir().join("requirements.txt");
-        let py = match std::env::var_os("MURMUR_BRIDGE_PYTHON") {
-            Some(p) => PathBuf::from(p),
-            None => {
-                let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bridge-venv");
-                let py = venv.join("bin/python");
-                let stamp = venv.join("requirements.installed");
-                let want =
-                    std::fs::read_to_string(&req).map_err(|e| format!("{}: {e}", req.display()))?;
-                if std::fs::read_to_string(&stamp).ok().as_deref() != Some(want.as_str()) {
-                    run_ok(
-                        Command::new("python3").args(["-m", "venv"]).arg(&venv),
-                        "python3 -m venv (the bridge tests need Python 3.10+ with venv)",
-                    )?;
-                    run_ok(
-                        Command::new(&py)
-                            .args(["-m", "pip", "install", "--quiet", "-r"])
-                            .arg(&req),
-                        "pip install -r bridge/requirements.txt (needs the package index)",
-                    )?;
-                    std::fs::write(&stamp, &want).map_err(|e| e.to_string())?;
-                }
-                py
-            }
-        };
+        let py = venv_python(
+            "MURMUR_BRIDGE_PYTHON",
+            "bridge-venv",
+            &req,
+            "the bridge tests",
+        )?;
         // The pinned versions, not whatever happens to be installed.
         let check = "import importlib.metadata as m, sys; \
                      v = (m.version('iceoryx2'), m.version('numpy')); print(*v)";

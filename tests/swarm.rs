@@ -4,8 +4,8 @@
 
 mod common;
 use common::{
-    assert_left_nothing, files_of, hash_of, murmur, run_id, tiny_train_config, Guard, EVERY_FAULT,
-    SCENARIO, VARIANTS,
+    assert_left_nothing, files_of, hash_of, json, murmur, run_id, tiny_train_config, Guard,
+    EVERY_FAULT, SCENARIO, VARIANTS,
 };
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -878,7 +878,7 @@ fn realtime_agents_that_die_are_restarted_and_drive_again() {
 
 #[test]
 fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
-    let out = murmur(&[
+    let v = json(&[
         "bench",
         "latency",
         "--robots",
@@ -893,12 +893,6 @@ fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
         "olfati-saber",
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
     let r = v["results"].as_array().expect("results");
     let kinds: Vec<(String, String)> = r
         .iter()
@@ -945,7 +939,7 @@ fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
 
 #[test]
 fn bench_realtime_measures_each_world_priority_and_agent_clock_against_lockstep() {
-    let out = murmur(&[
+    let v = json(&[
         "bench",
         "realtime",
         "--robots",
@@ -960,12 +954,6 @@ fn bench_realtime_measures_each_world_priority_and_agent_clock_against_lockstep(
         "spread,aligned",
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
     let r = v["results"].as_array().expect("results");
     let kinds: Vec<(bool, &str)> = r
         .iter()

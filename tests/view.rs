@@ -9,7 +9,7 @@
 
 mod common;
 
-use common::{hash_of, murmur};
+use common::{hash_of, murmur, run_ok, venv_python};
 use murmur_record::RecordingReader;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -46,47 +46,16 @@ fn scratch(name: &str) -> PathBuf {
     d.join(name)
 }
 
-fn run_ok(cmd: &mut Command, what: &str) -> Result<Output, String> {
-    let out = cmd
-        .output()
-        .map_err(|e| format!("{what}: cannot start: {e}"))?;
-    if !out.status.success() {
-        return Err(format!(
-            "{what} failed ({}): {}{}",
-            out.status,
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        ));
-    }
-    Ok(out)
-}
-
 /// An interpreter with the pinned readers (see the module docs).
 fn python() -> PathBuf {
     static PY: OnceLock<Result<PathBuf, String>> = OnceLock::new();
     let r = PY.get_or_init(|| {
-        if let Some(p) = std::env::var_os("MURMUR_VIEW_PYTHON") {
-            return Ok(PathBuf::from(p));
-        }
-        let req = view_dir().join("requirements.txt");
-        let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("view-venv");
-        let py = venv.join("bin/python");
-        let stamp = venv.join("requirements.installed");
-        let want = std::fs::read_to_string(&req).map_err(|e| format!("{}: {e}", req.display()))?;
-        if std::fs::read_to_string(&stamp).ok().as_deref() != Some(want.as_str()) {
-            run_ok(
-                Command::new("python3").args(["-m", "venv"]).arg(&venv),
-                "python3 -m venv (the view tests need Python 3.10+ with venv)",
-            )?;
-            run_ok(
-                Command::new(&py)
-                    .args(["-m", "pip", "install", "--quiet", "-r"])
-                    .arg(&req),
-                "pip install -r tests/view/requirements.txt (needs the package index)",
-            )?;
-            std::fs::write(&stamp, &want).map_err(|e| e.to_string())?;
-        }
-        Ok(py)
+        venv_python(
+            "MURMUR_VIEW_PYTHON",
+            "view-venv",
+            &view_dir().join("requirements.txt"),
+            "the view tests",
+        )
     });
     match r {
         Ok(p) => p.clone(),
@@ -237,23 +206,10 @@ fn a_live_run_serves_the_scene_to_a_foxglove_websocket_client_that_is_not_murmur
     // Long enough to outlast the client; ended by SIGINT at a step boundary, which finishes
     // the recording.
     let mut child = Command::new(MURMUR)
-        .args([
-            "launch",
-            "--transport",
-            "threads",
-            "--robots",
-            "3",
-            "--obstacles",
-            "2",
-            "--seed",
-            "4",
-            "--steps",
-            "1000000",
-            "--json",
-            "--live",
-            &addr,
-            "--record",
-        ])
+        .args(["launch", "--transport", "threads"])
+        // SMALL's robots, obstacles and seed.
+        .args(&SMALL[..6])
+        .args(["--steps", "1000000", "--json", "--live", &addr, "--record"])
         .arg(&rec)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())

@@ -132,6 +132,31 @@ struct Entry {
     trajectory_hash: String,
 }
 
+/// A benchmark run's scenario flags: `n` robots, no injected faults.
+fn fault_free(
+    scenario: &str,
+    policy: &str,
+    n: usize,
+    obstacles: Option<usize>,
+    seed: u64,
+    steps: u64,
+) -> ScenarioArgs {
+    ScenarioArgs {
+        scenario: scenario.to_string(),
+        robots: Some(n),
+        obstacles,
+        seed,
+        steps: Some(steps),
+        policy: policy.to_string(),
+        drop: None,
+        drop_burst: None,
+        latency_ms: None,
+        jitter_ms: None,
+        position_noise: None,
+        lidar_noise: None,
+    }
+}
+
 fn pcts(v: &Value) -> Result<Pcts> {
     let f = |k: &str| {
         v[k].as_f64()
@@ -188,19 +213,15 @@ fn realtime(a: RealtimeArgs) -> Result<()> {
     if a.rt.is_empty() || a.agent_clock.is_empty() {
         bail!("--rt and --agent-clock each need at least one value");
     }
-    let scenario = |n: usize| ScenarioArgs {
-        scenario: a.scenario.clone(),
-        robots: Some(n),
-        obstacles: Some(a.obstacles),
-        seed: a.seed,
-        steps: Some(a.steps),
-        policy: a.policy.clone(),
-        drop: None,
-        drop_burst: None,
-        latency_ms: None,
-        jitter_ms: None,
-        position_noise: None,
-        lidar_noise: None,
+    let scenario = |n: usize| {
+        fault_free(
+            &a.scenario,
+            &a.policy,
+            n,
+            Some(a.obstacles),
+            a.seed,
+            a.steps,
+        )
     };
     let runs = a.robots.len() * (1 + a.rt.len() * a.agent_clock.len());
     let bar = ProgressBar::new(runs as u64).with_style(
@@ -364,20 +385,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
         let first = results.len();
         for &(t, wake) in &kinds {
             let swarm = SwarmArgs {
-                scenario: ScenarioArgs {
-                    scenario: a.scenario.clone(),
-                    robots: Some(n),
-                    obstacles: None,
-                    seed: 1,
-                    steps: Some(a.steps + a.warmup),
-                    policy: a.policy.clone(),
-                    drop: None,
-                    drop_burst: None,
-                    latency_ms: None,
-                    jitter_ms: None,
-                    position_noise: None,
-                    lidar_noise: None,
-                },
+                scenario: fault_free(&a.scenario, &a.policy, n, None, 1, a.steps + a.warmup),
                 transport: t,
                 wait: a.wait,
                 wake: wake.unwrap_or(WakeArg::Futex),

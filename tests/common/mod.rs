@@ -3,6 +3,7 @@
 //! left behind, and a guard that kills and cleans up after it even when the test fails.
 #![allow(dead_code)]
 
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 pub fn murmur(args: &[&str]) -> Output {
@@ -189,4 +190,59 @@ pub fn tiny_train_config(variant: &str) -> String {
          hidden = [16]\n[critic]\nnbr_embed = 8\nown_embed = 8\nhidden = [16]\n\
          {critic_extra}{after}"
     )
+}
+
+/// Run `cmd`; its output, or an error naming `what` with the command's stdout and stderr.
+pub fn run_ok(cmd: &mut Command, what: &str) -> Result<Output, String> {
+    let out = cmd
+        .output()
+        .map_err(|e| format!("{what}: cannot start: {e}"))?;
+    if !out.status.success() {
+        return Err(format!(
+            "{what} failed ({}): {}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ));
+    }
+    Ok(out)
+}
+
+/// A Python with the pinned packages of `requirements`: the interpreter `env_var` names, else
+/// the virtual environment `target/tmp/<venv>` (made, or brought up to `requirements`, here).
+/// `who` names the tests in the error messages.
+pub fn venv_python(
+    env_var: &str,
+    venv: &str,
+    requirements: &Path,
+    who: &str,
+) -> Result<PathBuf, String> {
+    if let Some(p) = std::env::var_os(env_var) {
+        return Ok(PathBuf::from(p));
+    }
+    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join(venv);
+    let py = venv.join("bin/python");
+    let stamp = venv.join("requirements.installed");
+    let want = std::fs::read_to_string(requirements)
+        .map_err(|e| format!("{}: {e}", requirements.display()))?;
+    if std::fs::read_to_string(&stamp).ok().as_deref() != Some(want.as_str()) {
+        run_ok(
+            Command::new("python3").args(["-m", "venv"]).arg(&venv),
+            &format!("python3 -m venv ({who} need Python 3.10+ with venv)"),
+        )?;
+        let shown = requirements
+            .strip_prefix(env!("CARGO_MANIFEST_DIR"))
+            .unwrap_or(requirements)
+            .display()
+            .to_string();
+        let shown = shown.trim_start_matches('/');
+        run_ok(
+            Command::new(&py)
+                .args(["-m", "pip", "install", "--quiet", "-r"])
+                .arg(requirements),
+            &format!("pip install -r {shown} (needs the package index)"),
+        )?;
+        std::fs::write(&stamp, &want).map_err(|e| e.to_string())?;
+    }
+    Ok(py)
 }
