@@ -74,12 +74,12 @@ pub fn describe(spec: &RunSpec, advance: u64, fail: &[u32]) -> Result<Value, Err
     let world = run.scenario.build(run.seed)?;
     // Fail here, naming the setting, as the agents would.
     murmur_policies::make(&run.policy, world.params())
-        .map_err(|e| Error::setting(Setting::Policy, e))?;
+        .map_err(|e| Error::bad(Setting::Policy, e))?;
     if advance == 0 {
         return describe_world(&run, &world, fail);
     }
     let mut r = Rollout::with_faults(world, &run.policy, run.seed, &run.scenario.faults)
-        .map_err(|e| Error::setting(Setting::Policy, e))?;
+        .map_err(|e| Error::bad(Setting::Policy, e))?;
     for _ in 0..advance {
         r.step();
     }

@@ -34,7 +34,7 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
     let scenario = &run.scenario;
     let world = scenario.build(run.seed)?;
     let mut rollout = Rollout::with_faults(world, &run.policy, run.seed, &scenario.faults)
-        .map_err(|e| Error::setting(Setting::Policy, e))?;
+        .map_err(|e| Error::bad(Setting::Policy, e))?;
     let mut rec = match &opts.record {
         Some(p) => Some(recording::create(
             p,

@@ -78,9 +78,10 @@ pub enum Error {
     },
     #[error(transparent)]
     Scenario(#[from] murmur_world::ScenarioError),
-    /// Robots, obstacles or steps out of range (the message names the flag).
-    #[error("{0}")]
-    Overrides(String),
+    /// Robots, obstacles or steps out of range ([`murmur_world::OverrideError::flag`] names
+    /// the flag).
+    #[error(transparent)]
+    Overrides(#[from] murmur_world::OverrideError),
     /// The scenario's own `[faults]` table is wrong.
     #[error("{scenario}")]
     ScenarioFaults {
@@ -90,9 +91,15 @@ pub enum Error {
     },
     #[error("unknown fault setting `{0}`")]
     UnknownFault(String),
-    /// The swarm runtime failed (a transport, the world or an agent node).
-    #[error("{0}")]
-    Runtime(String),
+    /// The swarm runtime failed (a transport, the world node).
+    #[error(transparent)]
+    Runtime(#[from] murmur_runtime::Error),
+    /// An agent node failed.
+    #[error(transparent)]
+    Agent(#[from] murmur_agents::Error),
+    /// A policy could not be made or a training run failed.
+    #[error(transparent)]
+    Policy(#[from] murmur_policies::Error),
     /// The run id is another live run's (or its claim could not be taken).
     #[error(transparent)]
     Claim(#[from] murmur_runtime::runs::ClaimError),
@@ -131,6 +138,14 @@ impl Error {
         Error::Setting {
             setting,
             source: Box::new(Message(message.into())),
+        }
+    }
+
+    /// `setting` is wrong: `source` says how.
+    pub fn bad(setting: Setting, source: impl std::error::Error + Send + Sync + 'static) -> Self {
+        Error::Setting {
+            setting,
+            source: Box::new(source),
         }
     }
 

@@ -137,7 +137,7 @@ pub fn parse_policy_list(list: &str, scenario: &str) -> Result<Vec<PolicySpec>> 
             None if item.ends_with(".safetensors") => (weights_label(item), item.to_string()),
             None => (item.to_string(), item.to_string()),
         };
-        make(&spec, &params).map_err(|e| Error::setting(Setting::Policies, e))?;
+        make(&spec, &params).map_err(|e| Error::bad(Setting::Policies, e))?;
         if out.iter().any(|p| p.label == label) {
             fail!("--policies: `{label}` is listed twice");
         }

@@ -6,10 +6,10 @@
 use crate::error::{fail, Error, Result, Setting};
 use crate::node::{NodeSpec, Role};
 use crate::report::RunReport;
-use crate::spec::{Resolved, RunSpec};
+use crate::spec::{Mode, Resolved, RunSpec};
 use crate::swarm::{
     agent_options, check_policy, check_run_id, check_transport_built, world_lockstep,
-    world_realtime, AgentNode, Mode, SwarmSpec, WorldNode,
+    world_realtime, AgentNode, SwarmSpec, WorldNode,
 };
 use murmur_agents::run_agent;
 use murmur_runtime::supervise::{self, Supervisor};
@@ -309,8 +309,7 @@ impl Launcher {
             Stdio::piped(),
         );
         let world_stdout = sup
-            .spawn(ChildId::World, world)
-            .map_err(Error::Runtime)?
+            .spawn(ChildId::World, world)?
             .stdout
             .take()
             .expect("piped");
@@ -319,8 +318,7 @@ impl Launcher {
             std::io::Read::read_to_string(&mut { world_stdout }, &mut s).map(|_| s)
         });
         for i in 0..n as u32 {
-            sup.spawn(ChildId::Agent(i), agent(i, true))
-                .map_err(Error::Runtime)?;
+            sup.spawn(ChildId::Agent(i), agent(i, true))?;
         }
         tracing::info!(run = %id, robots = n, transport = %self.swarm.transport, "launched");
         let started = Instant::now();
@@ -361,15 +359,14 @@ impl Launcher {
             if let Some(k) = due.iter().position(|(t, _, _)| *t <= now) {
                 let (_, i, status) = due.swap_remove(k);
                 tracing::warn!(robot = i, "restarting agent");
-                sup.spawn(ChildId::Agent(i), agent(i, false))
-                    .map_err(Error::Runtime)?;
+                sup.spawn(ChildId::Agent(i), agent(i, false))?;
                 restarts.push(Restart {
                     robot: i,
                     after_s: started.elapsed().as_secs_f64(),
                     status,
                 });
             }
-            match sup.poll_exited().map_err(Error::Runtime)? {
+            match sup.poll_exited()? {
                 Some((ChildId::World, status)) => break status,
                 // An agent that dies is the world's to handle (it marks the robot failed,
                 // brakes it and goes on); the launcher restarts it by the policy.
@@ -434,7 +431,7 @@ impl Launcher {
                 std::thread::Builder::new()
                     .name(format!("agent-{i}"))
                     .spawn(move || -> Result<()> {
-                        run_agent(&mut port, &o?).map_err(Error::Runtime)?;
+                        run_agent(&mut port, &o?)?;
                         Ok(())
                     })
                     .map_err(Error::io(format!("cannot start agent thread {i}")))

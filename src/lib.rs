@@ -31,5 +31,6 @@ pub use error::{Error, Setting};
 pub use launch::{ChildId, Launcher, RestartPolicy};
 pub use murmur_runtime::{Cancel, TransportKind};
 pub use report::RunReport;
+pub use spec::Mode;
 pub use spec::{FaultOverrides, RunSpec};
-pub use swarm::{AgentClock, Mode, SwarmSpec, WaitMode, Wake};
+pub use swarm::{AgentClock, SwarmSpec, WaitMode, Wake};

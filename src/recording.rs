@@ -78,7 +78,11 @@ pub struct Watch<'a> {
 }
 
 impl StepSink for Watch<'_> {
-    fn frame(&mut self, header: &FrameHeader, view: &StateView) -> std::result::Result<(), String> {
+    fn frame(
+        &mut self,
+        header: &FrameHeader,
+        view: &StateView,
+    ) -> std::result::Result<(), murmur_runtime::Error> {
         if let Some(l) = self.live.as_deref_mut() {
             l.frame(header, view);
         }
@@ -92,13 +96,19 @@ impl StepSink for Watch<'_> {
             StepSink::command(r, cmd, received_ns);
         }
     }
-    fn end_step(&mut self, port: &mut dyn WorldPort) -> std::result::Result<(), String> {
+    fn end_step(
+        &mut self,
+        port: &mut dyn WorldPort,
+    ) -> std::result::Result<(), murmur_runtime::Error> {
         match self.rec.as_deref_mut() {
             Some(r) => StepSink::end_step(r, port),
             None => Ok(()),
         }
     }
-    fn restarted(&mut self, port: &mut dyn WorldPort) -> std::result::Result<(), String> {
+    fn restarted(
+        &mut self,
+        port: &mut dyn WorldPort,
+    ) -> std::result::Result<(), murmur_runtime::Error> {
         match self.rec.as_deref_mut() {
             Some(r) => r.restarted(port),
             None => Ok(()),

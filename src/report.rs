@@ -1,7 +1,7 @@
 //! What a run reports, in-process or through the swarm runtime (the object `--json` prints).
 
+use crate::spec::Mode;
 use crate::spec::Resolved;
-use crate::swarm::Mode;
 use murmur_runtime::TransportKind;
 use murmur_world::World;
 use serde::{Deserialize, Serialize};

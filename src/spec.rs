@@ -192,11 +192,13 @@ impl RunSpec {
             robots: self.robots,
             obstacles: self.obstacles,
             steps: self.steps,
-        })
-        .map_err(Error::Overrides)?;
+        })?;
         // An [encounter] draws its flocks for the seed.
         s.resolve(self.seed)
-            .map_err(|e| Error::Other(format!("{}: {e}", self.scenario)))?;
+            .map_err(|source| Error::ScenarioFaults {
+                scenario: self.scenario.clone(),
+                source,
+            })?;
         for f in &FAULT_FIELDS {
             if let Some(v) = (f.get)(&self.faults) {
                 *(f.target)(&mut s.faults) = v;
@@ -267,6 +269,43 @@ impl Resolved {
 /// [`Resolved::config_hash`] of a scenario, seed and policy (the runtime's: the fingerprint
 /// that worlds, agents and recordings compare).
 pub use murmur_runtime::fingerprint::config_hash;
+
+/// How the world steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// The world waits for every command of a step before it integrates (deterministic).
+    #[default]
+    Lockstep,
+    /// Hardware-in-the-loop stand-in: the world runs at `rate_hz` on its own clock, agents
+    /// decide at `control_hz` on theirs, the world holds the last command and brakes a robot
+    /// whose command is older than `max_command_age` control periods.
+    Realtime,
+}
+
+impl From<Mode> for murmur_runtime::kind::RunMode {
+    fn from(m: Mode) -> Self {
+        match m {
+            Mode::Lockstep => murmur_runtime::kind::RunMode::Lockstep,
+            Mode::Realtime => murmur_runtime::kind::RunMode::Realtime,
+        }
+    }
+}
+
+impl Mode {
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Lockstep => "lockstep",
+            Mode::Realtime => "realtime",
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 #[cfg(test)]
 mod tests {

@@ -5,6 +5,7 @@
 use crate::error::{fail, Error, Result, Setting};
 use crate::recording;
 use crate::report::RunReport;
+use crate::spec::Mode;
 use crate::spec::{Resolved, RunSpec};
 use murmur_agents::{run_agent, AgentOptions};
 use murmur_runtime::msg::FrameLayout;
@@ -17,43 +18,6 @@ use murmur_runtime::{
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::time::Duration;
-
-/// How the world steps.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Mode {
-    /// The world waits for every command of a step before it integrates (deterministic).
-    #[default]
-    Lockstep,
-    /// Hardware-in-the-loop stand-in: the world runs at `rate_hz` on its own clock, agents
-    /// decide at `control_hz` on theirs, the world holds the last command and brakes a robot
-    /// whose command is older than `max_command_age` control periods.
-    Realtime,
-}
-
-impl From<Mode> for recording::RunMode {
-    fn from(m: Mode) -> Self {
-        match m {
-            Mode::Lockstep => recording::RunMode::Lockstep,
-            Mode::Realtime => recording::RunMode::Realtime,
-        }
-    }
-}
-
-impl Mode {
-    pub fn name(self) -> &'static str {
-        match self {
-            Mode::Lockstep => "lockstep",
-            Mode::Realtime => "realtime",
-        }
-    }
-}
-
-impl std::fmt::Display for Mode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
 
 /// How waiting sides wait.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -311,7 +275,7 @@ pub fn endpoint(setting: Setting, value: Option<&str>) -> Result<String> {
 pub(crate) fn check_policy(run: &Resolved) -> Result<()> {
     murmur_policies::make(&run.policy, &run.scenario.params)
         .map(|_| ())
-        .map_err(|e| Error::setting(Setting::Policy, e))
+        .map_err(|e| Error::bad(Setting::Policy, e))
 }
 
 /// The world node of a run.
@@ -358,7 +322,7 @@ pub fn run_world(
     // removes its files.
     let _member = join_run(&node.run)?;
     let cfg = swarm.transport_config(&node.run, n + 1, listen);
-    let mut port = cfg.open_world(n, layout.words()).map_err(Error::Runtime)?;
+    let mut port = cfg.open_world(n, layout.words())?;
     let startup = seconds(Setting::StartupTimeout, node.startup_timeout)?;
     if let Some(rounds) = node.floor {
         let (stage, wall) = floor::floor_world(
@@ -368,8 +332,7 @@ pub fn run_world(
             rounds,
             swarm.latency_warmup,
             startup,
-        )
-        .map_err(Error::Runtime)?;
+        )?;
         return Ok(WorldOutcome::Floor(serde_json::json!({
             "floor_us": stage.percentiles(),
             "steps": rounds + swarm.latency_warmup,
@@ -433,8 +396,7 @@ pub(crate) fn world_lockstep(
             live: live.as_mut(),
         };
         run_lockstep(world, port, &opts, &mut watch, &mut |k| progress(k, steps))
-    }
-    .map_err(Error::Runtime)?;
+    }?;
     let priority = thread.priority();
     drop(thread);
     // The live view stops with the run, before the recording is finished.
@@ -496,8 +458,7 @@ pub(crate) fn world_realtime(
         run_realtime(&mut world, port, &opts, &mut watch, &mut |k| {
             progress(k, ticks)
         })
-    }
-    .map_err(Error::Runtime)?;
+    }?;
     let priority = thread.priority();
     drop(thread);
     live.take();
@@ -524,7 +485,7 @@ struct WorldThread {
 impl WorldThread {
     fn new(swarm: &SwarmSpec) -> Result<Self> {
         let pinned = match swarm.cpu {
-            Some(cpu) => Some(sched::pin(cpu).map_err(Error::Other)?),
+            Some(cpu) => Some(sched::pin(cpu)?),
             None => None,
         };
         let raised = swarm.rt.then(sched::raise);
@@ -571,7 +532,7 @@ fn recorder(
         rates,
         swarm.record_view,
     )?;
-    port.want_dists().map_err(Error::Runtime)?;
+    port.want_dists()?;
     Ok(Some(rec))
 }
 
@@ -661,12 +622,10 @@ pub fn run_agent_node(spec: &RunSpec, swarm: &SwarmSpec, node: &AgentNode) -> Re
     };
     let _member = join_run(&node.run)?;
     let cfg = swarm.transport_config(&node.run, opts.n_robots + 1, connect);
-    let mut port: Box<dyn AgentPort> = cfg
-        .open_agent(node.id, opts.n_robots, frame_timeout)
-        .map_err(Error::Runtime)?;
+    let mut port: Box<dyn AgentPort> = cfg.open_agent(node.id, opts.n_robots, frame_timeout)?;
     if node.floor {
-        return floor::floor_agent(port.as_mut(), node.id, frame_timeout).map_err(Error::Runtime);
+        return Ok(floor::floor_agent(port.as_mut(), node.id, frame_timeout)?);
     }
-    run_agent(port.as_mut(), &opts).map_err(Error::Runtime)?;
+    run_agent(port.as_mut(), &opts)?;
     Ok(())
 }

@@ -20,6 +20,30 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// What an agent node fails with.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Runtime(#[from] murmur_runtime::Error),
+    #[error(transparent)]
+    Policy(#[from] murmur_policies::Error),
+    /// The world's frames are of another run.
+    #[error("{0}")]
+    Mismatch(String),
+    #[error(
+        "robot {robot}: no frame from the world for {:.1} s (is `murmur world` running with the same --run?)",
+        waited.as_secs_f64()
+    )]
+    NoFrame { robot: u32, waited: Duration },
+    /// Robot `robot` got a frame it cannot use.
+    #[error("robot {robot}")]
+    Robot {
+        robot: u32,
+        #[source]
+        source: Box<Error>,
+    },
+}
+
 /// What an agent needs to know about its run.
 #[derive(Clone, Debug)]
 pub struct AgentOptions {
@@ -66,7 +90,7 @@ impl AsRef<[f32]> for SharedFloats {
 }
 
 /// Run `run`'s segment holding `packed` (made by the first agent to ask).
-fn shared_weights(run: &str, packed: &[f32]) -> Result<PackedStore, String> {
+fn shared_weights(run: &str, packed: &[f32]) -> Result<PackedStore, murmur_runtime::Error> {
     let bytes: &[u8] = bytemuck::cast_slice(packed);
     let name = format!("weights-{:016x}", shared::content_hash(bytes));
     let seg = Segment::open_or_create(run, &name, bytes)?;
@@ -105,7 +129,7 @@ impl AgentFaults {
     }
 
     /// Send the held-back commands that are due.
-    fn send_due(&mut self, port: &mut dyn AgentPort) -> Result<(), String> {
+    fn send_due(&mut self, port: &mut dyn AgentPort) -> Result<(), Error> {
         while self
             .queue
             .front()
@@ -182,10 +206,10 @@ impl ControlClock {
 }
 
 /// Run one agent until the world says the run is over.
-pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentSummary, String> {
+pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentSummary, Error> {
     let mut decider = match &opts.share_weights_in {
         Some(run) => Decider::with_home(&opts.policy, &opts.params, opts.seed, opts.id, &|p| {
-            shared_weights(run, p)
+            Ok(shared_weights(run, p)?)
         })?,
         None => Decider::new(&opts.policy, &opts.params, opts.seed, opts.id)?,
     };
@@ -230,7 +254,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         let mut shutdown = false;
         let mut frame_stamp = 0u64;
         let mut recv_ns = 0u64;
-        let mut bad: Option<String> = None;
+        let mut bad: Option<Error> = None;
         if first {
             port.send_command(&hello)?;
         }
@@ -250,18 +274,18 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
                 return;
             }
             if h.version != MSG_VERSION || h.config_hash != opts.config_hash || h.n_robots as usize != opts.n_robots {
-                bad = Some(format!(
+                bad = Some(Error::Mismatch(format!(
                     "the world's frames do not match this agent (version {} vs {MSG_VERSION}, config {:08x} vs {:08x}, \
                      robots {} vs {}): start it with the world's scenario, seed and policy",
                     h.version, h.config_hash, opts.config_hash, h.n_robots, opts.n_robots
-                ));
+                )));
                 return;
             }
             let layout = FrameLayout::new(h.n_robots as usize, h.n_flocks as usize);
             let view = match layout.view(words) {
                 Ok(v) => v,
                 Err(e) => {
-                    bad = Some(e);
+                    bad = Some(Error::Runtime(e));
                     return;
                 }
             };
@@ -303,14 +327,16 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
         }
         first = false;
         if !got {
-            return Err(format!(
-                "robot {}: no frame from the world for {:.1} s (is `murmur world` running with the same --run?)",
-                opts.id,
-                opts.frame_timeout.as_secs_f64()
-            ));
+            return Err(Error::NoFrame {
+                robot: opts.id,
+                waited: opts.frame_timeout,
+            });
         }
         if let Some(e) = bad {
-            return Err(format!("robot {}: {e}", opts.id));
+            return Err(Error::Robot {
+                robot: opts.id,
+                source: Box::new(e),
+            });
         }
         if shutdown {
             return Ok(summary);
@@ -384,7 +410,7 @@ pub fn run_agent(port: &mut dyn AgentPort, opts: &AgentOptions) -> Result<AgentS
             if d.is_none() && step > 0 && !was_failed {
                 summary.missing_dists += 1;
             }
-            Ok::<_, String>(d.map(|m| m.probs))
+            Ok::<_, murmur_runtime::Error>(d.map(|m| m.probs))
         })?;
         let decided_ns = monotonic_ns();
         let msg = DistMsg {

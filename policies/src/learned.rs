@@ -83,13 +83,13 @@ impl LearnedPolicy {
     /// Prepared weights from an actor weights file (see [`crate::nn::io`]); clear error for
     /// a missing, corrupt or mismatching file. Load once and share across robots with
     /// [`LearnedPolicy::new`].
-    pub fn load_shared(path: &Path) -> Result<Arc<ActorInference>, String> {
+    pub fn load_shared(path: &Path) -> Result<Arc<ActorInference>, crate::Error> {
         let l = load_actor(path)?;
         Ok(Arc::new(ActorInference::new(&l.net, &l.params, l.scales)))
     }
 
     /// One robot's policy from a weights file.
-    pub fn load(path: &Path, selection: ActionSelection) -> Result<Self, String> {
+    pub fn load(path: &Path, selection: ActionSelection) -> Result<Self, crate::Error> {
         Ok(Self::new(Self::load_shared(path)?, selection))
     }
 
@@ -160,6 +160,7 @@ mod tests {
     use super::*;
     use crate::nn::{ActorConfig, Batch, N_NBR, N_OWN};
     use crate::policy::{decide, policy_rng};
+    use crate::OneLine;
     use murmur_world::{Neighbor, Vec2, WorldParams, N_SECTORS};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
@@ -285,7 +286,7 @@ mod tests {
         }
         let mut other = own.packed().to_vec();
         other[17] += 1e-3;
-        let e = own.on_store(Arc::new(other)).unwrap_err();
+        let e = own.on_store(Arc::new(other)).unwrap_err().one_line();
         assert!(e.contains("differ"), "{e}");
         assert!(own.on_store(Arc::new(vec![0.0f32; 3])).is_err());
     }

@@ -9,6 +9,7 @@
 pub mod cfdc;
 pub mod dmpc;
 pub mod error;
+pub mod experience;
 pub mod hpfc;
 pub mod local_model;
 pub mod olfati_saber;
@@ -17,7 +18,7 @@ pub mod vasarhelyi;
 
 pub use cfdc::Cfdc;
 pub use dmpc::Dmpc;
-pub use error::one_line;
+pub use error::{one_line, Error, OneLine};
 pub use hpfc::Hpfc;
 pub use olfati_saber::OlfatiSaber;
 pub use policy::{decide, policy_rng, Decision, Policy, PolicyRng, RuleBased};

@@ -33,8 +33,8 @@ const SHIPPED: [(&str, &[u8]); 2] = [
 /// Weights are parsed once per process and shared by every robot's policy.
 fn shared_weights(
     key: &str,
-    load: impl FnOnce() -> Result<Arc<ActorInference>, String>,
-) -> Result<Arc<ActorInference>, String> {
+    load: impl FnOnce() -> Result<Arc<ActorInference>, crate::Error>,
+) -> Result<Arc<ActorInference>, crate::Error> {
     static CACHE: OnceLock<Mutex<HashMap<String, Arc<ActorInference>>>> = OnceLock::new();
     let mut cache = CACHE
         .get_or_init(Default::default)
@@ -51,11 +51,12 @@ fn shared_weights(
 /// Where a process keeps the prepared weights of the learned policies it builds: given the
 /// packed floats ([`ActorInference::packed`]), memory holding the same floats that other
 /// processes share (an agent process: a read-only segment every agent of its run maps).
-pub type WeightsHome<'a> = &'a dyn Fn(&[f32]) -> Result<PackedStore, String>;
+pub type WeightsHome<'a> =
+    &'a dyn Fn(&[f32]) -> Result<PackedStore, Box<dyn std::error::Error + Send + Sync>>;
 
 /// Build one robot's policy by name. A learned policy (`ppo-aa`, `ppo`, or a path to a weights
 /// file) picks its most probable action (deterministic evaluation).
-pub fn make(name: &str, params: &WorldParams) -> Result<Box<dyn Policy>, String> {
+pub fn make(name: &str, params: &WorldParams) -> Result<Box<dyn Policy>, crate::Error> {
     make_with(name, params, None)
 }
 
@@ -64,10 +65,12 @@ pub fn make_with(
     name: &str,
     params: &WorldParams,
     home: Option<WeightsHome>,
-) -> Result<Box<dyn Policy>, String> {
-    let learned = |w: Arc<ActorInference>| -> Result<Box<dyn Policy>, String> {
+) -> Result<Box<dyn Policy>, crate::Error> {
+    let learned = |w: Arc<ActorInference>| -> Result<Box<dyn Policy>, crate::Error> {
         let w = match home {
-            Some(home) => Arc::new(w.on_store(home(w.packed())?)?),
+            Some(home) => {
+                Arc::new(w.on_store(home(w.packed()).map_err(crate::Error::WeightsHome)?)?)
+            }
             None => w,
         };
         Ok(Box::new(LearnedPolicy::new(w, ActionSelection::Greedy)))
@@ -89,10 +92,10 @@ pub fn make_with(
                 )?;
                 Ok(Arc::new(ActorInference::new(&l.net, &l.params, l.scales)))
             })?),
-            None => Err(format!(
-                "unknown policy `{other}` (known: {}, or a path to a .safetensors weights file)",
-                POLICY_NAMES.join(", ")
-            )),
+            None => Err(crate::Error::UnknownPolicy {
+                name: other.to_string(),
+                known: POLICY_NAMES.join(", "),
+            }),
         },
     }
 }

@@ -35,7 +35,7 @@ pub struct Rollout {
 impl Rollout {
     /// A rollout of `world` with policy `policy` on every robot; `seed` seeds the policies'
     /// random streams (one per robot).
-    pub fn new(world: World, policy: &str, seed: u64) -> Result<Self, String> {
+    pub fn new(world: World, policy: &str, seed: u64) -> Result<Self, crate::Error> {
         let n = world.len();
         let deciders = (0..n as u32)
             .map(|i| Decider::new(policy, world.params(), seed, i))
@@ -61,9 +61,9 @@ impl Rollout {
         policy: &str,
         seed: u64,
         spec: &FaultSpec,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, crate::Error> {
         let n = world.len();
-        spec.validate(n).map_err(|e| e.to_string())?;
+        spec.validate(n)?;
         let dt = world.params().physics.dt;
         let d_o_max = world.params().open.d_o_max;
         let mut r = Self::new(world, policy, seed)?;

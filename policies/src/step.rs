@@ -32,7 +32,12 @@ pub struct Decider {
 impl Decider {
     /// Robot `id`'s decider in a run seeded with `seed`, with policy `policy` (a name or a
     /// weights path, as [`make`] takes it).
-    pub fn new(policy: &str, params: &WorldParams, seed: u64, id: u32) -> Result<Self, String> {
+    pub fn new(
+        policy: &str,
+        params: &WorldParams,
+        seed: u64,
+        id: u32,
+    ) -> Result<Self, crate::Error> {
         Ok(Self::with_policy(
             make(policy, params)?,
             crate::policy::policy_rng(seed, id),
@@ -48,7 +53,7 @@ impl Decider {
         seed: u64,
         id: u32,
         home: WeightsHome,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, crate::Error> {
         Ok(Self::with_policy(
             make_with(policy, params, Some(home))?,
             crate::policy::policy_rng(seed, id),

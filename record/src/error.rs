@@ -145,11 +145,12 @@ pub enum RecordError {
          distributions, which cannot be re-run exactly; `murmur replay --stats` reads it"
     )]
     Realtime { name: String },
-    #[error("recording {name}: policy `{}`: {}", short(policy), short(reason))]
+    #[error("recording {name}: policy `{}`", short(policy))]
     Policy {
         name: String,
         policy: String,
-        reason: String,
+        #[source]
+        source: murmur_policies::Error,
     },
     #[error("recording {name}: step {step} follows step {}", previous)]
     StepOrder {
@@ -213,10 +214,4 @@ pub(crate) fn mcap_err(name: &str, what: &'static str) -> impl Fn(mcap::McapErro
     }
 }
 
-/// `s`, cut to 200 characters: a forged name must not fill the terminal.
-fn short(s: &str) -> String {
-    match s.char_indices().nth(200) {
-        Some((i, _)) => format!("{}… ({} bytes)", &s[..i], s.len()),
-        None => s.to_string(),
-    }
-}
+use murmur_policies::error::short;

@@ -197,12 +197,16 @@ impl Drop for LiveView {
 
 /// A live view watches a world node's run: it takes the frames and nothing else.
 impl StepSink for LiveView {
-    fn frame(&mut self, header: &FrameHeader, view: &StateView) -> Result<(), String> {
+    fn frame(
+        &mut self,
+        header: &FrameHeader,
+        view: &StateView,
+    ) -> Result<(), murmur_runtime::Error> {
         LiveView::frame(self, header, view);
         Ok(())
     }
     fn command(&mut self, _: &Command, _: u64) {}
-    fn end_step(&mut self, _: &mut dyn WorldPort) -> Result<(), String> {
+    fn end_step(&mut self, _: &mut dyn WorldPort) -> Result<(), murmur_runtime::Error> {
         Ok(())
     }
 }

@@ -80,10 +80,10 @@ pub fn verify(file: &Path) -> Result<VerifyReport, RecordError> {
     let mut deciders: Vec<Decider> = (0..n as u32)
         .map(|i| Decider::new(&policy, &params, seed, i))
         .collect::<Result<_, _>>()
-        .map_err(|reason| RecordError::Policy {
+        .map_err(|source| RecordError::Policy {
             name: name.clone(),
             policy: policy.clone(),
-            reason,
+            source,
         })?;
     // The distributions recorded at the previous step, by robot.
     let mut prev: Vec<Option<ActionDist>> = vec![None; n];
@@ -388,13 +388,18 @@ mod tests {
         // Forged with a matching fingerprint: a path that is no weights file is refused
         // by name, its contents never echoed; a huge name is cut short.
         forged(&path, "/etc/passwd", "/etc/passwd");
-        let text = verify(&path).unwrap_err().to_string();
+        let text = murmur_policies::one_line(&verify(&path).unwrap_err());
         assert!(text.contains("unknown policy"), "{text}");
         assert!(!text.contains("root:"), "{text}");
         let long = "x".repeat(100_000);
         forged(&path, &long, "olfati-saber");
-        let text = verify(&path).unwrap_err().to_string();
+        let text = murmur_policies::one_line(&verify(&path).unwrap_err());
         assert!(text.len() < 600, "{} bytes", text.len());
+        // A huge name with a matching fingerprint: the policy's own error is cut short too.
+        forged(&path, &long, &long);
+        let text = murmur_policies::one_line(&verify(&path).unwrap_err());
+        assert!(text.contains("unknown policy"), "{text}");
+        assert!(text.len() < 1000, "{} bytes", text.len());
         std::fs::remove_file(path).ok();
     }
 

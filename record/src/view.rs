@@ -72,15 +72,16 @@ impl fmt::Display for ViewMode {
 }
 
 impl FromStr for ViewMode {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = murmur_runtime::error::UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "none" => Ok(ViewMode::None),
             "scene" => Ok(ViewMode::Scene),
-            _ => Err(format!(
-                "unknown view `{s}` (one of {})",
-                Self::NAMES.join(", ")
-            )),
+            _ => Err(murmur_runtime::error::UnknownName {
+                what: "view",
+                got: s.to_string(),
+                known: Self::NAMES.join(", "),
+            }),
         }
     }
 }
@@ -550,6 +551,7 @@ mod tests {
         assert!("bogus"
             .parse::<ViewMode>()
             .unwrap_err()
+            .to_string()
             .contains("none, scene"));
     }
 }

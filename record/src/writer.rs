@@ -694,14 +694,17 @@ impl Drop for Recorder {
     }
 }
 
-/// The world node's sink. The runtime's `StepSink` speaks text: errors go over as one line
-/// ([`RecordError::one_line`]).
+/// The world node's sink: a recorder's error goes to the world node as its source.
 impl StepSink for Recorder {
-    fn restarted(&mut self, port: &mut dyn WorldPort) -> Result<(), String> {
+    fn restarted(&mut self, port: &mut dyn WorldPort) -> Result<(), murmur_runtime::Error> {
         port.want_dists()
     }
 
-    fn frame(&mut self, header: &FrameHeader, view: &StateView) -> Result<(), String> {
+    fn frame(
+        &mut self,
+        header: &FrameHeader,
+        view: &StateView,
+    ) -> Result<(), murmur_runtime::Error> {
         Recorder::frame(self, header, view);
         Ok(())
     }
@@ -710,7 +713,7 @@ impl StepSink for Recorder {
         Recorder::command(self, cmd, received_ns);
     }
 
-    fn end_step(&mut self, port: &mut dyn WorldPort) -> Result<(), String> {
+    fn end_step(&mut self, port: &mut dyn WorldPort) -> Result<(), murmur_runtime::Error> {
         if !self.has_frame {
             return Ok(());
         }
@@ -744,7 +747,7 @@ impl StepSink for Recorder {
                 }
             }
         }
-        Recorder::end_step(self).map_err(|e| e.one_line())
+        Recorder::end_step(self).map_err(murmur_runtime::Error::sink)
     }
 }
 

@@ -18,7 +18,7 @@ pub fn floor_world(
     rounds: u64,
     warmup: u64,
     timeout: Duration,
-) -> Result<(Stage, Duration), String> {
+) -> Result<(Stage, Duration), crate::Error> {
     wait_for_agents(port, n, timeout, &crate::Cancel::new())?;
     let start = std::time::Instant::now();
     let mut stage = Stage::default();
@@ -53,7 +53,9 @@ pub fn floor_world(
                 if count < n {
                     let now = std::time::Instant::now();
                     if now >= deadline {
-                        return Err(format!("floor: round {step} timed out"));
+                        return Err(crate::Error::Timeout(format!(
+                            "floor: round {step} timed out"
+                        )));
                     }
                     port.wait_command(n - count, deadline - now)?;
                 }
@@ -70,7 +72,11 @@ pub fn floor_world(
 }
 
 /// Reply to every frame at once until the world says stop.
-pub fn floor_agent(port: &mut dyn AgentPort, id: u32, timeout: Duration) -> Result<(), String> {
+pub fn floor_agent(
+    port: &mut dyn AgentPort,
+    id: u32,
+    timeout: Duration,
+) -> Result<(), crate::Error> {
     let hello = hello(id);
     let mut first = true;
     let mut waited = Duration::ZERO;
@@ -107,7 +113,7 @@ pub fn floor_agent(port: &mut dyn AgentPort, id: u32, timeout: Duration) -> Resu
                 waited += t;
                 continue;
             }
-            return Err(format!(
+            return Err(crate::error::failed!(
                 "floor agent {id}: no frame for {:.1} s",
                 timeout.as_secs_f64()
             ));

@@ -6,6 +6,7 @@
 
 pub mod cancel;
 pub mod clock;
+pub mod error;
 pub mod fingerprint;
 pub mod kind;
 pub mod latency;
@@ -13,6 +14,7 @@ pub mod msg;
 pub mod transport;
 
 pub use cancel::Cancel;
+pub use error::Error;
 pub use transport::{AgentPort, TransportKind, Wait, WorldPort};
 pub mod floor;
 pub mod realtime;

@@ -94,15 +94,15 @@ impl FrameLayout {
     }
 
     /// Borrow a swarm state from a payload (no copy).
-    pub fn view<'a>(&self, words: &'a [u32]) -> Result<StateView<'a>, String> {
+    pub fn view<'a>(&self, words: &'a [u32]) -> Result<StateView<'a>, crate::Error> {
         if words.len() != self.words() {
-            return Err(format!(
+            return Err(crate::Error::Protocol(format!(
                 "frame payload has {} words, a frame of {} robots and {} flocks needs {}",
                 words.len(),
                 self.n_robots,
                 self.n_flocks,
                 self.words()
-            ));
+            )));
         }
         let n = self.n_robots;
         let flock: &[u16] = bytemuck::cast_slice(&words[self.flock()..self.status()]);
@@ -110,10 +110,10 @@ impl FrameLayout {
         // A flock id indexes the targets: one out of range would panic whoever reads the
         // view (an observation of that robot), so the frame is refused here.
         if let Some(i) = flock[..n].iter().position(|&f| f as usize >= self.n_flocks) {
-            return Err(format!(
+            return Err(crate::Error::Protocol(format!(
                 "frame: robot {i} has flock id {}, the frame has {} flock(s)",
                 flock[i], self.n_flocks
-            ));
+            )));
         }
         Ok(StateView {
             p: bytemuck::cast_slice::<u32, Vec2>(&words[self.p()..self.v()]),
@@ -216,7 +216,7 @@ mod tests {
         let layout = FrameLayout::new(3, 2);
         let mut words = vec![0u32; layout.words()];
         flock_of(&mut words, &layout)[2] = 2;
-        let e = layout.view(&words).unwrap_err();
+        let e = layout.view(&words).unwrap_err().to_string();
         assert!(e.contains("robot 2 has flock id 2"), "{e}");
         flock_of(&mut words, &layout)[2] = 1;
         assert!(layout.view(&words).is_ok());

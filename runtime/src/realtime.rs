@@ -103,7 +103,7 @@ pub fn run_realtime(
     opts: &RealtimeOptions,
     sink: &mut dyn StepSink,
     progress: &mut dyn FnMut(u64),
-) -> Result<RealtimeReport, String> {
+) -> Result<RealtimeReport, crate::Error> {
     let n = world.len();
     let layout = FrameLayout::new(n, world.num_flocks());
     let startup = wait_for_agents(port, n, opts.startup_timeout, &opts.cancel)?.took;
@@ -157,13 +157,13 @@ pub fn run_realtime(
         }
         let waited = ready.elapsed();
         if opts.cancel.is_cancelled() {
-            return Err(format!(
+            return Err(crate::error::failed!(
                 "interrupted while waiting for the first command of robot(s) {}",
                 crate::world_node::list_ids((0..n).filter(|&i| held[i].is_none()))
             ));
         }
         if waited >= opts.startup_timeout {
-            return Err(format!(
+            return Err(crate::error::failed!(
                 "no first command within {:.1} s of the ready frame from robot(s) {}",
                 opts.startup_timeout.as_secs_f64(),
                 crate::world_node::list_ids((0..n).filter(|&i| held[i].is_none()))

@@ -38,19 +38,7 @@ pub struct RunClaim {
     path: PathBuf,
 }
 
-/// Why a run id could not be claimed.
-#[derive(Debug, thiserror::Error)]
-pub enum ClaimError {
-    #[error("run id `{run}` is in use by a live run{}", owner.map_or(String::new(), |p| format!(" (pid {p})")))]
-    InUse { run: String, owner: Option<u32> },
-    #[error("run id `{run}`: cannot claim `{}`: {source}", path.display())]
-    Io {
-        run: String,
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-}
+pub use crate::error::ClaimError;
 
 /// The claim file of run `run_id`.
 pub fn claim_path(run_id: &str) -> PathBuf {
@@ -216,13 +204,13 @@ pub fn prefix(run_id: &str) -> String {
 
 /// The iceoryx2 configuration of run `run_id`: the defaults (never the host's
 /// iceoryx2.toml) under the run's own prefix.
-pub(crate) fn iceoryx2_config(run_id: &str) -> Result<Config, String> {
+pub(crate) fn iceoryx2_config(run_id: &str) -> Result<Config, crate::Error> {
     // iceoryx2's console logger writes to stderr; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
     set_log_level_from_env_or(LogLevel::Error);
     // The defaults, not a config file: a run must not depend on the host's iceoryx2.toml.
     let mut cfg = Config::default();
     cfg.global.prefix =
-        FileName::new(prefix(run_id).as_bytes()).map_err(|e| format!("iceoryx2: run id: {e:?}"))?;
+        FileName::new(prefix(run_id).as_bytes()).map_err(crate::error::ipc("run id"))?;
     // Each run has its own prefix and is cleaned as a whole at its end; scanning for dead
     // nodes at every port creation makes 200 agents start in seconds instead of < 1 s.
     cfg.global.service.cleanup_dead_nodes_on_open = false;

@@ -171,14 +171,14 @@ impl Drop for Pinned {
 }
 
 /// Pin the calling thread to CPU `cpu` (0-based, of the CPUs this process may use).
-pub fn pin(cpu: usize) -> Result<Pinned, String> {
+pub fn pin(cpu: usize) -> Result<Pinned, crate::Error> {
     let usable = usable_cpus();
     let Some(&id) = usable.get(cpu) else {
-        return Err(format!(
+        return Err(crate::Error::Config(format!(
             "--cpu {cpu}: this process may use {} CPU(s) (0..{})",
             usable.len(),
             usable.len().saturating_sub(1)
-        ));
+        )));
     };
     // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET and sched_setaffinity on the
     // calling thread (pid 0) with its size.
@@ -189,9 +189,9 @@ pub fn pin(cpu: usize) -> Result<Pinned, String> {
         let mut set: libc::cpu_set_t = std::mem::zeroed();
         libc::CPU_SET(id, &mut set);
         if libc::sched_setaffinity(0, size, &set) != 0 {
-            return Err(format!(
-                "--cpu {cpu}: cannot pin the world to CPU {id}: {}",
-                std::io::Error::last_os_error()
+            return Err(crate::Error::io(
+                format!("--cpu {cpu}: cannot pin the world to CPU {id}"),
+                std::io::Error::last_os_error(),
             ));
         }
         Ok(Pinned {
@@ -248,7 +248,7 @@ mod tests {
     fn pinning_names_the_cpu_it_cannot_have() {
         let n = usable_cpus().len();
         assert!(n >= 1);
-        let e = pin(n + 3).unwrap_err();
+        let e = pin(n + 3).unwrap_err().to_string();
         assert!(e.starts_with(&format!("--cpu {}", n + 3)), "{e}");
         // A scratch thread (not the test harness's): pinned to the first usable CPU, then
         // given its CPUs back.

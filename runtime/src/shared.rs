@@ -55,9 +55,11 @@ impl std::fmt::Debug for Segment {
 impl Segment {
     /// Run `run`'s segment `name` holding `bytes`: mapped from the file another process
     /// made, or made here.
-    pub fn open_or_create(run: &str, name: &str, bytes: &[u8]) -> Result<Self, String> {
+    pub fn open_or_create(run: &str, name: &str, bytes: &[u8]) -> Result<Self, crate::Error> {
         if bytes.is_empty() {
-            return Err(format!("shared segment {name}: nothing to share"));
+            return Err(crate::Error::Config(format!(
+                "shared segment {name}: nothing to share"
+            )));
         }
         let at = path(run, name);
         let shown = at.display().to_string();
@@ -74,14 +76,16 @@ impl Segment {
                         other => other,
                     });
                 let _ = std::fs::remove_file(&tmp);
-                written.map_err(|e| format!("{shown}: cannot write the shared segment: {e}"))?;
-                std::fs::File::open(&at).map_err(|e| format!("{shown}: {e}"))?
+                written.map_err(|e| {
+                    crate::Error::io(format!("{shown}: cannot write the shared segment"), e)
+                })?;
+                std::fs::File::open(&at).map_err(|e| crate::Error::io(&shown, e))?
             }
-            Err(e) => return Err(format!("{shown}: {e}")),
+            Err(e) => return Err(crate::Error::io(&shown, e)),
         };
-        let meta = file.metadata().map_err(|e| format!("{shown}: {e}"))?;
+        let meta = file.metadata().map_err(|e| crate::Error::io(&shown, e))?;
         if meta.len() != bytes.len() as u64 {
-            return Err(format!(
+            return Err(crate::error::failed!(
                 "{shown}: {} bytes where {} were expected (not this run's segment)",
                 meta.len(),
                 bytes.len()
@@ -100,9 +104,9 @@ impl Segment {
             )
         };
         if ptr == libc::MAP_FAILED {
-            return Err(format!(
-                "{shown}: cannot map it: {}",
-                std::io::Error::last_os_error()
+            return Err(crate::Error::io(
+                format!("{shown}: cannot map it"),
+                std::io::Error::last_os_error(),
             ));
         }
         let seg = Segment {
@@ -111,7 +115,7 @@ impl Segment {
             inode: meta.ino(),
         };
         if seg.bytes() != bytes {
-            return Err(format!(
+            return Err(crate::error::failed!(
                 "{shown}: its bytes differ from this process's (a corrupt or foreign file)"
             ));
         }
@@ -174,9 +178,13 @@ mod tests {
         // Other bytes under the same name are refused, never mapped as if they were ours.
         let mut other = bytes.clone();
         other[7] ^= 1;
-        let e = Segment::open_or_create(&run, &name, &other).unwrap_err();
+        let e = Segment::open_or_create(&run, &name, &other)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("differ"), "{e}");
-        let e = Segment::open_or_create(&run, &name, &bytes[..40]).unwrap_err();
+        let e = Segment::open_or_create(&run, &name, &bytes[..40])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("40 were expected"), "{e}");
         remove_all(&run);
         assert!(!path(&run, &name).exists());

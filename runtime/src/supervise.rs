@@ -47,7 +47,7 @@ impl<K: PartialEq + std::fmt::Display> Supervisor<K> {
     /// not even a SIGKILL of the launcher leaves orphans. The child gets its own process
     /// group, so a Ctrl-C in the terminal reaches only the supervisor, which decides how
     /// the children end.
-    pub fn spawn(&mut self, name: K, mut cmd: Command) -> Result<&mut Child, String> {
+    pub fn spawn(&mut self, name: K, mut cmd: Command) -> Result<&mut Child, crate::Error> {
         // SAFETY: prctl and setpgid are async-signal-safe and touch no memory of the parent.
         unsafe {
             cmd.pre_exec(|| {
@@ -58,18 +58,18 @@ impl<K: PartialEq + std::fmt::Display> Supervisor<K> {
         }
         let child = cmd
             .spawn()
-            .map_err(|e| format!("cannot start {name}: {e}"))?;
+            .map_err(|e| crate::Error::io(format!("cannot start {name}"), e))?;
         self.children.push((name, child));
         Ok(&mut self.children.last_mut().expect("just pushed").1)
     }
 
     /// The first child (in spawn order) that has exited since the last call, if any.
-    pub fn poll_exited(&mut self) -> Result<Option<(K, ExitStatus)>, String> {
+    pub fn poll_exited(&mut self) -> Result<Option<(K, ExitStatus)>, crate::Error> {
         for k in 0..self.children.len() {
             let (name, child) = &mut self.children[k];
             if let Some(status) = child
                 .try_wait()
-                .map_err(|e| format!("wait for {name}: {e}"))?
+                .map_err(|e| crate::Error::io(format!("wait for {name}"), e))?
             {
                 let (name, _) = self.children.remove(k);
                 return Ok(Some((name, status)));

@@ -182,7 +182,7 @@ pub fn wait_for_agents(
     n: usize,
     timeout: Duration,
     cancel: &Cancel,
-) -> Result<Startup, String> {
+) -> Result<Startup, crate::Error> {
     let start = Instant::now();
     let mut seen = vec![false; n];
     let mut incarnation = vec![0; n];
@@ -199,13 +199,13 @@ pub fn wait_for_agents(
         let elapsed = start.elapsed();
         if count < n {
             if cancel.is_cancelled() {
-                return Err(format!(
+                return Err(crate::error::failed!(
                     "interrupted while waiting for robot(s) {}",
                     list_ids((0..n).filter(|&i| !seen[i]))
                 ));
             }
             if elapsed >= timeout {
-                return Err(format!(
+                return Err(crate::error::failed!(
                     "agents never came: no hello within {:.1} s from robot(s) {}",
                     timeout.as_secs_f64(),
                     list_ids((0..n).filter(|&i| !seen[i]))
@@ -249,7 +249,7 @@ pub fn run_lockstep(
     opts: &LockstepOptions,
     sink: &mut dyn StepSink,
     progress: &mut dyn FnMut(u64),
-) -> Result<LockstepReport, String> {
+) -> Result<LockstepReport, crate::Error> {
     let n = world.len();
     let layout = FrameLayout::new(n, world.num_flocks());
     let Startup {
@@ -373,7 +373,7 @@ pub fn run_lockstep(
                         .filter(|&i| !fl.failed[i] && got[i].is_none())
                         .collect();
                     if !opts.tolerate_failures {
-                        return Err(format!(
+                        return Err(crate::error::failed!(
                             "step {step}: no command within {:.1} s from robot(s) {}",
                             opts.step_timeout.as_secs_f64(),
                             list_ids(missing.into_iter())

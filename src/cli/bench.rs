@@ -40,7 +40,7 @@ pub struct RealtimeArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Transport between the world and the agents.
-    #[arg(long, default_value = "iceoryx2", value_parser = parse_transport)]
+    #[arg(long, default_value = "iceoryx2")]
     pub transport: TransportKind,
     /// World priorities to measure, comma separated: `on` is `--rt`, `off` the default.
     #[arg(long, value_delimiter = ',', default_value = "on,off", value_parser = parse_on_off)]
@@ -73,7 +73,7 @@ pub struct LatencyArgs {
     #[arg(long, value_delimiter = ',', default_value = "8,32,64,128")]
     pub robots: Vec<usize>,
     /// Transports, comma separated.
-    #[arg(long, value_delimiter = ',', default_value = "iceoryx2,uds,threads", value_parser = parse_transport)]
+    #[arg(long, value_delimiter = ',', default_value = "iceoryx2,uds,threads")]
     pub transport: Vec<TransportKind>,
     /// Lock-step steps per run (and floor rounds).
     #[arg(long, default_value_t = 300)]
@@ -94,10 +94,6 @@ pub struct LatencyArgs {
     pub warmup: u64,
     #[arg(long)]
     pub json: bool,
-}
-
-fn parse_transport(s: &str) -> Result<TransportKind, String> {
-    s.parse()
 }
 
 #[derive(Serialize, Clone)]

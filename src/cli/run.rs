@@ -91,7 +91,7 @@ pub struct ViewArgs {
     /// The view channels a recording gets: `scene` (robots, obstacles, targets, poses and
     /// frames in Foxglove's schemas, which Foxglove and Rerun draw) or `none` (murmur's own
     /// channels only).
-    #[arg(long, value_name = "VIEW", default_value = "scene", value_parser = parse_view)]
+    #[arg(long, value_name = "VIEW", default_value = "scene")]
     pub record_view: ViewMode,
     /// Serve the live view over the Foxglove WebSocket protocol on HOST:PORT (default
     /// 127.0.0.1:8765): in Foxglove, Open connection, Foxglove WebSocket, ws://HOST:PORT.
@@ -107,10 +107,6 @@ impl ViewArgs {
             live: None,
         }
     }
-}
-
-fn parse_view(s: &str) -> Result<ViewMode, String> {
-    s.parse()
 }
 
 /// A progress bar on stderr counting `unit`s (hidden when stderr is not a terminal).

@@ -54,7 +54,7 @@ pub struct SwarmArgs {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
     /// Transport between the world and the agents.
-    #[arg(long, default_value = "iceoryx2", value_parser = parse_transport)]
+    #[arg(long, default_value = "iceoryx2")]
     pub transport: TransportKind,
     /// How waiting sides wait.
     #[arg(long, value_enum, default_value_t = WaitArg::Auto)]
@@ -97,10 +97,6 @@ pub struct SwarmArgs {
     pub agent_clock: AgentClockArg,
     #[command(flatten)]
     pub view: ViewArgs,
-}
-
-fn parse_transport(s: &str) -> Result<TransportKind, String> {
-    s.parse()
 }
 
 impl SwarmArgs {

@@ -54,34 +54,7 @@ pub struct FaultSpec {
     pub kill: Vec<Kill>,
 }
 
-/// A `[faults]` value out of its range; the field is named structurally (see
-/// [`FaultError::field`]) so that a front end can name the flag that set it.
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
-pub enum FaultError {
-    #[error("faults.{field} must be in [{lo}, {hi}], got {value}")]
-    OutOfRange {
-        field: String,
-        lo: f32,
-        hi: f32,
-        value: f32,
-    },
-    #[error("faults.kill[{index}].robot: robot {robot} does not exist ({robots} robots)")]
-    NoSuchRobot {
-        index: usize,
-        robot: u32,
-        robots: usize,
-    },
-}
-
-impl FaultError {
-    /// The offending field of `[faults]` (`drop`, `command_latency_ms`, `kill[0].robot`, …).
-    pub fn field(&self) -> String {
-        match self {
-            FaultError::OutOfRange { field, .. } => field.clone(),
-            FaultError::NoSuchRobot { index, .. } => format!("kill[{index}].robot"),
-        }
-    }
-}
+pub use crate::error::FaultError;
 
 fn check(field: &str, v: f32, lo: f32, hi: f32) -> Result<(), FaultError> {
     if v.is_finite() && v >= lo && v <= hi {

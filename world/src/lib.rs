@@ -11,6 +11,7 @@
 
 pub mod action;
 pub mod energy;
+pub mod error;
 pub mod faults;
 pub mod grid;
 pub mod hash;
@@ -25,11 +26,12 @@ pub mod sim;
 pub mod target;
 
 pub use action::{ActionDist, N_ACTIONS};
+pub use error::{one_line, Invalid, OneLine, OverrideError, ReadError, ScenarioError};
 pub use faults::{FaultError, FaultSpec, FaultStream, FaultySensing};
 pub use glam::Vec2;
 pub use lidar::N_SECTORS;
 pub use metrics::Metrics;
 pub use observation::{Neighbor, Observation, StateView, TargetState};
 pub use params::WorldParams;
-pub use scenario::{Overrides, Scenario, ScenarioError};
+pub use scenario::{Overrides, Scenario};
 pub use sim::{RobotInit, World};

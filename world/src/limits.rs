@@ -6,6 +6,7 @@
 //! random draw's range infinite). Finite but absurd values are refused here, with the field's
 //! name, before anything is built.
 
+use crate::error::{invalid, Invalid, ReadError};
 use glam::Vec2;
 
 /// Largest |x| or |y| of any position, and largest length (m).
@@ -14,32 +15,32 @@ pub const MAX_COORD: f32 = 1.0e4;
 pub const MAX_SPEED: f32 = 100.0;
 
 /// A point with both coordinates finite and within ±[`MAX_COORD`].
-pub fn point(field: &str, v: [f32; 2]) -> Result<Vec2, String> {
+pub fn point(field: &str, v: [f32; 2]) -> Result<Vec2, Invalid> {
     let p = Vec2::from(v);
     if p.is_finite() && p.abs().max_element() <= MAX_COORD {
         Ok(p)
     } else {
-        Err(format!(
+        Err(invalid!(
             "{field} must be finite and within ±{MAX_COORD} m, got {v:?}"
         ))
     }
 }
 
 /// A length in [0, [`MAX_COORD`]] (m).
-pub fn length(field: &str, v: f32) -> Result<(), String> {
+pub fn length(field: &str, v: f32) -> Result<(), Invalid> {
     if v.is_finite() && (0.0..=MAX_COORD).contains(&v) {
         Ok(())
     } else {
-        Err(format!("{field} must be in [0, {MAX_COORD}] m, got {v:?}"))
+        Err(invalid!("{field} must be in [0, {MAX_COORD}] m, got {v:?}"))
     }
 }
 
 /// A speed in [0, [`MAX_SPEED`]] (m/s).
-pub fn speed(field: &str, v: f32) -> Result<(), String> {
+pub fn speed(field: &str, v: f32) -> Result<(), Invalid> {
     if v.is_finite() && (0.0..=MAX_SPEED).contains(&v) {
         Ok(())
     } else {
-        Err(format!(
+        Err(invalid!(
             "{field} must be in [0, {MAX_SPEED}] m/s, got {v:?}"
         ))
     }
@@ -50,37 +51,36 @@ pub const MAX_SCENARIO_BYTES: u64 = 4 << 20;
 
 /// Read an input file whole, refusing what is not a regular file (a FIFO would block, a
 /// device like /dev/zero never ends) or is larger than `max_bytes`; the message says which.
-pub fn read_bounded(path: &std::path::Path, max_bytes: u64) -> Result<Vec<u8>, String> {
+pub fn read_bounded(path: &std::path::Path, max_bytes: u64) -> Result<Vec<u8>, ReadError> {
     use std::io::Read;
-    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read: {e}"))?;
+    let meta = std::fs::metadata(path).map_err(ReadError::Io)?;
     if !meta.is_file() {
-        return Err("is not a regular file".into());
+        return Err(ReadError::NotAFile);
     }
     if meta.len() > max_bytes {
-        return Err(format!(
-            "is {} bytes, more than the {max_bytes} any real one has",
-            meta.len()
-        ));
+        return Err(ReadError::TooLarge {
+            len: meta.len(),
+            max: max_bytes,
+        });
     }
-    let mut f = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
+    let mut f = std::fs::File::open(path).map_err(ReadError::Io)?;
     let mut buf = Vec::with_capacity(meta.len() as usize);
     // The file may grow between the check and the read: read one byte past the bound at most.
     f.by_ref()
         .take(max_bytes + 1)
         .read_to_end(&mut buf)
-        .map_err(|e| format!("cannot read: {e}"))?;
+        .map_err(ReadError::Io)?;
     if buf.len() as u64 > max_bytes {
-        return Err(format!(
-            "is more than the {max_bytes} bytes any real one has"
-        ));
+        return Err(ReadError::Grew { max: max_bytes });
     }
     Ok(buf)
 }
 
 /// [`read_bounded`] as UTF-8 text.
-pub fn read_bounded_text(path: &std::path::Path, max_bytes: u64) -> Result<String, String> {
-    String::from_utf8(read_bounded(path, max_bytes)?)
-        .map_err(|e| format!("is not UTF-8 text (byte {})", e.utf8_error().valid_up_to()))
+pub fn read_bounded_text(path: &std::path::Path, max_bytes: u64) -> Result<String, ReadError> {
+    String::from_utf8(read_bounded(path, max_bytes)?).map_err(|e| ReadError::NotUtf8 {
+        valid_up_to: e.utf8_error().valid_up_to(),
+    })
 }
 
 /// Whether `a` and `b` name the same existing file (the same inode: through another

@@ -6,6 +6,7 @@
 //! nearest-point projection and ray casting. The LiDAR ([`crate::lidar`]) works on the same
 //! obstacles' primitive boundaries: a circle, or the polygon's edges.
 
+use crate::error::{invalid, Invalid};
 use glam::Vec2;
 use parry2d::math::Pose;
 use parry2d::query::Ray;
@@ -125,13 +126,13 @@ fn is_simple(v: &[Vec2]) -> bool {
 
 impl Obstacle {
     /// Build an obstacle from its description; the error says what is wrong with it.
-    pub fn new(spec: ObstacleSpec) -> Result<Self, String> {
+    pub fn new(spec: ObstacleSpec) -> Result<Self, Invalid> {
         match &spec {
             ObstacleSpec::Circle { center, radius } => {
                 let c = crate::limits::point("circle center", *center)?;
                 crate::limits::length("circle radius", *radius)?;
                 if *radius <= 0.0 {
-                    return Err(format!("circle needs a radius > 0, got {radius}"));
+                    return Err(invalid!("circle needs a radius > 0, got {radius}"));
                 }
                 let r = Vec2::splat(*radius);
                 Ok(Self {
@@ -152,9 +153,9 @@ impl Obstacle {
                 let mut v = points
                     .iter()
                     .map(|&p| crate::limits::point("polygon point", p))
-                    .collect::<Result<Vec<Vec2>, String>>()?;
+                    .collect::<Result<Vec<Vec2>, Invalid>>()?;
                 if v.len() < 3 {
-                    return Err(format!("polygon needs at least 3 points, got {}", v.len()));
+                    return Err(invalid!("polygon needs at least 3 points, got {}", v.len()));
                 }
                 if !is_simple(&v) {
                     return Err("polygon edges cross each other (it must be simple)".into());
@@ -243,13 +244,14 @@ impl Arena {
         let d = Vec2::new(a.x, c.y);
         [[a, b], [b, c], [c, d], [d, a]]
     }
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), Invalid> {
         let a = crate::limits::point("arena.min", self.min)?;
         let c = crate::limits::point("arena.max", self.max)?;
         if c.x <= a.x || c.y <= a.y {
-            return Err(format!(
+            return Err(invalid!(
                 "arena needs finite min < max, got min {:?} max {:?}",
-                self.min, self.max
+                self.min,
+                self.max
             ));
         }
         Ok(())
@@ -309,6 +311,7 @@ pub fn closest_on_segment(a: Vec2, b: Vec2, p: Vec2) -> Vec2 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::OneLine;
 
     fn u_shape() -> Obstacle {
         // A "U" opening upwards: non-convex.
@@ -359,7 +362,10 @@ mod tests {
         let bow_tie = ObstacleSpec::Polygon {
             points: vec![[0.0, 0.0], [1.0, 1.0], [1.0, 0.0], [0.0, 1.0]],
         };
-        assert!(Obstacle::new(bow_tie).unwrap_err().contains("cross"));
+        assert!(Obstacle::new(bow_tie)
+            .unwrap_err()
+            .one_line()
+            .contains("cross"));
         let two = ObstacleSpec::Polygon {
             points: vec![[0.0, 0.0], [1.0, 1.0]],
         };

@@ -4,6 +4,7 @@
 //! values the paper leaves open are documented defaults in [`OpenParams`]; they are the only
 //! numbers here that are our choice rather than the paper's.
 
+use crate::error::{invalid, Invalid};
 use serde::{Deserialize, Serialize};
 
 /// Robot dynamics and contact rules.
@@ -131,7 +132,7 @@ pub struct WorldParams {
 
 impl WorldParams {
     /// Check every number for NaN/inf and its sign; the message names the field.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), Invalid> {
         let p = &self.physics;
         let g = &self.grf;
         let o = &self.open;
@@ -149,7 +150,7 @@ impl WorldParams {
         ];
         for (name, v) in positive {
             if !v.is_finite() || v <= 0.0 {
-                return Err(format!("{name} must be a finite number > 0, got {v}"));
+                return Err(invalid!("{name} must be a finite number > 0, got {v}"));
             }
         }
         let non_negative: [(&str, f32); 9] = [
@@ -165,11 +166,11 @@ impl WorldParams {
         ];
         for (name, v) in non_negative {
             if !v.is_finite() || v < 0.0 {
-                return Err(format!("{name} must be a finite number ≥ 0, got {v}"));
+                return Err(invalid!("{name} must be a finite number ≥ 0, got {v}"));
             }
         }
         if p.dt > 1.0 {
-            return Err(format!("physics.dt must be ≤ 1 s, got {}", p.dt));
+            return Err(invalid!("physics.dt must be ≤ 1 s, got {}", p.dt));
         }
         if o.d_o_max > 50.0 || o.d_in > 50.0 {
             return Err("open.d_in and open.d_o_max must be ≤ 50 m".into());

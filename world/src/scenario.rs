@@ -2,6 +2,8 @@
 //! flocks with their spawn and target, obstacles (fixed and randomly drawn), parameter
 //! overrides and the episode length. A seed makes every random draw reproducible.
 
+use crate::error::{invalid, Invalid, OverrideError, ScenarioError};
+use crate::faults::FaultError;
 use crate::limits::{length, point, speed};
 use crate::obstacle::{Arena, Obstacle, ObstacleSpec, StaticScene};
 use crate::params::WorldParams;
@@ -30,14 +32,6 @@ pub const BUILTIN: [(&str, &str); 5] = [
 pub const MAX_ROBOTS_PER_FLOCK: usize = 10_000;
 pub const MAX_OBSTACLES: usize = 10_000;
 pub const MAX_STEPS: u64 = 10_000_000;
-
-/// A scenario error, already one line: names the file (or built-in) and the field.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{source_name}: {message}")]
-pub struct ScenarioError {
-    pub source_name: String,
-    pub message: String,
-}
 
 /// How a flock's robots are placed at the start.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -214,7 +208,7 @@ fn toml_error(source_name: &str, text: &str, e: &toml::de::Error) -> ScenarioErr
         }
         None => e.message().trim().to_string(),
     };
-    ScenarioError {
+    ScenarioError::Syntax {
         source_name: source_name.to_string(),
         message: message.replace('\n', " "),
     }
@@ -231,10 +225,7 @@ impl Scenario {
         let mut s: Scenario =
             toml::from_str(text).map_err(|e| toml_error(source_name, text, &e))?;
         s.source_name = source_name.to_string();
-        s.validate().map_err(|message| ScenarioError {
-            source_name: source_name.to_string(),
-            message,
-        })?;
+        s.validate()?;
         Ok(s)
     }
 
@@ -246,26 +237,40 @@ impl Scenario {
         let path = Path::new(name_or_path);
         if path.extension().is_some_and(|e| e == "toml") || path.exists() {
             let text = crate::limits::read_bounded_text(path, crate::limits::MAX_SCENARIO_BYTES)
-                .map_err(|message| ScenarioError {
+                .map_err(|source| ScenarioError::Read {
                     source_name: name_or_path.to_string(),
-                    message,
+                    source,
                 })?;
             return Self::parse(name_or_path, &text);
         }
-        Err(ScenarioError {
-            source_name: format!("scenario `{name_or_path}`"),
-            message: format!(
-                "unknown scenario (built-in: {}; or give a path to a .toml file)",
-                Self::builtin_names().join(", ")
-            ),
+        Err(ScenarioError::Unknown {
+            name: name_or_path.to_string(),
+            builtin: Self::builtin_names().join(", "),
         })
     }
 
-    /// Check every number; the message names the field.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Check every number and the `[faults]` table; the error names the file and the field.
+    pub fn validate(&self) -> Result<(), ScenarioError> {
+        self.validate_values()
+            .map_err(|source| ScenarioError::Invalid {
+                source_name: self.source_name.clone(),
+                source,
+            })?;
+        if self.encounter.is_none() {
+            self.faults
+                .validate(self.robots())
+                .map_err(|source| ScenarioError::Faults {
+                    source_name: self.source_name.clone(),
+                    source,
+                })?;
+        }
+        Ok(())
+    }
+
+    fn validate_values(&self) -> Result<(), Invalid> {
         self.params.validate().map_err(|e| format!("params.{e}"))?;
         if self.steps == 0 || self.steps > MAX_STEPS {
-            return Err(format!(
+            return Err(invalid!(
                 "steps must be in 1..={MAX_STEPS}, got {}",
                 self.steps
             ));
@@ -287,7 +292,7 @@ impl Scenario {
         for (k, f) in self.flocks.iter().enumerate() {
             let at = |field: &str| format!("flocks[{k}].{field}");
             if f.robots == 0 || f.robots > MAX_ROBOTS_PER_FLOCK {
-                return Err(format!(
+                return Err(invalid!(
                     "{} must be in 1..={MAX_ROBOTS_PER_FLOCK}, got {}",
                     at("robots"),
                     f.robots
@@ -303,7 +308,7 @@ impl Scenario {
                     point(&at("spawn.center"), *center)?;
                     length(&at("spawn.spacing"), *spacing)?;
                     if *spacing <= 0.0 {
-                        return Err(format!(
+                        return Err(invalid!(
                             "{} must be > 0, got {spacing}",
                             at("spawn.spacing")
                         ));
@@ -322,7 +327,7 @@ impl Scenario {
                         point(&at("spawn.max"), *max)?,
                     );
                     if b.x <= a.x || b.y <= a.y {
-                        return Err(format!(
+                        return Err(invalid!(
                             "{} must be below {}",
                             at("spawn.min"),
                             at("spawn.max")
@@ -344,7 +349,7 @@ impl Scenario {
         }
         let random = self.obstacles.random.as_ref().map_or(0, |r| r.count);
         if self.obstacles.fixed.len() + random > MAX_OBSTACLES {
-            return Err(format!(
+            return Err(invalid!(
                 "{} fixed and {random} random obstacles exceed the limit of {MAX_OBSTACLES}",
                 self.obstacles.fixed.len()
             ));
@@ -354,7 +359,7 @@ impl Scenario {
         }
         if let Some(r) = &self.obstacles.random {
             if r.count > MAX_OBSTACLES {
-                return Err(format!(
+                return Err(invalid!(
                     "obstacles.random.count must be ≤ {MAX_OBSTACLES}, got {}",
                     r.count
                 ));
@@ -368,13 +373,13 @@ impl Scenario {
             }
             let [lo, hi] = r.radius;
             if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi >= lo) {
-                return Err(format!(
+                return Err(invalid!(
                     "obstacles.random.radius must be [lo, hi] with 0 < lo ≤ hi, got {:?}",
                     r.radius
                 ));
             }
             if !(0.0..=1.0).contains(&r.polygon_fraction) {
-                return Err(format!(
+                return Err(invalid!(
                     "obstacles.random.polygon_fraction must be in [0, 1], got {}",
                     r.polygon_fraction
                 ));
@@ -382,21 +387,17 @@ impl Scenario {
             length("obstacles.random.radius", r.radius[1])?;
             length("obstacles.random.clearance", r.clearance)?;
         }
-        if self.encounter.is_none() {
-            self.faults
-                .validate(self.robots())
-                .map_err(|e| e.to_string())?;
-        }
         Ok(())
     }
 
     /// Apply command-line overrides; errors name the flag.
-    pub fn apply(&mut self, o: &Overrides) -> Result<(), String> {
+    pub fn apply(&mut self, o: &Overrides) -> Result<(), OverrideError> {
         if let Some(n) = o.robots {
             if n == 0 || n > MAX_ROBOTS_PER_FLOCK {
-                return Err(format!(
-                    "--robots must be in 1..={MAX_ROBOTS_PER_FLOCK}, got {n}"
-                ));
+                return Err(OverrideError::Robots {
+                    got: n,
+                    max: MAX_ROBOTS_PER_FLOCK,
+                });
             }
             for f in &mut self.flocks {
                 f.robots = n;
@@ -408,10 +409,11 @@ impl Scenario {
         if let Some(m) = o.obstacles {
             let most = MAX_OBSTACLES - self.obstacles.fixed.len();
             if m > most {
-                return Err(format!(
-                    "--obstacles must be in 0..={most} (the scenario has {} fixed obstacles), got {m}",
-                    self.obstacles.fixed.len()
-                ));
+                return Err(OverrideError::Obstacles {
+                    got: m,
+                    most,
+                    fixed: self.obstacles.fixed.len(),
+                });
             }
             match &mut self.obstacles.random {
                 Some(r) => {
@@ -420,16 +422,18 @@ impl Scenario {
                 }
                 None if m == 0 => {}
                 None => {
-                    return Err(format!(
-                        "--obstacles: scenario `{}` has no random obstacles to set the count of",
-                        self.name
-                    ))
+                    return Err(OverrideError::NoRandomObstacles {
+                        scenario: self.name.clone(),
+                    })
                 }
             }
         }
         if let Some(s) = o.steps {
             if s == 0 || s > MAX_STEPS {
-                return Err(format!("--steps must be in 1..={MAX_STEPS}, got {s}"));
+                return Err(OverrideError::Steps {
+                    got: s,
+                    max: MAX_STEPS,
+                });
             }
             self.steps = s;
         }
@@ -438,26 +442,25 @@ impl Scenario {
             None => self.robots(),
         };
         if total > MAX_ROBOTS {
-            return Err(format!(
-                "{total} robots in all exceed the limit of {MAX_ROBOTS}"
-            ));
+            return Err(OverrideError::TooManyRobots {
+                total,
+                max: MAX_ROBOTS,
+            });
         }
         if self.encounter.is_none() {
-            self.faults.validate(total).map_err(|e| e.to_string())?;
+            self.faults.validate(total)?;
         }
         Ok(())
     }
 
     /// Draw an `[encounter]`'s flocks for `seed` (a scenario without one is left as it is).
     /// Every run of the scenario resolves it before it counts robots or builds a world.
-    pub fn resolve(&mut self, seed: u64) -> Result<(), String> {
+    pub fn resolve(&mut self, seed: u64) -> Result<(), FaultError> {
         let Some(e) = self.encounter.take() else {
             return Ok(());
         };
         self.flocks = e.draw(seed, self.params.physics.radius);
-        self.faults
-            .validate(self.robots())
-            .map_err(|e| e.to_string())
+        self.faults.validate(self.robots())
     }
 
     /// Total number of robots.
@@ -467,13 +470,14 @@ impl Scenario {
 
     /// Draw the obstacles and robots for `seed` and build the world.
     pub fn build(&self, seed: u64) -> Result<World, ScenarioError> {
-        self.build_inner(seed).map_err(|message| ScenarioError {
-            source_name: self.source_name.clone(),
-            message,
-        })
+        self.build_inner(seed)
+            .map_err(|source| ScenarioError::Invalid {
+                source_name: self.source_name.clone(),
+                source,
+            })
     }
 
-    fn build_inner(&self, seed: u64) -> Result<World, String> {
+    fn build_inner(&self, seed: u64) -> Result<World, Invalid> {
         if self.encounter.is_some() {
             return Err(
                 "its [encounter] is not resolved (Scenario::resolve) before building".into(),
@@ -533,7 +537,7 @@ impl Scenario {
                         // The count is a random draw of "up to count": keep what fits.
                         break;
                     }
-                    return Err(format!(
+                    return Err(invalid!(
                         "could not place {count} random obstacles without overlap in the box {:?}..{:?} \
                          (placed {drawn}); lower --obstacles or widen obstacles.random",
                         ro.min, ro.max
@@ -627,7 +631,7 @@ impl Scenario {
                     while robots.len() - first < f.robots {
                         attempts += 1;
                         if attempts > 5000 + 1000 * f.robots {
-                            return Err(format!(
+                            return Err(invalid!(
                                 "could not place {} robots of flock {k} at least {min_separation} m apart \
                                  and clear of obstacles in {min:?}..{max:?}; lower --robots or --obstacles",
                                 f.robots
@@ -659,7 +663,7 @@ impl Scenario {
             .enumerate()
             .find(|(_, r)| r.p.abs().max_element() > crate::limits::MAX_COORD)
         {
-            return Err(format!(
+            return Err(invalid!(
                 "robot {k} of flock {} would start at {} (beyond ±{} m); make its spawn smaller",
                 r.flock,
                 r.p,
@@ -671,16 +675,17 @@ impl Scenario {
         // them collide at step 0: refuse it.
         if let Some(&(i, j)) = world.robot_contacts().first() {
             let (fi, fj) = (robots[i as usize].flock, robots[j as usize].flock);
-            return Err(format!(
+            return Err(invalid!(
                 "robots {i} (flock {fi}) and {j} (flock {fj}) start in contact (closer than \
                  2 × radius); move the flocks' spawns apart or give them more spacing"
             ));
         }
         if let Some(i) = world.obstacle_contacts().iter().position(|&c| c) {
-            return Err(format!(
+            return Err(invalid!(
                 "robot {i} (flock {}) starts inside or touching an obstacle, at {}; move its \
                  flock's spawn or the obstacle",
-                robots[i].flock, robots[i].p
+                robots[i].flock,
+                robots[i].p
             ));
         }
         Ok(world)
@@ -688,10 +693,10 @@ impl Scenario {
 }
 
 impl Encounter {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), Invalid> {
         let range = |field: &str, [lo, hi]: [usize; 2], min: usize, max: usize| {
             if lo < min || hi < lo || hi > max {
-                Err(format!(
+                Err(invalid!(
                     "encounter.{field} must be [lo, hi] with {min} ≤ lo ≤ hi ≤ {max}, got [{lo}, {hi}]"
                 ))
             } else {
@@ -701,28 +706,28 @@ impl Encounter {
         range("flocks", self.flocks, 1, 64)?;
         range("robots", self.robots, 1, MAX_ROBOTS_PER_FLOCK)?;
         if self.flocks[1] * self.robots[1] > MAX_ROBOTS {
-            return Err(format!(
+            return Err(invalid!(
                 "encounter: up to {} robots in all exceed the limit of {MAX_ROBOTS}",
                 self.flocks[1] * self.robots[1]
             ));
         }
         let [lo, hi] = self.speed;
         if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && hi >= lo && hi <= 100.0) {
-            return Err(format!(
+            return Err(invalid!(
                 "encounter.speed must be [lo, hi] with 0 ≤ lo ≤ hi ≤ 100 m/s, got {:?}",
                 self.speed
             ));
         }
         let [lo, hi] = self.meet_after;
         if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && hi >= lo && hi <= 1e4) {
-            return Err(format!(
+            return Err(invalid!(
                 "encounter.meet_after must be [lo, hi] with 0 ≤ lo ≤ hi ≤ 10000 s, got {:?}",
                 self.meet_after
             ));
         }
         for (field, p) in [("stationary", self.stationary), ("overtake", self.overtake)] {
             if !(0.0..=1.0).contains(&p) {
-                return Err(format!("encounter.{field} must be in [0, 1], got {p}"));
+                return Err(invalid!("encounter.{field} must be in [0, 1], got {p}"));
             }
         }
         for (field, v) in [
@@ -731,11 +736,11 @@ impl Encounter {
             ("gap", self.gap),
         ] {
             if !(v.is_finite() && (0.0..=100.0).contains(&v)) {
-                return Err(format!("encounter.{field} must be in [0, 100] m, got {v}"));
+                return Err(invalid!("encounter.{field} must be in [0, 100] m, got {v}"));
             }
         }
         if !(self.spacing.is_finite() && self.spacing > 0.0 && self.spacing <= 100.0) {
-            return Err(format!(
+            return Err(invalid!(
                 "encounter.spacing must be in (0, 100] m, got {}",
                 self.spacing
             ));
@@ -866,6 +871,7 @@ fn cluster_radius(n: usize, d: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::OneLine;
 
     #[test]
     fn every_builtin_parses_and_builds() {
@@ -974,7 +980,7 @@ mod tests {
         let bad = |from: &str, to: &str| {
             let t = text.replace(from, to);
             assert_ne!(t, text, "{from}");
-            Scenario::parse("e.toml", &t).unwrap_err().to_string()
+            Scenario::parse("e.toml", &t).unwrap_err().one_line()
         };
         assert!(bad("flocks = [2, 4]", "flocks = [3, 2]").contains("encounter.flocks"));
         assert!(bad("robots = [5, 60]", "robots = [0, 60]").contains("encounter.robots"));
@@ -984,7 +990,7 @@ mod tests {
         let both = format!(
             "{text}\n[[flocks]]\nrobots = 3\nspawn = {{ kind = \"cluster\", center = [0.0, 0.0], spacing = 1.0 }}\ntarget = {{ kind = \"line\", start = [0.0, 0.0], velocity = [0.1, 0.0] }}\n"
         );
-        let e = Scenario::parse("e.toml", &both).unwrap_err().to_string();
+        let e = Scenario::parse("e.toml", &both).unwrap_err().one_line();
         assert!(e.contains("both [[flocks]] and [encounter]"), "{e}");
         // `--robots` fixes every flock's size.
         let mut s = Scenario::parse("e.toml", text).unwrap();
@@ -998,7 +1004,7 @@ mod tests {
         // An unresolved encounter cannot be built by mistake.
         let s = Scenario::parse("e.toml", text).unwrap();
         let err = s.build(1).err().expect("unresolved encounter builds");
-        assert!(err.to_string().contains("not resolved"), "{err}");
+        assert!(err.one_line().contains("not resolved"), "{err}");
     }
 
     #[test]
@@ -1061,21 +1067,21 @@ mod tests {
     fn bad_input_names_the_field() {
         let e =
             Scenario::parse("x.toml", "name = \"a\"\nsteps = \"many\"\nflocks = []\n").unwrap_err();
-        assert!(e.to_string().starts_with("x.toml: line 2"), "{e}");
-        assert!(e.to_string().contains("steps"), "{e}");
+        assert!(e.one_line().starts_with("x.toml: line 2"), "{e}");
+        assert!(e.one_line().contains("steps"), "{e}");
         let text = BUILTIN[1].1;
         let nan = text.replacen("spacing = 1.0", "spacing = nan", 1);
         assert_ne!(nan, text);
         let e = Scenario::parse("y.toml", &nan).unwrap_err();
-        assert!(e.to_string().contains("flocks[0].spawn.spacing"), "{e}");
+        assert!(e.one_line().contains("flocks[0].spawn.spacing"), "{e}");
         let unknown = text.replacen("steps = 500", "steps = 500\nstepz = 3", 1);
         let e = Scenario::parse("z.toml", &unknown).unwrap_err();
         assert!(
-            e.to_string().contains("stepz") && !e.to_string().contains('\n'),
+            e.one_line().contains("stepz") && !e.one_line().contains('\n'),
             "{e}"
         );
         let e = Scenario::load("no-such-scenario").unwrap_err();
-        assert!(e.to_string().contains("unknown scenario"), "{e}");
+        assert!(e.one_line().contains("unknown scenario"), "{e}");
     }
 
     #[test]
@@ -1127,6 +1133,7 @@ mod tests {
 #[cfg(test)]
 mod hostile {
     use super::*;
+    use crate::error::OneLine;
 
     const PG: &str = include_str!("../../scenarios/paper-grid.toml");
 
@@ -1135,9 +1142,9 @@ mod hostile {
         let t = PG.replace(from, to);
         assert_ne!(t, PG, "`{from}` not in paper-grid.toml");
         match Scenario::parse("x.toml", &t) {
-            Err(e) => e.to_string(),
+            Err(e) => e.one_line(),
             Ok(s) => match s.build(1) {
-                Err(e) => e.to_string(),
+                Err(e) => e.one_line(),
                 Ok(_) => panic!("`{to}` was accepted"),
             },
         }
@@ -1161,14 +1168,14 @@ mod hostile {
             .build(1)
             .err()
             .unwrap();
-        assert!(e.to_string().contains("beyond ±10000 m"), "{e}");
+        assert!(e.one_line().contains("beyond ±10000 m"), "{e}");
         let e = error_of("velocity = [0.3, 0.0]", "velocity = [3e38, 0.0]");
         assert!(e.contains("target.velocity"), "{e}");
         let e = error_of("radius = [0.2, 0.5]", "radius = [0.2, 3e30]");
         assert!(e.contains("obstacles.random.radius"), "{e}");
         let course = include_str!("../../scenarios/course.toml");
         let t = course.replace("period = 60.0", "period = 1e-38");
-        let e = Scenario::parse("c.toml", &t).unwrap_err().to_string();
+        let e = Scenario::parse("c.toml", &t).unwrap_err().one_line();
         assert!(
             e.contains("target.period") && e.contains("[0, 100] m/s"),
             "{e}"
@@ -1188,7 +1195,7 @@ mod hostile {
             .err()
             .unwrap();
         assert!(
-            e.to_string().contains("inside or touching an obstacle"),
+            e.one_line().contains("inside or touching an obstacle"),
             "{e}"
         );
         // Two flocks spawned on one spot.
@@ -1199,7 +1206,7 @@ mod hostile {
             .build(1)
             .err()
             .unwrap();
-        assert!(e.to_string().contains("start in contact"), "{e}");
+        assert!(e.one_line().contains("start in contact"), "{e}");
     }
 
     #[test]
@@ -1210,7 +1217,7 @@ mod hostile {
                 "\n[[obstacles.fixed]]\nkind = \"circle\"\ncenter = [{k}.0, 40.0]\nradius = 0.1\n"
             );
         }
-        let e = Scenario::parse("x.toml", &t).unwrap_err().to_string();
+        let e = Scenario::parse("x.toml", &t).unwrap_err().one_line();
         assert!(e.contains("exceed the limit of 10000"), "{e}");
         let mut s = Scenario::parse("x.toml", &PG.replace("count = 30", "count = 0")).unwrap();
         s.obstacles.fixed = vec![
@@ -1226,12 +1233,12 @@ mod hostile {
                 ..Default::default()
             })
             .unwrap_err();
-        assert!(e.contains("0..=9990"), "{e}");
+        assert!(e.one_line().contains("0..=9990"), "{e}");
     }
 
     #[test]
     fn files_that_are_not_scenarios_are_refused_at_once() {
-        let e = Scenario::load("/dev/zero").unwrap_err().to_string();
+        let e = Scenario::load("/dev/zero").unwrap_err().one_line();
         assert!(e.contains("not a regular file"), "{e}");
         let dir = std::env::temp_dir().join(format!("murmur-hostile-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -1240,7 +1247,7 @@ mod hostile {
         if made.is_ok_and(|s| s.success()) {
             let e = Scenario::load(fifo.to_str().unwrap())
                 .unwrap_err()
-                .to_string();
+                .one_line();
             assert!(e.contains("not a regular file"), "{e}");
         }
         let big = dir.join("big.toml");
@@ -1251,11 +1258,11 @@ mod hostile {
         .unwrap();
         let e = Scenario::load(big.to_str().unwrap())
             .unwrap_err()
-            .to_string();
+            .one_line();
         assert!(e.contains("bytes"), "{e}");
         // A malformed line of a megabyte is echoed in 60 characters.
         let long = format!("name = {}\n", "x".repeat(1 << 20));
-        let e = Scenario::parse("long.toml", &long).unwrap_err().to_string();
+        let e = Scenario::parse("long.toml", &long).unwrap_err().one_line();
         assert!(
             e.len() < 400 && e.contains("line 1"),
             "{} bytes: {}",

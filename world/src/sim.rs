@@ -7,6 +7,7 @@
 //! GRF energies and rewards, and updates the metrics and the trajectory hash.
 
 use crate::energy::{self, Energies};
+use crate::error::{invalid, Invalid};
 use crate::grid::Grid;
 use crate::hash::TrajectoryHash;
 use crate::lidar::{self, NearestObstacle, N_SECTORS};
@@ -80,16 +81,16 @@ impl World {
         arena: Option<Arena>,
         targets: Vec<Target>,
         robots: &[RobotInit],
-    ) -> Result<Self, String> {
+    ) -> Result<Self, Invalid> {
         params.validate()?;
         if robots.len() > MAX_ROBOTS {
-            return Err(format!(
+            return Err(invalid!(
                 "{} robots exceed the limit of {MAX_ROBOTS}",
                 robots.len()
             ));
         }
         if let Some(r) = robots.iter().find(|r| r.flock as usize >= targets.len()) {
-            return Err(format!(
+            return Err(invalid!(
                 "robot of flock {} but only {} targets",
                 r.flock,
                 targets.len()

@@ -1,5 +1,6 @@
 //! The desired flock position p_c and velocity v_c, per flock.
 
+use crate::error::{invalid, Invalid};
 use glam::Vec2;
 use serde::{Deserialize, Serialize};
 
@@ -38,7 +39,7 @@ pub enum Target {
 }
 
 impl Target {
-    pub fn new(spec: &TargetSpec) -> Result<Self, String> {
+    pub fn new(spec: &TargetSpec) -> Result<Self, Invalid> {
         match spec {
             TargetSpec::Line { start, velocity } => {
                 let s = crate::limits::point("target.start", *start)?;
@@ -58,7 +59,7 @@ impl Target {
                 let mut points = waypoints
                     .iter()
                     .map(|&p| crate::limits::point("target.waypoints", p))
-                    .collect::<Result<Vec<Vec2>, String>>()?;
+                    .collect::<Result<Vec<Vec2>, Invalid>>()?;
                 if points.len() < 2 {
                     return Err("target.waypoints needs at least 2 points".into());
                 }
@@ -77,17 +78,17 @@ impl Target {
                 let speed = match (speed, period) {
                     (Some(s), None) => *s,
                     (None, Some(p)) if p.is_finite() && *p > 0.0 => length / p,
-                    (None, Some(p)) => return Err(format!("target.period must be > 0, got {p}")),
+                    (None, Some(p)) => return Err(invalid!("target.period must be > 0, got {p}")),
                     _ => return Err("target needs exactly one of `speed` or `period`".into()),
                 };
                 let max = crate::limits::MAX_SPEED;
                 if !speed.is_finite() || !(0.0..=max).contains(&speed) {
                     return Err(match period {
-                        Some(p) => format!(
+                        Some(p) => invalid!(
                             "target.period {p:?} s gives a speed of {speed} m/s on this {length} m \
                              path; the speed must be in [0, {max}] m/s"
                         ),
-                        None => format!("target.speed must be in [0, {max}] m/s, got {speed}"),
+                        None => invalid!("target.speed must be in [0, {max}] m/s, got {speed}"),
                     });
                 }
                 Ok(Target::Path {

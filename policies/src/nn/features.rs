@@ -105,7 +105,7 @@ impl FeatureScales {
     }
 
     /// Every scale finite and > 0.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::Error> {
         for (name, v) in [
             ("scale_pos", self.pos),
             ("scale_d_in", self.d_in),
@@ -113,7 +113,9 @@ impl FeatureScales {
             ("scale_d_o_max", self.d_o_max),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(format!("{name} must be a finite number > 0, got {v}"));
+                return Err(crate::error::invalid!(
+                    "{name} must be a finite number > 0, got {v}"
+                ));
             }
         }
         Ok(())

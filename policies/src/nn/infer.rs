@@ -169,7 +169,7 @@ impl ActorInference {
 
     /// The same network reading its parameters from `store` (memory other processes share),
     /// which must hold exactly [`Self::packed`]'s floats, bit for bit.
-    pub fn on_store(&self, store: PackedStore) -> Result<Self, String> {
+    pub fn on_store(&self, store: PackedStore) -> Result<Self, crate::Error> {
         let (mine, theirs) = (self.packed(), (*store).as_ref());
         if mine.len() != theirs.len()
             || mine
@@ -177,7 +177,7 @@ impl ActorInference {
                 .zip(theirs)
                 .any(|(a, b)| a.to_bits() != b.to_bits())
         {
-            return Err(format!(
+            return Err(crate::error::invalid!(
                 "the shared weights differ from the policy's ({} floats against {})",
                 theirs.len(),
                 mine.len()

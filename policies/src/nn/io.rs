@@ -87,9 +87,9 @@ pub struct WeightsError {
 /// What is wrong with a weights file.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsProblem {
-    /// Not a regular file, too large or unreadable (the bounded read's reason).
-    #[error("{0}")]
-    Read(String),
+    /// Not a regular file, too large or unreadable.
+    #[error(transparent)]
+    Read(#[from] murmur_world::ReadError),
     #[error("cannot write")]
     Write(#[source] std::io::Error),
     /// Not safetensors, or cut off.
@@ -112,13 +112,6 @@ impl WeightsError {
     /// The error and its sources on one line ([`crate::one_line`]).
     pub fn one_line(&self) -> String {
         crate::one_line(self)
-    }
-}
-
-/// For the callers that still speak in strings: the whole chain on one line.
-impl From<WeightsError> for String {
-    fn from(e: WeightsError) -> String {
-        e.one_line()
     }
 }
 
@@ -255,14 +248,17 @@ impl FileLayout {
 
     /// A flat vector of a `layout` network as a file of this layout stores it (tensors in
     /// layout order), in this build's layout. Also used for optimiser moments.
-    pub fn upgrade(self, layout: &ParamLayout, flat: &[f32]) -> Result<Vec<f32>, String> {
+    pub fn upgrade(self, layout: &ParamLayout, flat: &[f32]) -> Result<Vec<f32>, WeightsProblem> {
         let want: usize = layout
             .specs()
             .iter()
             .map(|s| self.file_shape(s).iter().product::<usize>())
             .sum();
         if flat.len() != want {
-            return Err(format!("{} values, expected {want}", flat.len()));
+            return Err(WeightsProblem::Invalid(format!(
+                "{} values, expected {want}",
+                flat.len()
+            )));
         }
         let mut out = Vec::with_capacity(layout.len());
         let mut at = 0;
@@ -362,7 +358,7 @@ impl MetaReader<'_> {
             v_max: self.f32("scale_v_max")?,
             d_o_max: self.f32("scale_d_o_max")?,
         };
-        scales.validate().map_err(|e| self.err(e))?;
+        scales.validate().map_err(|e| self.err(e.to_string()))?;
         Ok((scales, file_layout))
     }
 }
@@ -426,7 +422,12 @@ fn params_from(
     }
     let want = format!("{:016x}", fnv1a(FNV_START, &p));
     match file.metadata.get("checksum") {
-        Some(c) if *c == want => file_layout.upgrade(layout, &p).map_err(err),
+        Some(c) if *c == want => file_layout
+            .upgrade(layout, &p)
+            .map_err(|problem| WeightsError {
+                path: path.to_path_buf(),
+                problem,
+            }),
         Some(c) => Err(err(format!(
             "metadata field `checksum` is {c} but the tensors hash to {want} (corrupt file)"
         ))),

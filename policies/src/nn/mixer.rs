@@ -59,13 +59,15 @@ impl Default for MixerConfig {
 }
 
 impl MixerConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::Error> {
         for (name, v) in [
             ("qmix.mixer.state_embed", self.state_embed),
             ("qmix.mixer.embed", self.embed),
         ] {
             if v == 0 || v > MAX_WIDTH {
-                return Err(format!("{name} must be in 1..={MAX_WIDTH}, got {v}"));
+                return Err(crate::error::invalid!(
+                    "{name} must be in 1..={MAX_WIDTH}, got {v}"
+                ));
             }
         }
         Ok(())
@@ -137,7 +139,7 @@ fn abs<T: Real>(x: T) -> T {
 }
 
 impl MixerNet {
-    pub fn new(cfg: &MixerConfig) -> Result<Self, String> {
+    pub fn new(cfg: &MixerConfig) -> Result<Self, crate::Error> {
         cfg.validate()?;
         let (w, e) = (cfg.state_embed, cfg.embed);
         let mut layout = ParamLayout::default();

@@ -141,17 +141,19 @@ pub const MAX_WIDTH: usize = 4096;
 /// Most hidden layers a head may have.
 pub const MAX_DEPTH: usize = 8;
 
-fn check_width(name: &str, v: usize) -> Result<(), String> {
+fn check_width(name: &str, v: usize) -> Result<(), crate::Error> {
     if v == 0 || v > MAX_WIDTH {
-        Err(format!("{name} must be in 1..={MAX_WIDTH}, got {v}"))
+        Err(crate::error::invalid!(
+            "{name} must be in 1..={MAX_WIDTH}, got {v}"
+        ))
     } else {
         Ok(())
     }
 }
 
-fn check_hidden(name: &str, h: &[usize]) -> Result<(), String> {
+fn check_hidden(name: &str, h: &[usize]) -> Result<(), crate::Error> {
     if h.len() > MAX_DEPTH {
-        return Err(format!(
+        return Err(crate::error::invalid!(
             "{name} has {} layers, at most {MAX_DEPTH} allowed",
             h.len()
         ));
@@ -163,7 +165,7 @@ fn check_hidden(name: &str, h: &[usize]) -> Result<(), String> {
 }
 
 impl ActorConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::Error> {
         check_width("actor.nbr_embed", self.nbr_embed)?;
         check_width("actor.value_dim", self.value_dim)?;
         check_width("actor.own_embed", self.own_embed)?;
@@ -172,7 +174,7 @@ impl ActorConfig {
 }
 
 impl CriticConfig {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::Error> {
         check_width("critic.nbr_embed", self.nbr_embed)?;
         check_width("critic.own_embed", self.own_embed)?;
         if let Some(w) = self.state_embed {
@@ -350,7 +352,7 @@ pub(crate) fn split_cols<T: Real>(z: &[T], parts: &mut [(&mut Vec<T>, usize)], r
 }
 
 impl ActorNet {
-    pub fn new(cfg: &ActorConfig) -> Result<Self, String> {
+    pub fn new(cfg: &ActorConfig) -> Result<Self, crate::Error> {
         cfg.validate()?;
         let mut layout = ParamLayout::default();
         let nbr_embed = Linear::new(&mut layout, "nbr_embed", N_NBR, cfg.nbr_embed);
@@ -514,7 +516,7 @@ impl<T: Real> CriticCache<T> {
 }
 
 impl CriticNet {
-    pub fn new(cfg: &CriticConfig) -> Result<Self, String> {
+    pub fn new(cfg: &CriticConfig) -> Result<Self, crate::Error> {
         cfg.validate()?;
         let mut layout = ParamLayout::default();
         let nbr_embed = Linear::new(&mut layout, "nbr_embed", N_NBR, cfg.nbr_embed);

@@ -97,12 +97,13 @@ impl TrainState {
         scales: &FeatureScales,
         run: &Path,
         config: &super::TrainConfig,
-    ) -> Result<(), String> {
+    ) -> Result<(), crate::Error> {
         let name = dir
             .file_name()
             .ok_or_else(|| format!("checkpoint path `{}` has no name", dir.display()))?;
         let tmp = dir.with_file_name(format!("{}.tmp", name.to_string_lossy()));
-        let err = |e: std::io::Error| format!("checkpoint `{}`: {e}", tmp.display());
+        let err =
+            |e: std::io::Error| crate::Error::io(format!("checkpoint `{}`", tmp.display()), e);
         if tmp.exists() {
             std::fs::remove_dir_all(&tmp).map_err(err)?;
         }
@@ -202,11 +203,15 @@ impl TrainState {
         critic: &Critic,
         scales: &FeatureScales,
         adam: AdamConfig,
-    ) -> Result<Self, String> {
-        let err = |m: String| format!("checkpoint `{}`: {m}", dir.display());
+    ) -> Result<Self, crate::Error> {
+        let err = |m: String| crate::Error::Invalid(format!("checkpoint `{}`: {m}", dir.display()));
         let state_path = dir.join("state.json");
-        let text = std::fs::read_to_string(&state_path)
-            .map_err(|e| err(format!("cannot read state.json: {e}")))?;
+        let text = std::fs::read_to_string(&state_path).map_err(|e| {
+            crate::Error::io(
+                format!("checkpoint `{}`: cannot read state.json", dir.display()),
+                e,
+            )
+        })?;
         let c: Counters = serde_json::from_str(&text)
             .map_err(|e| err(format!("state.json is malformed: {e}")))?;
         if c.version != STATE_VERSION {
@@ -231,7 +236,7 @@ impl TrainState {
         }
         let (critic_params, critic_layout) = critic
             .load(&dir.join(critic.file_name()), scales)
-            .map_err(err)?;
+            .map_err(|e| e.context(format!("checkpoint `{}`", dir.display())))?;
         if a.scales != *scales {
             return Err(err(format!(
                 "feature scales {:?} differ from this scenario's {:?}",
@@ -242,7 +247,7 @@ impl TrainState {
         // Moments as the checkpoint's layout stores them, brought to this build's (a
         // `murmur-v1` checkpoint gains zero moments for the other-flock slots).
         let moment =
-            |name: &str, net: &ParamLayout, layout: FileLayout| -> Result<Vec<f32>, String> {
+            |name: &str, net: &ParamLayout, layout: FileLayout| -> Result<Vec<f32>, crate::Error> {
                 match o.tensors.get(name) {
                     Some((_, d)) => layout
                         .upgrade(net, d)

@@ -218,27 +218,29 @@ impl Default for TrainConfig {
     }
 }
 
-fn in_range(name: &str, v: f64, lo: f64, hi: f64, hi_open: bool) -> Result<(), String> {
+fn in_range(name: &str, v: f64, lo: f64, hi: f64, hi_open: bool) -> Result<(), crate::Error> {
     let ok = v.is_finite() && v >= lo && if hi_open { v < hi } else { v <= hi };
     if ok {
         Ok(())
     } else {
         let close = if hi_open { ")" } else { "]" };
-        Err(format!("{name} must be in [{lo}, {hi}{close}, got {v}"))
+        Err(crate::error::invalid!(
+            "{name} must be in [{lo}, {hi}{close}, got {v}"
+        ))
     }
 }
 
-fn at_least(name: &str, v: u64, lo: u64) -> Result<(), String> {
+fn at_least(name: &str, v: u64, lo: u64) -> Result<(), crate::Error> {
     if v >= lo {
         Ok(())
     } else {
-        Err(format!("{name} must be ≥ {lo}, got {v}"))
+        Err(crate::error::invalid!("{name} must be ≥ {lo}, got {v}"))
     }
 }
 
 impl TrainConfig {
     /// Check every field; the message names it.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::Error> {
         at_least("episodes", self.episodes, 1)?;
         at_least("episodes_per_batch", self.episodes_per_batch as u64, 1)?;
         at_least("minibatch", self.minibatch as u64, 1)?;
@@ -246,13 +248,16 @@ impl TrainConfig {
         at_least("checkpoint_every", self.checkpoint_every, 1)?;
         at_least("keep_checkpoints", self.keep_checkpoints as u64, 1)?;
         if !(1..=64).contains(&self.grad_shards) {
-            return Err(format!(
+            return Err(crate::error::invalid!(
                 "grad_shards must be in 1..=64, got {}",
                 self.grad_shards
             ));
         }
         if self.threads > 1024 {
-            return Err(format!("threads must be ≤ 1024, got {}", self.threads));
+            return Err(crate::error::invalid!(
+                "threads must be ≤ 1024, got {}",
+                self.threads
+            ));
         }
         in_range("gamma", self.gamma, 0.0, 1.0, true)?;
         in_range("gae_lambda", self.gae_lambda, 0.0, 1.0, false)?;
@@ -274,17 +279,19 @@ impl TrainConfig {
         )?;
         for (k, m) in self.mix.iter().enumerate() {
             if m.weight == 0 {
-                return Err(format!("mix[{k}].weight must be ≥ 1, got 0"));
+                return Err(crate::error::invalid!("mix[{k}].weight must be ≥ 1, got 0"));
             }
             for (field, r) in [("robots", m.robots), ("obstacles", m.obstacles)] {
                 if let Some([lo, hi]) = r {
                     if lo > hi {
-                        return Err(format!("mix[{k}].{field}: [{lo}, {hi}] is empty"));
+                        return Err(crate::error::invalid!(
+                            "mix[{k}].{field}: [{lo}, {hi}] is empty"
+                        ));
                     }
                 }
             }
             if m.robots.is_some_and(|[lo, _]| lo == 0) {
-                return Err(format!("mix[{k}].robots must start at ≥ 1"));
+                return Err(crate::error::invalid!("mix[{k}].robots must start at ≥ 1"));
             }
         }
         self.actor.validate()?;
@@ -293,10 +300,10 @@ impl TrainConfig {
     }
 
     /// The algorithm's own fields, and what it needs of the others.
-    fn validate_algorithm(&self) -> Result<(), String> {
+    fn validate_algorithm(&self) -> Result<(), crate::Error> {
         let name = self.algorithm.name();
         if self.algorithm != Algorithm::Ppo && self.reward != RewardMode::Global {
-            return Err(format!(
+            return Err(crate::error::invalid!(
                 "algorithm = \"{name}\" learns from the team reward: set reward = \"global\" \
                  (the credit-assigned local reward is `ppo`'s)"
             ));
@@ -311,7 +318,7 @@ impl TrainConfig {
                 )
             }
             (false, Some(_)) => {
-                return Err(format!(
+                return Err(crate::error::invalid!(
                     "critic.state_embed is the centralized critic of algorithm = \"mappo\", \
                      not of \"{name}\""
                 ))
@@ -321,7 +328,7 @@ impl TrainConfig {
         if self.algorithm == Algorithm::Ippo
             && !(2..=crate::nn::io::MAX_COPIES).contains(&self.ippo.critics)
         {
-            return Err(format!(
+            return Err(crate::error::invalid!(
                 "ippo.critics must be in 2..={} (1 is algorithm = \"ppo\" with the global \
                  reward), got {}",
                 crate::nn::io::MAX_COPIES,
@@ -329,14 +336,14 @@ impl TrainConfig {
             ));
         }
         if self.algorithm != Algorithm::Ippo && !self.ippo.is_default() {
-            return Err(format!(
+            return Err(crate::error::invalid!(
                 "[ippo] is for algorithm = \"ippo\", not \"{name}\""
             ));
         }
         if self.algorithm == Algorithm::Qmix {
             self.qmix.validate()?;
         } else if !self.qmix.is_default() {
-            return Err(format!(
+            return Err(crate::error::invalid!(
                 "[qmix] is for algorithm = \"qmix\", not \"{name}\""
             ));
         }
@@ -352,7 +359,7 @@ impl TrainConfig {
     }
 
     /// Parse TOML text; `source_name` is what errors call it. Unknown fields are errors.
-    pub fn from_toml(source_name: &str, text: &str) -> Result<Self, String> {
+    pub fn from_toml(source_name: &str, text: &str) -> Result<Self, crate::Error> {
         let c: TrainConfig = toml::from_str(text).map_err(|e| {
             format!(
                 "train config `{source_name}`: {}",
@@ -360,14 +367,15 @@ impl TrainConfig {
             )
         })?;
         c.validate()
-            .map_err(|e| format!("train config `{source_name}`: {e}"))?;
+            .map_err(|e| e.context(format!("train config `{source_name}`")))?;
         Ok(c)
     }
 
     /// Read and parse a TOML file.
-    pub fn load(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("train config `{}`: cannot read: {e}", path.display()))?;
+    pub fn load(path: &Path) -> Result<Self, crate::Error> {
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            crate::Error::io(format!("train config `{}`: cannot read", path.display()), e)
+        })?;
         Self::from_toml(&path.display().to_string(), &text)
     }
 
@@ -380,6 +388,7 @@ impl TrainConfig {
 mod tests {
     use super::*;
     use crate::nn::Variant;
+    use crate::OneLine;
 
     #[test]
     fn defaults_are_the_papers_where_it_gives_them() {
@@ -414,13 +423,21 @@ mod tests {
         assert_eq!(c.actor.variant, Variant::Ppo);
         assert_eq!(c.actor.hidden, vec![64]);
         assert_eq!(TrainConfig::from_toml("again", &c.to_toml()).unwrap(), c);
-        let e = TrainConfig::from_toml("t.toml", "gamma = 1.5").unwrap_err();
+        let e = TrainConfig::from_toml("t.toml", "gamma = 1.5")
+            .unwrap_err()
+            .one_line();
         assert!(e.contains("t.toml") && e.contains("gamma"), "{e}");
-        let e = TrainConfig::from_toml("t.toml", "epochz = 3").unwrap_err();
+        let e = TrainConfig::from_toml("t.toml", "epochz = 3")
+            .unwrap_err()
+            .one_line();
         assert!(e.contains("epochz"), "{e}");
-        let e = TrainConfig::from_toml("t.toml", "[actor]\nnbr_embed = 0").unwrap_err();
+        let e = TrainConfig::from_toml("t.toml", "[actor]\nnbr_embed = 0")
+            .unwrap_err()
+            .one_line();
         assert!(e.contains("actor.nbr_embed"), "{e}");
-        let e = TrainConfig::load(Path::new("/nonexistent/x.toml")).unwrap_err();
+        let e = TrainConfig::load(Path::new("/nonexistent/x.toml"))
+            .unwrap_err()
+            .one_line();
         assert!(e.contains("cannot read"), "{e}");
     }
 
@@ -464,7 +481,7 @@ mod tests {
             ),
             ("algorithm = \"sac\"", "algorithm"),
         ] {
-            let e = err(text);
+            let e = err(text).one_line();
             assert!(e.contains(want), "{text}: {e}");
         }
     }

@@ -23,7 +23,7 @@ pub enum Critic {
 }
 
 impl Critic {
-    pub fn new(config: &TrainConfig) -> Result<Self, String> {
+    pub fn new(config: &TrainConfig) -> Result<Self, crate::Error> {
         Ok(match config.algorithm {
             Algorithm::Qmix => Critic::Mixer(MixerNet::new(&config.qmix.mixer)?),
             _ => Critic::Value(ValueFn::new(&config.critic, config.critic_copies())?),
@@ -65,12 +65,12 @@ impl Critic {
         params: &[f32],
         scales: &FeatureScales,
         meta: &Meta,
-    ) -> Result<(), String> {
+    ) -> Result<(), crate::Error> {
         match self {
             Critic::Value(v) => save_critic(path, &v.net, v.copies, params, scales, meta),
             Critic::Mixer(m) => save_params(path, "mixer", &m.layout, params, scales, meta),
         }
-        .map_err(String::from)
+        .map_err(crate::Error::from)
     }
 
     /// Load its parameters from `path`, which must hold a network of exactly this shape,
@@ -79,12 +79,12 @@ impl Critic {
         &self,
         path: &Path,
         scales: &FeatureScales,
-    ) -> Result<(Vec<f32>, FileLayout), String> {
+    ) -> Result<(Vec<f32>, FileLayout), crate::Error> {
         let (params, got_scales, layout) = match self {
             Critic::Value(v) => {
                 let k = load_critic(path)?;
                 if k.net.cfg != v.net.cfg || k.copies != v.copies {
-                    return Err(format!(
+                    return Err(crate::error::invalid!(
                         "`{}`: critic shape {:?} × {} differs from the config's {:?} × {}",
                         path.display(),
                         k.net.cfg,
@@ -101,7 +101,7 @@ impl Critic {
             }
         };
         if got_scales != *scales {
-            return Err(format!(
+            return Err(crate::error::invalid!(
                 "`{}`: feature scales {got_scales:?} differ from this scenario's {scales:?}",
                 path.display()
             ));
@@ -128,9 +128,9 @@ pub struct ValueScratch<T> {
 }
 
 impl ValueFn {
-    pub fn new(cfg: &CriticConfig, copies: usize) -> Result<Self, String> {
+    pub fn new(cfg: &CriticConfig, copies: usize) -> Result<Self, crate::Error> {
         if !(1..=crate::nn::io::MAX_COPIES).contains(&copies) {
-            return Err(format!(
+            return Err(crate::error::invalid!(
                 "critics must be in 1..={}, got {copies}",
                 crate::nn::io::MAX_COPIES
             ));

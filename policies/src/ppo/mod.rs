@@ -135,12 +135,13 @@ struct Csv {
 
 impl Csv {
     /// Start `path` afresh with `header`, or continue from the snapshot `from`.
-    fn open(path: PathBuf, header: &str, from: Option<&Path>) -> Result<Self, String> {
-        let err = |e: std::io::Error| format!("`{}`: {e}", path.display());
+    fn open(path: PathBuf, header: &str, from: Option<&Path>) -> Result<Self, crate::Error> {
+        let err = |e: std::io::Error| crate::Error::io(format!("`{}`", path.display()), e);
         match from {
             Some(src) => {
                 if src != path {
-                    std::fs::copy(src, &path).map_err(|e| format!("`{}`: {e}", src.display()))?;
+                    std::fs::copy(src, &path)
+                        .map_err(|e| crate::Error::io(format!("`{}`", src.display()), e))?;
                 }
             }
             None => std::fs::write(&path, format!("{header}\n")).map_err(err)?,
@@ -152,10 +153,10 @@ impl Csv {
         })
     }
 
-    fn row(&mut self, line: &str) -> Result<(), String> {
+    fn row(&mut self, line: &str) -> Result<(), crate::Error> {
         writeln!(self.w, "{line}")
             .and_then(|_| self.w.flush())
-            .map_err(|e| format!("`{}`: {e}", self.path.display()))
+            .map_err(|e| crate::Error::io(format!("`{}`", self.path.display()), e))
     }
 }
 
@@ -177,7 +178,7 @@ impl Setup {
         config: &TrainConfig,
         e: u64,
         seed: u64,
-    ) -> Result<(murmur_world::World, usize), String> {
+    ) -> Result<(murmur_world::World, usize), crate::Error> {
         let total: u64 = self.mix.iter().map(|(_, m)| m.weight as u64).sum();
         let mut pick = match config.mix_draw {
             config::MixDraw::Random => mix(seed, 1) % total,
@@ -201,15 +202,18 @@ impl Setup {
             obstacles: draw(entry.obstacles, 3).or(config.obstacles),
             steps: config.steps,
         })
-        .map_err(|e| format!("train config: scenario `{}`: {e}", entry.scenario))?;
-        sc.resolve(seed)
-            .map_err(|e| format!("train config: scenario `{}`: {e}", entry.scenario))?;
-        let world = sc.build(seed).map_err(|e| e.to_string())?;
+        .map_err(|e| {
+            crate::Error::from(e).context(format!("train config: scenario `{}`", entry.scenario))
+        })?;
+        sc.resolve(seed).map_err(|e| {
+            crate::Error::from(e).context(format!("train config: scenario `{}`", entry.scenario))
+        })?;
+        let world = sc.build(seed)?;
         Ok((world, sc.steps as usize))
     }
 }
 
-fn setup(config: &TrainConfig) -> Result<Setup, String> {
+fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
     config.validate()?;
     let entries = if config.mix.is_empty() {
         vec![config::MixEntry {
@@ -223,7 +227,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, String> {
     };
     let mut mixed = Vec::with_capacity(entries.len());
     for entry in entries {
-        let sc = Scenario::load(&entry.scenario).map_err(|e| e.to_string())?;
+        let sc = Scenario::load(&entry.scenario)?;
         // Validate the overrides once, with the range ends.
         for (r, o) in [
             (entry.robots.map(|r| r[0]), entry.obstacles.map(|o| o[0])),
@@ -235,7 +239,10 @@ fn setup(config: &TrainConfig) -> Result<Setup, String> {
                     obstacles: o.or(config.obstacles),
                     steps: config.steps,
                 })
-                .map_err(|e| format!("train config: scenario `{}`: {e}", entry.scenario))?;
+                .map_err(|e| {
+                    crate::Error::from(e)
+                        .context(format!("train config: scenario `{}`", entry.scenario))
+                })?;
         }
         mixed.push((sc, entry));
     }
@@ -245,10 +252,13 @@ fn setup(config: &TrainConfig) -> Result<Setup, String> {
         .iter()
         .find(|(sc, _)| FeatureScales::from_params(&sc.params) != scales)
     {
-        return Err(format!(
+        return Err(crate::error::invalid!(
             "train config: scenario `{}` has other world parameters than `{}` ({} vs {}); \
              one policy needs one observation scaling",
-            e.scenario, mixed[0].1.scenario, sc.name, scenario.name
+            e.scenario,
+            mixed[0].1.scenario,
+            sc.name,
+            scenario.name
         ));
     }
     let actor = ActorNet::new(&config.actor)?;
@@ -291,13 +301,15 @@ pub fn train(
     out: &Path,
     resume: Option<&Path>,
     progress: &dyn Fn(&TrainProgress),
-) -> Result<TrainSummary, String> {
+) -> Result<TrainSummary, crate::Error> {
     let pool = if config.threads > 0 {
         Some(
             rayon::ThreadPoolBuilder::new()
                 .num_threads(config.threads)
                 .build()
-                .map_err(|e| format!("cannot start {} threads: {e}", config.threads))?,
+                .map_err(|e| {
+                    crate::Error::Invalid(format!("cannot start {} threads: {e}", config.threads))
+                })?,
         )
     } else {
         None
@@ -327,11 +339,12 @@ fn train_inner(
     resume: Option<&Path>,
     progress: &dyn Fn(&TrainProgress),
     par: Par,
-) -> Result<TrainSummary, String> {
+) -> Result<TrainSummary, crate::Error> {
     let s = setup(config)?;
-    let io = |e: std::io::Error| format!("output directory `{}`: {e}", out.display());
+    let io =
+        |e: std::io::Error| crate::Error::io(format!("output directory `{}`", out.display()), e);
     if resume.is_none() && out.join("curve.csv").exists() {
-        return Err(format!(
+        return Err(crate::error::invalid!(
             "output directory `{}` already holds a training run (curve.csv); continue it with \
              --resume {}/checkpoints/batch-NNNNNN or choose another --out",
             out.display(),
@@ -352,7 +365,7 @@ fn train_inner(
             st.value_norm.beta = config.value_norm_beta;
             if let Some(q) = &st.qmix {
                 if q.replay.capacity != config.qmix.buffer_episodes {
-                    return Err(format!(
+                    return Err(crate::error::invalid!(
                         "checkpoint `{}` has a replay buffer of {} episodes but the config \
                          says qmix.buffer_episodes = {}",
                         dir.display(),
@@ -362,7 +375,7 @@ fn train_inner(
                 }
             }
             if st.seed != config.seed {
-                return Err(format!(
+                return Err(crate::error::invalid!(
                     "checkpoint `{}` was trained with seed {} but the config says {}",
                     dir.display(),
                     st.seed,
@@ -432,7 +445,7 @@ fn train_inner(
                         mix(config.seed, 2 * e + 1),
                     ))
                 })
-                .collect::<Result<_, String>>()
+                .collect::<Result<_, crate::Error>>()
         })?;
         // The learner: its stats and its columns of updates.csv (between success_rate and
         // rollout_s), and the seconds of its work that belong to the rollout (PPO's values).
@@ -630,7 +643,7 @@ fn behaviour_epsilon(b: Behaviour) -> f32 {
 
 /// `out/policy.safetensors` and `out/critic.safetensors` (QMIX: `mixer.safetensors`) from
 /// the current state.
-fn save_final(out: &Path, s: &Setup, state: &TrainState) -> Result<(), String> {
+fn save_final(out: &Path, s: &Setup, state: &TrainState) -> Result<(), crate::Error> {
     let meta = checkpoint::progress_meta(state);
     crate::nn::save_actor(
         &out.join("policy.safetensors"),
@@ -648,8 +661,8 @@ fn save_final(out: &Path, s: &Setup, state: &TrainState) -> Result<(), String> {
 }
 
 /// Delete all but the newest `keep` `batch-*` checkpoint directories.
-fn prune_checkpoints(dir: &Path, keep: usize) -> Result<(), String> {
-    let err = |e: std::io::Error| format!("checkpoints `{}`: {e}", dir.display());
+fn prune_checkpoints(dir: &Path, keep: usize) -> Result<(), crate::Error> {
+    let err = |e: std::io::Error| crate::Error::io(format!("checkpoints `{}`", dir.display()), e);
     let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(err)?
         .filter_map(|e| e.ok().map(|e| e.path()))

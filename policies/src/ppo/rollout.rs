@@ -19,7 +19,7 @@ use crate::learned::{argmax, sample_index};
 use crate::nn::{ActorCache, ActorNet, Batch, FeatureScales, N_NBR, N_OWN};
 use crate::policy::policy_rng;
 use murmur_world::action::{self, ActionDist};
-use murmur_world::{Metrics, Observation, Vec2, World, N_ACTIONS};
+use murmur_world::{Observation, Vec2, World, N_ACTIONS};
 use rand::RngExt;
 
 /// Which reward a robot learns from.
@@ -62,96 +62,9 @@ impl From<RewardMode> for RewardSpec {
     }
 }
 
-/// One episode's transitions, sample s = t · n + i for step t and robot i.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Episode {
-    pub robots: usize,
-    pub steps: usize,
-    /// Samples × [`N_OWN`].
-    pub own: Vec<f32>,
-    /// Neighbour rows × [`N_NBR`], packed.
-    pub nbr: Vec<f32>,
-    /// Per neighbour row: the key-table row holding A_j.
-    pub key_rows: Vec<u32>,
-    /// Samples + 1 offsets into the neighbour rows.
-    pub offsets: Vec<u32>,
-    /// Key table, (t · n + j) × 130: robot j's distribution published at step t - 1 (uniform
-    /// for t = 0), i.e. what its neighbours read at step t.
-    pub dists: Vec<f32>,
-    pub actions: Vec<u8>,
-    /// log π_old(a|o) at sampling time.
-    pub logp: Vec<f32>,
-    pub rewards: Vec<f32>,
-    /// The robot was not stopped (its command took effect).
-    pub active: Vec<bool>,
-    /// The observation after the last step (n samples, for bootstrapping; keys: the
-    /// distributions of the last step).
-    pub last: Batch<f32>,
-    /// Critic values V(o) in return units, samples; then V of `last`.
-    pub values: Vec<f32>,
-    pub last_values: Vec<f32>,
-    pub advantages: Vec<f32>,
-    pub returns: Vec<f32>,
-    pub metrics: Metrics,
-    /// Mean over robots and steps of r_i.
-    pub mean_local_reward: f64,
-    /// Mean over steps of exp(-H).
-    pub mean_global_reward: f64,
-    /// Mean of the reward the robots learned from.
-    pub mean_reward: f64,
-}
+pub use crate::experience::Episode;
 
 impl Episode {
-    pub fn samples(&self) -> usize {
-        self.actions.len()
-    }
-
-    /// The neighbour rows of sample s.
-    pub fn nbr_range(&self, s: usize) -> std::ops::Range<usize> {
-        self.offsets[s] as usize..self.offsets[s + 1] as usize
-    }
-
-    /// Append samples `range` to `batch` (keys gathered from the table if `keys`).
-    pub fn push_samples(&self, range: std::ops::Range<usize>, keys: bool, batch: &mut Batch<f32>) {
-        for s in range {
-            let r = self.nbr_range(s);
-            for m in r {
-                let key = keys.then(|| {
-                    let row = self.key_rows[m] as usize;
-                    &self.dists[row * N_ACTIONS..(row + 1) * N_ACTIONS]
-                });
-                batch.push_neighbor(&self.nbr[m * N_NBR..(m + 1) * N_NBR], key);
-            }
-            batch.end_sample(&self.own[s * N_OWN..(s + 1) * N_OWN]);
-        }
-    }
-
-    /// Every robot's observation at step t (t = `steps`: the one after the last step) into
-    /// `batch`, with keys if asked.
-    pub fn push_frame(&self, t: usize, keys: bool, batch: &mut Batch<f32>) {
-        if t == self.steps {
-            batch.append(&self.last, keys);
-        } else {
-            let n = self.robots;
-            self.push_samples(t * n..(t + 1) * n, keys, batch);
-        }
-    }
-
-    /// Every robot's own features at step t (t = `steps`: after the last step), the global
-    /// state a centralized critic or the QMIX mixer reads.
-    pub fn state_rows(&self, t: usize) -> &[f32] {
-        if t == self.steps {
-            &self.last.own
-        } else {
-            &self.own[t * self.robots * N_OWN..(t + 1) * self.robots * N_OWN]
-        }
-    }
-
-    /// The robot of sample s.
-    pub fn robot_of(&self, s: usize) -> u32 {
-        (s % self.robots) as u32
-    }
-
     /// Critic values of every sample and of the final observation, in return units
     /// (V = mean + std · critic output).
     pub fn evaluate(

@@ -1,4 +1,5 @@
 //! Tiny end-to-end training runs.
+use crate::OneLine;
 
 use super::*;
 use crate::nn::{load_actor, load_critic, ActorConfig, CriticConfig, Variant};
@@ -195,7 +196,9 @@ fn resuming_continues_bit_identically_whatever_the_thread_count() {
     // A checkpoint of other networks is refused with a clear error.
     let mut other = cfg_b.clone();
     other.actor.hidden = vec![16];
-    let e = train(&other, &tmp("resume-d"), Some(&ckpt), &|_| {}).unwrap_err();
+    let e = train(&other, &tmp("resume-d"), Some(&ckpt), &|_| {})
+        .unwrap_err()
+        .one_line();
     assert!(
         e.contains("actor shape") && e.contains("batch-000001"),
         "{e}"
@@ -232,12 +235,15 @@ fn ablations_train_too() {
 fn bad_configs_are_errors() {
     let mut cfg = tiny();
     cfg.scenario = "no-such-scenario".into();
-    let e = train(&cfg, &tmp("bad"), None, &|_| {}).unwrap_err();
+    let e = train(&cfg, &tmp("bad"), None, &|_| {})
+        .unwrap_err()
+        .one_line();
     assert!(e.contains("no-such-scenario"), "{e}");
     let mut cfg = tiny();
     cfg.robots = Some(0);
     assert!(train(&cfg, &tmp("bad"), None, &|_| {})
         .unwrap_err()
+        .one_line()
         .contains("--robots"));
     let e = train(
         &tiny(),
@@ -245,7 +251,8 @@ fn bad_configs_are_errors() {
         Some(Path::new("/nonexistent/ckpt")),
         &|_| {},
     )
-    .unwrap_err();
+    .unwrap_err()
+    .one_line();
     assert!(e.contains("/nonexistent/ckpt"), "{e}");
     std::fs::remove_dir_all(tmp("bad")).ok();
 }
@@ -299,7 +306,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     assert_eq!(a.positions(), b.positions());
     // Bad mixtures are errors naming the entry.
     cfg.mix[1].robots = Some([5, 2]);
-    let e = setup(&cfg).err().unwrap();
+    let e = setup(&cfg).err().unwrap().one_line();
     assert!(e.contains("mix[1].robots"), "{e}");
     cfg.mix[1].robots = Some([2, 2]);
     cfg.mix[1].scenario = "no-such-scenario".into();
@@ -518,7 +525,9 @@ fn every_algorithm_trains_a_loadable_policy_and_resumes_bit_identically() {
         }
         // Another algorithm's checkpoint is refused.
         if algorithm != Algorithm::Ppo {
-            let e = train(&tiny(), &tmp("algo-x"), Some(&ckpt), &|_| {}).unwrap_err();
+            let e = train(&tiny(), &tmp("algo-x"), Some(&ckpt), &|_| {})
+                .unwrap_err()
+                .one_line();
             assert!(e.contains(&format!("algorithm = \"{name}\"")), "{e}");
         }
         for d in [a, b, tmp("algo-x")] {

@@ -41,9 +41,9 @@ pub mod replay;
 
 pub use replay::Replay;
 
+use crate::experience::Episode;
 use crate::nn::param::global_norm;
 use crate::nn::{ActorCache, ActorNet, Adam, Batch, MixerCache, MixerConfig, MixerNet, Real};
-use crate::ppo::Episode;
 use murmur_world::N_ACTIONS;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -101,13 +101,15 @@ impl QmixConfig {
         *self == Self::default()
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::Error> {
         self.mixer.validate()?;
         let count = |name: &str, v: u64, lo: u64, hi: u64| {
             if (lo..=hi).contains(&v) {
                 Ok(())
             } else {
-                Err(format!("qmix.{name} must be in {lo}..={hi}, got {v}"))
+                Err(crate::error::invalid!(
+                    "qmix.{name} must be in {lo}..={hi}, got {v}"
+                ))
             }
         };
         count("buffer_episodes", self.buffer_episodes as u64, 1, 100_000)?;
@@ -117,7 +119,9 @@ impl QmixConfig {
             if v.is_finite() && v >= lo && v <= hi {
                 Ok(())
             } else {
-                Err(format!("qmix.{name} must be in [{lo}, {hi}], got {v}"))
+                Err(crate::error::invalid!(
+                    "qmix.{name} must be in [{lo}, {hi}], got {v}"
+                ))
             }
         };
         real("replay_ratio", self.replay_ratio, 1e-6, 1e6)?;

@@ -11,9 +11,9 @@
 //! the checksum and that every length and index is consistent, so a damaged file is an
 //! error, never a panic or a wrong transition.
 
+use crate::experience::Episode;
 use crate::nn::io::{fnv1a_bytes, FNV_START};
 use crate::nn::{Batch, N_NBR, N_OWN};
-use crate::ppo::Episode;
 use murmur_world::N_ACTIONS;
 use std::collections::VecDeque;
 use std::io::Write;
@@ -76,7 +76,7 @@ impl Replay {
     }
 
     /// Write the buffer to `path`.
-    pub fn save(&self, path: &Path) -> Result<(), String> {
+    pub fn save(&self, path: &Path) -> Result<(), crate::Error> {
         let mut b = Vec::new();
         b.extend_from_slice(MAGIC);
         b.extend_from_slice(&VERSION.to_le_bytes());
@@ -102,15 +102,22 @@ impl Replay {
         }
         let h = fnv1a_bytes(FNV_START, &b);
         b.extend_from_slice(&h.to_le_bytes());
-        let err = |e: std::io::Error| format!("replay buffer `{}`: {e}", path.display());
+        let err =
+            |e: std::io::Error| crate::Error::io(format!("replay buffer `{}`", path.display()), e);
         let mut f = std::fs::File::create(path).map_err(err)?;
         f.write_all(&b).and_then(|_| f.sync_all()).map_err(err)
     }
 
     /// Read what [`Self::save`] wrote.
-    pub fn load(path: &Path) -> Result<Self, String> {
-        let err = |m: String| format!("replay buffer `{}`: {m}", path.display());
-        let buf = std::fs::read(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    pub fn load(path: &Path) -> Result<Self, crate::Error> {
+        let err =
+            |m: String| crate::Error::Invalid(format!("replay buffer `{}`: {m}", path.display()));
+        let buf = std::fs::read(path).map_err(|e| {
+            crate::Error::io(
+                format!("replay buffer `{}`: cannot read", path.display()),
+                e,
+            )
+        })?;
         if buf.len() < MAGIC.len() + 4 + 16 + 8 || &buf[..8] != MAGIC {
             return Err(err("not a murmur replay buffer".into()));
         }
@@ -165,7 +172,7 @@ struct Reader<'a> {
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], crate::Error> {
         let end = self
             .at
             .checked_add(n)
@@ -175,19 +182,21 @@ impl<'a> Reader<'a> {
         self.at = end;
         Ok(s)
     }
-    fn u64(&mut self) -> Result<u64, String> {
+    fn u64(&mut self) -> Result<u64, crate::Error> {
         Ok(u64::from_le_bytes(
             self.take(8)?.try_into().expect("8 bytes"),
         ))
     }
-    fn len(&mut self, what: &str, want: Option<usize>) -> Result<usize, String> {
+    fn len(&mut self, what: &str, want: Option<usize>) -> Result<usize, crate::Error> {
         let n = self.u64()? as usize;
         match want {
-            Some(w) if w != n => Err(format!("`{what}` has {n} values, expected {w}")),
+            Some(w) if w != n => Err(crate::error::invalid!(
+                "`{what}` has {n} values, expected {w}"
+            )),
             _ => Ok(n),
         }
     }
-    fn f32s(&mut self, what: &str, want: Option<usize>) -> Result<Vec<f32>, String> {
+    fn f32s(&mut self, what: &str, want: Option<usize>) -> Result<Vec<f32>, crate::Error> {
         let n = self.len(what, want)?;
         let raw = self.take(n.checked_mul(4).ok_or("length overflow")?)?;
         Ok(raw
@@ -195,7 +204,7 @@ impl<'a> Reader<'a> {
             .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
             .collect())
     }
-    fn u32s(&mut self, what: &str, want: Option<usize>) -> Result<Vec<u32>, String> {
+    fn u32s(&mut self, what: &str, want: Option<usize>) -> Result<Vec<u32>, crate::Error> {
         let n = self.len(what, want)?;
         let raw = self.take(n.checked_mul(4).ok_or("length overflow")?)?;
         Ok(raw
@@ -203,25 +212,27 @@ impl<'a> Reader<'a> {
             .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
             .collect())
     }
-    fn bytes(&mut self, what: &str, want: Option<usize>) -> Result<Vec<u8>, String> {
+    fn bytes(&mut self, what: &str, want: Option<usize>) -> Result<Vec<u8>, crate::Error> {
         let n = self.len(what, want)?;
         Ok(self.take(n)?.to_vec())
     }
 }
 
 /// Offsets that start at 0, never decrease and end at `rows`.
-fn check_offsets(what: &str, o: &[u32], rows: usize) -> Result<(), String> {
+fn check_offsets(what: &str, o: &[u32], rows: usize) -> Result<(), crate::Error> {
     let ok = o.first() == Some(&0)
         && o.windows(2).all(|w| w[0] <= w[1])
         && o.last().map(|&x| x as usize) == Some(rows);
     if ok {
         Ok(())
     } else {
-        Err(format!("`{what}` are not offsets into {rows} rows"))
+        Err(crate::error::invalid!(
+            "`{what}` are not offsets into {rows} rows"
+        ))
     }
 }
 
-fn read_episode(r: &mut Reader) -> Result<Episode, String> {
+fn read_episode(r: &mut Reader) -> Result<Episode, crate::Error> {
     let robots = r.u64()? as usize;
     let steps = r.u64()? as usize;
     let samples = robots

@@ -1,4 +1,5 @@
 //! QMIX's loss gradient, targets, schedule and replay buffer.
+use crate::OneLine;
 
 use super::*;
 use crate::nn::testutil::{assert_grad_close, fd_grad};
@@ -170,7 +171,7 @@ fn the_replay_buffer_keeps_the_newest_episodes_and_round_trips_exactly() {
         let mut b = bytes.clone();
         b[k] ^= 0x40;
         std::fs::write(&path, &b).unwrap();
-        let e = Replay::load(&path).unwrap_err();
+        let e = Replay::load(&path).unwrap_err().one_line();
         assert!(e.contains("replay.bin"), "{e}");
     }
     std::fs::write(&path, &bytes[..bytes.len() / 3]).unwrap();

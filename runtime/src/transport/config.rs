@@ -22,7 +22,7 @@ pub struct TransportConfig {
 
 impl TransportConfig {
     /// The world's end, for `n` robots and frames of `words` payload words.
-    pub fn open_world(&self, n: usize, words: usize) -> Result<Box<dyn WorldPort>, String> {
+    pub fn open_world(&self, n: usize, words: usize) -> Result<Box<dyn WorldPort>, crate::Error> {
         Ok(match self.kind {
             TransportKind::Iceoryx2 => Box::new(ipc::IpcWorld::new(
                 &self.run, n, words, self.wait, self.wake,
@@ -44,7 +44,7 @@ impl TransportConfig {
         id: u32,
         n: usize,
         timeout: Duration,
-    ) -> Result<Box<dyn AgentPort>, String> {
+    ) -> Result<Box<dyn AgentPort>, crate::Error> {
         Ok(match self.kind {
             TransportKind::Iceoryx2 => {
                 Box::new(ipc::IpcAgent::new(&self.run, id, n, self.wait, self.wake)?)
@@ -61,14 +61,14 @@ impl TransportConfig {
     }
 
     #[cfg(feature = "zenoh")]
-    fn endpoint(&self) -> Result<&str, String> {
+    fn endpoint(&self) -> Result<&str, crate::Error> {
         self.endpoint
             .as_deref()
-            .ok_or_else(|| "zenoh: no endpoint".to_string())
+            .ok_or_else(|| crate::Error::Config("zenoh: no endpoint".into()))
     }
 
     #[cfg(feature = "zenoh")]
-    fn zenoh_world(&self, n: usize) -> Result<Box<dyn WorldPort>, String> {
+    fn zenoh_world(&self, n: usize) -> Result<Box<dyn WorldPort>, crate::Error> {
         let w = super::zenoh::ZenohWorld::new(
             &self.run,
             self.endpoint()?,
@@ -80,18 +80,18 @@ impl TransportConfig {
     }
 
     #[cfg(feature = "zenoh")]
-    fn zenoh_agent(&self, id: u32, timeout: Duration) -> Result<Box<dyn AgentPort>, String> {
+    fn zenoh_agent(&self, id: u32, timeout: Duration) -> Result<Box<dyn AgentPort>, crate::Error> {
         let a = super::zenoh::ZenohAgent::new(&self.run, id, self.endpoint()?, timeout, self.wait)?;
         Ok(Box::new(a))
     }
 
     #[cfg(not(feature = "zenoh"))]
-    fn zenoh_world(&self, _: usize) -> Result<Box<dyn WorldPort>, String> {
+    fn zenoh_world(&self, _: usize) -> Result<Box<dyn WorldPort>, crate::Error> {
         Err(super::NO_ZENOH.into())
     }
 
     #[cfg(not(feature = "zenoh"))]
-    fn zenoh_agent(&self, _: u32, _: Duration) -> Result<Box<dyn AgentPort>, String> {
+    fn zenoh_agent(&self, _: u32, _: Duration) -> Result<Box<dyn AgentPort>, crate::Error> {
         Err(super::NO_ZENOH.into())
     }
 }

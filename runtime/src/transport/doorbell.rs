@@ -63,10 +63,10 @@ unsafe impl Send for Doorbells {}
 impl Doorbells {
     /// Map run `run_id`'s page, creating it if this process comes first (world or agent:
     /// either may start first). A new page is all zeros, a valid initial state.
-    pub fn open(run_id: &str) -> Result<Self, String> {
+    pub fn open(run_id: &str) -> Result<Self, crate::Error> {
         let path = path(run_id);
         let e = |what: &str, err: std::io::Error| {
-            format!("doorbells {}: {what}: {err}", path.display())
+            crate::Error::io(format!("doorbells {}: {what}", path.display()), err)
         };
         let file = OpenOptions::new()
             .read(true)
@@ -116,8 +116,8 @@ impl Doorbells {
     pub fn wait_frame(
         &self,
         timeout: Duration,
-        ready: &mut dyn FnMut() -> Result<bool, String>,
-    ) -> Result<(), String> {
+        ready: &mut dyn FnMut() -> Result<bool, crate::Error>,
+    ) -> Result<(), crate::Error> {
         let b = &self.page().frame;
         let seen = b.seq.load(SeqCst);
         if ready()? {
@@ -148,8 +148,8 @@ impl Doorbells {
         &self,
         pending: usize,
         timeout: Duration,
-        ready: &mut dyn FnMut() -> Result<bool, String>,
-    ) -> Result<(), String> {
+        ready: &mut dyn FnMut() -> Result<bool, crate::Error>,
+    ) -> Result<(), crate::Error> {
         let b = &self.page().cmd;
         let start = b.seq.load(SeqCst);
         if ready()? {
@@ -187,7 +187,7 @@ fn reached(now: u32, target: u32) -> bool {
 
 /// Sleep while `word` holds `expected`, at most `timeout`. A changed word, a wake-up, a
 /// signal and the timeout all return Ok: the caller re-checks what it waits for.
-fn futex_wait(word: &AtomicU32, expected: u32, timeout: Duration) -> Result<(), String> {
+fn futex_wait(word: &AtomicU32, expected: u32, timeout: Duration) -> Result<(), crate::Error> {
     let ts = libc::timespec {
         tv_sec: timeout.as_secs().min(i64::MAX as u64 / 2) as libc::time_t,
         tv_nsec: timeout.subsec_nanos() as libc::c_long,
@@ -209,7 +209,7 @@ fn futex_wait(word: &AtomicU32, expected: u32, timeout: Duration) -> Result<(), 
         let e = std::io::Error::last_os_error();
         match e.raw_os_error() {
             Some(libc::EAGAIN) | Some(libc::EINTR) | Some(libc::ETIMEDOUT) => {}
-            _ => return Err(format!("futex wait: {e}")),
+            _ => return Err(crate::Error::io("futex wait", e)),
         }
     }
     Ok(())

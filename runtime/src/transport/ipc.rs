@@ -21,6 +21,7 @@
 
 use super::doorbell::Doorbells;
 use super::{AgentPort, Next, RecvClock, Wait, WorldPort};
+use crate::error::ipc;
 use crate::msg::{Command, DistMsg, FrameHeader};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
@@ -59,27 +60,23 @@ pub enum Wake {
     Event,
 }
 
-fn dist_service(peer: u32, generation: u32) -> Result<ServiceName, String> {
+fn dist_service(peer: u32, generation: u32) -> Result<ServiceName, crate::Error> {
     service_name(&format!("agent/{peer}/dist/{generation}"))
 }
 
-fn err(what: &str) -> impl Fn(&dyn std::fmt::Debug) -> String + '_ {
-    move |e| format!("iceoryx2: {what}: {e:?}")
-}
-
-fn node(run_id: &str, name: &str) -> Result<Node<Svc>, String> {
+fn node(run_id: &str, name: &str) -> Result<Node<Svc>, crate::Error> {
     let cfg = crate::runs::iceoryx2_config(run_id)?;
-    let name = NodeName::new(name).map_err(|e| err("node name")(&e))?;
+    let name = NodeName::new(name).map_err(ipc("node name"))?;
     NodeBuilder::new()
         .name(&name)
         .config(&cfg)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
-        .map_err(|e| err("create node")(&e))
+        .map_err(ipc("create node"))
 }
 
-fn service_name(s: &str) -> Result<ServiceName, String> {
-    ServiceName::new(s).map_err(|e| err("service name")(&e))
+fn service_name(s: &str) -> Result<ServiceName, crate::Error> {
+    ServiceName::new(s).map_err(ipc("service name"))
 }
 
 /// The four services shared by world and agents, opened with identical settings.
@@ -90,9 +87,9 @@ struct Shared {
     cmd_ready: iceoryx2::service::port_factory::event::PortFactory<Svc>,
 }
 
-fn check_size(n_robots: usize) -> Result<(), String> {
+fn check_size(n_robots: usize) -> Result<(), crate::Error> {
     if n_robots > MAX_AGENTS {
-        return Err(format!(
+        return Err(crate::error::failed!(
             "{n_robots} robots exceed the iceoryx2 transport's limit of {MAX_AGENTS} agents"
         ));
     }
@@ -100,7 +97,7 @@ fn check_size(n_robots: usize) -> Result<(), String> {
 }
 
 impl Shared {
-    fn open(node: &Node<Svc>, n_robots: usize) -> Result<Self, String> {
+    fn open(node: &Node<Svc>, n_robots: usize) -> Result<Self, crate::Error> {
         check_size(n_robots)?;
         let ports = n_robots + 4;
         let frame = node
@@ -114,7 +111,7 @@ impl Shared {
             .subscriber_max_buffer_size(1)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| err("frame service")(&e))?;
+            .map_err(ipc("frame service"))?;
         let frame_ready = node
             .service_builder(&service_name("frame_ready")?)
             .event()
@@ -122,7 +119,7 @@ impl Shared {
             .max_listeners(ports)
             .max_nodes(ports + 1)
             .open_or_create()
-            .map_err(|e| err("frame_ready service")(&e))?;
+            .map_err(ipc("frame_ready service"))?;
         let cmd = node
             .service_builder(&service_name("cmd")?)
             .publish_subscribe::<Command>()
@@ -133,7 +130,7 @@ impl Shared {
             .subscriber_max_buffer_size(4)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| err("cmd service")(&e))?;
+            .map_err(ipc("cmd service"))?;
         let cmd_ready = node
             .service_builder(&service_name("cmd_ready")?)
             .event()
@@ -141,7 +138,7 @@ impl Shared {
             .max_listeners(2)
             .max_nodes(ports + 1)
             .open_or_create()
-            .map_err(|e| err("cmd_ready service")(&e))?;
+            .map_err(ipc("cmd_ready service"))?;
         Ok(Self {
             frame,
             frame_ready,
@@ -156,14 +153,9 @@ fn listener(
     event: &iceoryx2::service::port_factory::event::PortFactory<Svc>,
     wake: Wake,
     what: &str,
-) -> Result<Option<Listener<Svc>>, String> {
+) -> Result<Option<Listener<Svc>>, crate::Error> {
     match wake {
-        Wake::Event => Ok(Some(
-            event
-                .listener_builder()
-                .create()
-                .map_err(|e| err(what)(&e))?,
-        )),
+        Wake::Event => Ok(Some(event.listener_builder().create().map_err(ipc(what))?)),
         Wake::Futex => Ok(None),
     }
 }
@@ -192,7 +184,7 @@ impl IpcWorld {
         frame_words: usize,
         wait: Wait,
         wake: Wake,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, crate::Error> {
         let node = node(run_id, "world")?;
         let s = Shared::open(&node, n_robots)?;
         let publisher = s
@@ -203,17 +195,17 @@ impl IpcWorld {
             .max_loaned_samples(1)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
-            .map_err(|e| err("frame publisher")(&e))?;
+            .map_err(ipc("frame publisher"))?;
         let notifier = s
             .frame_ready
             .notifier_builder()
             .create()
-            .map_err(|e| err("frame notifier")(&e))?;
+            .map_err(ipc("frame notifier"))?;
         let subscriber = s
             .cmd
             .subscriber_builder()
             .create()
-            .map_err(|e| err("cmd subscriber")(&e))?;
+            .map_err(ipc("cmd subscriber"))?;
         let listener = listener(&s.cmd_ready, wake, "cmd listener")?;
         Ok(Self {
             run_id: run_id.to_string(),
@@ -236,39 +228,37 @@ impl WorldPort for IpcWorld {
         header: &FrameHeader,
         words: usize,
         fill: &mut dyn FnMut(&mut [u32]),
-    ) -> Result<(), String> {
+    ) -> Result<(), crate::Error> {
         let mut sample = self
             .publisher
             .loan_slice(words)
-            .map_err(|e| err("loan frame")(&e))?;
+            .map_err(ipc("loan frame"))?;
         *sample.user_header_mut() = *header;
         fill(sample.payload_mut());
         sample.user_header_mut().stamp_ns = crate::clock::monotonic_ns();
-        sample.send().map_err(|e| err("send frame")(&e))?;
+        sample.send().map_err(ipc("send frame"))?;
         self.bells.ring_frame();
         // Agents sleeping on events (none by default: then this touches no socket).
-        self.notifier
-            .notify()
-            .map_err(|e| err("notify frame")(&e))?;
+        self.notifier.notify().map_err(ipc("notify frame"))?;
         Ok(())
     }
 
-    fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
+    fn try_recv_command(&mut self) -> Result<Option<Command>, crate::Error> {
         Ok(self
             .subscriber
             .receive()
-            .map_err(|e| err("receive command")(&e))?
+            .map_err(ipc("receive command"))?
             .map(|s| *s))
     }
 
-    fn wait_command(&mut self, pending: usize, timeout: Duration) -> Result<(), String> {
+    fn wait_command(&mut self, pending: usize, timeout: Duration) -> Result<(), crate::Error> {
         if let Wait::SpinThenBlock(spin) = self.wait {
             let until = Instant::now() + spin.min(timeout);
             while Instant::now() < until {
                 if self
                     .subscriber
                     .has_samples()
-                    .map_err(|e| err("poll commands")(&e))?
+                    .map_err(ipc("poll commands"))?
                 {
                     return Ok(());
                 }
@@ -278,33 +268,35 @@ impl WorldPort for IpcWorld {
         let Some(listener) = &self.listener else {
             let subscriber = &self.subscriber;
             return self.bells.wait_cmds(pending, timeout, &mut || {
-                subscriber
-                    .has_samples()
-                    .map_err(|e| err("poll commands")(&e))
+                subscriber.has_samples().map_err(ipc("poll commands"))
             });
         };
         match listener.timed_wait(|_| {}, timeout) {
             // A signal (SIGTERM to stop the run) is a wake-up like any other.
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-            Err(e) => Err(err("wait commands")(&e)),
+            Err(e) => Err(ipc("wait commands")(e)),
         }
     }
 
     /// Dead agents from iceoryx2's node monitoring (a file-lock check: a killed process
     /// shows as dead at once). Their stale ports are removed on the way, so that a restarted
     /// agent can take its robot's services again.
-    fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), String> {
+    fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), crate::Error> {
         dead_agent_nodes(&self.run_id, out)
     }
 
-    fn read_dist(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+    fn read_dist(
+        &mut self,
+        robot: u32,
+        step: Option<u64>,
+    ) -> Result<Option<DistMsg>, crate::Error> {
         self.read_dist_impl(robot, step)
     }
 }
 
 /// Append the ids of run `run_id`'s agents whose node is dead, and remove their stale
 /// resources (best effort: another process may be cleaning them already).
-pub fn dead_agent_nodes(run_id: &str, out: &mut Vec<u32>) -> Result<(), String> {
+pub fn dead_agent_nodes(run_id: &str, out: &mut Vec<u32>) -> Result<(), crate::Error> {
     let cfg = crate::runs::iceoryx2_config(run_id)?;
     Node::<Svc>::list(&cfg, |state| {
         if let NodeState::Dead(view) = state {
@@ -322,14 +314,18 @@ pub fn dead_agent_nodes(run_id: &str, out: &mut Vec<u32>) -> Result<(), String> 
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| err("list nodes")(&e))?;
+    .map_err(ipc("list nodes"))?;
     Ok(())
 }
 
 impl IpcWorld {
     /// Recording: robot `robot`'s distribution of `step` (None: its newest), from its
     /// blackboard, following it to a newer generation when it restarts.
-    fn read_dist_impl(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+    fn read_dist_impl(
+        &mut self,
+        robot: u32,
+        step: Option<u64>,
+    ) -> Result<Option<DistMsg>, crate::Error> {
         self.dist_calls += 1;
         let calls = self.dist_calls;
         let entry = self.dist_readers.entry(robot).or_insert(Err(0));
@@ -365,23 +361,27 @@ fn read_slots(slots: &[EntryHandle<Svc, u32, DistMsg>; 2], step: Option<u64>) ->
 }
 
 /// Open generation `generation` of agent `peer`'s distribution blackboard for reading.
-fn open_dist_reader(node: &Node<Svc>, peer: u32, generation: u32) -> Result<DistReader, String> {
+fn open_dist_reader(
+    node: &Node<Svc>,
+    peer: u32,
+    generation: u32,
+) -> Result<DistReader, crate::Error> {
     let service = node
         .service_builder(&dist_service(peer, generation)?)
         .blackboard_opener::<u32>()
         .open()
-        .map_err(|e| err(&format!("open agent {peer}'s distribution"))(&e))?;
+        .map_err(ipc(&format!("open agent {peer}'s distribution")))?;
     let reader = service
         .reader_builder()
         .create()
-        .map_err(|e| err("distribution reader")(&e))?;
+        .map_err(ipc("distribution reader"))?;
     let slots = [
         reader
             .entry::<DistMsg>(&0)
-            .map_err(|e| err("distribution slot")(&e))?,
+            .map_err(ipc("distribution slot"))?,
         reader
             .entry::<DistMsg>(&1)
-            .map_err(|e| err("distribution slot")(&e))?,
+            .map_err(ipc("distribution slot"))?,
     ];
     Ok(DistReader {
         _service: service,
@@ -394,7 +394,11 @@ fn open_dist_reader(node: &Node<Svc>, peer: u32, generation: u32) -> Result<Dist
 }
 
 /// The newest generation of `peer`'s distribution from `from` on.
-fn open_newest_dist_reader(node: &Node<Svc>, peer: u32, from: u32) -> Result<DistReader, String> {
+fn open_newest_dist_reader(
+    node: &Node<Svc>,
+    peer: u32,
+    from: u32,
+) -> Result<DistReader, crate::Error> {
     let mut best = open_dist_reader(node, peer, from)?;
     for g in from + 1..MAX_GENERATIONS {
         match open_dist_reader(node, peer, g) {
@@ -462,7 +466,7 @@ impl IpcAgent {
         n_robots: usize,
         wait: Wait,
         wake: Wake,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, crate::Error> {
         match Self::open(run_id, id, n_robots, wait, wake) {
             Ok(a) => Ok(a),
             Err(first) => {
@@ -483,7 +487,7 @@ impl IpcAgent {
         n_robots: usize,
         wait: Wait,
         wake: Wake,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, crate::Error> {
         let node = node(run_id, &format!("agent-{id}"))?;
         let s = Shared::open(&node, n_robots)?;
         let subscriber = s
@@ -491,7 +495,7 @@ impl IpcAgent {
             .subscriber_builder()
             .buffer_size(1)
             .create()
-            .map_err(|e| err("frame subscriber")(&e))?;
+            .map_err(ipc("frame subscriber"))?;
         let listener = listener(&s.frame_ready, wake, "frame listener")?;
         let publisher = s
             .cmd
@@ -499,12 +503,12 @@ impl IpcAgent {
             .max_loaned_samples(1)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
-            .map_err(|e| err("cmd publisher")(&e))?;
+            .map_err(ipc("cmd publisher"))?;
         let notifier = s
             .cmd_ready
             .notifier_builder()
             .create()
-            .map_err(|e| err("cmd notifier")(&e))?;
+            .map_err(ipc("cmd notifier"))?;
         // A restarted agent finds its predecessor's generation still open by neighbours.
         let mut generation = 0;
         let dist_service = loop {
@@ -521,20 +525,20 @@ impl IpcAgent {
                 Err(BlackboardCreateError::AlreadyExists) if generation + 1 < MAX_GENERATIONS => {
                     generation += 1
                 }
-                Err(e) => return Err(err("distribution blackboard")(&e)),
+                Err(e) => return Err(ipc("distribution blackboard")(e)),
             }
         };
         let writer = dist_service
             .writer_builder()
             .create()
-            .map_err(|e| err("distribution writer")(&e))?;
+            .map_err(ipc("distribution writer"))?;
         let dist_slots = [
             writer
                 .entry::<DistMsg>(&0)
-                .map_err(|e| err("distribution slot")(&e))?,
+                .map_err(ipc("distribution slot"))?,
             writer
                 .entry::<DistMsg>(&1)
-                .map_err(|e| err("distribution slot")(&e))?,
+                .map_err(ipc("distribution slot"))?,
         ];
         Ok(Self {
             run_id: run_id.to_string(),
@@ -555,10 +559,10 @@ impl IpcAgent {
 
     /// Peer's reader, opened if it is not cached (dropping the least recently used one if
     /// the cache is full), marked used.
-    fn reader(&mut self, peer: u32) -> Result<&mut DistReader, String> {
+    fn reader(&mut self, peer: u32) -> Result<&mut DistReader, crate::Error> {
         let i = peer as usize;
         if i >= self.readers.len() {
-            return Err(format!("robot {peer} is not in this run"));
+            return Err(crate::error::failed!("robot {peer} is not in this run"));
         }
         self.uses += 1;
         if self.readers[i].is_none() {
@@ -589,7 +593,7 @@ impl IpcAgent {
         peer: u32,
         step: Option<u64>,
         stale: impl Fn(&Option<DistMsg>) -> bool,
-    ) -> Result<Option<DistMsg>, String> {
+    ) -> Result<Option<DistMsg>, crate::Error> {
         // A peer whose service is gone (it exited or died) has no distribution to give.
         let Ok(r) = self.reader(peer) else {
             return Ok(None);
@@ -614,14 +618,10 @@ impl AgentPort for IpcAgent {
         &mut self,
         timeout: Duration,
         f: &mut dyn FnMut(&FrameHeader, &[u32]),
-    ) -> Result<bool, String> {
+    ) -> Result<bool, crate::Error> {
         let clock = RecvClock::start(timeout, self.wait);
         loop {
-            while let Some(sample) = self
-                .subscriber
-                .receive()
-                .map_err(|e| err("receive frame")(&e))?
-            {
+            while let Some(sample) = self.subscriber.receive().map_err(ipc("receive frame"))? {
                 let h = *sample.user_header();
                 if self.last_step.is_none_or(|s| h.step > s) || h.shutdown != 0 {
                     self.last_step = Some(h.step);
@@ -641,34 +641,34 @@ impl AgentPort for IpcAgent {
                 None => {
                     let subscriber = &self.subscriber;
                     self.bells.wait_frame(sleep, &mut || {
-                        subscriber.has_samples().map_err(|e| err("poll frames")(&e))
+                        subscriber.has_samples().map_err(ipc("poll frames"))
                     })?
                 }
                 Some(listener) => match listener.timed_wait(|_| {}, sleep) {
                     Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                    Err(e) => return Err(err("wait frame")(&e)),
+                    Err(e) => return Err(ipc("wait frame")(e)),
                 },
             }
         }
     }
 
-    fn publish_dist(&mut self, msg: &DistMsg, _peers: &[u32]) -> Result<(), String> {
+    fn publish_dist(&mut self, msg: &DistMsg, _peers: &[u32]) -> Result<(), crate::Error> {
         self.dist_slots[(msg.step % 2) as usize].update_with_copy(*msg);
         Ok(())
     }
 
-    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, crate::Error> {
         self.read(peer, Some(step), |m| m.is_none())
     }
 
-    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, crate::Error> {
         // Real time: a distribution older than 5 control periods of 10 Hz is stale.
         self.read(peer, None, |m| {
             m.is_none_or(|m| crate::clock::monotonic_ns().saturating_sub(m.stamp_ns) > 500_000_000)
         })
     }
 
-    fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), String> {
+    fn prepare_peers(&mut self, peers: &[u32]) -> Result<(), crate::Error> {
         // Best effort: a peer may be exiting (the run's last step) or not exist any more.
         for &p in peers.iter().take(DIST_CACHE) {
             if let Err(e) = self.reader(p) {
@@ -678,17 +678,13 @@ impl AgentPort for IpcAgent {
         Ok(())
     }
 
-    fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
+    fn send_command(&mut self, cmd: &Command) -> Result<(), crate::Error> {
         let mut c = *cmd;
         c.sent_ns = crate::clock::monotonic_ns();
-        self.publisher
-            .send_copy(c)
-            .map_err(|e| err("send command")(&e))?;
+        self.publisher.send_copy(c).map_err(ipc("send command"))?;
         self.bells.ring_cmd();
         // A world sleeping on events (none by default: then this touches no socket).
-        self.notifier
-            .notify()
-            .map_err(|e| err("notify command")(&e))?;
+        self.notifier.notify().map_err(ipc("notify command"))?;
         Ok(())
     }
 }

@@ -69,13 +69,15 @@ impl fmt::Display for TransportKind {
 }
 
 impl FromStr for TransportKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::error::UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         Self::ALL
             .into_iter()
             .find(|k| k.name() == s)
-            .ok_or_else(|| {
-                format!("unknown transport `{s}` (known: iceoryx2, uds, threads, zenoh)")
+            .ok_or_else(|| crate::error::UnknownName {
+                what: "transport",
+                got: s.to_string(),
+                known: "iceoryx2, uds, threads, zenoh".into(),
             })
     }
 }
@@ -89,17 +91,17 @@ pub trait WorldPort {
         header: &FrameHeader,
         words: usize,
         fill: &mut dyn FnMut(&mut [u32]),
-    ) -> Result<(), String>;
+    ) -> Result<(), crate::Error>;
     /// A command that has arrived, if any (non-blocking).
-    fn try_recv_command(&mut self) -> Result<Option<Command>, String>;
+    fn try_recv_command(&mut self) -> Result<Option<Command>, crate::Error>;
     /// Block until a command may have arrived or `timeout` passed. `pending` is how many
     /// commands the world still waits for: a transport may sleep until all of them are in
     /// (iceoryx2's doorbell does) rather than wake for each.
-    fn wait_command(&mut self, pending: usize, timeout: Duration) -> Result<(), String>;
+    fn wait_command(&mut self, pending: usize, timeout: Duration) -> Result<(), crate::Error>;
     /// Append the robots whose agent process is known to have died. The world asks only
     /// when a step is late. Transports that cannot tell report none (the step timeout
     /// catches those agents).
-    fn dead_agents(&mut self, _out: &mut Vec<u32>) -> Result<(), String> {
+    fn dead_agents(&mut self, _out: &mut Vec<u32>) -> Result<(), crate::Error> {
         Ok(())
     }
     /// Recording only: robot `robot`'s distribution of step `step` (None: its newest), if
@@ -107,12 +109,16 @@ pub trait WorldPort {
     /// read each agent's blackboard (opened on first use), the push transports deliver them
     /// to the world too once [`Self::want_dists`] was called. Never called by a run that
     /// does not record.
-    fn read_dist(&mut self, _robot: u32, _step: Option<u64>) -> Result<Option<DistMsg>, String> {
+    fn read_dist(
+        &mut self,
+        _robot: u32,
+        _step: Option<u64>,
+    ) -> Result<Option<DistMsg>, crate::Error> {
         Ok(None)
     }
     /// Recording only, before the first frame: make the agents' distributions visible to
     /// [`Self::read_dist`].
-    fn want_dists(&mut self) -> Result<(), String> {
+    fn want_dists(&mut self) -> Result<(), crate::Error> {
         Ok(())
     }
 }
@@ -125,19 +131,19 @@ pub trait AgentPort {
         &mut self,
         timeout: Duration,
         f: &mut dyn FnMut(&FrameHeader, &[u32]),
-    ) -> Result<bool, String>;
+    ) -> Result<bool, crate::Error>;
     /// Publish this agent's distribution. Push transports deliver it to `peers` (robots
     /// that may be neighbours next step); iceoryx2 ignores `peers`, readers pull.
-    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String>;
+    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), crate::Error>;
     /// Robot `peer`'s distribution of step `step`, if it is there.
-    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String>;
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, crate::Error>;
     /// Robot `peer`'s newest distribution, whatever its step (real-time mode).
-    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String>;
-    fn send_command(&mut self, cmd: &Command) -> Result<(), String>;
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, crate::Error>;
+    fn send_command(&mut self, cmd: &Command) -> Result<(), crate::Error>;
     /// Off the critical path (after the command is sent): get ready to read these peers'
     /// distributions next step. iceoryx2 opens their readers now, so that opening one
     /// (≈ 1 ms) does not land inside a decision.
-    fn prepare_peers(&mut self, _peers: &[u32]) -> Result<(), String> {
+    fn prepare_peers(&mut self, _peers: &[u32]) -> Result<(), crate::Error> {
         Ok(())
     }
 }

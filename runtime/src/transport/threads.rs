@@ -82,7 +82,7 @@ impl WorldPort for ThreadsWorld {
         header: &FrameHeader,
         words: usize,
         fill: &mut dyn FnMut(&mut [u32]),
-    ) -> Result<(), String> {
+    ) -> Result<(), crate::Error> {
         let mut buf = Vec::new();
         let h = fill_frame(header, words, fill, &mut buf);
         let frame = Arc::new((h, buf));
@@ -97,18 +97,18 @@ impl WorldPort for ThreadsWorld {
         Ok(())
     }
 
-    fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
+    fn try_recv_command(&mut self) -> Result<Option<Command>, crate::Error> {
         if let Some(c) = self.pending.take() {
             return Ok(Some(c));
         }
         match self.commands.try_recv() {
             Ok(c) => Ok(Some(c)),
             Err(TryRecvError::Empty) => Ok(None),
-            Err(TryRecvError::Disconnected) => Err(GONE.into()),
+            Err(TryRecvError::Disconnected) => Err(crate::Error::Disconnected(GONE.into())),
         }
     }
 
-    fn wait_command(&mut self, _pending: usize, timeout: Duration) -> Result<(), String> {
+    fn wait_command(&mut self, _pending: usize, timeout: Duration) -> Result<(), crate::Error> {
         if self.pending.is_some() {
             return Ok(());
         }
@@ -118,11 +118,15 @@ impl WorldPort for ThreadsWorld {
                 Ok(())
             }
             Err(RecvTimeoutError::Timeout) => Ok(()),
-            Err(RecvTimeoutError::Disconnected) => Err(GONE.into()),
+            Err(RecvTimeoutError::Disconnected) => Err(crate::Error::Disconnected(GONE.into())),
         }
     }
 
-    fn read_dist(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+    fn read_dist(
+        &mut self,
+        robot: u32,
+        step: Option<u64>,
+    ) -> Result<Option<DistMsg>, crate::Error> {
         while let Ok(d) = self.dists.try_recv() {
             self.dist_cache.insert(d);
         }
@@ -132,7 +136,7 @@ impl WorldPort for ThreadsWorld {
         })
     }
 
-    fn want_dists(&mut self) -> Result<(), String> {
+    fn want_dists(&mut self) -> Result<(), crate::Error> {
         self.want_dists.store(true, Ordering::Release);
         Ok(())
     }
@@ -151,7 +155,7 @@ impl AgentPort for ThreadsAgent {
         &mut self,
         timeout: Duration,
         f: &mut dyn FnMut(&FrameHeader, &[u32]),
-    ) -> Result<bool, String> {
+    ) -> Result<bool, crate::Error> {
         let deadline = std::time::Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(std::time::Instant::now());
@@ -183,7 +187,7 @@ impl AgentPort for ThreadsAgent {
         }
     }
 
-    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String> {
+    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), crate::Error> {
         for &p in peers {
             let _ = self.peers[p as usize].send(*msg);
         }
@@ -193,19 +197,21 @@ impl AgentPort for ThreadsAgent {
         Ok(())
     }
 
-    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, crate::Error> {
         self.drain_inbox();
         Ok(self.cache.get(peer, step))
     }
 
-    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, crate::Error> {
         self.drain_inbox();
         Ok(self.cache.latest(peer))
     }
 
-    fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
+    fn send_command(&mut self, cmd: &Command) -> Result<(), crate::Error> {
         let mut c = *cmd;
         c.sent_ns = crate::clock::monotonic_ns();
-        self.commands.send(c).map_err(|_| GONE.to_string())
+        self.commands
+            .send(c)
+            .map_err(|_| crate::Error::Disconnected(GONE.into()))
     }
 }

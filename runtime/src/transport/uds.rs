@@ -47,13 +47,16 @@ fn world_path(dir: &Path) -> PathBuf {
     dir.join("world.sock")
 }
 
-fn bind(path: &Path) -> Result<UnixDatagram, String> {
+fn bind(path: &Path) -> Result<UnixDatagram, crate::Error> {
     if let Some(d) = path.parent() {
-        std::fs::create_dir_all(d).map_err(|e| format!("uds: create {}: {e}", d.display()))?;
+        std::fs::create_dir_all(d)
+            .map_err(|e| crate::Error::io(format!("uds: create {}", d.display()), e))?;
     }
     let _ = std::fs::remove_file(path);
-    let s = UnixDatagram::bind(path).map_err(|e| format!("uds: bind {}: {e}", path.display()))?;
-    s.set_nonblocking(true).map_err(|e| format!("uds: {e}"))?;
+    let s = UnixDatagram::bind(path)
+        .map_err(|e| crate::Error::io(format!("uds: bind {}", path.display()), e))?;
+    s.set_nonblocking(true)
+        .map_err(|e| crate::Error::io("uds: non-blocking", e))?;
     set_buffers(&s);
     Ok(s)
 }
@@ -104,13 +107,13 @@ impl Socket {
     }
 
     /// One datagram if there is one.
-    fn try_recv(&mut self) -> Result<Option<Wire>, String> {
+    fn try_recv(&mut self) -> Result<Option<Wire>, crate::Error> {
         match self.sock.recv(&mut self.buf) {
             Ok(n) => bincode::decode_from_slice(&self.buf[..n], cfg())
                 .map(|(w, _)| Some(w))
-                .map_err(|e| format!("uds: bad datagram: {e}")),
+                .map_err(|e| crate::Error::Protocol(format!("uds: bad datagram: {e}"))),
             Err(e) if e.kind() == ErrorKind::WouldBlock => Ok(None),
-            Err(e) => Err(format!("uds: recv: {e}")),
+            Err(e) => Err(crate::Error::io("uds: recv", e)),
         }
     }
 
@@ -123,7 +126,7 @@ impl Socket {
         to: &Path,
         drop_if_full: bool,
         stash: &mut dyn FnMut(Wire),
-    ) -> Result<bool, String> {
+    ) -> Result<bool, crate::Error> {
         let give_up = Instant::now() + Duration::from_secs(10);
         loop {
             match self.sock.send_to(bytes, to) {
@@ -134,7 +137,10 @@ impl Socket {
                         stash(w);
                     }
                     if Instant::now() > give_up {
-                        return Err(format!("uds: {} stayed full for 10 s", to.display()));
+                        return Err(crate::error::failed!(
+                            "uds: {} stayed full for 10 s",
+                            to.display()
+                        ));
                     }
                     std::thread::yield_now();
                 }
@@ -143,7 +149,12 @@ impl Socket {
                 // world shows up as the agent's frame timeout.
                 Err(e) if e.kind() == ErrorKind::NotFound => return Ok(true),
                 Err(e) if e.kind() == ErrorKind::ConnectionRefused => return Ok(false),
-                Err(e) => return Err(format!("uds: send to {}: {e}", to.display())),
+                Err(e) => {
+                    return Err(crate::Error::io(
+                        format!("uds: send to {}", to.display()),
+                        e,
+                    ))
+                }
             }
         }
     }
@@ -171,7 +182,7 @@ impl UdsWorld {
         self.drop_frames = drop;
     }
 
-    pub fn new(run_id: &str, n_robots: usize, wait: Wait) -> Result<Self, String> {
+    pub fn new(run_id: &str, n_robots: usize, wait: Wait) -> Result<Self, crate::Error> {
         let d = dir(run_id);
         let socket = Socket::new(bind(&world_path(&d))?);
         let agents = (0..n_robots as u32).map(|i| agent_path(&d, i)).collect();
@@ -194,7 +205,7 @@ impl WorldPort for UdsWorld {
         header: &FrameHeader,
         words: usize,
         fill: &mut dyn FnMut(&mut [u32]),
-    ) -> Result<(), String> {
+    ) -> Result<(), crate::Error> {
         let h = fill_frame(header, words, fill, &mut self.frame_buf);
         let bytes =
             bincode::encode_to_vec(Wire::Frame(h, std::mem::take(&mut self.frame_buf)), cfg())
@@ -222,7 +233,7 @@ impl WorldPort for UdsWorld {
     }
 
     /// Agents whose socket refuses a ping: the file is there, the process is not.
-    fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), String> {
+    fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), crate::Error> {
         let ping = bincode::encode_to_vec(Wire::Ping, cfg())
             .map_err(|e| format!("uds: encode ping: {e}"))?;
         let commands = &mut self.commands;
@@ -240,7 +251,7 @@ impl WorldPort for UdsWorld {
         Ok(())
     }
 
-    fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
+    fn try_recv_command(&mut self) -> Result<Option<Command>, crate::Error> {
         if let Some(c) = self.commands.pop_front() {
             return Ok(Some(c));
         }
@@ -254,7 +265,7 @@ impl WorldPort for UdsWorld {
         Ok(None)
     }
 
-    fn wait_command(&mut self, _pending: usize, timeout: Duration) -> Result<(), String> {
+    fn wait_command(&mut self, _pending: usize, timeout: Duration) -> Result<(), crate::Error> {
         if !self.commands.is_empty() {
             return Ok(());
         }
@@ -275,7 +286,11 @@ impl WorldPort for UdsWorld {
         Ok(())
     }
 
-    fn read_dist(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+    fn read_dist(
+        &mut self,
+        robot: u32,
+        step: Option<u64>,
+    ) -> Result<Option<DistMsg>, crate::Error> {
         // The agent sent its distribution before its command, on the same socket pair:
         // whatever came with the step's commands is here once they are.
         while let Some(w) = self.socket.try_recv()? {
@@ -292,7 +307,7 @@ impl WorldPort for UdsWorld {
     }
 
     /// Announced with the next frame (again after a restart: the new agent must hear it).
-    fn want_dists(&mut self) -> Result<(), String> {
+    fn want_dists(&mut self) -> Result<(), crate::Error> {
         self.want_dists = Some(false);
         Ok(())
     }
@@ -312,7 +327,7 @@ pub struct UdsAgent {
 }
 
 impl UdsAgent {
-    pub fn new(run_id: &str, id: u32, wait: Wait) -> Result<Self, String> {
+    pub fn new(run_id: &str, id: u32, wait: Wait) -> Result<Self, crate::Error> {
         let d = dir(run_id);
         let socket = Socket::new(bind(&agent_path(&d, id))?);
         Ok(Self {
@@ -336,7 +351,7 @@ impl UdsAgent {
         }
     }
 
-    fn send(&mut self, bytes: &[u8], to: &Path) -> Result<(), String> {
+    fn send(&mut self, bytes: &[u8], to: &Path) -> Result<(), crate::Error> {
         let mut stashed = Vec::new();
         let r = self.socket.send(bytes, to, false, &mut |w| stashed.push(w));
         for w in stashed {
@@ -351,7 +366,7 @@ impl AgentPort for UdsAgent {
         &mut self,
         timeout: Duration,
         f: &mut dyn FnMut(&FrameHeader, &[u32]),
-    ) -> Result<bool, String> {
+    ) -> Result<bool, crate::Error> {
         let clock = RecvClock::start(timeout, self.wait);
         loop {
             while let Some(w) = self.socket.try_recv()? {
@@ -373,7 +388,7 @@ impl AgentPort for UdsAgent {
         }
     }
 
-    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String> {
+    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), crate::Error> {
         let bytes = bincode::encode_to_vec(Wire::Dist(*msg), cfg())
             .map_err(|e| format!("uds: encode: {e}"))?;
         for &p in peers {
@@ -387,21 +402,21 @@ impl AgentPort for UdsAgent {
         Ok(())
     }
 
-    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, crate::Error> {
         while let Some(w) = self.socket.try_recv()? {
             self.absorb(w);
         }
         Ok(self.cache.get(peer, step))
     }
 
-    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, crate::Error> {
         while let Some(w) = self.socket.try_recv()? {
             self.absorb(w);
         }
         Ok(self.cache.latest(peer))
     }
 
-    fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
+    fn send_command(&mut self, cmd: &Command) -> Result<(), crate::Error> {
         let mut c = *cmd;
         c.sent_ns = crate::clock::monotonic_ns();
         let bytes =

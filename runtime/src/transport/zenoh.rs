@@ -44,8 +44,11 @@ const RUNTIME: &str = "(app: (worker_threads: 1, max_blocking_threads: 2), acc: 
 /// ≈ 5 ms batched against ≈ 12 ms express).
 const EXPRESS: bool = false;
 
-fn zerr(what: &str) -> impl Fn(zenoh::Error) -> String + '_ {
-    move |e| format!("zenoh: {what}: {}", tidy(&e))
+fn zerr(what: &str) -> impl Fn(zenoh::Error) -> crate::Error + '_ {
+    move |e| crate::Error::Zenoh {
+        what: what.to_string(),
+        detail: tidy(&e),
+    }
 }
 
 /// A zenoh error without the source locations it carries (` at /…/file.rs:61.`).
@@ -78,7 +81,7 @@ fn limit_threads() {
     }
 }
 
-fn config(mode: &str, endpoints: (&str, &str), timeout: Duration) -> Result<Config, String> {
+fn config(mode: &str, endpoints: (&str, &str), timeout: Duration) -> Result<Config, crate::Error> {
     let (listen, connect) = endpoints;
     let mut c = Config::default();
     let ms = timeout.as_millis().min(i64::MAX as u128) as i64;
@@ -153,7 +156,7 @@ impl ZenohWorld {
         n_robots: usize,
         wait: Wait,
         realtime: bool,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, crate::Error> {
         limit_threads();
         let session = zenoh::open(config("peer", (listen, ""), Duration::ZERO)?)
             .wait()
@@ -195,7 +198,7 @@ impl ZenohWorld {
         })
     }
 
-    fn absorb_dists(&mut self) -> Result<(), String> {
+    fn absorb_dists(&mut self) -> Result<(), crate::Error> {
         if let Some(sub) = &self.dist_sub {
             while let Some(s) = sub.try_recv().map_err(zerr("receive distribution"))? {
                 if let Some(d) = decode::<DistMsg>(&s) {
@@ -218,7 +221,7 @@ impl WorldPort for ZenohWorld {
         header: &FrameHeader,
         words: usize,
         fill: &mut dyn FnMut(&mut [u32]),
-    ) -> Result<(), String> {
+    ) -> Result<(), crate::Error> {
         let h = fill_frame(header, words, fill, &mut self.frame_buf);
         let mut bytes = Vec::with_capacity(std::mem::size_of::<FrameHeader>() + 4 * words);
         bytes.extend_from_slice(bytemuck::bytes_of(&h));
@@ -226,7 +229,7 @@ impl WorldPort for ZenohWorld {
         self.frame.put(bytes).wait().map_err(zerr("publish frame"))
     }
 
-    fn try_recv_command(&mut self) -> Result<Option<Command>, String> {
+    fn try_recv_command(&mut self) -> Result<Option<Command>, crate::Error> {
         if let Some(c) = self.stash.pop_front() {
             return Ok(Some(c));
         }
@@ -238,7 +241,7 @@ impl WorldPort for ZenohWorld {
         Ok(None)
     }
 
-    fn wait_command(&mut self, _pending: usize, timeout: Duration) -> Result<(), String> {
+    fn wait_command(&mut self, _pending: usize, timeout: Duration) -> Result<(), crate::Error> {
         if !self.stash.is_empty() {
             return Ok(());
         }
@@ -263,7 +266,7 @@ impl WorldPort for ZenohWorld {
     }
 
     /// Agents whose liveliness token vanished (process or link gone) and has not come back.
-    fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), String> {
+    fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), crate::Error> {
         while let Some(s) = self.alive.try_recv().map_err(zerr("liveliness"))? {
             if let Some(i) = robot_of(s.key_expr().as_str()) {
                 match s.kind() {
@@ -276,7 +279,11 @@ impl WorldPort for ZenohWorld {
         Ok(())
     }
 
-    fn read_dist(&mut self, robot: u32, step: Option<u64>) -> Result<Option<DistMsg>, String> {
+    fn read_dist(
+        &mut self,
+        robot: u32,
+        step: Option<u64>,
+    ) -> Result<Option<DistMsg>, crate::Error> {
         // An agent puts its distribution before its command on the same link: whatever came
         // with the step's commands is here once they are.
         self.absorb_dists()?;
@@ -286,7 +293,7 @@ impl WorldPort for ZenohWorld {
         })
     }
 
-    fn want_dists(&mut self) -> Result<(), String> {
+    fn want_dists(&mut self) -> Result<(), crate::Error> {
         if self.dist_sub.is_none() {
             self.dist_sub = Some(
                 self.session
@@ -326,7 +333,7 @@ impl ZenohAgent {
         connect: &str,
         timeout: Duration,
         wait: Wait,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, crate::Error> {
         limit_threads();
         let session = zenoh::open(config("client", ("", connect), timeout)?)
             .wait()
@@ -379,7 +386,7 @@ impl ZenohAgent {
         })
     }
 
-    fn absorb(&mut self) -> Result<(), String> {
+    fn absorb(&mut self) -> Result<(), crate::Error> {
         while let Some(s) = self
             .dists
             .try_recv()
@@ -392,7 +399,7 @@ impl ZenohAgent {
         Ok(())
     }
 
-    fn peer(&mut self, p: u32) -> Result<&Publisher<'static>, String> {
+    fn peer(&mut self, p: u32) -> Result<&Publisher<'static>, crate::Error> {
         if !self.to_peers.contains_key(&p) {
             if self.to_peers.len() > 256 {
                 self.to_peers.clear();
@@ -416,7 +423,7 @@ impl AgentPort for ZenohAgent {
         &mut self,
         timeout: Duration,
         f: &mut dyn FnMut(&FrameHeader, &[u32]),
-    ) -> Result<bool, String> {
+    ) -> Result<bool, crate::Error> {
         let clock = RecvClock::start(timeout, self.wait);
         let hsize = std::mem::size_of::<FrameHeader>();
         loop {
@@ -434,7 +441,10 @@ impl AgentPort for ZenohAgent {
             };
             let b = s.payload().to_bytes();
             if b.len() < hsize || !(b.len() - hsize).is_multiple_of(4) {
-                return Err(format!("zenoh: bad frame of {} bytes", b.len()));
+                return Err(crate::error::failed!(
+                    "zenoh: bad frame of {} bytes",
+                    b.len()
+                ));
             }
             let h: FrameHeader = bytemuck::pod_read_unaligned(&b[..hsize]);
             if self.last_step.is_none_or(|s| h.step > s) || h.shutdown != 0 {
@@ -452,7 +462,7 @@ impl AgentPort for ZenohAgent {
         }
     }
 
-    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), String> {
+    fn publish_dist(&mut self, msg: &DistMsg, peers: &[u32]) -> Result<(), crate::Error> {
         let bytes = bytemuck::bytes_of(msg);
         for &p in peers {
             self.peer(p)?
@@ -476,17 +486,17 @@ impl AgentPort for ZenohAgent {
         Ok(())
     }
 
-    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, String> {
+    fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, crate::Error> {
         self.absorb()?;
         Ok(self.cache.get(peer, step))
     }
 
-    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, String> {
+    fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, crate::Error> {
         self.absorb()?;
         Ok(self.cache.latest(peer))
     }
 
-    fn send_command(&mut self, cmd: &Command) -> Result<(), String> {
+    fn send_command(&mut self, cmd: &Command) -> Result<(), crate::Error> {
         let mut c = *cmd;
         c.sent_ns = crate::clock::monotonic_ns();
         self.cmd
