@@ -8,7 +8,10 @@ pub use murmur_world::{one_line, OneLine};
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// Neither a built-in policy, a shipped network nor a weights file.
-    #[error("unknown policy `{}` (known: {known}, or a path to a .safetensors weights file)", short(name))]
+    #[error(
+        "unknown policy `{}` (known: {known}, or a path to a .safetensors weights file)",
+        short(name)
+    )]
     UnknownPolicy { name: String, known: String },
     #[error(transparent)]
     Weights(#[from] crate::nn::io::WeightsError),
