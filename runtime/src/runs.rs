@@ -204,7 +204,7 @@ pub fn prefix(run_id: &str) -> String {
 
 /// The iceoryx2 configuration of run `run_id`: the defaults (never the host's
 /// iceoryx2.toml) under the run's own prefix.
-pub(crate) fn iceoryx2_config(run_id: &str) -> Result<Config, crate::Error> {
+pub fn iceoryx2_config(run_id: &str) -> Result<Config, crate::Error> {
     // iceoryx2's console logger writes to stderr; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
     set_log_level_from_env_or(LogLevel::Error);
     // The defaults, not a config file: a run must not depend on the host's iceoryx2.toml.
