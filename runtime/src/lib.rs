@@ -2,7 +2,7 @@
 //! latency measurement, a run's fingerprint (`config_hash`) and kind (mode, transport). It
 //! knows nothing of policies: agents plug their decision in through the `agents` crate; nor of
 //! recordings: the world node tells a [`sink::StepSink`] (the `murmur-record` crate's
-//! `Recorder`) every step.
+//! `Recorder`, or a dashboard's [`status::StatusWriter`]) every step.
 
 pub mod cancel;
 pub mod clock;
@@ -22,5 +22,6 @@ pub mod runs;
 pub mod sched;
 pub mod shared;
 pub mod sink;
+pub mod status;
 pub mod supervise;
 pub mod world_node;
