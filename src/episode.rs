@@ -20,6 +20,8 @@ pub struct RunOptions<'a> {
     pub record: Option<PathBuf>,
     /// The view channels the recording gets.
     pub record_view: ViewMode,
+    /// Draw this robot's LiDAR rays in the view channels (recording and live view).
+    pub view_lidar: Option<usize>,
     /// Serve the live view on this address (`HOST:PORT`, see [`recording::start_live`]).
     pub live: Option<String>,
     /// Called after every control step with (steps done, steps planned).
@@ -33,6 +35,12 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
     let run = spec.resolve()?;
     let scenario = &run.scenario;
     let world = scenario.build(run.seed)?;
+    recording::check_view_lidar(
+        opts.view_lidar,
+        world.len(),
+        opts.record.as_ref().map(|_| opts.record_view),
+        opts.live.is_some(),
+    )?;
     let mut rollout = Rollout::with_faults(world, &run.policy, run.seed, &scenario.faults)
         .map_err(|e| Error::bad(Setting::Policy, e))?;
     let mut rec = match &opts.record {
@@ -45,6 +53,7 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
             scenario.steps,
             None,
             opts.record_view,
+            opts.view_lidar,
         )?),
         None => None,
     };
@@ -53,7 +62,7 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
     let start = Instant::now();
     let mut interrupted = false;
     // The live view (if any) stops with the loop, before the recording is finished.
-    let mut live = recording::start_live(opts.live.as_deref(), rollout.world())?;
+    let mut live = recording::start_live(opts.live.as_deref(), rollout.world(), opts.view_lidar)?;
     for k in 0..scenario.steps {
         if opts.cancel.is_cancelled() {
             interrupted = true;

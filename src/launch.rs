@@ -4,21 +4,24 @@
 //! exit path.
 
 use crate::error::{fail, Error, Result, Setting};
+use crate::monitor::Monitor;
+pub use crate::monitor::Restart;
 use crate::node::{NodeSpec, Role};
 use crate::report::RunReport;
 use crate::spec::{Mode, Resolved, RunSpec};
 use crate::swarm::{
     agent_options, check_policy, check_run_id, check_transport_built, world_lockstep,
-    world_realtime, AgentNode, SwarmSpec, WorldNode,
+    world_realtime, AgentNode, Driven, SwarmSpec, WorldNode,
 };
 use murmur_agents::run_agent;
+use murmur_runtime::status::StatusBoard;
 use murmur_runtime::supervise::{self, Supervisor};
 use murmur_runtime::transport::{ipc, TransportConfig};
 use murmur_runtime::{runs, Cancel, TransportKind};
-use serde::Serialize;
 use std::fmt;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// A child process of a launch.
@@ -85,16 +88,6 @@ pub struct KillAt {
     pub restart: Comeback,
 }
 
-/// An agent the launcher restarted.
-#[derive(Clone, Debug, Serialize)]
-pub struct Restart {
-    pub robot: u32,
-    /// When it was started again (s since launch).
-    pub after_s: f64,
-    /// How its predecessor ended.
-    pub status: String,
-}
-
 /// A launch of a run through the swarm runtime.
 #[derive(Clone, Debug)]
 pub struct Launcher {
@@ -105,6 +98,7 @@ pub struct Launcher {
     restart: RestartPolicy,
     kills: Vec<KillAt>,
     cancel: Cancel,
+    monitor: Option<Monitor>,
 }
 
 impl Launcher {
@@ -117,6 +111,7 @@ impl Launcher {
             restart: RestartPolicy::default(),
             kills: Vec::new(),
             cancel: Cancel::new(),
+            monitor: None,
         }
     }
 
@@ -154,12 +149,21 @@ impl Launcher {
         self
     }
 
+    /// Show the run to `monitor` while it goes (a dashboard reads it on another thread):
+    /// the world writes the run's status board, the launcher reports each restart, and the
+    /// children's stderr goes to the monitor's log instead of this process's stderr.
+    pub fn monitor(mut self, monitor: Monitor) -> Self {
+        self.monitor = Some(monitor);
+        self
+    }
+
     /// Run it and return the world's report, with the restarts.
     pub fn run(&self) -> Result<RunReport> {
         self.swarm.check()?;
         let run = self.spec.resolve()?;
         self.swarm.check_steps(run.scenario.steps)?;
         check_policy(&run)?;
+        self.swarm.check_view_lidar(run.robots())?;
         if let Some(p) = &self.swarm.record {
             // Fail here, in one line, rather than in the world process after the agents started.
             run.check_output(Setting::Record, p)?;
@@ -249,6 +253,22 @@ impl Launcher {
             tracing::info!(runs = ?stale, "removed the shared memory and sockets of dead runs");
         }
         let _files = runs::RunFiles(id.clone());
+        // A monitored run: the status board the world writes (removed with the run's files),
+        // and the children's stderr into the monitor's log.
+        let monitor = self.monitor.as_ref().filter(|_| floor.is_none());
+        let logs = match monitor {
+            Some(m) => {
+                let board = StatusBoard::create(&id, n)?;
+                m.set_board(Arc::new(board));
+                Some(log_to(m)?)
+            }
+            None => None,
+        };
+        let stderr = |c: &mut Command| {
+            if let Some(w) = logs.as_ref().and_then(|l| l.writer.try_clone().ok()) {
+                c.stderr(w);
+            }
+        };
         let exe = match &self.exe {
             Some(p) => p.clone(),
             None => std::env::current_exe()
@@ -271,11 +291,13 @@ impl Launcher {
             };
             let mut c = Command::new(&exe);
             c.args(node.args()).stdout(stdout).stdin(Stdio::null());
+            stderr(&mut c);
             c
         };
         let mut agent_swarm = swarm.clone();
         agent_swarm.record = None;
         agent_swarm.live = None;
+        agent_swarm.view_lidar = None;
         let agent = |i: u32, first: bool| {
             let node = NodeSpec {
                 spec: self.spec.clone(),
@@ -296,6 +318,7 @@ impl Launcher {
             c.args(node.args())
                 .stdout(Stdio::null())
                 .stdin(Stdio::null());
+            stderr(&mut c);
             c
         };
         let mut sup: Supervisor<ChildId> = Supervisor::default();
@@ -305,6 +328,7 @@ impl Launcher {
                 startup_timeout: 30.0,
                 listen: zenoh_at.clone(),
                 floor,
+                status: monitor.is_some(),
             }),
             Stdio::piped(),
         );
@@ -360,11 +384,15 @@ impl Launcher {
                 let (_, i, status) = due.swap_remove(k);
                 tracing::warn!(robot = i, "restarting agent");
                 sup.spawn(ChildId::Agent(i), agent(i, false))?;
-                restarts.push(Restart {
+                let r = Restart {
                     robot: i,
                     after_s: started.elapsed().as_secs_f64(),
                     status,
-                });
+                };
+                if let Some(m) = monitor {
+                    m.restarted(r.clone());
+                }
+                restarts.push(r);
             }
             match sup.poll_exited()? {
                 Some((ChildId::World, status)) => break status,
@@ -397,6 +425,9 @@ impl Launcher {
         };
         // The agents leave on the world's shutdown frame; give them a moment, then reap.
         sup.finish(Duration::from_secs(2));
+        if let Some(l) = logs {
+            l.finish();
+        }
         let out = reader
             .join()
             .map_err(|_| Error::Other("world output reader panicked".into()))?
@@ -437,25 +468,23 @@ impl Launcher {
                     .map_err(Error::io(format!("cannot start agent thread {i}")))
             })
             .collect::<Result<_>>()?;
-        let mut none = |_, _| {};
+        let status = match &self.monitor {
+            Some(m) => {
+                let board = Arc::new(StatusBoard::anonymous(n)?);
+                m.set_board(board.clone());
+                Some(board)
+            }
+            None => None,
+        };
+        let d = Driven {
+            startup,
+            cancel: &self.cancel,
+            status,
+            progress: &mut |_, _| {},
+        };
         let r = match self.swarm.mode {
-            Mode::Realtime => world_realtime(
-                run,
-                &self.swarm,
-                &mut wport,
-                startup,
-                &self.cancel,
-                &mut none,
-            ),
-            Mode::Lockstep => world_lockstep(
-                run,
-                &self.swarm,
-                &mut world,
-                &mut wport,
-                startup,
-                &self.cancel,
-                &mut none,
-            ),
+            Mode::Realtime => world_realtime(run, &self.swarm, &mut wport, d),
+            Mode::Lockstep => world_lockstep(run, &self.swarm, &mut world, &mut wport, d),
         };
         drop(wport);
         for (i, h) in handles.into_iter().enumerate() {
@@ -464,6 +493,39 @@ impl Launcher {
                 .map_err(|e| e.context(format!("agent {i}")))?;
         }
         r
+    }
+}
+
+/// The children's stderr of a monitored launch, line by line into the monitor's log.
+struct ChildLogs {
+    writer: std::io::PipeWriter,
+    done: std::sync::mpsc::Receiver<()>,
+}
+
+fn log_to(m: &Monitor) -> Result<ChildLogs> {
+    let (reader, writer) =
+        std::io::pipe().map_err(Error::io("cannot make a pipe for the children's stderr"))?;
+    let (tx, done) = std::sync::mpsc::channel();
+    let m = m.clone();
+    std::thread::Builder::new()
+        .name("murmur-child-logs".into())
+        .spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(reader).split(b'\n') {
+                let Ok(line) = line else { break };
+                m.log(String::from_utf8_lossy(&line).trim_end().to_string());
+            }
+            let _ = tx.send(());
+        })
+        .map_err(Error::io("cannot start the children's log reader"))?;
+    Ok(ChildLogs { writer, done })
+}
+
+impl ChildLogs {
+    /// Every child is reaped: close this end and let the reader take their last lines.
+    fn finish(self) {
+        drop(self.writer);
+        let _ = self.done.recv_timeout(Duration::from_secs(1));
     }
 }
 

@@ -8,7 +8,8 @@
 //! - [`Launcher`]: the same run as a world process and one agent process per robot
 //!   ([`SwarmSpec`]: transport, mode, timing), with a [`RestartPolicy`] for dead agents. The
 //!   launcher re-executes a binary for its children: `murmur`, or an embedder's own, which
-//!   calls [`node::serve_if_node`] first thing in `main`.
+//!   calls [`node::serve_if_node`] first thing in `main`. A [`Monitor`] watches a launch
+//!   while it runs (steps, latency, failed and restarted robots: `murmur launch --top`).
 //! - [`eval`]: the paper's evaluation suites and their statistics; [`recording`]: recordings,
 //!   replay's verify and stats.
 //!
@@ -20,6 +21,7 @@ pub mod episode;
 pub mod error;
 pub mod eval;
 pub mod launch;
+pub mod monitor;
 pub mod node;
 pub mod recording;
 pub mod report;
@@ -29,6 +31,7 @@ pub mod swarm;
 pub use episode::{run as run_in_process, RunOptions};
 pub use error::{Error, Setting};
 pub use launch::{ChildId, Launcher, RestartPolicy};
+pub use monitor::Monitor;
 pub use murmur_runtime::{Cancel, TransportKind};
 pub use report::RunReport;
 pub use spec::Mode;

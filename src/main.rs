@@ -68,7 +68,8 @@ fn main() -> ExitCode {
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,zenoh=error")),
         )
-        .with_writer(std::io::stderr)
+        // stderr, or a dashboard's log while `launch --top` owns the terminal.
+        .with_writer(cli::logs::Logs)
         .init();
     // A process `murmur launch` started as its world or one of its agents.
     let mut bar = None;

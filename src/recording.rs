@@ -8,6 +8,7 @@ use crate::spec::Resolved;
 pub use murmur_record::*;
 use murmur_runtime::msg::{Command, FrameHeader};
 use murmur_runtime::sink::StepSink;
+use murmur_runtime::status::StatusWriter;
 use murmur_runtime::transport::WorldPort;
 use murmur_world::{StateView, World};
 use std::path::Path;
@@ -50,12 +51,45 @@ pub fn check_live(addr: Option<&str>) -> Result<()> {
     }
 }
 
-/// Serve the live view of the run on `world` on `addr` (if given), and say where on stderr.
-pub fn start_live(addr: Option<&str>, world: &World) -> Result<Option<Live>> {
+/// `--view-lidar ROBOT` names a robot of a run of `robots` robots, and a view that draws
+/// its rays: a recording with the scene channels (`record`: the recording's view, if the
+/// run records) or the live view.
+pub fn check_view_lidar(
+    lidar: Option<usize>,
+    robots: usize,
+    record: Option<ViewMode>,
+    live: bool,
+) -> Result<()> {
+    let Some(i) = lidar else { return Ok(()) };
+    if i >= robots {
+        return Err(crate::Error::setting(
+            Setting::ViewLidar,
+            format!(
+                "robot {i} does not exist (the run has {robots} robots, ids 0..{})",
+                robots - 1
+            ),
+        ));
+    }
+    if record != Some(ViewMode::Scene) && !live {
+        return Err(crate::Error::setting(
+            Setting::ViewLidar,
+            format!(
+                "robot {i}'s rays are drawn in the view channels: give --record FILE (with \
+                 --record-view scene) or --live"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Serve the live view of the run on `world` on `addr` (if given), with robot `lidar`'s
+/// LiDAR rays, and say where on stderr.
+pub fn start_live(addr: Option<&str>, world: &World, lidar: Option<usize>) -> Result<Option<Live>> {
     let Some(addr) = addr else { return Ok(None) };
     #[cfg(feature = "live")]
     {
-        let live = murmur_record::live::LiveView::start(addr, ViewScene::from_world(world))
+        let scene = ViewScene::from_world(world).with_lidar(lidar);
+        let live = murmur_record::live::LiveView::start(addr, scene)
             .map_err(|e| crate::Error::setting(Setting::Live, format!("{}: {}", e.addr, e.what)))?;
         eprintln!(
             "murmur: live view on ws://{} (Foxglove: Open connection, Foxglove WebSocket)",
@@ -65,16 +99,17 @@ pub fn start_live(addr: Option<&str>, world: &World) -> Result<Option<Live>> {
     }
     #[cfg(not(feature = "live"))]
     {
-        let _ = (addr, world);
+        let _ = (addr, world, lidar);
         fail!("{NO_LIVE}")
     }
 }
 
-/// What the world node tells: the recording and the live view, either or both (or neither,
-/// as `()`).
+/// What the world node tells: the recording, the live view and a monitor's status board,
+/// any of them (or none, as `()`).
 pub struct Watch<'a> {
     pub rec: Option<&'a mut Recorder>,
     pub live: Option<&'a mut Live>,
+    pub status: Option<&'a mut StatusWriter>,
 }
 
 impl StepSink for Watch<'_> {
@@ -86,12 +121,18 @@ impl StepSink for Watch<'_> {
         if let Some(l) = self.live.as_deref_mut() {
             l.frame(header, view);
         }
+        if let Some(s) = self.status.as_deref_mut() {
+            s.frame(header, view)?;
+        }
         match self.rec.as_deref_mut() {
             Some(r) => StepSink::frame(r, header, view),
             None => Ok(()),
         }
     }
     fn command(&mut self, cmd: &Command, received_ns: u64) {
+        if let Some(s) = self.status.as_deref_mut() {
+            s.command(cmd, received_ns);
+        }
         if let Some(r) = self.rec.as_deref_mut() {
             StepSink::command(r, cmd, received_ns);
         }
@@ -100,6 +141,9 @@ impl StepSink for Watch<'_> {
         &mut self,
         port: &mut dyn WorldPort,
     ) -> std::result::Result<(), murmur_runtime::Error> {
+        if let Some(s) = self.status.as_deref_mut() {
+            s.end_step(port)?;
+        }
         match self.rec.as_deref_mut() {
             Some(r) => StepSink::end_step(r, port),
             None => Ok(()),
@@ -127,10 +171,11 @@ pub struct Exported {
 }
 
 /// `murmur export INPUT --out OUTPUT`: a copy of the recording `input` with the view
-/// channels ([`ViewMode::Scene`]); murmur's own channels are copied message for message. A
+/// channels ([`ViewMode::Scene`], with robot `lidar`'s LiDAR rays if given); murmur's own
+/// channels are copied message for message. A
 /// recording from before the clock offset ([`Meta::clock_offset_ns`]) gets one that puts its
 /// last step at the file's modification time.
-pub fn export(input: &Path, output: &Path) -> Result<Exported> {
+pub fn export(input: &Path, output: &Path, lidar: Option<usize>) -> Result<Exported> {
     if murmur_world::limits::same_file(output, input) {
         fail!(
             "--out {}: is the recording being exported; it would be overwritten",
@@ -139,6 +184,16 @@ pub fn export(input: &Path, output: &Path) -> Result<Exported> {
     }
     let (mut reader, scenario) = open(input)?;
     let world = scenario.build(reader.meta().scenario.seed)?;
+    if let Some(i) = lidar.filter(|&i| i >= world.len()) {
+        return Err(crate::Error::setting(
+            Setting::ViewLidar,
+            format!(
+                "robot {i} does not exist (the recording has {} robots, ids 0..{})",
+                world.len(),
+                world.len() - 1
+            ),
+        ));
+    }
     let mut meta = reader.meta().clone();
     if meta.clock_offset_ns.is_none() {
         // A first pass for the last frame's stamp.
@@ -157,7 +212,8 @@ pub fn export(input: &Path, output: &Path) -> Result<Exported> {
         });
         reader = open(input)?.0;
     }
-    let mut rec = Recorder::create(output, &meta, Some(ViewScene::from_world(&world)))?;
+    let scene = ViewScene::from_world(&world).with_lidar(lidar);
+    let mut rec = Recorder::create(output, &meta, Some(scene))?;
     while let Some(s) = reader.next_step() {
         rec.frame_words(&s.header, &s.words);
         for c in &s.commands {
@@ -181,7 +237,7 @@ pub fn export(input: &Path, output: &Path) -> Result<Exported> {
 }
 
 /// Open a recording of `run` on `world` (before its first step), with the view channels
-/// `view` says.
+/// `view` says (and robot `lidar`'s LiDAR rays in them).
 #[allow(clippy::too_many_arguments)]
 pub fn create(
     path: &Path,
@@ -192,6 +248,7 @@ pub fn create(
     planned_steps: u64,
     rates: Option<(f64, f64)>,
     view: ViewMode,
+    lidar: Option<usize>,
 ) -> Result<Recorder> {
     run.check_output(Setting::Record, path)?;
     let spec = &run.spec;
@@ -220,7 +277,7 @@ pub fn create(
     }
     let view = match view {
         ViewMode::None => None,
-        ViewMode::Scene => Some(ViewScene::from_world(world)),
+        ViewMode::Scene => Some(ViewScene::from_world(world).with_lidar(lidar)),
     };
     Ok(Recorder::create(path, &meta, view)?)
 }

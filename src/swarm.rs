@@ -8,8 +8,10 @@ use crate::report::RunReport;
 use crate::spec::Mode;
 use crate::spec::{Resolved, RunSpec};
 use murmur_agents::{run_agent, AgentOptions};
+use murmur_runtime::kind::RunMode;
 use murmur_runtime::msg::FrameLayout;
 use murmur_runtime::realtime::{run_realtime, RealtimeOptions};
+use murmur_runtime::status::{StatusBoard, StatusWriter};
 use murmur_runtime::transport::{ipc, TransportConfig};
 use murmur_runtime::world_node::{run_lockstep, LockstepOptions, LockstepReport};
 use murmur_runtime::{
@@ -17,6 +19,7 @@ use murmur_runtime::{
 };
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 /// How waiting sides wait.
@@ -85,6 +88,8 @@ pub struct SwarmSpec {
     pub agent_clock: AgentClock,
     /// The view channels the recording gets.
     pub record_view: recording::ViewMode,
+    /// Draw this robot's LiDAR rays in the view channels (recording and live view).
+    pub view_lidar: Option<usize>,
     /// Serve the live view on this address (`HOST:PORT`; the world serves it).
     pub live: Option<String>,
 }
@@ -106,6 +111,7 @@ impl Default for SwarmSpec {
             cpu: None,
             agent_clock: AgentClock::Spread,
             record_view: recording::ViewMode::Scene,
+            view_lidar: None,
             live: None,
         }
     }
@@ -193,6 +199,16 @@ impl SwarmSpec {
             }
         }
         Ok(())
+    }
+
+    /// `--view-lidar` names one of the run's `robots` robots and a view that draws it.
+    pub fn check_view_lidar(&self, robots: usize) -> Result<()> {
+        recording::check_view_lidar(
+            self.view_lidar,
+            robots,
+            self.record.as_ref().map(|_| self.record_view),
+            self.live.is_some(),
+        )
     }
 
     /// Real time: the number of world ticks of a run of `steps` control periods.
@@ -289,6 +305,10 @@ pub struct WorldNode {
     pub listen: Option<String>,
     /// Measure the latency floor instead: this many bare fan-out/fan-in rounds.
     pub floor: Option<u64>,
+    /// Write the run's status board (`murmur_runtime::status`), which the launcher made for
+    /// its monitor (`launch --top`).
+    #[serde(default)]
+    pub status: bool,
 }
 
 /// What a world node did: a run's report, or (floor) the bare round trip's numbers.
@@ -313,6 +333,7 @@ pub fn run_world(
     let mut world = run.scenario.build(run.seed)?;
     check_policy(&run)?;
     let n = world.len();
+    swarm.check_view_lidar(n)?;
     let layout = FrameLayout::new(n, world.num_flocks());
     let listen = match swarm.transport {
         TransportKind::Zenoh => Some(endpoint(Setting::Listen, node.listen.as_deref())?),
@@ -339,17 +360,25 @@ pub fn run_world(
             "wall_s": wall.as_secs_f64(),
         })));
     }
+    // A launcher that shows the run (`--top`) made the status board; without it the run
+    // goes on unwatched.
+    let status = node
+        .status
+        .then(|| StatusBoard::open(&node.run, n))
+        .and_then(|b| {
+            b.map_err(|e| tracing::warn!("the run is not shown live: {e}"))
+                .ok()
+                .map(Arc::new)
+        });
+    let d = Driven {
+        startup,
+        cancel,
+        status,
+        progress,
+    };
     let report = match swarm.mode {
-        Mode::Realtime => world_realtime(&run, swarm, port.as_mut(), startup, cancel, progress)?,
-        Mode::Lockstep => world_lockstep(
-            &run,
-            swarm,
-            &mut world,
-            port.as_mut(),
-            startup,
-            cancel,
-            progress,
-        )?,
+        Mode::Realtime => world_realtime(&run, swarm, port.as_mut(), d)?,
+        Mode::Lockstep => world_lockstep(&run, swarm, &mut world, port.as_mut(), d)?,
     };
     Ok(WorldOutcome::Run(Box::new(report)))
 }
@@ -372,31 +401,44 @@ pub(crate) fn lockstep_options(
     }
 }
 
+/// What drives a world node's loop from outside: how long it waits for its agents, what
+/// ends it early, the status board it writes (a monitor's) and its progress.
+pub(crate) struct Driven<'a> {
+    pub startup: Duration,
+    pub cancel: &'a Cancel,
+    pub status: Option<Arc<StatusBoard>>,
+    pub progress: &'a mut dyn FnMut(u64, u64),
+}
+
 /// A lock-step world on `port` (recording if the swarm spec says so).
 pub(crate) fn world_lockstep(
     run: &Resolved,
     swarm: &SwarmSpec,
     world: &mut murmur_world::World,
     port: &mut dyn WorldPort,
-    startup: Duration,
-    cancel: &Cancel,
-    progress: &mut dyn FnMut(u64, u64),
+    d: Driven,
 ) -> Result<RunReport> {
-    let opts = lockstep_options(run, swarm, startup, cancel);
+    let opts = lockstep_options(run, swarm, d.startup, d.cancel);
     let steps = run.scenario.steps;
     let mut rec = recorder(run, swarm, world, Mode::Lockstep, steps, port)?;
     // The live view's threads start before the world's thread is raised (they stay at
     // normal priority, as the recorder's writer thread does).
-    let mut live = recording::start_live(swarm.live.as_deref(), world)?;
+    let mut live = recording::start_live(swarm.live.as_deref(), world, swarm.view_lidar)?;
+    let mut status = d
+        .status
+        .map(|b| StatusWriter::new(b, RunMode::Lockstep, steps));
     // After the recorder: its writer thread stays at normal priority.
     let thread = WorldThread::new(swarm)?;
+    let progress = d.progress;
     let ls = {
         let mut watch = recording::Watch {
             rec: rec.as_mut(),
             live: live.as_mut(),
+            status: status.as_mut(),
         };
         run_lockstep(world, port, &opts, &mut watch, &mut |k| progress(k, steps))
     }?;
+    drop(status);
     let priority = thread.priority();
     drop(thread);
     // The live view stops with the run, before the recording is finished.
@@ -429,9 +471,7 @@ pub(crate) fn world_realtime(
     run: &Resolved,
     swarm: &SwarmSpec,
     port: &mut dyn WorldPort,
-    startup: Duration,
-    cancel: &Cancel,
-    progress: &mut dyn FnMut(u64, u64),
+    d: Driven,
 ) -> Result<RunReport> {
     swarm.check_realtime()?;
     let mut s = run.scenario.clone();
@@ -444,21 +484,27 @@ pub(crate) fn world_realtime(
         rate_hz: swarm.rate_hz,
         max_command_age: swarm.control_period().mul_f64(swarm.max_command_age),
         config_hash: run.config_hash(),
-        startup_timeout: startup,
-        cancel: cancel.clone(),
+        startup_timeout: d.startup,
+        cancel: d.cancel.clone(),
     };
     let mut rec = recorder(run, swarm, &world, Mode::Realtime, ticks, port)?;
-    let mut live = recording::start_live(swarm.live.as_deref(), &world)?;
+    let mut live = recording::start_live(swarm.live.as_deref(), &world, swarm.view_lidar)?;
+    let mut status = d
+        .status
+        .map(|b| StatusWriter::new(b, RunMode::Realtime, ticks));
     let thread = WorldThread::new(swarm)?;
+    let progress = d.progress;
     let rt = {
         let mut watch = recording::Watch {
             rec: rec.as_mut(),
             live: live.as_mut(),
+            status: status.as_mut(),
         };
         run_realtime(&mut world, port, &opts, &mut watch, &mut |k| {
             progress(k, ticks)
         })
     }?;
+    drop(status);
     let priority = thread.priority();
     drop(thread);
     live.take();
@@ -531,6 +577,7 @@ fn recorder(
         steps,
         rates,
         swarm.record_view,
+        swarm.view_lidar,
     )?;
     port.want_dists()?;
     Ok(Some(rec))
@@ -609,6 +656,11 @@ pub fn run_agent_node(spec: &RunSpec, swarm: &SwarmSpec, node: &AgentNode) -> Re
     }
     if swarm.live.is_some() {
         fail!("--live belongs to `murmur world` or `murmur launch` (the world serves the view)");
+    }
+    if swarm.view_lidar.is_some() {
+        fail!(
+            "--view-lidar belongs to `murmur world` or `murmur launch` (the world draws the view)"
+        );
     }
     let run = spec.resolve()?;
     let frame_timeout = seconds(Setting::FrameTimeout, node.frame_timeout)?;

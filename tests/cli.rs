@@ -423,3 +423,44 @@ fn zenoh_without_the_feature_is_a_one_line_error() {
         fails_with(&args, msg);
     }
 }
+
+#[test]
+fn top_without_a_terminal_and_bad_view_lidar_robots_are_one_line_errors() {
+    // stdout is a pipe here: no dashboard, and no run either.
+    let flags = ["--robots", "4", "--obstacles", "2", "--steps", "5"];
+    fails_with(&[&["launch", "--top"][..], &flags].concat(), "--top");
+    let dir = std::env::temp_dir().join(format!("murmur-cli-lidar-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("lidar.mcap");
+    let f = f.to_str().unwrap();
+    for cmd in ["run", "launch"] {
+        fails_with(
+            &[&[cmd, "--record", f, "--view-lidar", "4"][..], &flags].concat(),
+            "--view-lidar: robot 4 does not exist (the run has 4 robots, ids 0..3)",
+        );
+        // Rays with nothing that draws them.
+        for view in [&[][..], &["--record", f, "--record-view", "none"]] {
+            fails_with(
+                &[&[cmd, "--view-lidar", "1"][..], view, &flags].concat(),
+                "--view-lidar: robot 1's rays are drawn in the view channels",
+            );
+        }
+    }
+    fails_with(
+        &[
+            "agent",
+            "--run",
+            "t-lidar-x",
+            "--id",
+            "0",
+            "--view-lidar",
+            "1",
+        ],
+        "--view-lidar belongs to `murmur world` or `murmur launch`",
+    );
+    assert!(
+        !std::path::Path::new(f).exists(),
+        "no recording was started"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

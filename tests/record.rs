@@ -539,3 +539,90 @@ fn a_world_killed_with_sigkill_leaves_a_recording_readable_to_its_last_complete_
         "{err}"
     );
 }
+
+#[test]
+fn sigint_ends_an_in_process_run_at_a_step_boundary_with_its_report_and_a_readable_recording() {
+    use std::io::Read;
+    use std::os::unix::process::CommandExt;
+    let s = Scratch::new("run-sigint");
+    let f = s.file("interrupted.mcap");
+    // A run far longer than the test, ended by SIGINT once it has recorded 30 steps.
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_murmur"));
+    cmd.args(with(
+        &["run", "--json", "--record", &f, "--steps", "1000000"],
+        &["--robots", "4", "--obstacles", "3", "--seed", "6"],
+    ))
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped())
+    .stdin(Stdio::null());
+    // SAFETY: only async-signal-safe calls between fork and exec: the child starts from the
+    // default dispositions whatever the test runner ignores.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn().expect("murmur starts");
+    struct Kill<'a>(&'a mut Child);
+    impl Drop for Kill<'_> {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let child = Kill(&mut child);
+    let until = Instant::now() + Duration::from_secs(60);
+    let steps_in = |f: &str| {
+        RecordingReader::open(Path::new(f)).map_or(0, |mut r| {
+            let mut n = 0;
+            while n < 30 && r.next_step().is_some() {
+                n += 1;
+            }
+            n
+        })
+    };
+    while steps_in(&f) < 30 {
+        assert!(Instant::now() < until, "the run never recorded 30 steps");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // SAFETY: plain kill(2) on our child.
+    unsafe { libc::kill(child.0.id() as i32, libc::SIGINT) };
+    let (mut out, mut err) = (String::new(), String::new());
+    child
+        .0
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    child
+        .0
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    let status = child.0.wait().unwrap();
+    assert_eq!(status.code(), Some(1), "{err}");
+    let v: serde_json::Value =
+        serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
+    assert_eq!(v["interrupted"], true, "{v}");
+    let steps = v["steps"].as_u64().unwrap();
+    assert!((30..1_000_000).contains(&steps), "{v}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(err.contains("ended early"), "{err}");
+    // A finished recording of exactly those steps, every decision reproduced.
+    let mut r = RecordingReader::open(Path::new(&f)).unwrap();
+    let mut n = 0;
+    while r.next_step().is_some() {
+        n += 1;
+    }
+    assert_eq!(n, steps);
+    assert!(
+        matches!(r.ending(), Some(Ending::Complete)),
+        "{}",
+        r.ending_message()
+    );
+    assert_eq!(verified(&f)["steps_checked"], steps);
+}

@@ -128,6 +128,17 @@ fn recordings_and_exports_decode_with_the_reference_mcap_reader_to_the_recorded_
         std::iter::from_fn(move || r.next_step()).collect::<Vec<_>>()
     };
     assert_eq!(steps(b), steps(c));
+    // One robot's LiDAR rays, drawn by export as by a run.
+    assert_eq!(lidar_rays(c), (15, 0));
+    let d = scratch("launch-exported-lidar.mcap");
+    let d = d.to_str().unwrap();
+    ok(&["export", b, "--out", d, "--view-lidar", "2"]);
+    assert_eq!(lidar_rays(d), (15, 15));
+    assert_eq!(steps(b), steps(d));
+    common::fails_with(
+        &["export", b, "--out", d, "--view-lidar", "3"],
+        "--view-lidar: robot 3 does not exist (the recording has 3 robots, ids 0..2)",
+    );
     // Export refuses to overwrite its input, and a missing input is one line.
     common::fails_with(&["export", c, "--out", c], "would be overwritten");
     common::fails_with(&["export", "no-such.mcap", "--out", c], "no-such.mcap");
@@ -144,7 +155,9 @@ fn the_trajectory_is_the_same_with_every_view_option() {
     let mut runs: Vec<Vec<&str>> = vec![
         vec!["run", "--json", "--record", f, "--record-view", "scene"],
         vec!["run", "--json", "--record", f, "--record-view", "none"],
+        vec!["run", "--json", "--record", f, "--view-lidar", "1"],
         vec!["launch", "--json", "--record", g, "--record-view", "scene"],
+        vec!["launch", "--json", "--record", g, "--view-lidar", "0"],
         vec![
             "launch",
             "--json",
@@ -175,6 +188,36 @@ fn the_trajectory_is_the_same_with_every_view_option() {
             plain,
             "{args:?}"
         );
+    }
+}
+
+/// The scene messages of recording `file`, and how many of them draw a robot's LiDAR rays
+/// (an entity `lidar/I`; protobuf keeps the id's bytes as they are).
+fn lidar_rays(file: &str) -> (usize, usize) {
+    let bytes = std::fs::read(file).unwrap();
+    let (mut scenes, mut rays) = (0, 0);
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/murmur/view/scene" {
+            scenes += 1;
+            rays += m.data.windows(6).any(|w| w == b"lidar/") as usize;
+        }
+    }
+    (scenes, rays)
+}
+
+#[test]
+fn view_lidar_draws_the_chosen_robots_rays_in_every_step_of_a_recording() {
+    let _s = serial();
+    for cmd in ["run", "launch"] {
+        let f = scratch(&format!("lidar-{cmd}.mcap"));
+        let f = f.to_str().unwrap();
+        ok(&[&[cmd, "--record", f, "--view-lidar", "1"][..], &SMALL].concat());
+        assert_eq!(lidar_rays(f), (15, 15), "{cmd}");
+        let bytes = std::fs::read(f).unwrap();
+        assert!(bytes.windows(7).any(|w| w == b"lidar/1"), "{cmd}");
+        ok(&[&[cmd, "--record", f][..], &SMALL].concat());
+        assert_eq!(lidar_rays(f), (15, 0), "{cmd}");
     }
 }
 

@@ -13,10 +13,14 @@ pub struct ExportArgs {
     /// The recording to write, with the view channels (MCAP).
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
+    /// Also draw robot ROBOT's LiDAR rays in the scene channel (one line per sector, to its
+    /// reading).
+    #[arg(long, value_name = "ROBOT")]
+    pub view_lidar: Option<usize>,
 }
 
 pub fn run(args: ExportArgs) -> Result<()> {
-    let e = recording::export(&args.file, &args.out)?;
+    let e = recording::export(&args.file, &args.out, args.view_lidar)?;
     if let Some(recording::Ending::Corrupt { .. }) = e.ending {
         eprintln!(
             "murmur: warning: {} (exported the steps before it)",

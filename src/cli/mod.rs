@@ -5,12 +5,15 @@ pub mod describe;
 pub mod eval;
 pub mod eval_faults;
 pub mod export;
+pub mod logs;
 pub mod plot;
 pub mod render;
 pub mod replay;
 pub mod run;
 pub mod study;
 pub mod swarm;
+#[cfg(feature = "top")]
+pub mod top;
 pub mod train;
 
 use clap::Args;

@@ -5,7 +5,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use murmur::recording::view::LIVE_DEFAULT_ADDR;
 use murmur::recording::ViewMode;
-use murmur::{FaultOverrides, RunOptions, RunReport, RunSpec};
+use murmur::{Cancel, FaultOverrides, RunOptions, RunReport, RunSpec};
 use murmur_policies::DEFAULT_POLICY;
 
 /// Scenario selection shared by every command that builds a world.
@@ -93,6 +93,10 @@ pub struct ViewArgs {
     /// channels only).
     #[arg(long, value_name = "VIEW", default_value = "scene")]
     pub record_view: ViewMode,
+    /// Also draw robot ROBOT's LiDAR rays in the view (one line per sector, to its reading):
+    /// in the recording's scene channel and the live view.
+    #[arg(long, value_name = "ROBOT")]
+    pub view_lidar: Option<usize>,
     /// Serve the live view over the Foxglove WebSocket protocol on HOST:PORT (default
     /// 127.0.0.1:8765): in Foxglove, Open connection, Foxglove WebSocket, ws://HOST:PORT.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = LIVE_DEFAULT_ADDR)]
@@ -104,6 +108,7 @@ impl ViewArgs {
     pub fn none() -> Self {
         ViewArgs {
             record_view: ViewMode::None,
+            view_lidar: None,
             live: None,
         }
     }
@@ -144,20 +149,38 @@ pub fn print(r: &RunReport, json: bool) -> Result<()> {
     Ok(())
 }
 
+/// Print a run's report; a run a signal ended early is then an [`murmur::Error::Interrupted`]
+/// (exit status 1, after its report).
+pub fn print_ended(report: &RunReport, json: bool) -> Result<()> {
+    print(report, json)?;
+    if report.interrupted {
+        return Err(murmur::Error::Interrupted(format!(
+            "the run ended early at step {} (summary above)",
+            report.steps
+        ))
+        .into());
+    }
+    Ok(())
+}
+
 pub fn run(args: RunArgs) -> Result<()> {
+    // SIGINT, SIGTERM, SIGQUIT and SIGHUP end the run at the next step boundary, with its
+    // report and a recording that ends there (as `launch` does).
+    let cancel = Cancel::on_signals();
     let spec = args.scenario.spec();
     let bar = step_bar("run", spec.resolve()?.scenario.steps);
     let progress = |k: u64, _: u64| bar.set_position(k);
     let opts = RunOptions {
         record: args.record.clone(),
         record_view: args.view.record_view,
+        view_lidar: args.view.view_lidar,
         live: args.view.live.clone(),
         progress: Some(&progress),
-        ..Default::default()
+        cancel,
     };
     let report = murmur::run_in_process(&spec, &opts)?;
     bar.finish_and_clear();
-    print(&report, args.json)
+    print_ended(&report, args.json)
 }
 
 fn print_summary(r: &RunReport) {
@@ -275,7 +298,7 @@ fn print_summary(r: &RunReport) {
     }
     if r.interrupted {
         println!(
-            "  interrupted       ended early at step {} (signal)",
+            "  interrupted       ended early at step {} (a signal, or q in --top)",
             r.steps
         );
     }

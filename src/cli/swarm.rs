@@ -1,13 +1,11 @@
 //! `murmur world`, `murmur agent` and `murmur launch`: flags, and printing what the library's
 //! nodes and launcher report.
 
-use super::run::{print, step_bar, ScenarioArgs, ViewArgs};
+use super::run::{print_ended, step_bar, ScenarioArgs, ViewArgs};
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use murmur::swarm::{run_agent_node, run_world, AgentNode, WorldNode, WorldOutcome};
-use murmur::{
-    AgentClock, Cancel, Launcher, Mode, RestartPolicy, RunReport, SwarmSpec, WaitMode, Wake,
-};
+use murmur::{AgentClock, Cancel, Launcher, Mode, RestartPolicy, SwarmSpec, WaitMode, Wake};
 use murmur_runtime::TransportKind;
 use std::time::Duration;
 
@@ -130,6 +128,7 @@ impl SwarmArgs {
                 AgentClockArg::Aligned => AgentClock::Aligned,
             },
             record_view: self.view.record_view,
+            view_lidar: self.view.view_lidar,
             live: self.view.live.clone(),
         }
     }
@@ -209,6 +208,11 @@ pub struct LaunchArgs {
     pub run: Option<String>,
     #[arg(long)]
     pub json: bool,
+    /// Show the run live on a terminal dashboard while it goes (steps/s, latency
+    /// percentiles per stage, failed and restarted robots, the slowest agents); q or Ctrl-C
+    /// ends the run. Needs stdout to be a terminal; the report is printed when it closes.
+    #[arg(long)]
+    pub top: bool,
     /// Measure the latency floor instead: this many bare fan-out/fan-in rounds, printed as
     /// JSON (what `murmur bench latency` runs beside each iceoryx2 entry).
     #[arg(long, hide = true)]
@@ -227,6 +231,7 @@ pub fn world(args: WorldArgs) -> Result<()> {
         startup_timeout: args.startup_timeout,
         listen: args.listen.clone(),
         floor: args.floor,
+        status: false,
     };
     // SIGINT, SIGTERM, SIGQUIT and SIGHUP end the run at the next step boundary, with its report.
     let cancel = Cancel::on_signals();
@@ -263,7 +268,8 @@ pub fn agent(args: AgentArgs) -> Result<()> {
     Ok(())
 }
 
-/// The launcher of a swarm run with these flags.
+/// The launcher of a swarm run with these flags; SIGINT, SIGTERM, SIGQUIT and SIGHUP end
+/// it at a step boundary.
 pub fn launcher(a: &SwarmArgs, run: Option<String>) -> Launcher {
     let l = Launcher::new(a.scenario.spec(), a.swarm()).cancel(Cancel::on_signals());
     match run {
@@ -274,6 +280,9 @@ pub fn launcher(a: &SwarmArgs, run: Option<String>) -> Launcher {
 
 /// `murmur launch`: the world and one process per robot, supervised.
 pub fn launch(args: LaunchArgs) -> Result<()> {
+    if args.top {
+        check_top(&args)?;
+    }
     args.swarm.swarm().check()?;
     if let Some(rounds) = args.floor {
         print!("{}", launcher(&args.swarm, args.run.clone()).floor(rounds)?);
@@ -293,20 +302,67 @@ pub fn launch(args: LaunchArgs) -> Result<()> {
     for &robot in &args.kill_agents {
         l = l.kill(robot, args.kill_at_step);
     }
+    if args.top {
+        return launch_top(l, &args);
+    }
     let report = l.run()?;
     print_ended(&report, args.json)
 }
 
-/// Print a swarm run's report; a run a signal ended early is then an
-/// [`murmur::Error::Interrupted`] (exit status 1, after its report).
-fn print_ended(report: &RunReport, json: bool) -> Result<()> {
-    print(report, json)?;
-    if report.interrupted {
-        return Err(murmur::Error::Interrupted(format!(
-            "the run ended early at step {} (summary above)",
-            report.steps
-        ))
-        .into());
+/// `--top` can draw here: this build has the dashboard and stdout is a terminal (checked
+/// before anything starts: without one the run does not start at all).
+fn check_top(args: &LaunchArgs) -> Result<()> {
+    if !cfg!(feature = "top") {
+        bail!("{NO_TOP}");
+    }
+    if args.floor.is_some() {
+        bail!("--top shows a run; --floor measures none");
+    }
+    if !std::io::IsTerminal::is_terminal(&std::io::stdout()) {
+        bail!("--top draws its dashboard on stdout, which is not a terminal here; run it in a terminal, or leave --top out");
     }
     Ok(())
 }
+
+/// The run with its dashboard on the terminal; the run's log lines are printed after the
+/// dashboard closes, then the report.
+#[cfg(feature = "top")]
+fn launch_top(l: Launcher, args: &LaunchArgs) -> Result<()> {
+    use super::{logs, top};
+    let monitor = murmur::Monitor::new();
+    let l = l.monitor(monitor.clone());
+    let spec = args.swarm.scenario.spec();
+    let title = format!(
+        "murmur launch · {} · {} · {} · seed {} · policy {}",
+        spec.scenario,
+        args.swarm.transport,
+        SwarmArgs::name_of(&args.swarm.mode),
+        spec.seed,
+        spec.policy
+    );
+    logs::capture(Some(monitor.clone()));
+    let dashboard = top::Dashboard::start(monitor.clone(), Cancel::on_signals(), title);
+    let report = dashboard.and_then(|d| {
+        let r = l.run();
+        d.close()?;
+        Ok(r)
+    });
+    logs::capture(None);
+    let (lines, dropped) = monitor.take_logs();
+    if dropped > 0 {
+        eprintln!("murmur: ({dropped} earlier log lines of the run were not kept)");
+    }
+    for line in lines {
+        eprintln!("{line}");
+    }
+    print_ended(&report??, args.json)
+}
+
+#[cfg(not(feature = "top"))]
+fn launch_top(_: Launcher, _: &LaunchArgs) -> Result<()> {
+    bail!("{NO_TOP}")
+}
+
+/// What a build without the dashboard says to `--top`.
+const NO_TOP: &str =
+    "--top: this murmur was built without the dashboard (cargo build --release --features top)";
