@@ -11,7 +11,8 @@
 #
 # Environment: SEEDS (default "1 2 3"), VARIANTS (default all five), MURMUR (the binary,
 # default target/release/murmur), NICE (niceness of the runs, default 0), EVAL_SEEDS
-# (evaluation seeds per paper-grid cell, default 10).
+# (evaluation seeds per paper-grid cell, default 10), EVAL (0: train only; to train seed by
+# seed with SEEDS=1, SEEDS=2, ... and evaluate once at the end).
 #
 # Stop it at any time (Ctrl-C, kill, a reboot) and run the same command again: every run
 # resumes bit for bit from its newest checkpoint (written every 10 batches), a finished run
@@ -26,6 +27,7 @@ VARIANTS=${VARIANTS:-"ppo-local ppo-global mappo ippo qmix"}
 MURMUR=${MURMUR:-target/release/murmur}
 NICE=${NICE:-0}
 EVAL_SEEDS=${EVAL_SEEDS:-10}
+EVAL=${EVAL:-1}
 RECIPES=policies/recipes/ablation-credit
 
 cd "$(dirname "$0")/.."
@@ -81,5 +83,9 @@ for v in $VARIANTS; do
     spec="$spec${spec:+;}$v=$dirs"
 done
 
+if [ "$EVAL" = 0 ]; then
+    echo "ablation-credit: trained; EVAL=0, so no evaluation"
+    exit 0
+fi
 echo "ablation-credit: evaluating $spec"
 "$MURMUR" eval --suite ablation --seeds "$EVAL_SEEDS" --runs "$spec" --out "$RESULTS"
