@@ -65,8 +65,12 @@ fn main() -> ExitCode {
     }));
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,zenoh=error")),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                tracing_subscriber::EnvFilter::new(format!(
+                    "warn,zenoh=error,{}=info",
+                    murmur::recording::LIVE_LOG
+                ))
+            }),
         )
         // stderr, or a dashboard's log while `launch --top` owns the terminal.
         .with_writer(cli::logs::Logs)

@@ -82,6 +82,9 @@ pub fn check_view_lidar(
     Ok(())
 }
 
+/// The log target of the line that says where the live view is served (shown by default).
+pub const LIVE_LOG: &str = "murmur::live";
+
 /// Serve the live view of the run on `world` on `addr` (if given), with robot `lidar`'s
 /// LiDAR rays, and say where on stderr.
 pub fn start_live(addr: Option<&str>, world: &World, lidar: Option<usize>) -> Result<Option<Live>> {
@@ -91,8 +94,11 @@ pub fn start_live(addr: Option<&str>, world: &World, lidar: Option<usize>) -> Re
         let scene = ViewScene::from_world(world).with_lidar(lidar);
         let live = murmur_record::live::LiveView::start(addr, scene)
             .map_err(|e| crate::Error::setting(Setting::Live, format!("{}: {}", e.addr, e.what)))?;
-        eprintln!(
-            "murmur: live view on ws://{} (Foxglove: Open connection, Foxglove WebSocket)",
+        // A log line, not a print: under `launch --top` the dashboard owns the terminal and
+        // shows the address itself. The CLI's default filter lets this target through.
+        tracing::info!(
+            target: LIVE_LOG,
+            "live view on ws://{} (Foxglove: Open connection, Foxglove WebSocket)",
             live.addr()
         );
         Ok(Some(live))

@@ -332,7 +332,7 @@ fn launch_top(l: Launcher, args: &LaunchArgs) -> Result<()> {
     let monitor = murmur::Monitor::new();
     let l = l.monitor(monitor.clone());
     let spec = args.swarm.scenario.spec();
-    let title = format!(
+    let mut title = format!(
         "murmur launch · {} · {} · {} · seed {} · policy {}",
         spec.scenario,
         args.swarm.transport,
@@ -340,6 +340,9 @@ fn launch_top(l: Launcher, args: &LaunchArgs) -> Result<()> {
         spec.seed,
         spec.policy
     );
+    if let Some(addr) = &args.swarm.view.live {
+        title.push_str(&format!(" · live ws://{addr}"));
+    }
     logs::capture(Some(monitor.clone()));
     let dashboard = top::Dashboard::start(monitor.clone(), Cancel::on_signals(), title);
     let report = dashboard.and_then(|d| {
