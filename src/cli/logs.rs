@@ -9,6 +9,7 @@ use tracing_subscriber::fmt::MakeWriter;
 static CAPTURE: Mutex<Option<Monitor>> = Mutex::new(None);
 
 /// Send this process's log lines to `monitor` from now on (None: to stderr again).
+#[cfg(feature = "top")]
 pub fn capture(monitor: Option<Monitor>) {
     *CAPTURE.lock().unwrap_or_else(|e| e.into_inner()) = monitor;
 }
