@@ -174,8 +174,10 @@ fn killed_agents_are_recorded_and_skipped_from_their_failure_on() {
         "2,5",
         "--kill-at-step",
         "20",
+        // Long enough that a live agent of a loaded machine (CI, a training beside it) is
+        // never taken for dead: this test failed 2 in 11 at 0.5 s under load.
         "--agent-timeout",
-        "0.5",
+        "2",
         "--restarts",
         "0",
     ];
