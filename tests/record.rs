@@ -69,6 +69,25 @@ fn verified(file: &str) -> serde_json::Value {
     v
 }
 
+/// Wait (up to 60 s) until the recording `f`, still being written, holds `steps` complete
+/// steps; `who` names the writer in the failure message.
+fn wait_for_steps(f: &str, steps: usize, who: &str) {
+    let until = Instant::now() + Duration::from_secs(60);
+    let steps_in = || {
+        RecordingReader::open(Path::new(f)).map_or(0, |mut r| {
+            let mut n = 0;
+            while n < steps && r.next_step().is_some() {
+                n += 1;
+            }
+            n
+        })
+    };
+    while steps_in() < steps {
+        assert!(Instant::now() < until, "{who} never recorded {steps} steps");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 #[test]
 fn run_record_replays_bit_for_bit_and_has_no_transport_stamps() {
     let s = Scratch::new("run");
@@ -484,20 +503,7 @@ fn a_world_killed_with_sigkill_leaves_a_recording_readable_to_its_last_complete_
     }
     // Let it record 30 steps or more, then freeze agent 0 so the world waits inside a step,
     // and kill the world there.
-    let until = Instant::now() + Duration::from_secs(60);
-    let steps_in = |f: &str| {
-        RecordingReader::open(Path::new(f)).map_or(0, |mut r| {
-            let mut n = 0;
-            while n < 30 && r.next_step().is_some() {
-                n += 1;
-            }
-            n
-        })
-    };
-    while steps_in(&f) < 30 {
-        assert!(Instant::now() < until, "the world never recorded 30 steps");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_steps(&f, 30, "the world");
     let agent0 = s.children[1].id().to_string();
     assert!(Command::new("kill")
         .args(["-STOP", &agent0])
@@ -574,20 +580,7 @@ fn sigint_ends_an_in_process_run_at_a_step_boundary_with_its_report_and_a_readab
         }
     }
     let child = Kill(&mut child);
-    let until = Instant::now() + Duration::from_secs(60);
-    let steps_in = |f: &str| {
-        RecordingReader::open(Path::new(f)).map_or(0, |mut r| {
-            let mut n = 0;
-            while n < 30 && r.next_step().is_some() {
-                n += 1;
-            }
-            n
-        })
-    };
-    while steps_in(&f) < 30 {
-        assert!(Instant::now() < until, "the run never recorded 30 steps");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_steps(&f, 30, "the run");
     // SAFETY: plain kill(2) on our child.
     unsafe { libc::kill(child.0.id() as i32, libc::SIGINT) };
     let (mut out, mut err) = (String::new(), String::new());
