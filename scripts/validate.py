@@ -4,13 +4,14 @@
     python3 scripts/validate.py runs/enc-aa/checkpoints [--every 5] [--last 10] [--out FILE]
 
 For every checkpoint directory `batch-NNNNNN` (its `actor.safetensors`) not yet in the output
-CSV (default `<checkpoints>/../validation.csv`), runs `murmur eval` on validation seeds only —
+CSV (default `<checkpoints>/../validation-v2.csv`; `validation.csv` holds the rows scored
+with 2 crossing seeds, not comparable), runs `murmur eval` on validation seeds only —
 never the test seeds (1000..) that docs/results and the acceptance numbers use:
 
 - paper grid, 9 cells x 3 seeds (2000-2002),
 - encounter, 12 seeds (2000-2011): 2-4 flocks that meet, a new layout per seed,
-- crossing, 2 seeds (2000-2001): two flocks of 100 head-on (other obstacles than the test
-  seeds'),
+- crossing, 6 seeds (2000-2005): two flocks of 100 head-on (other obstacles than the test
+  seeds'; 2 seeds until phase 8 swung by +-0.3 in success between neighbouring checkpoints),
 
 and appends one row per checkpoint: per suite the mean success rate, the worst paper cell's
 success, robot and obstacle contact onsets per episode, order and tracking. `score` ranks
@@ -31,7 +32,7 @@ import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MURMUR = os.path.join(ROOT, "target", "release", "murmur")
-SUITES = [("paper", 3), ("encounter", 12), ("crossing", 2)]
+SUITES = [("paper", 3), ("encounter", 12), ("crossing", 6)]
 FIRST_SEED = 2000
 # The paper-grid bounds a shipped policy must keep (the issue's acceptance, and the shipped
 # single-flock policy's tracking on the grid): a checkpoint outside them is not shipped, however
@@ -81,7 +82,7 @@ def main():
     ap.add_argument("--last", type=int, default=0, help="only the last k checkpoints")
     ap.add_argument("--out")
     a = ap.parse_args()
-    out = a.out or os.path.join(os.path.dirname(os.path.abspath(a.checkpoints)), "validation.csv")
+    out = a.out or os.path.join(os.path.dirname(os.path.abspath(a.checkpoints)), "validation-v2.csv")
     done = set()
     if os.path.exists(out):
         with open(out) as f:
