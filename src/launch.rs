@@ -312,6 +312,7 @@ impl Launcher {
                         .iter()
                         .find(|k| first && k.robot == i)
                         .map(|k| k.step),
+                    peer_listen: None,
                 }),
             };
             let mut c = Command::new(&exe);

@@ -251,6 +251,7 @@ impl SwarmSpec {
             },
             realtime: self.mode == Mode::Realtime,
             endpoint,
+            peer_listen: None,
         }
     }
 }
@@ -601,6 +602,10 @@ pub struct AgentNode {
     pub frame_timeout: f64,
     /// zenoh: the world's endpoint (`tcp/192.168.1.10:7447`).
     pub connect: Option<String>,
+    /// zenoh: where this agent listens for the other agents' direct links (`tcp/IP:PORT`,
+    /// port 0 for a free one); None: this host's address toward the world, a free port.
+    #[serde(default)]
+    pub peer_listen: Option<String>,
     /// Reply to frames at once without deciding (the latency floor).
     pub floor: bool,
     /// Fault injection: crash (abort, no clean-up) on receiving this step's frame.
@@ -673,7 +678,8 @@ pub fn run_agent_node(spec: &RunSpec, swarm: &SwarmSpec, node: &AgentNode) -> Re
         _ => None,
     };
     let _member = join_run(&node.run)?;
-    let cfg = swarm.transport_config(&node.run, opts.n_robots + 1, connect);
+    let mut cfg = swarm.transport_config(&node.run, opts.n_robots + 1, connect);
+    cfg.peer_listen = node.peer_listen.clone();
     let mut port: Box<dyn AgentPort> = cfg.open_agent(node.id, opts.n_robots, frame_timeout)?;
     if node.floor {
         return Ok(floor::floor_agent(port.as_mut(), node.id, frame_timeout)?);

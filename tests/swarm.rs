@@ -89,6 +89,16 @@ impl Drop for TempFile {
     }
 }
 
+/// The transports whose agents are processes that can be killed: iceoryx2, uds, and zenoh
+/// when built with it.
+fn process_transports() -> Vec<&'static str> {
+    let mut t = vec!["iceoryx2", "uds"];
+    if cfg!(feature = "zenoh") {
+        t.push("zenoh");
+    }
+    t
+}
+
 /// paper-grid with robot 2's agent killed at t = 3.96 s (step 40) for good.
 fn kill_scenario(tag: &str) -> TempFile {
     let good = std::fs::read_to_string(concat!(
@@ -120,7 +130,7 @@ fn a_killed_agent_in_lockstep_gives_the_in_process_trajectory() {
         reference,
         "the kill must change the run"
     );
-    for transport in ["iceoryx2", "uds"] {
+    for transport in process_transports() {
         let run = run_id(&format!("killdet-{transport}"));
         let _guard = Guard(run.clone());
         let mut args = vec!["launch", "--json", "--transport", transport, "--run", &run];
@@ -401,7 +411,7 @@ fn realtime_mode_holds_commands_and_brakes_robots_whose_commands_are_stale() {
 
 #[test]
 fn dead_agents_in_lockstep_are_marked_failed_and_the_run_completes() {
-    for transport in ["iceoryx2", "uds"] {
+    for transport in process_transports() {
         let run = run_id(&format!("dead-{transport}"));
         let _guard = Guard(run.clone());
         let out = murmur(&[
@@ -735,7 +745,7 @@ fn a_launch_stopped_while_it_starts_exits_1_in_one_line_and_leaves_nothing() {
 
 #[test]
 fn killed_agents_are_restarted_and_rejoin_and_sigint_ends_the_run_with_its_report() {
-    for transport in ["iceoryx2", "uds"] {
+    for transport in process_transports() {
         let run = run_id(&format!("rejoin-{transport}"));
         let _guard = Guard(run.clone());
         let rec = std::env::temp_dir().join(format!("{run}.mcap"));

@@ -184,6 +184,11 @@ pub struct AgentArgs {
     /// --transport zenoh: the world's endpoint, e.g. `tcp/192.168.1.10:7447`.
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: Option<String>,
+    /// --transport zenoh: where this agent listens for the other agents' direct links, e.g.
+    /// `tcp/192.168.1.21:0` (port 0: a free one). Default: this host's address toward the
+    /// world, a free port.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub peer_listen: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -261,6 +266,7 @@ pub fn agent(args: AgentArgs) -> Result<()> {
         id: args.id,
         frame_timeout: args.frame_timeout,
         connect: args.connect.clone(),
+        peer_listen: args.peer_listen.clone(),
         floor: args.floor,
         fault_exit_at_step: args.fault_exit_at_step,
     };

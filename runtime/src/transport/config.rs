@@ -18,6 +18,9 @@ pub struct TransportConfig {
     /// zenoh: the world's endpoint (`tcp/ADDR:PORT`): where the world listens and the agents
     /// connect.
     pub endpoint: Option<String>,
+    /// zenoh, agents: where this agent's mesh listens for the other agents (`tcp/IP:PORT`,
+    /// port 0 for a free one); None: this host's address toward the world, a free port.
+    pub peer_listen: Option<String>,
 }
 
 impl TransportConfig {
@@ -51,7 +54,7 @@ impl TransportConfig {
             }
             TransportKind::Uds => Box::new(uds::UdsAgent::new(&self.run, id, self.wait)?),
             TransportKind::Threads => return Err(THREADS.into()),
-            TransportKind::Zenoh => self.zenoh_agent(id, timeout)?,
+            TransportKind::Zenoh => self.zenoh_agent(id, n, timeout)?,
         })
     }
 
@@ -80,8 +83,21 @@ impl TransportConfig {
     }
 
     #[cfg(feature = "zenoh")]
-    fn zenoh_agent(&self, id: u32, timeout: Duration) -> Result<Box<dyn AgentPort>, crate::Error> {
-        let a = super::zenoh::ZenohAgent::new(&self.run, id, self.endpoint()?, timeout, self.wait)?;
+    fn zenoh_agent(
+        &self,
+        id: u32,
+        n: usize,
+        timeout: Duration,
+    ) -> Result<Box<dyn AgentPort>, crate::Error> {
+        let a = super::zenoh::ZenohAgent::new(
+            &self.run,
+            id,
+            n,
+            self.endpoint()?,
+            self.peer_listen.as_deref(),
+            timeout,
+            self.wait,
+        )?;
         Ok(Box::new(a))
     }
 
@@ -91,7 +107,12 @@ impl TransportConfig {
     }
 
     #[cfg(not(feature = "zenoh"))]
-    fn zenoh_agent(&self, _: u32, _: Duration) -> Result<Box<dyn AgentPort>, crate::Error> {
+    fn zenoh_agent(
+        &self,
+        _: u32,
+        _: usize,
+        _: Duration,
+    ) -> Result<Box<dyn AgentPort>, crate::Error> {
         Err(super::NO_ZENOH.into())
     }
 }

@@ -1,30 +1,63 @@
-//! The Zenoh transport: the swarm across machines (TCP), same topology as iceoryx2.
+//! The Zenoh transport: the swarm across machines (TCP), agents exchanging their
+//! distributions peer to peer.
+//!
+//! Two zenoh sessions per agent:
+//! - **to the world** (client of the world's peer session, `--connect`): frames, commands,
+//!   liveliness, and the distributions the world records;
+//! - **the mesh** (a peer session of its own, listening on `--peer-listen`): distributions,
+//!   directly to the agents that may be its neighbours, never through the world.
 //!
 //! Key expressions, all under the run id (the iceoryx2 service names, as zenoh keys):
 //! - `murmur/{run}/frame`: the world's frame, [`FrameHeader`] bytes + the `[u32]` payload
 //!   words. Agents keep only the newest (a ring of one).
 //! - `murmur/{run}/cmd`: every agent's [`Command`] (hellos included), to the world.
-//! - `murmur/{run}/agent/{j}/dist/{i}`: agent i's [`DistMsg`] pushed to robot j (one of i's
-//!   `peers`, like uds); agent j subscribes `murmur/{run}/agent/{j}/dist/*`. The world, when it
-//!   records, subscribes `murmur/{run}/agent/*/dist/world`, which agents put to only while
-//!   somebody subscribes.
+//! - `murmur/{run}/agent/{j}/dist/{i}` (mesh): agent i's [`DistMsg`] pushed to robot j (one of
+//!   i's `peers`, like uds); agent j subscribes `murmur/{run}/agent/{j}/dist/*`. The world, when
+//!   it records, subscribes `murmur/{run}/agent/*/dist/world` (world session), which agents put
+//!   to only while somebody subscribes.
 //! - `murmur/{run}/alive/{i}`: agent i's liveliness token; the world's liveliness subscriber
 //!   sees it vanish when the agent's process or link dies (`dead_agents`).
+//! - `murmur/{run}/peer/{i}/{start}/{endpoint}` (world session, liveliness): agent i's mesh
+//!   endpoint and its process's start (ns since the Unix epoch): the roster.
+//! - `murmur/{run}/mesh/{i}` (mesh, liveliness): declared after i's distribution subscriber;
+//!   seeing it on the mesh means a direct link to i that already carries i's subscription.
 //!
-//! Topology: the world is a zenoh peer that listens (`--listen tcp/ADDR:PORT`); agents are
-//! zenoh clients of it (`--connect`), so the world's session routes the distributions between
-//! agents. That makes lock-step deterministic without waiting on anything: agent i puts its
-//! distribution of step k before its command, both on its one link to the world; the world's
-//! session forwards the distribution (to j's link) before it hands the command to the world
-//! loop, which publishes frame k+1 on j's link only after every command of step k. All messages
-//! are reliable, of one priority and `Block` congestion control, so each link is FIFO and j has
-//! i's distribution of step k before frame k+1. It also means an agent needs to reach only
-//! the world (one address, no ports of its own), and N links instead of N² at 128 robots.
-//! No shared memory: every message is copied (through the kernel's TCP stack) like uds.
+//! **Building the mesh.** Zenoh ≥ 1.9 peers do not relay for each other (a flat peer group
+//! must be fully connected) and 1.10 gossips no loopback address, so agents connect
+//! explicitly. Each agent announces its endpoint in the roster, waits until it has seen all
+//! `n` robots there (a restarted agent whose roster stays short goes on with who is there
+//! after its timeout), and opens its mesh session listening on its endpoint and connecting to
+//! every robot that started before it (by `(start, id)`): of every pair exactly one side
+//! connects — the later one, whatever the clocks say, since both compare the same two tokens.
+//! It says hello only once the mesh token of every robot of its roster is in, so no
+//! distribution of the first step is put before its reader's subscription is known. The mesh
+//! is full (N·(N−1)/2 links): any robot can become any robot's neighbour during a run; the
+//! per-link buffers are kept small for that (see [`mesh_config`]).
+//!
+//! **Lock-step ordering.** Agent i puts its distribution of step k on its mesh link to j and
+//! then its command on its link to the world; the world publishes frame k+1 after every
+//! command of step k. The two paths to j (i → j, i → world → j) are different links, so j may
+//! hold frame k+1 before i's distribution of step k — but the distribution was sent before
+//! the frame existed, on a reliable link, so it is on its way: `read_dist` waits for it
+//! (bounded by the agent's timeout) unless frame k+1 marks i failed (then i may have died
+//! before sending it; the caller's rule for a failed neighbour decides). A neighbour at step
+//! k+1 was within `peer_reach` at step k, so i did push to j. Hence j decides on exactly the
+//! distributions the in-process run uses, and lock-step stays bit-identical (tests/zenoh.rs).
+//!
+//! **Restarts.** A restarted agent meshes again (it started last, so it connects to everyone)
+//! and says hello; the world marks it alive from the next frame on. Distributions of steps
+//! before that frame were pushed before its subscription existed and are not waited for (the
+//! step is a missing one, as on uds). Its subscription reaches a peer over their direct link
+//! at the time it is declared, milliseconds before the hello has gone through the world and
+//! back as a frame, so the peers push to it from its first step on.
+//!
+//! **Shared memory.** Built with the `zenoh-shm` feature, sessions on one host negotiate
+//! zenoh's shared memory and messages of 3 kB or more (frames of about 40 robots and up) travel
+//! as shared-memory references; on another host the same link is plain TCP.
 
 use super::{fill_frame, AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
-use crate::msg::{Command, DistMsg, FrameHeader};
-use std::collections::{HashMap, HashSet, VecDeque};
+use crate::msg::{Command, DistMsg, FrameHeader, FrameLayout};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::time::{Duration, Instant};
 use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::liveliness::LivelinessToken;
@@ -142,6 +175,10 @@ pub struct ZenohWorld {
     stash: VecDeque<Command>,
     alive: Subscriber<FifoChannelHandler<Sample>>,
     dead: HashSet<u32>,
+    /// Agents whose liveliness token is there.
+    live: HashSet<u32>,
+    /// The shutdown frame went out.
+    shut_down: bool,
     dist_sub: Option<Subscriber<FifoChannelHandler<Sample>>>,
     dists: DistCache,
     wait: Wait,
@@ -192,10 +229,24 @@ impl ZenohWorld {
             stash: VecDeque::new(),
             alive,
             dead: HashSet::new(),
+            live: HashSet::new(),
+            shut_down: false,
             dist_sub: None,
             dists: DistCache::default(),
             wait,
         })
+    }
+
+    fn note_liveliness(&mut self, s: &Sample) {
+        if let Some(i) = robot_of(s.key_expr().as_str()) {
+            if s.kind() == SampleKind::Put {
+                self.dead.remove(&i);
+                self.live.insert(i);
+            } else {
+                self.dead.insert(i);
+                self.live.remove(&i);
+            }
+        }
     }
 
     fn absorb_dists(&mut self) -> Result<(), crate::Error> {
@@ -215,6 +266,29 @@ fn decode<T: bytemuck::Pod>(s: &Sample) -> Option<T> {
     (b.len() == std::mem::size_of::<T>()).then(|| bytemuck::pod_read_unaligned(&b))
 }
 
+impl Drop for ZenohWorld {
+    /// After the shutdown frame, give the agents a moment (up to 1 s) to leave before the
+    /// session closes: a real-time agent sends until it reads that frame, and a command that
+    /// reaches the session while it undeclares its subscriber is logged by zenoh as an error
+    /// (`Received Data for unknown expr_id`). Their liveliness tokens vanish as they go.
+    fn drop(&mut self) {
+        if self.shut_down {
+            let _ = self.dead_agents(&mut Vec::new());
+            let deadline = Instant::now() + Duration::from_secs(1);
+            while !self.live.is_empty() {
+                let left = deadline.saturating_duration_since(Instant::now());
+                match self.alive.recv_timeout(left) {
+                    Ok(Some(s)) => self.note_liveliness(&s),
+                    _ => break,
+                }
+            }
+        }
+        if let Err(e) = self.session.close().wait() {
+            tracing::debug!("zenoh: closing the world's session: {}", tidy(&e));
+        }
+    }
+}
+
 impl WorldPort for ZenohWorld {
     fn publish_frame(
         &mut self,
@@ -223,6 +297,7 @@ impl WorldPort for ZenohWorld {
         fill: &mut dyn FnMut(&mut [u32]),
     ) -> Result<(), crate::Error> {
         let h = fill_frame(header, words, fill, &mut self.frame_buf);
+        self.shut_down |= h.shutdown != 0;
         let mut bytes = Vec::with_capacity(std::mem::size_of::<FrameHeader>() + 4 * words);
         bytes.extend_from_slice(bytemuck::bytes_of(&h));
         bytes.extend_from_slice(bytemuck::cast_slice(&self.frame_buf));
@@ -268,12 +343,7 @@ impl WorldPort for ZenohWorld {
     /// Agents whose liveliness token vanished (process or link gone) and has not come back.
     fn dead_agents(&mut self, out: &mut Vec<u32>) -> Result<(), crate::Error> {
         while let Some(s) = self.alive.try_recv().map_err(zerr("liveliness"))? {
-            if let Some(i) = robot_of(s.key_expr().as_str()) {
-                match s.kind() {
-                    SampleKind::Put => self.dead.remove(&i),
-                    SampleKind::Delete => self.dead.insert(i),
-                };
-            }
+            self.note_liveliness(&s);
         }
         out.extend(self.dead.iter().copied());
         Ok(())
@@ -307,9 +377,142 @@ impl WorldPort for ZenohWorld {
     }
 }
 
+/// One robot of the roster: where its mesh session listens and when its process started.
+#[derive(Clone, Debug, PartialEq, Eq)]
+struct Member {
+    start: u64,
+    endpoint: String,
+}
+
+/// `murmur/{run}/peer/{i}/{start}/{endpoint}` → (i, member).
+fn parse_member(run_id: &str, k: &str) -> Option<(u32, Member)> {
+    let rest = k.strip_prefix(&key(run_id, "peer/"))?;
+    let mut parts = rest.splitn(3, '/');
+    let id = parts.next()?.parse().ok()?;
+    let start = parts.next()?.parse().ok()?;
+    let endpoint = parts.next()?.to_string();
+    Some((id, Member { start, endpoint }))
+}
+
+/// Apply a roster sample (a robot's token put or deleted) to `roster`; the robot it was
+/// about, if any. A killed agent's token may linger beside its restart's: the newer process
+/// wins, and a deletion removes a member only if it is the one deleted.
+fn note_member(run_id: &str, s: &Sample, roster: &mut BTreeMap<u32, Member>) -> Option<u32> {
+    let (i, m) = parse_member(run_id, s.key_expr().as_str())?;
+    match s.kind() {
+        SampleKind::Put if roster.get(&i).is_none_or(|o| o.start < m.start) => {
+            roster.insert(i, m);
+        }
+        SampleKind::Delete if roster.get(&i) == Some(&m) => {
+            roster.remove(&i);
+        }
+        _ => return None,
+    }
+    Some(i)
+}
+
+/// Peers to connect to: those that started before `me` (by `(start, id)`).
+fn earlier_peers(me: (u64, u32), roster: &BTreeMap<u32, Member>) -> Vec<String> {
+    roster
+        .iter()
+        .filter(|(&id, m)| (m.start, id) < me)
+        .map(|(_, m)| m.endpoint.clone())
+        .collect()
+}
+
+/// The address this host uses toward `world` (`tcp/HOST:PORT`): the interface other agents
+/// most likely reach it on. No packet is sent (a UDP socket's connect only picks the route).
+fn local_address_toward(world: &str) -> Result<std::net::IpAddr, crate::Error> {
+    use std::net::{ToSocketAddrs, UdpSocket};
+    let hp = world.strip_prefix("tcp/").unwrap_or(world);
+    let io = |what: String| move |source| crate::Error::Io { what, source };
+    let to = hp
+        .to_socket_addrs()
+        .map_err(io(format!("zenoh: resolve {world}")))?
+        .next()
+        .ok_or_else(|| crate::error::failed!("zenoh: {world} resolves to no address"))?;
+    let any = if to.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" };
+    let s = UdpSocket::bind(any).map_err(io("zenoh: local address".into()))?;
+    s.connect(to)
+        .map_err(io(format!("zenoh: no route to {world}")))?;
+    Ok(s.local_addr()
+        .map_err(io("zenoh: local address".into()))?
+        .ip())
+}
+
+/// `listen` (`tcp/HOST:PORT`, default `tcp/<address toward the world>:0`) with a port that
+/// was free a moment ago in place of port 0.
+fn mesh_endpoint(listen: Option<&str>, world: &str) -> Result<String, crate::Error> {
+    let (host, port) = match listen {
+        Some(l) => {
+            let (h, p) = l
+                .strip_prefix("tcp/")
+                .and_then(|hp| hp.rsplit_once(':'))
+                .ok_or_else(|| {
+                    crate::error::failed!("zenoh: --peer-listen `{l}`: expected tcp/ADDR:PORT")
+                })?;
+            let port: u16 = p
+                .parse()
+                .map_err(|_| crate::error::failed!("zenoh: --peer-listen `{l}`: bad port `{p}`"))?;
+            (h.trim_matches(['[', ']']).to_string(), port)
+        }
+        None => (local_address_toward(world)?.to_string(), 0),
+    };
+    let ip: std::net::IpAddr = host.parse().map_err(|_| {
+        crate::error::failed!("zenoh: --peer-listen host `{host}`: expected an IP address")
+    })?;
+    let port = if port != 0 {
+        port
+    } else {
+        std::net::TcpListener::bind((ip, 0))
+            .and_then(|l| l.local_addr())
+            .map_err(|source| crate::Error::Io {
+                what: format!("zenoh: no free port on {ip} for the agents' mesh"),
+                source,
+            })?
+            .port()
+    };
+    Ok(format!("tcp/{}", std::net::SocketAddr::new(ip, port)))
+}
+
+/// The mesh session's configuration: a peer listening on `listen`, connecting to `connect`,
+/// with small link buffers (an
+/// agent has a link to every other agent; a distribution is 544 bytes).
+fn mesh_config(
+    listen: &str,
+    connect: &[String],
+    timeout: Duration,
+) -> Result<Config, crate::Error> {
+    let mut c = config("peer", (listen, ""), timeout)?;
+    let endpoints = serde_json::to_string(connect).expect("strings");
+    let sets: [(&str, String); 5] = [
+        ("connect/endpoints", endpoints),
+        // In the background, retrying: an endpoint that does not answer (a killed agent's,
+        // still in the roster) must not hold up the others; the wait for mesh tokens in
+        // `ZenohAgent::new` says who is linked.
+        ("connect/exit_on_failure", "false".into()),
+        ("transport/link/tx/batch_size", "8192".into()),
+        ("transport/link/rx/buffer_size", "16384".into()),
+        (
+            "transport/link/tx/queue/size",
+            "{control: 1, real_time: 1, interactive_high: 1, interactive_low: 1, data_high: 1, \
+             data: 4, data_low: 1, background: 1}"
+                .into(),
+        ),
+    ];
+    for (k, v) in sets {
+        c.insert_json5(k, &v)
+            .map_err(|e| format!("zenoh: config {k} = {v}: {e}"))?;
+    }
+    Ok(c)
+}
+
 /// An agent's end.
 pub struct ZenohAgent {
-    session: Session,
+    /// Client of the world's session: frames, commands, liveliness, recorded distributions.
+    _session: Session,
+    /// This agent's peer session: distributions to and from the other agents.
+    mesh: Session,
     run_id: String,
     id: u32,
     frames: Subscriber<RingChannelHandler<Sample>>,
@@ -317,24 +520,37 @@ pub struct ZenohAgent {
     cmd: Publisher<'static>,
     to_world: Publisher<'static>,
     to_peers: HashMap<u32, Publisher<'static>>,
-    _alive: LivelinessToken,
+    _tokens: [LivelinessToken; 3],
     cache: DistCache,
     last_step: Option<u64>,
     words: Vec<u32>,
+    /// Robots marked failed in the newest frame (their distribution is not waited for).
+    failed: Vec<bool>,
+    /// The first step of this agent's current run of frames that do not mark it failed (it
+    /// said hello, or hello again after a restart, before the world published that frame).
+    joined: Option<u64>,
+    /// How long `read_dist` waits for a distribution that is on its way.
+    dist_timeout: Duration,
+    /// Distributions waited for in vain (logged once).
+    late: u64,
     wait: Wait,
 }
 
 impl ZenohAgent {
-    /// Join run `run_id` as robot `id` through the world at `connect` (`tcp/ADDR:PORT`),
-    /// trying for up to `timeout`.
+    /// Join run `run_id` of `n` robots as robot `id` through the world at `connect`
+    /// (`tcp/ADDR:PORT`), with its mesh listening on `peer_listen` (default: this host's
+    /// address toward the world, a free port), trying for up to `timeout`.
     pub fn new(
         run_id: &str,
         id: u32,
+        n: usize,
         connect: &str,
+        peer_listen: Option<&str>,
         timeout: Duration,
         wait: Wait,
     ) -> Result<Self, crate::Error> {
         limit_threads();
+        let endpoint = mesh_endpoint(peer_listen, connect)?;
         let session = zenoh::open(config("client", ("", connect), timeout)?)
             .wait()
             .map_err(|e| {
@@ -349,28 +565,131 @@ impl ZenohAgent {
             .with(RingChannel::new(1))
             .wait()
             .map_err(zerr("frame subscriber"))?;
-        let dists = session
-            .declare_subscriber(key(run_id, &format!("agent/{id}/dist/*")))
-            .with(FifoChannel::new(4096))
-            .wait()
-            .map_err(zerr("distribution subscriber"))?;
-        let publisher = |k: String| {
-            session
-                .declare_publisher(k)
+        let publisher = |s: &Session, k: String| {
+            s.declare_publisher(k)
                 .congestion_control(CongestionControl::Block)
                 .express(EXPRESS)
                 .wait()
                 .map_err(zerr("publisher"))
         };
-        let cmd = publisher(key(run_id, "cmd"))?;
-        let to_world = publisher(key(run_id, &format!("agent/{id}/dist/world")))?;
+        let cmd = publisher(&session, key(run_id, "cmd"))?;
+        let to_world = publisher(&session, key(run_id, &format!("agent/{id}/dist/world")))?;
         let alive = session
             .liveliness()
             .declare_token(key(run_id, &format!("alive/{id}")))
             .wait()
             .map_err(zerr("liveliness token"))?;
+
+        // The roster: every agent's mesh endpoint, announced through the world.
+        let start = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
+        let roster_sub = session
+            .liveliness()
+            .declare_subscriber(key(run_id, "peer/**"))
+            .history(true)
+            .with(FifoChannel::new(8 * n + 256))
+            .wait()
+            .map_err(zerr("roster subscriber"))?;
+        let announce = session
+            .liveliness()
+            .declare_token(key(run_id, &format!("peer/{id}/{start}/{endpoint}")))
+            .wait()
+            .map_err(zerr("roster token"))?;
+        let deadline = Instant::now() + timeout;
+        let mut roster = BTreeMap::new();
+        while roster.len() < n {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let Some(s) = roster_sub.recv_timeout(left).map_err(zerr("roster"))? else {
+                break;
+            };
+            note_member(run_id, &s, &mut roster);
+        }
+        roster.remove(&id);
+        if roster.len() + 1 < n {
+            tracing::warn!(
+                robot = id,
+                "zenoh: {} of the other {} robots announced themselves within {:.1} s; \
+                 meshing with those",
+                roster.len(),
+                n - 1,
+                timeout.as_secs_f64()
+            );
+        }
+
+        // The mesh: listen, connect to the robots that started before this one.
+        let earlier = earlier_peers((start, id), &roster);
+        let mesh = zenoh::open(mesh_config(&endpoint, &earlier, timeout)?)
+            .wait()
+            .map_err(|e| {
+                format!(
+                    "zenoh: robot {id}: cannot open its mesh on {endpoint} to {} earlier robot(s) \
+                     within {:.1} s ({})",
+                    earlier.len(),
+                    timeout.as_secs_f64(),
+                    tidy(&e)
+                )
+            })?;
+        let dists = mesh
+            .declare_subscriber(key(run_id, &format!("agent/{id}/dist/*")))
+            .with(FifoChannel::new(4096))
+            .wait()
+            .map_err(zerr("distribution subscriber"))?;
+        let linked = mesh
+            .liveliness()
+            .declare_subscriber(key(run_id, "mesh/*"))
+            .history(true)
+            .with(FifoChannel::new(8 * n + 256))
+            .wait()
+            .map_err(zerr("mesh subscriber"))?;
+        // After the subscriber: a robot that sees this token knows the subscription.
+        let mesh_token = mesh
+            .liveliness()
+            .declare_token(key(run_id, &format!("mesh/{id}")))
+            .wait()
+            .map_err(zerr("mesh token"))?;
+        // Wait for the mesh token of every robot of the roster; a member whose process is
+        // gone (its roster token vanished: a killed agent's, seen before its restart's) is
+        // not waited for, and its restart, which starts later, connects to this one.
+        let mut linked_ids = HashSet::new();
+        loop {
+            while let Some(s) = roster_sub.try_recv().map_err(zerr("roster"))? {
+                note_member(run_id, &s, &mut roster);
+            }
+            roster.remove(&id);
+            let missing: Vec<u32> = roster
+                .keys()
+                .filter(|i| !linked_ids.contains(*i))
+                .copied()
+                .collect();
+            if missing.is_empty() {
+                break;
+            }
+            let left = deadline
+                .saturating_duration_since(Instant::now())
+                .min(Duration::from_millis(20));
+            let Some(s) = linked.recv_timeout(left).map_err(zerr("mesh"))? else {
+                if Instant::now() < deadline {
+                    continue;
+                }
+                return Err(crate::error::failed!(
+                    "zenoh: robot {id}: no direct link to robot(s) {missing:?} within {:.1} s \
+                     (is their --peer-listen address reachable from here?)",
+                    timeout.as_secs_f64()
+                ));
+            };
+            if let Some(i) = robot_of(s.key_expr().as_str()) {
+                if s.kind() == SampleKind::Put {
+                    linked_ids.insert(i);
+                } else {
+                    linked_ids.remove(&i);
+                }
+            }
+        }
+        tracing::debug!(robot = id, peers = roster.len(), %endpoint, "zenoh mesh ready");
         Ok(Self {
-            session,
+            _session: session,
+            mesh,
             run_id: run_id.to_string(),
             id,
             frames,
@@ -378,10 +697,14 @@ impl ZenohAgent {
             cmd,
             to_world,
             to_peers: HashMap::new(),
-            _alive: alive,
+            _tokens: [alive, announce, mesh_token],
             cache: DistCache::default(),
             last_step: None,
             words: Vec::new(),
+            failed: Vec::new(),
+            joined: None,
+            dist_timeout: timeout,
+            late: 0,
             wait,
         })
     }
@@ -406,7 +729,7 @@ impl ZenohAgent {
             }
             let k = key(&self.run_id, &format!("agent/{p}/dist/{}", self.id));
             let publisher = self
-                .session
+                .mesh
                 .declare_publisher(k)
                 .congestion_control(CongestionControl::Block)
                 .express(EXPRESS)
@@ -415,6 +738,20 @@ impl ZenohAgent {
             self.to_peers.insert(p, publisher);
         }
         Ok(&self.to_peers[&p])
+    }
+}
+
+impl Drop for ZenohAgent {
+    /// Close the sessions before their subscribers are undeclared one by one: a subscriber
+    /// undeclared while its peers still send (real time: they do not wait for anyone) gets
+    /// their data for an expression id it has forgotten, which zenoh logs as an error
+    /// (`Received Data for unknown expr_id`). A closed session takes no more data.
+    fn drop(&mut self) {
+        for s in [&self.mesh, &self._session] {
+            if let Err(e) = s.close().wait() {
+                tracing::debug!(robot = self.id, "zenoh: closing a session: {}", tidy(&e));
+            }
+        }
     }
 }
 
@@ -455,6 +792,19 @@ impl AgentPort for ZenohAgent {
                         .chunks_exact(4)
                         .map(|c| u32::from_ne_bytes(c.try_into().expect("4 bytes"))),
                 );
+                self.failed.clear();
+                let layout = FrameLayout::new(h.n_robots as usize, h.n_flocks as usize);
+                if let Ok(view) = layout.view(&self.words) {
+                    let failed = murmur_world::observation::STATUS_FAILED;
+                    self.failed
+                        .extend(view.status.iter().map(|s| s & failed != 0));
+                }
+                match self.failed.get(self.id as usize) {
+                    Some(false) => {
+                        self.joined.get_or_insert(h.step);
+                    }
+                    _ => self.joined = None,
+                }
                 self.cache.prune();
                 f(&h, &self.words);
                 return Ok(true);
@@ -486,9 +836,47 @@ impl AgentPort for ZenohAgent {
         Ok(())
     }
 
+    /// Lock-step: the distribution was sent before the frame that asks for it existed (see
+    /// the module's ordering argument), so wait for it unless the frame marks its robot
+    /// failed.
     fn read_dist(&mut self, peer: u32, step: u64) -> Result<Option<DistMsg>, crate::Error> {
         self.absorb()?;
-        Ok(self.cache.get(peer, step))
+        if let Some(d) = self.cache.get(peer, step) {
+            return Ok(Some(d));
+        }
+        // Not waited for: a robot failed now (it may have died before sending), or a step
+        // before this agent (re)joined (pushed before its subscription was known).
+        let failed = self.failed.get(peer as usize).copied().unwrap_or(true);
+        if failed || self.joined.is_none_or(|j| step < j) {
+            return Ok(None);
+        }
+        let deadline = Instant::now() + self.dist_timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let Some(s) = self
+                .dists
+                .recv_timeout(left)
+                .map_err(zerr("wait distribution"))?
+            else {
+                self.late += 1;
+                if self.late == 1 {
+                    tracing::warn!(
+                        robot = self.id,
+                        peer,
+                        step,
+                        "zenoh: no distribution from robot {peer} of step {step} within {:.1} s",
+                        self.dist_timeout.as_secs_f64()
+                    );
+                }
+                return Ok(None);
+            };
+            if let Some(d) = decode::<DistMsg>(&s) {
+                self.cache.insert(d);
+                if let Some(d) = self.cache.get(peer, step) {
+                    return Ok(Some(d));
+                }
+            }
+        }
     }
 
     fn read_latest_dist(&mut self, peer: u32) -> Result<Option<DistMsg>, crate::Error> {
@@ -503,5 +891,69 @@ impl AgentPort for ZenohAgent {
             .put(bytemuck::bytes_of(&c).to_vec())
             .wait()
             .map_err(zerr("send command"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn of_every_pair_of_robots_exactly_one_connects_to_the_other() {
+        let ep = |i: u32| format!("tcp/10.0.0.{i}:7000");
+        // Robots 0..4; 3 started first, 1 and 2 at the same instant (the id decides).
+        let starts = [20u64, 10, 10, 5];
+        let roster: BTreeMap<u32, Member> = (0..4)
+            .map(|i| {
+                let m = Member {
+                    start: starts[i as usize],
+                    endpoint: ep(i),
+                };
+                (i, m)
+            })
+            .collect();
+        let mut links = HashSet::new();
+        for (&i, m) in &roster {
+            let mut others = roster.clone();
+            others.remove(&i);
+            for e in earlier_peers((m.start, i), &others) {
+                let j = (0..4).find(|&j| ep(j) == e).expect("a roster endpoint");
+                assert!(
+                    links.insert((i.min(j), i.max(j))),
+                    "{i} and {j} both connect"
+                );
+            }
+        }
+        assert_eq!(links.len(), 6, "every pair linked: {links:?}");
+        assert_eq!(earlier_peers((5, 3), &roster), Vec::<String>::new());
+    }
+
+    #[test]
+    fn a_roster_token_names_its_robot_start_and_endpoint() {
+        let k = "murmur/r-1/peer/7/1700000000000000000/tcp/[::1]:40123";
+        let (id, m) = parse_member("r-1", k).unwrap();
+        assert_eq!(
+            (id, m.start, m.endpoint.as_str()),
+            (7, 1_700_000_000_000_000_000, "tcp/[::1]:40123")
+        );
+        assert_eq!(parse_member("r-2", k), None);
+        assert_eq!(parse_member("r-1", "murmur/r-1/peer/x/1/tcp/a:1"), None);
+    }
+
+    #[test]
+    fn a_mesh_endpoint_gets_a_free_port_for_port_zero() {
+        let e = mesh_endpoint(Some("tcp/127.0.0.1:0"), "tcp/127.0.0.1:7447").unwrap();
+        let port: u16 = e.rsplit_once(':').unwrap().1.parse().unwrap();
+        assert!(e.starts_with("tcp/127.0.0.1:") && port != 0, "{e}");
+        assert_eq!(
+            mesh_endpoint(None, "tcp/127.0.0.1:7447").unwrap()[..14],
+            *"tcp/127.0.0.1:"
+        );
+        assert_eq!(
+            mesh_endpoint(Some("tcp/127.0.0.1:9000"), "tcp/127.0.0.1:7447").unwrap(),
+            "tcp/127.0.0.1:9000"
+        );
+        let e = mesh_endpoint(Some("tcp/host:1"), "tcp/127.0.0.1:7447").unwrap_err();
+        assert!(e.to_string().contains("expected an IP address"), "{e}");
     }
 }
