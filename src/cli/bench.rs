@@ -1,7 +1,8 @@
-//! `murmur bench latency`: lock-step step latency per robot count and transport, with the
-//! floor (a bare iceoryx2 fan-out/fan-in of the same processes and frame size, no policy)
-//! measured in the same run — once with each iceoryx2 wake-up (`--wake`): the futex doorbell
-//! the runtime uses by default, and iceoryx2's own events (the stock iceoryx2 floor).
+//! `murmur bench latency`: lock-step step latency per robot count and transport, with each
+//! process transport's floor (a bare fan-out/fan-in of the same processes and frame size over
+//! the same transport, no policy) measured in the same run — iceoryx2 once with each wake-up
+//! (`--wake`): the futex doorbell the runtime uses by default, and iceoryx2's own events (the
+//! stock iceoryx2 floor).
 
 use super::run::{ScenarioArgs, ViewArgs};
 use super::swarm::{launcher, AgentClockArg, ModeArg, SwarmArgs, WaitArg, WakeArg};
@@ -111,7 +112,8 @@ struct Entry {
     wake: Option<String>,
     robots: usize,
     step_us: Pcts,
-    /// iceoryx2 only: the bare fan-out/fan-in with the same wake-ups.
+    /// Processes only: the bare fan-out/fan-in of the same processes over the same
+    /// transport (iceoryx2: with the same wake-ups), no policy.
     #[serde(skip_serializing_if = "Option::is_none")]
     floor_us: Option<Pcts>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -120,9 +122,9 @@ struct Entry {
     /// (iceoryx2's own events).
     #[serde(skip_serializing_if = "Option::is_none")]
     step_over_event_floor: Option<f64>,
-    /// Processes only, when this run measured the threads transport and an iceoryx2 floor at
-    /// this N: step p50 over (iceoryx2 floor p50 + threads step p50) — the transport's bare
-    /// round trip plus the same decisions in one process, which is what the machine allows.
+    /// Processes only, when this run measured the threads transport at this N: step p50 over
+    /// (this transport's floor p50 + threads step p50) — its bare round trip plus the same
+    /// decisions in one process, which is what the machine allows.
     #[serde(skip_serializing_if = "Option::is_none")]
     over_machine: Option<f64>,
     trajectory_hash: String,
@@ -368,7 +370,10 @@ fn latency(a: LatencyArgs) -> Result<()> {
             kinds.push((t, None));
         }
     }
-    let floors = kinds.iter().filter(|k| k.1.is_some()).count();
+    let floors = kinds
+        .iter()
+        .filter(|k| k.0 != TransportKind::Threads)
+        .count();
     let runs = a.robots.len() * (kinds.len() + floors);
     let bar = ProgressBar::new(runs as u64).with_style(
         ProgressStyle::with_template(
@@ -409,7 +414,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
                     .as_ref()
                     .ok_or_else(|| anyhow!("no latency in report"))?["step"],
             )?;
-            let floor = if wake.is_some() {
+            let floor = if t != TransportKind::Threads {
                 bar.set_message(format!("floor {label} N={n}"));
                 let out = launcher(&swarm, None).floor(a.steps)?;
                 bar.inc(1);
@@ -441,21 +446,17 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 e.step_over_event_floor = Some(e.step_us.p50 / f);
             }
         }
-        // What the machine allows at this N: the (default wake-up's) floor plus the threads
+        // What the machine allows at this N: each entry's own floor plus the threads
         // transport's step, both measured in this run.
-        let floor = results[first..]
-            .iter()
-            .find_map(|e| e.floor_us.as_ref().map(|f| f.p50));
         let threads = results[first..]
             .iter()
             .find(|e| e.transport == TransportKind::Threads)
             .map(|e| e.step_us.p50);
-        if let (Some(f), Some(t)) = (floor, threads) {
-            for e in results[first..]
-                .iter_mut()
-                .filter(|e| e.transport != TransportKind::Threads)
-            {
-                e.over_machine = Some(e.step_us.p50 / (f + t));
+        if let Some(t) = threads {
+            for e in results[first..].iter_mut() {
+                if let Some(f) = &e.floor_us {
+                    e.over_machine = Some(e.step_us.p50 / (f.p50 + t));
+                }
             }
         }
     }

@@ -51,9 +51,11 @@
 //! at the time it is declared, milliseconds before the hello has gone through the world and
 //! back as a frame, so the peers push to it from its first step on.
 //!
-//! **Shared memory.** Built with the `zenoh-shm` feature, sessions on one host negotiate
-//! zenoh's shared memory and messages of 3 kB or more (frames of about 40 robots and up) travel
-//! as shared-memory references; on another host the same link is plain TCP.
+//! **Shared memory: not used.** zenoh 1.10's `shared-memory` feature was measured on one host
+//! (N = 128, lock-step, 2 cores): step p50 122 / 147 ms with it against 88 / 98 ms without,
+//! and a clean run left 20 `*.zenoh` segments in /dev/shm (zenoh removes orphans only when the
+//! next shared-memory process starts). A message's cost here is its wake-ups, not its copy.
+//! On one host, `--transport iceoryx2` is the shared-memory transport.
 
 use super::{fill_frame, AgentPort, DistCache, Next, RecvClock, Wait, WorldPort};
 use crate::msg::{Command, DistMsg, FrameHeader, FrameLayout};
@@ -440,9 +442,14 @@ fn local_address_toward(world: &str) -> Result<std::net::IpAddr, crate::Error> {
         .ip())
 }
 
-/// `listen` (`tcp/HOST:PORT`, default `tcp/<address toward the world>:0`) with a port that
-/// was free a moment ago in place of port 0.
-fn mesh_endpoint(listen: Option<&str>, world: &str) -> Result<String, crate::Error> {
+/// `listen` (`tcp/HOST:PORT`, default `tcp/<address toward the world>:0`), with a free port in
+/// place of port 0 and the listener that holds it: kept until the mesh session binds the
+/// port, so that no other agent starting meanwhile is given the same one (128 agents binding
+/// port 0 and letting go did collide).
+fn mesh_endpoint(
+    listen: Option<&str>,
+    world: &str,
+) -> Result<(String, Option<std::net::TcpListener>), crate::Error> {
     let (host, port) = match listen {
         Some(l) => {
             let (h, p) = l
@@ -461,18 +468,18 @@ fn mesh_endpoint(listen: Option<&str>, world: &str) -> Result<String, crate::Err
     let ip: std::net::IpAddr = host.parse().map_err(|_| {
         crate::error::failed!("zenoh: --peer-listen host `{host}`: expected an IP address")
     })?;
-    let port = if port != 0 {
-        port
+    let (port, held) = if port != 0 {
+        (port, None)
     } else {
-        std::net::TcpListener::bind((ip, 0))
-            .and_then(|l| l.local_addr())
+        let l = std::net::TcpListener::bind((ip, 0))
+            .and_then(|l| Ok((l.local_addr()?.port(), l)))
             .map_err(|source| crate::Error::Io {
                 what: format!("zenoh: no free port on {ip} for the agents' mesh"),
                 source,
-            })?
-            .port()
+            })?;
+        (l.0, Some(l.1))
     };
-    Ok(format!("tcp/{}", std::net::SocketAddr::new(ip, port)))
+    Ok((format!("tcp/{}", std::net::SocketAddr::new(ip, port)), held))
 }
 
 /// The mesh session's configuration: a peer listening on `listen`, connecting to `connect`,
@@ -550,7 +557,7 @@ impl ZenohAgent {
         wait: Wait,
     ) -> Result<Self, crate::Error> {
         limit_threads();
-        let endpoint = mesh_endpoint(peer_listen, connect)?;
+        let (endpoint, held) = mesh_endpoint(peer_listen, connect)?;
         let session = zenoh::open(config("client", ("", connect), timeout)?)
             .wait()
             .map_err(|e| {
@@ -619,6 +626,7 @@ impl ZenohAgent {
 
         // The mesh: listen, connect to the robots that started before this one.
         let earlier = earlier_peers((start, id), &roster);
+        drop(held);
         let mesh = zenoh::open(mesh_config(&endpoint, &earlier, timeout)?)
             .wait()
             .map_err(|e| {
@@ -942,15 +950,18 @@ mod tests {
 
     #[test]
     fn a_mesh_endpoint_gets_a_free_port_for_port_zero() {
-        let e = mesh_endpoint(Some("tcp/127.0.0.1:0"), "tcp/127.0.0.1:7447").unwrap();
+        let (e, held) = mesh_endpoint(Some("tcp/127.0.0.1:0"), "tcp/127.0.0.1:7447").unwrap();
+        assert!(held.is_some());
         let port: u16 = e.rsplit_once(':').unwrap().1.parse().unwrap();
         assert!(e.starts_with("tcp/127.0.0.1:") && port != 0, "{e}");
         assert_eq!(
-            mesh_endpoint(None, "tcp/127.0.0.1:7447").unwrap()[..14],
+            mesh_endpoint(None, "tcp/127.0.0.1:7447").unwrap().0[..14],
             *"tcp/127.0.0.1:"
         );
         assert_eq!(
-            mesh_endpoint(Some("tcp/127.0.0.1:9000"), "tcp/127.0.0.1:7447").unwrap(),
+            mesh_endpoint(Some("tcp/127.0.0.1:9000"), "tcp/127.0.0.1:7447")
+                .unwrap()
+                .0,
             "tcp/127.0.0.1:9000"
         );
         let e = mesh_endpoint(Some("tcp/host:1"), "tcp/127.0.0.1:7447").unwrap_err();
