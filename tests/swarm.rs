@@ -924,25 +924,27 @@ fn bench_latency_measures_both_wake_ups_with_their_floors_and_one_trajectory() {
         want.map(|(t, w)| (t.to_string(), w.to_string())),
         "{v}"
     );
+    // Every process transport against its own floor and against what the machine allows
+    // (its floor plus the threads step of this run); the threads transport has neither.
+    let threads = r[3]["step_us"]["p50"].as_f64().unwrap();
     for e in r {
         assert!(e["step_us"]["p50"].as_f64().is_some_and(|x| x > 0.0), "{e}");
         assert_eq!(e["trajectory_hash"], r[0]["trajectory_hash"], "{v}");
-        if e["transport"] == "iceoryx2" {
-            let floor = e["floor_us"]["p50"].as_f64().expect("floor");
-            let ratio = e["step_over_floor"].as_f64().expect("ratio");
-            assert!((ratio - e["step_us"]["p50"].as_f64().unwrap() / floor).abs() < 1e-9);
-            assert!(e["step_over_event_floor"].as_f64().is_some(), "{e}");
-        } else {
+        if e["transport"] == "threads" {
             assert!(e.get("floor_us").is_none(), "{e}");
+            continue;
         }
-    }
-    // Against what the machine allows: the futex floor plus the threads step of this run.
-    let floor = r[0]["floor_us"]["p50"].as_f64().unwrap();
-    let threads = r[3]["step_us"]["p50"].as_f64().unwrap();
-    for e in &r[..3] {
-        let want = e["step_us"]["p50"].as_f64().unwrap() / (floor + threads);
+        let step = e["step_us"]["p50"].as_f64().unwrap();
+        let floor = e["floor_us"]["p50"].as_f64().expect("floor");
+        let ratio = e["step_over_floor"].as_f64().expect("ratio");
+        assert!((ratio - step / floor).abs() < 1e-9, "{e}");
         let got = e["over_machine"].as_f64().expect("over_machine");
-        assert!((got - want).abs() < 1e-9, "{e}");
+        assert!((got - step / (floor + threads)).abs() < 1e-9, "{e}");
+        assert_eq!(
+            e["step_over_event_floor"].as_f64().is_some(),
+            e["transport"] == "iceoryx2",
+            "{e}"
+        );
     }
     assert!(r[3].get("over_machine").is_none(), "{v}");
 }
