@@ -88,6 +88,40 @@ pub struct KillAt {
     pub restart: Comeback,
 }
 
+/// Where a zenoh launch's children run and how they reach each other. Default (none): all
+/// on this host, the world on a free loopback port. A wrapper is a command the child's own
+/// command line is appended to (`ip netns exec A`, `ssh drone-3`); it must exec the child in
+/// place (as `ip netns exec` does) so that the launcher's signals reach it.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Placement {
+    pub world_wrap: Vec<String>,
+    /// The world's zenoh listen endpoint (`tcp/0.0.0.0:7447`).
+    pub world_listen: String,
+    /// Robot i's agent runs as `agents[i % agents.len()]`.
+    pub agents: Vec<AgentPlace>,
+}
+
+/// One place agents run: a wrapper, the world's endpoint as seen from there, and where the
+/// agents listen for each other (`--peer-listen`; None: their address toward the world).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct AgentPlace {
+    pub wrap: Vec<String>,
+    pub connect: String,
+    pub peer_listen: Option<String>,
+}
+
+/// A command that runs `exe` under `wrap` (nothing: `exe` itself).
+fn wrapped(wrap: &[String], exe: &std::path::Path) -> Command {
+    match wrap.split_first() {
+        Some((first, rest)) => {
+            let mut c = Command::new(first);
+            c.args(rest).arg(exe);
+            c
+        }
+        None => Command::new(exe),
+    }
+}
+
 /// A launch of a run through the swarm runtime.
 #[derive(Clone, Debug)]
 pub struct Launcher {
@@ -95,6 +129,7 @@ pub struct Launcher {
     swarm: SwarmSpec,
     run: Option<String>,
     exe: Option<PathBuf>,
+    placement: Option<Placement>,
     restart: RestartPolicy,
     kills: Vec<KillAt>,
     cancel: Cancel,
@@ -108,6 +143,7 @@ impl Launcher {
             swarm,
             run: None,
             exe: None,
+            placement: None,
             restart: RestartPolicy::default(),
             kills: Vec::new(),
             cancel: Cancel::new(),
@@ -125,6 +161,12 @@ impl Launcher {
     /// [`crate::node::serve_if_node`] first thing in `main`.
     pub fn exe(mut self, path: impl Into<PathBuf>) -> Self {
         self.exe = Some(path.into());
+        self
+    }
+
+    /// Zenoh: run the children where `p` says (network namespaces, other hosts).
+    pub fn placement(mut self, p: Placement) -> Self {
+        self.placement = Some(p);
         self
     }
 
@@ -274,10 +316,27 @@ impl Launcher {
             None => std::env::current_exe()
                 .map_err(Error::io("cannot find the executable to start nodes with"))?,
         };
-        // Zenoh: the world listens on loopback, the agents connect to it.
-        let zenoh_at = match self.swarm.transport {
-            TransportKind::Zenoh => Some(free_loopback_endpoint()?),
-            _ => None,
+        // Zenoh: the world listens on loopback, the agents connect to it (unless placed).
+        let placement = match (self.swarm.transport, &self.placement) {
+            (TransportKind::Zenoh, Some(p)) if !p.agents.is_empty() => p.clone(),
+            (TransportKind::Zenoh, _) => {
+                let at = free_loopback_endpoint()?;
+                Placement {
+                    world_listen: at.clone(),
+                    agents: vec![AgentPlace {
+                        connect: at,
+                        ..Default::default()
+                    }],
+                    ..Default::default()
+                }
+            }
+            (_, Some(_)) => fail!("a placement needs --transport zenoh"),
+            (_, None) => Placement::default(),
+        };
+        let place = |i: u32| {
+            placement
+                .agents
+                .get(i as usize % placement.agents.len().max(1))
         };
         let mut swarm = self.swarm.clone();
         if let Some(p) = &swarm.record {
@@ -289,7 +348,7 @@ impl Launcher {
                 swarm: swarm.clone(),
                 role,
             };
-            let mut c = Command::new(&exe);
+            let mut c = wrapped(&placement.world_wrap, &exe);
             c.args(node.args()).stdout(stdout).stdin(Stdio::null());
             stderr(&mut c);
             c
@@ -306,16 +365,17 @@ impl Launcher {
                     run: id.clone(),
                     id: i,
                     frame_timeout: 30.0,
-                    connect: zenoh_at.clone(),
+                    connect: place(i).map(|p| p.connect.clone()),
                     floor: floor.is_some(),
                     fault_exit_at_step: kills
                         .iter()
                         .find(|k| first && k.robot == i)
                         .map(|k| k.step),
-                    peer_listen: None,
+                    peer_listen: place(i).and_then(|p| p.peer_listen.clone()),
                 }),
             };
-            let mut c = Command::new(&exe);
+            let wrap = place(i).map_or(&[][..], |p| &p.wrap[..]);
+            let mut c = wrapped(wrap, &exe);
             c.args(node.args())
                 .stdout(Stdio::null())
                 .stdin(Stdio::null());
@@ -327,7 +387,8 @@ impl Launcher {
             Role::World(WorldNode {
                 run: id.clone(),
                 startup_timeout: 30.0,
-                listen: zenoh_at.clone(),
+                listen: (self.swarm.transport == TransportKind::Zenoh)
+                    .then(|| placement.world_listen.clone()),
                 floor,
                 status: monitor.is_some(),
             }),

@@ -22,6 +22,7 @@ pub mod error;
 pub mod eval;
 pub mod launch;
 pub mod monitor;
+pub mod netns;
 pub mod node;
 pub mod recording;
 pub mod report;
@@ -30,7 +31,7 @@ pub mod swarm;
 
 pub use episode::{run as run_in_process, RunOptions};
 pub use error::{Error, Setting};
-pub use launch::{ChildId, Launcher, RestartPolicy};
+pub use launch::{AgentPlace, ChildId, Launcher, Placement, RestartPolicy};
 pub use monitor::Monitor;
 pub use murmur_runtime::{Cancel, TransportKind};
 pub use report::RunReport;

@@ -7,6 +7,7 @@
 mod common;
 use common::{hash_of, murmur, processes_of, run_id, SCENARIO};
 
+use murmur::netns::{Testbed, MESH_AT, WORLD_FROM};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -113,125 +114,32 @@ fn an_agent_that_cannot_reach_its_world_gives_up_in_one_line() {
     );
 }
 
-/// Runs `ip` with these arguments; Err with its stderr if it fails.
-fn ip(args: &[&str]) -> Result<(), String> {
-    let out = Command::new("ip")
-        .args(args)
-        .output()
-        .map_err(|e| format!("cannot run ip: {e}"))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(format!(
-            "ip {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr).trim()
-        ))
-    }
-}
+/// Processes started in the testbed, killed on drop (also when the test fails).
+#[derive(Default)]
+struct Children(Vec<Child>);
 
-/// Three network namespaces, A (the world), B and C (agents), joined pairwise by veth links
-/// with no forwarding: A–B (10.231.1.1 / .2), A–C (10.231.2.1 / .3), B–C (10.231.3.2 /
-/// .3). Traffic between B and C can only cross the B–C link. Deleted on drop together with
-/// the processes started in them.
-struct Netns {
-    names: Vec<String>,
-    /// B's end of the B–C link.
-    b_to_c: String,
-    children: Vec<Child>,
-}
-
-impl Netns {
-    fn new() -> Result<Self, String> {
-        let id = std::process::id();
-        let mut ns = Netns {
-            names: Vec::new(),
-            b_to_c: format!("vbc{id}"),
-            children: Vec::new(),
-        };
-        for x in ["a", "b", "c"] {
-            let name = format!("mz{x}{id}");
-            ip(&["netns", "add", &name])?;
-            ns.names.push(name);
-        }
-        let n = |x: usize| ns.names[x].clone();
-        // (namespace, device, address) at each end.
-        let links = [
-            ((0, "ab", "10.231.1.1"), (1, "ba", "10.231.1.2")),
-            ((0, "ac", "10.231.2.1"), (2, "ca", "10.231.2.3")),
-            ((1, "bc", "10.231.3.2"), (2, "cb", "10.231.3.3")),
-        ];
-        for ((x, dx, ax), (y, dy, ay)) in links {
-            let (dx, dy) = (format!("v{dx}{id}"), format!("v{dy}{id}"));
-            ip(&[
-                "link",
-                "add",
-                &dx,
-                "netns",
-                &n(x),
-                "type",
-                "veth",
-                "peer",
-                "name",
-                &dy,
-                "netns",
-                &n(y),
-            ])?;
-            for (ns_, dev, addr) in [(n(x), &dx, ax), (n(y), &dy, ay)] {
-                ip(&["-n", &ns_, "addr", "add", &format!("{addr}/24"), "dev", dev])?;
-                ip(&["-n", &ns_, "link", "set", dev, "up"])?;
-            }
-        }
-        for x in 0..3 {
-            ip(&["-n", &n(x), "link", "set", "lo", "up"])?;
-        }
-        Ok(ns)
-    }
-
-    /// `murmur ARGS` inside namespace `x` (0 = A, 1 = B, 2 = C).
-    fn spawn(&mut self, x: usize, args: &[&str], out: Stdio, err: Stdio) -> usize {
-        let child = Command::new("ip")
-            .args([
-                "netns",
-                "exec",
-                &self.names[x],
-                env!("CARGO_BIN_EXE_murmur"),
-            ])
+impl Children {
+    /// `murmur ARGS` under `wrap`.
+    fn spawn(&mut self, wrap: &[String], args: &[&str], out: Stdio, err: Stdio) -> usize {
+        let child = Command::new(&wrap[0])
+            .args(&wrap[1..])
+            .arg(env!("CARGO_BIN_EXE_murmur"))
             .args(args)
             .stdin(Stdio::null())
             .stdout(out)
             .stderr(err)
             .spawn()
             .expect("ip netns exec runs");
-        self.children.push(child);
-        self.children.len() - 1
-    }
-
-    /// Bytes received on B's end of the B–C link.
-    fn b_from_c_bytes(&self) -> u64 {
-        let out = Command::new("ip")
-            .args(["netns", "exec", &self.names[1], "cat"])
-            .arg(format!(
-                "/sys/class/net/{}/statistics/rx_bytes",
-                self.b_to_c
-            ))
-            .output()
-            .expect("ip netns exec cat runs");
-        String::from_utf8_lossy(&out.stdout)
-            .trim()
-            .parse()
-            .expect("a byte count")
+        self.0.push(child);
+        self.0.len() - 1
     }
 }
 
-impl Drop for Netns {
+impl Drop for Children {
     fn drop(&mut self) {
-        for c in &mut self.children {
+        for c in &mut self.0 {
             let _ = c.kill();
             let _ = c.wait();
-        }
-        for n in &self.names {
-            let _ = ip(&["netns", "del", n]);
         }
     }
 }
@@ -259,9 +167,10 @@ fn lockstep_across_three_network_namespaces_is_bit_identical_and_peer_to_peer() 
     // Needs `ip netns` (root, or CAP_NET_ADMIN and CAP_SYS_ADMIN). Where namespaces cannot be
     // made this fails rather than passing untested; leave it out there with
     // `--skip lockstep_across_three_network_namespaces`.
-    let mut ns = Netns::new().unwrap_or_else(|e| {
+    let tb = Testbed::new("t").unwrap_or_else(|e| {
         panic!("cannot create network namespaces ({e}); this test needs them (or --skip it)")
     });
+    let mut children = Children::default();
     let run = run_id("zenoh-netns");
     let common: Vec<&str> = ["--transport", "zenoh", "--run", &run]
         .into_iter()
@@ -269,15 +178,19 @@ fn lockstep_across_three_network_namespaces_is_bit_identical_and_peer_to_peer() 
         .collect();
     let mut world = vec!["world", "--json", "--listen", "tcp/0.0.0.0:7447"];
     world.extend(&common);
-    let w = ns.spawn(0, &world, Stdio::piped(), Stdio::piped());
-    let before = ns.b_from_c_bytes();
+    let w = children.spawn(&tb.wrap(0), &world, Stdio::piped(), Stdio::piped());
+    let before = tb.b_from_c_bytes().unwrap();
     let ids: Vec<String> = (0..6).map(|i| i.to_string()).collect();
+    let at: Vec<(String, String)> = (0..2)
+        .map(|k| {
+            (
+                format!("tcp/{}:7447", WORLD_FROM[k]),
+                format!("tcp/{}:0", MESH_AT[k]),
+            )
+        })
+        .collect();
     for (i, id) in ids.iter().enumerate() {
-        let (x, world_at, mesh) = if i % 2 == 0 {
-            (1, "tcp/10.231.1.1:7447", "tcp/10.231.3.2:0")
-        } else {
-            (2, "tcp/10.231.2.1:7447", "tcp/10.231.3.3:0")
-        };
+        let (world_at, mesh) = &at[i % 2];
         let mut agent = vec![
             "agent",
             "--connect",
@@ -288,9 +201,9 @@ fn lockstep_across_three_network_namespaces_is_bit_identical_and_peer_to_peer() 
             id,
         ];
         agent.extend(&common);
-        ns.spawn(x, &agent, Stdio::null(), Stdio::inherit());
+        children.spawn(&tb.wrap(1 + i % 2), &agent, Stdio::null(), Stdio::inherit());
     }
-    let world = ns.children.remove(w);
+    let world = children.0.remove(w);
     let out = world.wait_with_output().expect("world ends");
     assert!(
         out.status.success(),
@@ -299,18 +212,19 @@ fn lockstep_across_three_network_namespaces_is_bit_identical_and_peer_to_peer() 
     );
     assert_eq!(hash_of(&out), want);
     // The agents leave on the world's shutdown frame.
-    for c in &mut ns.children {
+    for c in &mut children.0 {
         let status = c.wait().expect("agent ends");
         assert!(status.success(), "agent: {status}");
     }
     // Three robots in C push to three in B every step: at least one 544-byte distribution
     // per step crossed B–C (far more in fact; handshakes alone are a few hundred bytes).
-    let crossed = ns.b_from_c_bytes() - before;
+    let crossed = tb.b_from_c_bytes().unwrap() - before;
     let dist = std::mem::size_of::<murmur_runtime::msg::DistMsg>() as u64;
     assert!(
         crossed >= steps * dist,
         "only {crossed} bytes from C to B over their link in {steps} steps"
     );
-    drop(ns);
+    drop(children);
+    drop(tb);
     assert!(processes_of(&run).is_empty(), "{:?}", processes_of(&run));
 }

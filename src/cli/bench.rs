@@ -93,6 +93,11 @@ pub struct LatencyArgs {
     /// Steps left out of the percentiles at the start of each run (connection set-up).
     #[arg(long, default_value_t = 10)]
     pub warmup: u64,
+    /// Also measure zenoh across three network namespaces on this machine (the world in one,
+    /// the agents split over two, veth links, so every message crosses a network stack):
+    /// entries `zenoh/netns`. Needs root (`ip netns`) and the `zenoh` feature.
+    #[arg(long)]
+    pub netns: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -110,6 +115,9 @@ struct Entry {
     /// iceoryx2 only: what its processes sleep on (`futex` or `event`).
     #[serde(skip_serializing_if = "Option::is_none")]
     wake: Option<String>,
+    /// Zenoh across network namespaces (`--netns`).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    netns: bool,
     robots: usize,
     step_us: Pcts,
     /// Processes only: the bare fan-out/fan-in of the same processes over the same
@@ -361,15 +369,24 @@ fn latency(a: LatencyArgs) -> Result<()> {
     if a.wake.is_empty() {
         bail!("--wake: name at least one of futex, event");
     }
-    // One (transport, wake) per entry; iceoryx2 once per wake-up.
-    let mut kinds: Vec<(TransportKind, Option<WakeArg>)> = Vec::new();
+    // One (transport, wake, netns) per entry; iceoryx2 once per wake-up.
+    let mut kinds: Vec<(TransportKind, Option<WakeArg>, bool)> = Vec::new();
     for &t in &a.transport {
         if t == TransportKind::Iceoryx2 {
-            kinds.extend(a.wake.iter().map(|&w| (t, Some(w))));
+            kinds.extend(a.wake.iter().map(|&w| (t, Some(w), false)));
         } else {
-            kinds.push((t, None));
+            kinds.push((t, None, false));
         }
     }
+    let testbed = if a.netns {
+        kinds.push((TransportKind::Zenoh, None, true));
+        let tb = murmur::netns::Testbed::new("b")
+            .map_err(|e| anyhow!("--netns: cannot make the network namespaces: {e}"))?;
+        Some(tb)
+    } else {
+        None
+    };
+    let mut port = 7447;
     let floors = kinds
         .iter()
         .filter(|k| k.0 != TransportKind::Threads)
@@ -384,7 +401,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
     let mut results: Vec<Entry> = Vec::new();
     for &n in &a.robots {
         let first = results.len();
-        for &(t, wake) in &kinds {
+        for &(t, wake, netns) in &kinds {
             let swarm = SwarmArgs {
                 scenario: fault_free(&a.scenario, &a.policy, n, None, 1, a.steps + a.warmup),
                 transport: t,
@@ -402,12 +419,24 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 agent_clock: AgentClockArg::Spread,
                 view: ViewArgs::none(),
             };
-            let label = match wake {
-                Some(w) => format!("{t}/{}", SwarmArgs::name_of(&w)),
-                None => t.to_string(),
+            let label = match (wake, netns) {
+                (Some(w), _) => format!("{t}/{}", SwarmArgs::name_of(&w)),
+                (None, true) => format!("{t}/netns"),
+                (None, false) => t.to_string(),
+            };
+            // A fresh port per run: the last run's may still be in TIME_WAIT.
+            let mut launcher = |swarm: &SwarmArgs| {
+                let l = launcher(swarm, None);
+                match (&testbed, netns) {
+                    (Some(tb), true) => {
+                        port += 1;
+                        l.placement(tb.placement(port))
+                    }
+                    _ => l,
+                }
             };
             bar.set_message(format!("{label} N={n}"));
-            let r = launcher(&swarm, None).run()?;
+            let r = launcher(&swarm).run()?;
             bar.inc(1);
             let step = pcts(
                 &r.latency_us
@@ -416,7 +445,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
             )?;
             let floor = if t != TransportKind::Threads {
                 bar.set_message(format!("floor {label} N={n}"));
-                let out = launcher(&swarm, None).floor(a.steps)?;
+                let out = launcher(&swarm).floor(a.steps)?;
                 bar.inc(1);
                 let v: Value = serde_json::from_str(out.trim())
                     .map_err(|e| anyhow!("floor report: {e}: {out}"))?;
@@ -427,6 +456,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
             results.push(Entry {
                 transport: t,
                 wake: wake.map(|w| SwarmArgs::name_of(&w)),
+                netns,
                 robots: n,
                 step_over_floor: floor.as_ref().map(|f| step.p50 / f.p50),
                 step_over_event_floor: None,
@@ -488,9 +518,10 @@ fn latency(a: LatencyArgs) -> Result<()> {
         let ice = results
             .iter()
             .find(|x| x.robots == e.robots && x.transport == TransportKind::Iceoryx2);
-        let label = match &e.wake {
-            Some(w) => format!("{}/{w}", e.transport),
-            None => e.transport.to_string(),
+        let label = match (&e.wake, e.netns) {
+            (Some(w), _) => format!("{}/{w}", e.transport),
+            (None, true) => format!("{}/netns", e.transport),
+            (None, false) => e.transport.to_string(),
         };
         let evratio = e
             .step_over_event_floor
