@@ -32,6 +32,53 @@ fn lockstep_over_zenoh_is_bit_identical_to_the_in_process_run() {
     assert!(processes_of(&run).is_empty(), "{:?}", processes_of(&run));
 }
 
+/// Real time over zenoh: killed agents come back and drive again, and the end of the run is
+/// quiet — no error from zenoh (it used to log `Received Data for unknown expr_id` when a
+/// command reached the world's session while it undeclared its subscriber).
+#[test]
+fn realtime_over_zenoh_restarts_killed_agents_and_ends_without_errors() {
+    let run = run_id("zenoh-rt");
+    let _guard = common::Guard(run.clone());
+    let out = murmur(&[
+        "launch",
+        "--json",
+        "--transport",
+        "zenoh",
+        "--mode",
+        "realtime",
+        "--run",
+        &run,
+        "--robots",
+        "8",
+        "--obstacles",
+        "4",
+        "--steps",
+        "15",
+        "--kill-agents",
+        "1,4",
+        "--kill-at-step",
+        "60",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut robots: Vec<u64> = v["restarts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["robot"].as_u64().unwrap())
+        .collect();
+    robots.sort_unstable();
+    assert_eq!(robots, [1, 4], "{v}");
+    // 8 agents at 10 Hz for 1.5 s, minus the restart gap.
+    assert!(v["realtime"]["commands"].as_u64().unwrap() > 80, "{v}");
+    for o in v["realtime"]["outages"].as_array().unwrap() {
+        assert!(o["to_s"].as_f64().is_some(), "an outage never ended: {v}");
+    }
+    assert!(!err.contains("ERROR"), "{err}");
+    common::assert_left_nothing(&run, "zenoh realtime");
+}
+
 #[test]
 fn an_agent_that_cannot_reach_its_world_gives_up_in_one_line() {
     // A port nobody listens on (bound, then released).

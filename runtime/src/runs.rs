@@ -307,9 +307,32 @@ pub fn run_is_alive(run_id: &str) -> bool {
     alive || process_with_run(run_id)
 }
 
+/// This process and its ancestors: a wrapper that started it (`timeout 60 murmur launch
+/// --run X`, a shell's `-c`) has the run id on its command line too and is not a previous
+/// owner's process (waiting for it cost every wrapped launch the full 3 s of patience).
+fn me_and_ancestors() -> std::collections::HashSet<String> {
+    let mut seen = std::collections::HashSet::new();
+    let mut pid = std::process::id();
+    while pid > 1 && seen.insert(pid.to_string()) {
+        // `pid (comm) state ppid …`; comm may hold spaces and parentheses.
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            break;
+        };
+        let ppid = stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().nth(1))
+            .and_then(|p| p.parse().ok());
+        match ppid {
+            Some(p) => pid = p,
+            None => break,
+        }
+    }
+    seen
+}
+
 fn process_with_run(run_id: &str) -> bool {
     let needle = format!("--run\0{run_id}\0");
-    let me = std::process::id().to_string();
+    let mine = me_and_ancestors();
     std::fs::read_dir("/proc")
         .into_iter()
         .flatten()
@@ -318,7 +341,7 @@ fn process_with_run(run_id: &str) -> bool {
             let name = e.file_name();
             let name = name.to_string_lossy();
             name.bytes().all(|b| b.is_ascii_digit())
-                && name != me
+                && !mine.contains(name.as_ref())
                 && std::fs::read(e.path().join("cmdline"))
                     .map(|c| String::from_utf8_lossy(&c).contains(&needle))
                     .unwrap_or(false)
@@ -393,5 +416,21 @@ fn remove_stale_claims() {
                 let _ = std::fs::remove_file(e.path());
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_launch_does_not_wait_for_the_wrapper_that_started_it() {
+        let mine = me_and_ancestors();
+        assert!(mine.contains(&std::process::id().to_string()));
+        assert!(mine.contains(&std::os::unix::process::parent_id().to_string()));
+        // A wrapper of this test process (its parent, `cargo test`'s harness or a shell)
+        // carrying a run id would be an ancestor: not a previous owner's process.
+        let run = format!("t{}-self-x", std::process::id());
+        assert!(!process_with_run(&run));
     }
 }
