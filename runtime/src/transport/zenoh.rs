@@ -492,12 +492,14 @@ fn mesh_config(
 ) -> Result<Config, crate::Error> {
     let mut c = config("peer", (listen, ""), timeout)?;
     let endpoints = serde_json::to_string(connect).expect("strings");
-    let sets: [(&str, String); 5] = [
+    let sets: [(&str, String); 6] = [
         ("connect/endpoints", endpoints),
         // In the background, retrying: an endpoint that does not answer (a killed agent's,
         // still in the roster) must not hold up the others; the wait for mesh tokens in
         // `ZenohAgent::new` says who is linked.
         ("connect/exit_on_failure", "false".into()),
+        // Nor wait at open for those connects (zenoh's default start delay is 500 ms).
+        ("scouting/delay", "0".into()),
         ("transport/link/tx/batch_size", "8192".into()),
         ("transport/link/rx/buffer_size", "16384".into()),
         (
