@@ -275,3 +275,33 @@ fn lockstep_across_three_network_namespaces_is_bit_identical_and_peer_to_peer() 
     drop(tb);
     assert!(processes_of(&run).is_empty(), "{:?}", processes_of(&run));
 }
+
+/// The same testbed through the library: `Launcher::placement` puts the world in A and the
+/// agents in B and C, and the launch gives the in-process trajectory.
+#[test]
+fn a_placed_launch_across_namespaces_gives_the_in_process_trajectory() {
+    let spec = murmur::RunSpec::new("paper-grid")
+        .robots(4)
+        .obstacles(4)
+        .steps(30)
+        .seed(9);
+    let want = murmur::run_in_process(&spec, &murmur::RunOptions::default())
+        .unwrap()
+        .trajectory_hash;
+    let tb = Testbed::new("l").unwrap_or_else(|e| {
+        panic!("cannot create network namespaces ({e}); this test needs them (or --skip it)")
+    });
+    let run = run_id("zenoh-placed");
+    let _guard = common::Guard(run.clone());
+    let swarm = murmur::SwarmSpec::lockstep(murmur::TransportKind::Zenoh);
+    let before = tb.b_from_c_bytes().unwrap();
+    let r = murmur::Launcher::new(spec, swarm)
+        .exe(env!("CARGO_BIN_EXE_murmur"))
+        .run_id(run.clone())
+        .placement(tb.placement(7447))
+        .run()
+        .unwrap_or_else(|e| panic!("{}", murmur::error::one_line(&e)));
+    assert_eq!(r.trajectory_hash, want);
+    assert!(tb.b_from_c_bytes().unwrap() > before, "nothing crossed B–C");
+    common::assert_left_nothing(&run, "placed zenoh launch");
+}
