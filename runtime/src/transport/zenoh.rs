@@ -68,11 +68,13 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::{Sample, SampleKind};
 use zenoh::{Config, Session, Wait as _};
 
-/// Zenoh's runtime threads per process unless `ZENOH_RUNTIME` says otherwise: one worker for
-/// the network, one for everything else (128 agent processes share 2 cores).
+/// Zenoh's runtime threads per process unless `ZENOH_RUNTIME` says otherwise: one worker
+/// for everything (network, reception, transmission), since 2N processes share 2 cores. Against
+/// a second worker for reception, lock-step step p50 / p99 at N = 64 (3 pairs of runs, 2-core
+/// VM): 18.6 / 29.0, 16.8 / 26.2, 21.1 / 29.7 ms against 22.7 / 41.5, 21.8 / 39.0, 27.0 / 53.2;
+/// no difference at N = 8, 32 and 128.
 const RUNTIME: &str = "(app: (worker_threads: 1, max_blocking_threads: 2), acc: (handover: app), \
-                       rx: (worker_threads: 1, max_blocking_threads: 2), net: (handover: app), \
-                       tx: (handover: app))";
+                       rx: (handover: app), net: (handover: app), tx: (handover: app))";
 
 /// Not `express`: zenoh then batches what is queued for one link into one write, which
 /// matters for the world's session relaying distributions (32 robots on 2 cores: step p50
