@@ -110,8 +110,8 @@ pub struct AgentPlace {
     pub peer_listen: Option<String>,
 }
 
-/// A command that runs `exe` under `wrap` (nothing: `exe` itself).
-fn wrapped(wrap: &[String], exe: &std::path::Path) -> Command {
+/// A command that runs `exe` under `wrap` (nothing: `exe` itself), as a [`Placement`] does.
+pub fn wrapped(wrap: &[String], exe: &std::path::Path) -> Command {
     match wrap.split_first() {
         Some((first, rest)) => {
             let mut c = Command::new(first);

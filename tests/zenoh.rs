@@ -8,7 +8,7 @@ mod common;
 use common::{hash_of, murmur, processes_of, run_id, SCENARIO};
 
 use murmur::netns::{Testbed, MESH_AT, WORLD_FROM};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 fn reference(scenario: &[&str]) -> String {
@@ -89,39 +89,21 @@ fn an_agent_that_cannot_reach_its_world_gives_up_in_one_line() {
         .port();
     let at = format!("tcp/127.0.0.1:{port}");
     let run = run_id("zenoh-closed");
+    // `murmur agent --transport zenoh --run RUN --id 0 EXTRA…` fails in one line with `needle`.
+    let agent_fails = |extra: &[&str], needle: &str| {
+        let mut args = vec!["agent", "--transport", "zenoh", "--run", &run, "--id", "0"];
+        args.extend(extra);
+        common::fails_with(&args, needle);
+    };
     let start = Instant::now();
-    common::fails_with(
-        &[
-            "agent",
-            "--transport",
-            "zenoh",
-            "--connect",
-            &at,
-            "--run",
-            &run,
-            "--id",
-            "0",
-            "--robots",
-            "4",
-            "--frame-timeout",
-            "1",
-        ],
+    agent_fails(
+        &["--connect", &at, "--robots", "4", "--frame-timeout", "1"],
         &format!("cannot reach the world at {at}"),
     );
     // Bounded (generously: this is not a performance check).
     assert!(start.elapsed() < Duration::from_secs(60));
-    common::fails_with(
-        &[
-            "agent",
-            "--transport",
-            "zenoh",
-            "--connect",
-            "udp/1.2.3.4",
-            "--run",
-            &run,
-            "--id",
-            "0",
-        ],
+    agent_fails(
+        &["--connect", "udp/1.2.3.4"],
         "--connect `udp/1.2.3.4`: expected tcp/ADDR:PORT",
     );
     for (listen, needle) in [
@@ -138,22 +120,7 @@ fn an_agent_that_cannot_reach_its_world_gives_up_in_one_line() {
             "--peer-listen host `drone-3`: expected an IP address",
         ),
     ] {
-        common::fails_with(
-            &[
-                "agent",
-                "--transport",
-                "zenoh",
-                "--connect",
-                &at,
-                "--peer-listen",
-                listen,
-                "--run",
-                &run,
-                "--id",
-                "0",
-            ],
-            needle,
-        );
+        agent_fails(&["--connect", &at, "--peer-listen", listen], needle);
     }
     common::fails_with(
         &["world", "--transport", "zenoh", "--run", &run],
@@ -168,9 +135,8 @@ struct Children(Vec<Child>);
 impl Children {
     /// `murmur ARGS` under `wrap`.
     fn spawn(&mut self, wrap: &[String], args: &[&str], out: Stdio, err: Stdio) -> usize {
-        let child = Command::new(&wrap[0])
-            .args(&wrap[1..])
-            .arg(env!("CARGO_BIN_EXE_murmur"))
+        let exe = std::path::Path::new(env!("CARGO_BIN_EXE_murmur"));
+        let child = murmur::launch::wrapped(wrap, exe)
             .args(args)
             .stdin(Stdio::null())
             .stdout(out)

@@ -356,6 +356,15 @@ fn realtime(a: RealtimeArgs) -> Result<()> {
     Ok(())
 }
 
+/// An entry's name: `iceoryx2/futex`, `zenoh/netns`, `uds`.
+fn label(t: TransportKind, wake: Option<&str>, netns: bool) -> String {
+    match (wake, netns) {
+        (Some(w), _) => format!("{t}/{w}"),
+        (None, true) => format!("{t}/netns"),
+        (None, false) => t.to_string(),
+    }
+}
+
 fn latency(a: LatencyArgs) -> Result<()> {
     if a.robots.is_empty() || a.robots.iter().any(|&n| n == 0 || n > 1024) {
         bail!(
@@ -419,11 +428,8 @@ fn latency(a: LatencyArgs) -> Result<()> {
                 agent_clock: AgentClockArg::Spread,
                 view: ViewArgs::none(),
             };
-            let label = match (wake, netns) {
-                (Some(w), _) => format!("{t}/{}", SwarmArgs::name_of(&w)),
-                (None, true) => format!("{t}/netns"),
-                (None, false) => t.to_string(),
-            };
+            let wake_name = wake.map(|w| SwarmArgs::name_of(&w));
+            let label = label(t, wake_name.as_deref(), netns);
             // A fresh port per run: the last run's may still be in TIME_WAIT.
             let mut launcher = |swarm: &SwarmArgs| {
                 let l = launcher(swarm, None);
@@ -455,7 +461,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
             };
             results.push(Entry {
                 transport: t,
-                wake: wake.map(|w| SwarmArgs::name_of(&w)),
+                wake: wake_name,
                 netns,
                 robots: n,
                 step_over_floor: floor.as_ref().map(|f| step.p50 / f.p50),
@@ -518,11 +524,7 @@ fn latency(a: LatencyArgs) -> Result<()> {
         let ice = results
             .iter()
             .find(|x| x.robots == e.robots && x.transport == TransportKind::Iceoryx2);
-        let label = match (&e.wake, e.netns) {
-            (Some(w), _) => format!("{}/{w}", e.transport),
-            (None, true) => format!("{}/netns", e.transport),
-            (None, false) => e.transport.to_string(),
-        };
+        let label = label(e.transport, e.wake.as_deref(), e.netns);
         let evratio = e
             .step_over_event_floor
             .map_or("-".to_string(), |r| format!("{r:.2}"));

@@ -165,6 +165,25 @@ fn config(mode: &str, endpoints: (&str, &str), timeout: Duration) -> Result<Conf
     Ok(c)
 }
 
+/// A liveliness subscriber on `k` with the tokens already there (history), for `n` robots.
+fn watch(
+    s: &Session,
+    k: String,
+    n: usize,
+    what: &str,
+) -> Result<Subscriber<FifoChannelHandler<Sample>>, crate::Error> {
+    s.liveliness()
+        .declare_subscriber(k)
+        .history(true)
+        .with(FifoChannel::new(8 * n + 256))
+        .wait()
+        .map_err(zerr(what))
+}
+
+fn token(s: &Session, k: String, what: &str) -> Result<LivelinessToken, crate::Error> {
+    s.liveliness().declare_token(k).wait().map_err(zerr(what))
+}
+
 fn robot_of(k: &str) -> Option<u32> {
     k.rsplit('/').next()?.parse().ok()
 }
@@ -178,9 +197,8 @@ pub struct ZenohWorld {
     cmds: Subscriber<FifoChannelHandler<Sample>>,
     stash: VecDeque<Command>,
     alive: Subscriber<FifoChannelHandler<Sample>>,
-    dead: HashSet<u32>,
-    /// Agents whose liveliness token is there.
-    live: HashSet<u32>,
+    /// Each robot whose liveliness token was seen: whether it is there now.
+    alive_now: HashMap<u32, bool>,
     /// The shutdown frame went out.
     shut_down: bool,
     dist_sub: Option<Subscriber<FifoChannelHandler<Sample>>>,
@@ -217,13 +235,12 @@ impl ZenohWorld {
             .with(FifoChannel::new(8 * n_robots + 256))
             .wait()
             .map_err(zerr("command subscriber"))?;
-        let alive = session
-            .liveliness()
-            .declare_subscriber(key(run_id, "alive/*"))
-            .history(true)
-            .with(FifoChannel::new(8 * n_robots + 256))
-            .wait()
-            .map_err(zerr("liveliness subscriber"))?;
+        let alive = watch(
+            &session,
+            key(run_id, "alive/*"),
+            n_robots,
+            "liveliness subscriber",
+        )?;
         Ok(Self {
             session,
             run_id: run_id.to_string(),
@@ -232,8 +249,7 @@ impl ZenohWorld {
             cmds,
             stash: VecDeque::new(),
             alive,
-            dead: HashSet::new(),
-            live: HashSet::new(),
+            alive_now: HashMap::new(),
             shut_down: false,
             dist_sub: None,
             dists: DistCache::default(),
@@ -243,13 +259,7 @@ impl ZenohWorld {
 
     fn note_liveliness(&mut self, s: &Sample) {
         if let Some(i) = robot_of(s.key_expr().as_str()) {
-            if s.kind() == SampleKind::Put {
-                self.dead.remove(&i);
-                self.live.insert(i);
-            } else {
-                self.dead.insert(i);
-                self.live.remove(&i);
-            }
+            self.alive_now.insert(i, s.kind() == SampleKind::Put);
         }
     }
 
@@ -279,7 +289,7 @@ impl Drop for ZenohWorld {
         if self.shut_down {
             let _ = self.dead_agents(&mut Vec::new());
             let deadline = Instant::now() + Duration::from_secs(1);
-            while !self.live.is_empty() {
+            while self.alive_now.values().any(|&a| a) {
                 let left = deadline.saturating_duration_since(Instant::now());
                 match self.alive.recv_timeout(left) {
                     Ok(Some(s)) => self.note_liveliness(&s),
@@ -349,7 +359,7 @@ impl WorldPort for ZenohWorld {
         while let Some(s) = self.alive.try_recv().map_err(zerr("liveliness"))? {
             self.note_liveliness(&s);
         }
-        out.extend(self.dead.iter().copied());
+        out.extend(self.alive_now.iter().filter(|(_, &a)| !a).map(|(&i, _)| i));
         Ok(())
     }
 
@@ -485,8 +495,8 @@ fn mesh_endpoint(
 }
 
 /// The mesh session's configuration: a peer listening on `listen`, connecting to `connect`,
-/// with small link buffers (an
-/// agent has a link to every other agent; a distribution is 544 bytes).
+/// with small link buffers (an agent has a link to every other agent; a distribution is 544
+/// bytes).
 fn mesh_config(
     listen: &str,
     connect: &[String],
@@ -585,28 +595,19 @@ impl ZenohAgent {
         };
         let cmd = publisher(&session, key(run_id, "cmd"))?;
         let to_world = publisher(&session, key(run_id, &format!("agent/{id}/dist/world")))?;
-        let alive = session
-            .liveliness()
-            .declare_token(key(run_id, &format!("alive/{id}")))
-            .wait()
-            .map_err(zerr("liveliness token"))?;
+        let alive = token(
+            &session,
+            key(run_id, &format!("alive/{id}")),
+            "liveliness token",
+        )?;
 
         // The roster: every agent's mesh endpoint, announced through the world.
         let start = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_nanos() as u64);
-        let roster_sub = session
-            .liveliness()
-            .declare_subscriber(key(run_id, "peer/**"))
-            .history(true)
-            .with(FifoChannel::new(8 * n + 256))
-            .wait()
-            .map_err(zerr("roster subscriber"))?;
-        let announce = session
-            .liveliness()
-            .declare_token(key(run_id, &format!("peer/{id}/{start}/{endpoint}")))
-            .wait()
-            .map_err(zerr("roster token"))?;
+        let roster_sub = watch(&session, key(run_id, "peer/**"), n, "roster subscriber")?;
+        let member = format!("peer/{id}/{start}/{endpoint}");
+        let announce = token(&session, key(run_id, &member), "roster token")?;
         let deadline = Instant::now() + timeout;
         let mut roster = BTreeMap::new();
         while roster.len() < n {
@@ -647,19 +648,9 @@ impl ZenohAgent {
             .with(FifoChannel::new(4096))
             .wait()
             .map_err(zerr("distribution subscriber"))?;
-        let linked = mesh
-            .liveliness()
-            .declare_subscriber(key(run_id, "mesh/*"))
-            .history(true)
-            .with(FifoChannel::new(8 * n + 256))
-            .wait()
-            .map_err(zerr("mesh subscriber"))?;
+        let linked = watch(&mesh, key(run_id, "mesh/*"), n, "mesh subscriber")?;
         // After the subscriber: a robot that sees this token knows the subscription.
-        let mesh_token = mesh
-            .liveliness()
-            .declare_token(key(run_id, &format!("mesh/{id}")))
-            .wait()
-            .map_err(zerr("mesh token"))?;
+        let mesh_token = token(&mesh, key(run_id, &format!("mesh/{id}")), "mesh token")?;
         // Wait for the mesh token of every robot of the roster; a member whose process is
         // gone (its roster token vanished: a killed agent's, seen before its restart's) is
         // not waited for, and its restart, which starts later, connects to this one.
