@@ -1,40 +1,6 @@
-//! murmur as a library: learned, decentralized multi-robot flocking, run in-process or as a
-//! swarm of processes over shared memory.
-//!
-//! - [`RunSpec`]: what to run (scenario, overrides, seed, policy), without a command line;
-//!   [`RunSpec::config_hash`] fingerprints the resolved run.
-//! - [`run_in_process`]: one in-process run ([`RunOptions`]: recording, progress, a
-//!   [`Cancel`] token).
-//! - [`Launcher`]: the same run as a world process and one agent process per robot
-//!   ([`SwarmSpec`]: transport, mode, timing), with a [`RestartPolicy`] for dead agents. The
-//!   launcher re-executes a binary for its children: `murmur`, or an embedder's own, which
-//!   calls [`node::serve_if_node`] first thing in `main`. A [`Monitor`] watches a launch
-//!   while it runs (steps, latency, failed and restarted robots: `murmur launch --top`).
-//! - [`eval`]: the paper's evaluation suites and their statistics; [`recording`]: recordings,
-//!   replay's verify and stats.
-//!
-//! A lock-step launch gives the in-process run's trajectory bit for bit (the same
-//! `trajectory_hash`): both decide through `murmur_policies::Decider`.
+//! murmur as a library: everything of [`murmur_lab`] under the name `murmur`, so an embedder
+//! writes `murmur::RunSpec` and `murmur::Launcher`. This package also holds the `murmur`
+//! command line (clap, printing, progress bars); a program that wants the library without the
+//! command line's dependencies depends on `murmur-lab` itself.
 
-pub mod describe;
-pub mod episode;
-pub mod error;
-pub mod eval;
-pub mod launch;
-pub mod monitor;
-pub mod netns;
-pub mod node;
-pub mod recording;
-pub mod report;
-pub mod spec;
-pub mod swarm;
-
-pub use episode::{run as run_in_process, RunOptions};
-pub use error::{Error, Setting};
-pub use launch::{AgentPlace, ChildId, Launcher, Placement, RestartPolicy};
-pub use monitor::Monitor;
-pub use murmur_runtime::{Cancel, TransportKind};
-pub use report::RunReport;
-pub use spec::Mode;
-pub use spec::{FaultOverrides, RunSpec};
-pub use swarm::{AgentClock, SwarmSpec, WaitMode, Wake};
+pub use murmur_lab::*;

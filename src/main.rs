@@ -32,7 +32,7 @@ enum Command {
     /// Train a learned policy (PPO-AA by default) in-process.
     Train(train::TrainArgs),
     /// The paper's evaluation: every policy over a grid of scenarios and seeds; CSV, summary, plots.
-    Eval(cli::EvalArgs),
+    Eval(eval::EvalArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),

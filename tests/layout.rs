@@ -5,8 +5,9 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-const CRATES: [&str; 6] = [
+const CRATES: [&str; 7] = [
     "src",
+    "lab/src",
     "world/src",
     "policies/src",
     "runtime/src",
@@ -225,4 +226,17 @@ fn library_functions_return_typed_errors() {
         "string errors in a library's public API:\n{}",
         found.join("\n")
     );
+}
+
+/// The CLI stays thin (issue #14): what a program needs lives in the library crates, `src/`
+/// holds clap, printing and progress bars only.
+#[test]
+fn the_command_line_stays_under_1500_lines() {
+    let mut files = Vec::new();
+    rust_files(&root().join("src"), &mut files);
+    let lines: usize = files
+        .iter()
+        .map(|f| std::fs::read_to_string(f).unwrap().lines().count())
+        .sum();
+    assert!(lines < 1500, "src/ has {lines} lines");
 }

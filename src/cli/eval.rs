@@ -1,310 +1,110 @@
-//! `murmur eval`: the paper's evaluation (§V) — every policy on a grid of scenarios and
-//! seeds, one in-process episode per (policy, cell, seed), episodes in parallel.
-//!
-//! Each episode is one single-threaded [`murmur_policies::Rollout`] (through
-//! [`run_episode`]); rayon only distributes whole episodes, so every number except the
-//! timing columns is independent of the thread count.
+//! `murmur eval`: flags, a progress bar, and printing what [`murmur::eval::evaluate`] wrote.
 
-use super::plot::{self, BarPanel, Curve, Line, LinePanel};
 use super::run::progress_bar;
-use super::study;
-use super::EvalArgs;
-use anyhow::{bail, Context, Result};
-use murmur::eval::{
-    calibrate, csv_row, parse_policy_list, run_episodes, summarize, weights_label, CellSummary,
-    EvalSummary, Stat, Suite, EPISODES_HEADER,
-};
-use murmur::RunSpec;
-use std::fmt::Write as _;
-use std::path::Path;
-use std::time::Instant;
+use anyhow::Result;
+use clap::Args;
+use indicatif::ProgressBar;
+use murmur::eval::{evaluate, Evaluation, Progress, Suite};
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+/// `murmur eval`'s flags (shared by the suites of eval.rs and eval_faults.rs).
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// paper (robots {10,30,50} × obstacles {10,30,50} on paper-grid), crossing (two flocks
+    /// of 100), course (the real-world course), ablation (paper grid, learned policies, and
+    /// learning curves from --curves), faults (paper-grid 30×30 against lost cycles and
+    /// added latency), encounter (2–4 flocks of random sizes, headings and speeds meet; a new
+    /// layout per seed).
+    #[arg(long, default_value = "paper")]
+    pub suite: String,
+    /// Seeds per cell (default 10 for paper and ablation, 5 for faults, 3 for crossing and
+    /// course, 20 for encounter, 2 with --quick).
+    #[arg(long)]
+    pub seeds: Option<u64>,
+    /// The first episode seed; a cell runs seeds first..first+K. Training uses the `train`
+    /// scenario, so these episodes are never ones it saw.
+    #[arg(long, default_value_t = 1000)]
+    pub first_seed: u64,
+    /// Comma-separated policies: names, paths to .safetensors weights, or LABEL=PATH
+    /// (e.g. mine=runs/x/policy.safetensors). Default: every built-in policy (ablation: ppo-aa
+    /// and ppo).
+    #[arg(long)]
+    pub policies: Option<String>,
+    /// Episode length in control steps (default: the scenario's; 60 with --quick).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Output directory.
+    #[arg(long, default_value = "eval-out")]
+    pub out: PathBuf,
+    /// Print the summary as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// CI-sized: 60 steps and 2 seeds unless --steps/--seeds say otherwise.
+    #[arg(long)]
+    pub quick: bool,
+    /// Ablation: training curves (curve.csv from murmur train), comma-separated, plotted in curves.png.
+    #[arg(long)]
+    pub curves: Option<String>,
+    /// Ablation, the credit-assignment study: LABEL=RUN_DIR[,RUN_DIR...] per variant,
+    /// variants separated by `;` (run directories of `murmur train`, one per seed). Plots
+    /// their learning curves (curves.png, curves.csv: mean ± std over seeds against
+    /// world-steps), runs every final policy through the grid (as LABEL/DIRNAME) and adds
+    /// the study and its statement against the paper to summary.md.
+    #[arg(long)]
+    pub runs: Option<String>,
+}
+
+/// The evaluation's progress as a bar on stderr, its plan as one line above it.
+#[derive(Default)]
+pub struct Bar(OnceLock<ProgressBar>);
+
+impl Progress for Bar {
+    fn start(&self, what: &str, unit: &str, plan: &str, total: u64) {
+        if !plan.is_empty() {
+            eprintln!("murmur {what}: {plan}");
+        }
+        let _ = self.0.set(progress_bar(what, unit, total));
+    }
+    fn message(&self, now: &str) {
+        if let Some(b) = self.0.get() {
+            b.set_message(now.to_string());
+        }
+    }
+    fn tick(&self) {
+        if let Some(b) = self.0.get() {
+            b.inc(1);
+        }
+    }
+    fn finish(&self) {
+        if let Some(b) = self.0.get() {
+            b.finish_and_clear();
+        }
+    }
+}
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let suite = Suite::parse(&args.suite)?;
-    let seeds = match args.seeds {
-        Some(0) => bail!("--seeds must be at least 1, got 0"),
-        Some(k) if k > 100_000 => bail!("--seeds must be at most 100000, got {k}"),
-        Some(k) => k,
-        None if args.quick => 2,
-        None => suite.default_seeds(),
-    };
-    if args.first_seed.checked_add(seeds).is_none() {
-        bail!(
-            "--first-seed {} + --seeds {seeds} overflows",
-            args.first_seed
-        );
-    }
-    let steps = args.steps.or(args.quick.then_some(60));
-    if steps == Some(0) {
-        bail!("--steps must be at least 1, got 0");
-    }
-    if args.runs.is_some() && suite != Suite::Ablation {
-        bail!("--runs is only for --suite ablation");
-    }
-    if suite == Suite::Faults {
-        return super::eval_faults::run(&args, seeds, steps);
-    }
-    if args.curves.is_some() && suite != Suite::Ablation {
-        bail!("--curves is only for --suite ablation");
-    }
-    if args.runs.is_some() && (args.policies.is_some() || args.curves.is_some()) {
-        bail!("--runs names the policies and curves itself: drop --policies and --curves");
-    }
-    let study = args.runs.as_deref().map(study::parse_runs).transpose()?;
-    let curves = match &args.curves {
-        Some(list) => list
-            .split(',')
-            .map(|p| Curve::load(&weights_label(p.trim()), Path::new(p.trim())))
-            .collect::<Result<Vec<_>>>()
-            .context("--curves")?,
-        None => Vec::new(),
-    };
-    let list = match &study {
-        Some(variants) => study::policy_list(variants),
-        None => args
-            .policies
-            .clone()
-            .unwrap_or_else(|| suite.default_policies()),
-    };
-    let policies = parse_policy_list(&list, suite.scenario())?;
-    let cells = suite.cells();
-    let jobs: Vec<(usize, RunSpec)> = policies
-        .iter()
-        .enumerate()
-        .flat_map(|(k, p)| {
-            cells.iter().flat_map(move |&(r, o)| {
-                (args.first_seed..args.first_seed + seeds)
-                    .map(move |seed| (k, suite.spec(r, o, seed, steps, &p.spec)))
-            })
-        })
-        .collect();
-    // Fail on a bad scenario override (e.g. --steps out of range) before any work.
-    let episode_steps = jobs[0].1.resolve()?.scenario.steps;
-
-    let cost = calibrate(suite, &policies, steps)?;
-    let threads = rayon::current_num_threads();
-    let job_cost: Vec<f64> = jobs
-        .iter()
-        .map(|(k, s)| Ok(cost[*k] * (s.resolve()?.robots() as u64 * episode_steps) as f64))
-        .collect::<Result<_>>()?;
-    let estimated_s = job_cost.iter().sum::<f64>() / threads as f64;
-    eprintln!(
-        "murmur eval: suite {} — {} episodes ({} policies × {} cells × {seeds} seeds from {}), \
-         {episode_steps} steps; estimated {} on {threads} threads",
-        suite.name(),
-        jobs.len(),
-        policies.len(),
-        cells.len(),
-        args.first_seed,
-        duration(estimated_s)
-    );
-    let bar = progress_bar("eval", "episodes", jobs.len() as u64);
-    let start = Instant::now();
-    let labelled: Vec<(String, RunSpec)> = jobs
-        .iter()
-        .map(|(k, s)| (policies[*k].label.clone(), s.clone()))
-        .collect();
-    let reports = run_episodes(&labelled, &job_cost, &|| bar.inc(1))?;
-    bar.finish_and_clear();
-    let wall_s = start.elapsed().as_secs_f64();
-    let labels: Vec<String> = policies.iter().map(|p| p.label.clone()).collect();
-    let summary = summarize(&labels, &reports);
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("--out: creating {}", args.out.display()))?;
-    let mut files = vec!["episodes.csv".to_string(), "summary.md".into()];
-    let mut csv = format!("{EPISODES_HEADER}\n");
-    for r in &reports {
-        csv.push_str(&csv_row(r));
-        csv.push('\n');
-    }
-    write(&args.out, "episodes.csv", &csv)?;
-    files.extend(plots(&args.out, &labels, &summary.0)?);
-    if !curves.is_empty() {
-        plot::learning_curves(&args.out.join("curves.png"), &curves)?;
-        files.push("curves.png".into());
-    }
-    if let Some(variants) = &study {
-        files.extend(study::write_curves(&args.out, variants)?);
-    }
-    files.push("summary.json".into());
-    let out = EvalSummary {
-        suite: suite.name().into(),
-        scenario: suite.scenario().into(),
-        steps: episode_steps,
-        seeds,
+    let e = Evaluation {
+        suite: Suite::parse(&args.suite)?,
+        seeds: args.seeds,
         first_seed: args.first_seed,
-        episodes: reports.len(),
-        threads,
-        wall_s,
-        estimated_s,
-        out: args.out.display().to_string(),
-        files,
-        cells: summary.0,
-        policies: summary.1,
+        policies: args.policies,
+        steps: args.steps,
+        out: args.out,
+        quick: args.quick,
+        curves: args.curves,
+        runs: args.runs,
     };
-    let mut md = markdown(&out);
-    if let Some(variants) = &study {
-        md.push_str(&study::markdown(variants, &reports));
-    }
-    write(&args.out, "summary.md", &md)?;
-    let json = serde_json::to_string(&out)?;
-    write(&args.out, "summary.json", &json)?;
+    let done = evaluate(&e, &Bar::default())?;
     if args.json {
-        println!("{json}");
+        println!("{}", done.json);
     } else {
-        print!("{md}");
-        println!("\nwrote {} in {}", out.files.join(", "), out.out);
+        print!("{}", done.markdown);
+        println!(
+            "\nwrote {} in {}",
+            done.files.join(", "),
+            done.out.display()
+        );
     }
     Ok(())
-}
-
-fn duration(s: f64) -> String {
-    if s < 120.0 {
-        format!("{s:.0} s")
-    } else {
-        format!("{:.1} min", s / 60.0)
-    }
-}
-
-fn write(dir: &Path, name: &str, text: &str) -> Result<()> {
-    let p = dir.join(name);
-    std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))
-}
-
-fn markdown(s: &EvalSummary) -> String {
-    let mut md = String::new();
-    let _ = writeln!(md, "# murmur eval — suite `{}`\n", s.suite);
-    let _ = writeln!(
-        md,
-        "Scenario `{}`, {} steps per episode, seeds {}..={} ({} per cell), {} episodes on {} \
-         threads in {:.0} s.\n",
-        s.scenario,
-        s.steps,
-        s.first_seed,
-        s.first_seed + s.seeds - 1,
-        s.seeds,
-        s.episodes,
-        s.threads,
-        s.wall_s
-    );
-    let _ = writeln!(
-        md,
-        "Mean ± sample standard deviation over seeds. Φo: order (1 = aligned velocities); \
-         Φt: tracking distance to the desired position (m, lower is better); Φs: success rate \
-         (fraction of robots that never collided); collisions: contact onsets per episode; \
-         decide: mean wall time of one robot's decision (µs; depends on the machine and its \
-         load).\n"
-    );
-    let _ = writeln!(
-        md,
-        "| robots | obstacles | policy | Φo | Φt (m) | Φs | collisions | decide (µs/robot) |"
-    );
-    let _ = writeln!(md, "|---:|---:|---|---|---|---|---|---:|");
-    let mut cells: Vec<&CellSummary> = s.cells.iter().collect();
-    cells.sort_by_key(|c| (c.robots, c.obstacles));
-    for c in cells {
-        let (r, o) = (c.robots.unwrap_or(0), c.obstacles.unwrap_or(0));
-        let _ = writeln!(md, "| {r} | {o} | {} | {} |", c.policy, c.metric_columns());
-    }
-    let _ = writeln!(md, "\nOver all cells:\n");
-    let _ = writeln!(
-        md,
-        "| policy | episodes | Φo | Φt (m) | Φs | collisions | decide (µs/robot) |"
-    );
-    let _ = writeln!(md, "|---|---:|---|---|---|---|---:|");
-    for c in &s.policies {
-        let _ = writeln!(
-            md,
-            "| {} | {} | {} |",
-            c.policy,
-            c.episodes,
-            c.metric_columns()
-        );
-    }
-    md
-}
-
-/// metrics.png (Fig. "metrics": Φo, Φt, Φs per cell, grouped by policy) and, with more than
-/// one robot count, computation.png (Fig. "computation": decision time per robot vs robots).
-fn plots(out: &Path, labels: &[String], cells: &[CellSummary]) -> Result<Vec<String>> {
-    let mut keys: Vec<(usize, usize)> = cells
-        .iter()
-        .map(|c| (c.robots.unwrap_or(0), c.obstacles.unwrap_or(0)))
-        .collect();
-    keys.sort();
-    keys.dedup();
-    let find = |l: &str, k: (usize, usize)| {
-        cells
-            .iter()
-            .find(|c| c.policy == l && (c.robots, c.obstacles) == (Some(k.0), Some(k.1)))
-    };
-    let values = |f: fn(&CellSummary) -> Stat| -> Vec<Vec<(f64, f64)>> {
-        keys.iter()
-            .map(|&k| {
-                labels
-                    .iter()
-                    .map(|l| find(l, k).map_or((f64::NAN, 0.0), |c| (f(c).mean, f(c).std)))
-                    .collect()
-            })
-            .collect()
-    };
-    let groups: Vec<String> = keys.iter().map(|(r, o)| format!("{r} × {o}")).collect();
-    plot::grouped_bars(
-        &out.join("metrics.png"),
-        "robots × obstacles",
-        &groups,
-        labels,
-        &[
-            BarPanel {
-                title: "(a) order Φo",
-                y_label: "Φo",
-                values: values(|c| c.order),
-            },
-            BarPanel {
-                title: "(b) tracking distance Φt",
-                y_label: "Φt (m)",
-                values: values(|c| c.tracking),
-            },
-            BarPanel {
-                title: "(c) success rate Φs",
-                y_label: "Φs",
-                values: values(|c| c.success_rate),
-            },
-        ],
-    )?;
-    let mut files = vec!["metrics.png".to_string()];
-    let mut robots: Vec<usize> = keys.iter().map(|k| k.0).collect();
-    robots.dedup();
-    if robots.len() > 1 {
-        let lines = labels
-            .iter()
-            .map(|l| Line {
-                label: l.clone(),
-                band: Vec::new(),
-                points: robots
-                    .iter()
-                    .map(|&n| {
-                        let t = cells
-                            .iter()
-                            .filter(|c| &c.policy == l && c.robots == Some(n))
-                            .map(|c| c.decide_us_per_robot.mean);
-                        let v: Vec<f64> = t.collect();
-                        (n as f64, v.iter().sum::<f64>() / v.len() as f64)
-                    })
-                    .collect(),
-            })
-            .collect();
-        plot::line_panels(
-            &out.join("computation.png"),
-            "robots",
-            &[LinePanel {
-                title: "mean decision time per robot",
-                y_label: "µs per robot-decision (log)",
-                log_y: true,
-                lines,
-            }],
-        )?;
-        files.push("computation.png".into());
-    }
-    Ok(files)
 }

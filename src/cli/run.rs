@@ -103,22 +103,11 @@ pub struct ViewArgs {
     pub live: Option<String>,
 }
 
-impl ViewArgs {
-    /// No view channels, no live view (the benchmarks' runs).
-    pub fn none() -> Self {
-        ViewArgs {
-            record_view: ViewMode::None,
-            view_lidar: None,
-            live: None,
-        }
-    }
-}
-
 /// A progress bar on stderr counting `unit`s (hidden when stderr is not a terminal).
 pub fn progress_bar(what: &str, unit: &str, len: u64) -> ProgressBar {
     ProgressBar::new(len).with_style(
         ProgressStyle::with_template(&format!(
-            "{{spinner}} {what} {{pos}}/{{len}} {unit} [{{elapsed_precise}}] {{wide_bar}} {{eta}}"
+            "{{spinner}} {what} {{pos}}/{{len}} {unit} [{{elapsed_precise}}] {{wide_bar}} {{eta}} {{msg}}"
         ))
         .expect("static template"),
     )
@@ -144,7 +133,7 @@ pub fn print(r: &RunReport, json: bool) -> Result<()> {
     if json {
         println!("{}", serde_json::to_string(r)?);
     } else {
-        print_summary(r);
+        print!("{r}");
     }
     Ok(())
 }
@@ -181,140 +170,4 @@ pub fn run(args: RunArgs) -> Result<()> {
     let report = murmur::run_in_process(&spec, &opts)?;
     bar.finish_and_clear();
     print_ended(&report, args.json)
-}
-
-fn print_summary(r: &RunReport) {
-    let how = match (&r.transport, &r.mode) {
-        (Some(t), Some(m)) => format!("murmur launch ({t}, {m})"),
-        _ => "murmur run".to_string(),
-    };
-    println!(
-        "{how}: {} — {} robots, {} obstacles, {} steps, seed {}, policy {}",
-        r.scenario, r.robots, r.obstacles, r.steps, r.seed, r.policy
-    );
-    println!("  success rate Φs   {:.3}", r.success_rate);
-    println!(
-        "  order Φo          {:.3} (final {:.3})",
-        r.order, r.final_order
-    );
-    println!(
-        "  tracking Φt       {:.3} m (final {:.3} m)",
-        r.tracking, r.final_tracking
-    );
-    println!(
-        "  collisions        {} ({} with obstacles, {} robot-robot)",
-        r.collisions, r.obstacle_collisions, r.robot_collisions
-    );
-    match r.min_distance {
-        Some(d) => println!("  min distance      {d:.3} m"),
-        None => println!("  min distance      - (no two robots came within sensing range)"),
-    }
-    println!("  clusters          {}", r.clusters);
-    println!("  control effort    {:.3} m/s²", r.control_effort);
-    if let Some(d) = r.decide_us_per_robot {
-        println!("  decide            {d:.2} µs per robot");
-    }
-    if let Some(lat) = &r.latency_us {
-        println!(
-            "  latency (µs)  {}",
-            columns(&["p50", "p90", "p99", "p99.9", "max"].map(String::from))
-        );
-        for stage in ["to_agent", "decide", "to_world", "step"] {
-            let s = &lat[stage];
-            let row = ["p50", "p90", "p99", "p999", "max"].map(|k| number(&s[k]));
-            println!("    {stage:<12}{}", columns(&row));
-        }
-    }
-    if let Some(rt) = &r.realtime {
-        println!(
-            "  real time         {} ticks at {} Hz, {} deadline misses, {} commands, {} failsafe robot-ticks",
-            rt["ticks"], rt["rate_hz"], rt["deadline_misses"], rt["commands"], rt["failsafe_robot_ticks"]
-        );
-        println!(
-            "    (µs)        {}",
-            columns(&["p50", "p99", "max"].map(String::from))
-        );
-        for (k, label) in [
-            ("tick_jitter_us", "tick jitter"),
-            ("tick_work_us", "tick work"),
-            ("command_age_us", "command age"),
-            ("to_world_us", "to world"),
-            ("command_interval_us", "cmd interval"),
-        ] {
-            let row = ["p50", "p99", "max"].map(|q| number(&rt[k][q]));
-            println!("    {label:<12}{}", columns(&row));
-        }
-    }
-    if let Some(f) = r
-        .failed_robots
-        .as_ref()
-        .and_then(|f| f.as_array())
-        .filter(|f| !f.is_empty())
-    {
-        let list: Vec<String> = f
-            .iter()
-            .map(|x| {
-                let mut s = format!(
-                    "robot {} at step {} ({} after {:.0} ms",
-                    x["robot"],
-                    x["step"],
-                    x["detected_by"].as_str().unwrap_or("?"),
-                    x["detected_ms"].as_f64().unwrap_or(f64::NAN)
-                );
-                match x["rejoined_step"].as_u64() {
-                    Some(k) => {
-                        s += &format!(
-                            "; rejoined at step {k}, {:.0} ms later)",
-                            x["rejoin_ms"].as_f64().unwrap_or(f64::NAN)
-                        )
-                    }
-                    None => s += "; braked to the end)",
-                }
-                s
-            })
-            .collect();
-        println!(
-            "  failed            {}",
-            list.join("\n                    ")
-        );
-    }
-    if let Some(r) = r
-        .restarts
-        .as_ref()
-        .and_then(|r| r.as_array())
-        .filter(|r| !r.is_empty())
-    {
-        let list: Vec<String> = r
-            .iter()
-            .map(|x| {
-                format!(
-                    "robot {} at {:.2} s",
-                    x["robot"],
-                    x["after_s"].as_f64().unwrap_or(f64::NAN)
-                )
-            })
-            .collect();
-        println!("  restarted         {}", list.join(", "));
-    }
-    if r.interrupted {
-        println!(
-            "  interrupted       ended early at step {} (a signal, or q in --top)",
-            r.steps
-        );
-    }
-    if let Some(s) = r.startup_s {
-        println!("  startup           {s:.3} s");
-    }
-    println!("  wall time         {:.3} s", r.wall_s);
-    println!("  trajectory hash   {}", r.trajectory_hash);
-}
-
-/// A latency number as the tables print it (one decimal; `-` where the report has none).
-fn number(v: &serde_json::Value) -> String {
-    v.as_f64().map_or_else(|| "-".into(), |x| format!("{x:.1}"))
-}
-
-/// Right-aligned columns, 9 wide, and never run together: a wider value keeps one space.
-fn columns(cells: &[String]) -> String {
-    cells.iter().map(|c| format!(" {c:>9}")).collect()
 }

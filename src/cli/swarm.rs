@@ -106,15 +106,8 @@ impl SwarmArgs {
                 ModeArg::Lockstep => Mode::Lockstep,
                 ModeArg::Realtime => Mode::Realtime,
             },
-            wait: match self.wait {
-                WaitArg::Auto => WaitMode::Auto,
-                WaitArg::Block => WaitMode::Block,
-                WaitArg::Spin => WaitMode::Spin,
-            },
-            wake: match self.wake {
-                WakeArg::Futex => Wake::Futex,
-                WakeArg::Event => Wake::Event,
-            },
+            wait: Self::wait_mode(self.wait),
+            wake: Self::wake_of(self.wake),
             latency_warmup: self.latency_warmup,
             rate_hz: self.rate_hz,
             control_hz: self.control_hz,
@@ -123,22 +116,33 @@ impl SwarmArgs {
             record: self.record.clone(),
             rt: self.rt,
             cpu: self.cpu,
-            agent_clock: match self.agent_clock {
-                AgentClockArg::Spread => AgentClock::Spread,
-                AgentClockArg::Aligned => AgentClock::Aligned,
-            },
+            agent_clock: Self::clock_of(self.agent_clock),
             record_view: self.view.record_view,
             view_lidar: self.view.view_lidar,
             live: self.view.live.clone(),
         }
     }
 
-    /// A flag value's name as clap spells it.
-    pub fn name_of<T: ValueEnum>(v: &T) -> String {
-        v.to_possible_value()
-            .expect("no skipped variants")
-            .get_name()
-            .to_string()
+    pub fn wait_mode(w: WaitArg) -> WaitMode {
+        match w {
+            WaitArg::Auto => WaitMode::Auto,
+            WaitArg::Block => WaitMode::Block,
+            WaitArg::Spin => WaitMode::Spin,
+        }
+    }
+
+    pub fn wake_of(w: WakeArg) -> Wake {
+        match w {
+            WakeArg::Futex => Wake::Futex,
+            WakeArg::Event => Wake::Event,
+        }
+    }
+
+    pub fn clock_of(c: AgentClockArg) -> AgentClock {
+        match c {
+            AgentClockArg::Spread => AgentClock::Spread,
+            AgentClockArg::Aligned => AgentClock::Aligned,
+        }
     }
 }
 
@@ -334,7 +338,8 @@ fn check_top(args: &LaunchArgs) -> Result<()> {
 /// dashboard closes, then the report.
 #[cfg(feature = "top")]
 fn launch_top(l: Launcher, args: &LaunchArgs) -> Result<()> {
-    use super::{logs, top};
+    use super::logs;
+    use murmur::top;
     let monitor = murmur::Monitor::new();
     let l = l.monitor(monitor.clone());
     let spec = args.swarm.scenario.spec();
@@ -342,7 +347,7 @@ fn launch_top(l: Launcher, args: &LaunchArgs) -> Result<()> {
         "murmur launch · {} · {} · {} · seed {} · policy {}",
         spec.scenario,
         args.swarm.transport,
-        SwarmArgs::name_of(&args.swarm.mode),
+        args.swarm.swarm().mode,
         spec.seed,
         spec.policy
     );

@@ -95,8 +95,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
     println!("  critic    {}", summary.critic.display());
     println!("  curve     {}", summary.curve.display());
     let png = args.out.join("curve.png");
-    let label = super::plot::Curve::load("train", &summary.curve)?;
-    super::plot::learning_curves(&png, &[label])?;
+    let label = murmur::figure::Curve::load("train", &summary.curve)?;
+    murmur::figure::learning_curves(&png, &[label])?;
     println!("  plot      {}", png.display());
     if let Some(c) = &summary.last_checkpoint {
         println!(

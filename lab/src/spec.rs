@@ -318,7 +318,7 @@ mod tests {
         // The same scenario from a file elsewhere: the same hash.
         let text = std::fs::read_to_string(concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/scenarios/paper-grid.toml"
+            "/../scenarios/paper-grid.toml"
         ))
         .unwrap();
         let path = std::env::temp_dir().join(format!("murmur-spec-{}.toml", std::process::id()));

@@ -1,9 +1,10 @@
-//! PNG plots (plotters, bitmap backend) for `murmur eval` and `murmur train`.
+//! Figures (plotters): the PNG plots of the evaluation suites and training curves, and
+//! [`render`]'s picture of a recording.
 //!
 //! Text is drawn with DejaVu Sans embedded in the binary (`assets/DejaVuSans.ttf`, Bitstream
 //! Vera licence in `assets/DejaVuSans-LICENSE.txt`), so plots need no system fonts.
 
-use anyhow::{anyhow, bail, Context, Result};
+use crate::error::{err, fail, Context, Error, Result};
 use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
@@ -11,12 +12,14 @@ use plotters::prelude::*;
 use std::path::Path;
 use std::sync::Once;
 
-const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
-pub(crate) const FAMILY: &str = "sans-serif";
+pub mod render;
+
+const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
+pub const FAMILY: &str = "sans-serif";
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 type DrawError = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>;
 
-pub(crate) fn register_font() {
+pub fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // The font is a fixed, known-good file compiled in; failing to parse it is a bug.
@@ -28,7 +31,7 @@ pub(crate) fn register_font() {
 /// Colour of series `k` (the same policy gets the same colour in every plot of a run; the
 /// same flock in every `render`): Okabe–Ito, told apart with colour-blindness too, cycled past
 /// eight.
-pub(crate) fn colour(k: usize) -> RGBColor {
+pub fn colour(k: usize) -> RGBColor {
     const C: [RGBColor; 8] = [
         RGBColor(0, 114, 178),
         RGBColor(213, 94, 0),
@@ -42,8 +45,11 @@ pub(crate) fn colour(k: usize) -> RGBColor {
     C[k % C.len()]
 }
 
-fn plot_err(path: &Path) -> impl Fn(DrawError) -> anyhow::Error + '_ {
-    move |e| anyhow!("plot {}: {e}", path.display())
+fn plot_err(path: &Path) -> impl Fn(DrawError) -> Error + '_ {
+    move |e| Error::Figure {
+        path: path.to_path_buf(),
+        source: Box::new(e),
+    }
 }
 
 /// A canvas of `w`×`h` pixels split into `rows` panels, drawn by `draw` and saved as PNG.
@@ -53,7 +59,7 @@ fn plot_err(path: &Path) -> impl Fn(DrawError) -> anyhow::Error + '_ {
 pub fn writable(path: &Path, what: &str) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| {
-            anyhow::anyhow!(
+            err!(
                 "{what} {}: cannot create {}: {e}",
                 path.display(),
                 dir.display()
@@ -65,7 +71,7 @@ pub fn writable(path: &Path, what: &str) -> Result<()> {
         .create(true)
         .truncate(false)
         .open(path)
-        .map_err(|e| anyhow::anyhow!("{what} {}: cannot write: {e}", path.display()))?;
+        .map_err(|e| err!("{what} {}: cannot write: {e}", path.display()))?;
     Ok(())
 }
 
@@ -100,7 +106,7 @@ pub fn grouped_bars(
     panels: &[BarPanel],
 ) -> Result<()> {
     if groups.is_empty() || series.is_empty() {
-        bail!("plot {}: nothing to plot", path.display());
+        fail!("plot {}: nothing to plot", path.display());
     }
     let height = 380 * panels.len() as u32;
     canvas(path, (1400, height), panels.len(), |areas| {
@@ -251,7 +257,7 @@ fn line_panel(path: &Path, area: &Area, x_label: &str, p: &LinePanel) -> Result<
         .flat_map(|b| [b.0, b.1]);
     let ys: Vec<f64> = pts().map(|q| q.1).chain(band).filter(finite).collect();
     if xs.is_empty() || ys.is_empty() {
-        bail!("plot {}: panel `{}` has no data", path.display(), p.title);
+        fail!("plot {}: panel `{}` has no data", path.display(), p.title);
     }
     let (x0, x1) = span(&xs, 0.05);
     let (lo, hi) = ys
@@ -382,7 +388,7 @@ impl Curve {
             header
                 .iter()
                 .position(|h| h.trim() == name)
-                .ok_or_else(|| anyhow!("{}: no column `{name}` in the header", path.display()))
+                .ok_or_else(|| err!("{}: no column `{name}` in the header", path.display()))
         };
         let cols = [
             col("episode")?,
@@ -401,7 +407,7 @@ impl Curve {
             for (k, &c) in cols.iter().enumerate() {
                 let x = fields.get(c).and_then(|f| f.trim().parse::<f64>().ok());
                 let x = x.ok_or_else(|| {
-                    anyhow!(
+                    err!(
                         "{}: line {}: `{}` is not a number",
                         path.display(),
                         i + 2,
@@ -412,7 +418,7 @@ impl Curve {
             }
         }
         if v[0].is_empty() {
-            bail!("{}: no rows", path.display());
+            fail!("{}: no rows", path.display());
         }
         let [episode, world_steps, mean_reward, mean_local_reward, global_reward, success_rate, order, tracking, wall_s] =
             v;
@@ -432,7 +438,7 @@ impl Curve {
 }
 
 /// Moving mean over `w` samples (trailing window).
-pub(crate) fn smooth(x: &[f64], y: &[f64], w: usize) -> Vec<(f64, f64)> {
+pub fn smooth(x: &[f64], y: &[f64], w: usize) -> Vec<(f64, f64)> {
     let mut out = Vec::with_capacity(y.len());
     let mut sum = 0.0;
     for i in 0..y.len() {

@@ -1,6 +1,7 @@
 //! The paper's evaluation (§V) as a library: the suites (which scenario, cells, seeds and
-//! policies), the episodes run in parallel, and their statistics. The CLI writes the files,
-//! tables and plots.
+//! policies), the episodes run in parallel, their statistics, and [`evaluate`], which runs a
+//! whole [`Evaluation`] and writes its CSV, summaries and figures; [`study`] is the
+//! credit-assignment study over training runs.
 //!
 //! Each episode is one single-threaded in-process run ([`crate::run_in_process`]); rayon only
 //! distributes whole episodes, so every number except the timing columns is independent of
@@ -13,7 +14,65 @@ use murmur_policies::{make, POLICY_NAMES};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+mod faults;
+mod run;
+pub mod study;
+
+pub use crate::progress::Progress;
+pub use run::evaluate;
+
+/// One evaluation, as `murmur eval` takes it (see its `--help` for each setting).
+#[derive(Clone, Debug)]
+pub struct Evaluation {
+    pub suite: Suite,
+    /// Seeds per cell (default: the suite's; 2 with `quick`).
+    pub seeds: Option<u64>,
+    /// A cell runs seeds `first_seed..first_seed + seeds`.
+    pub first_seed: u64,
+    /// Comma-separated policies (names, weights paths, LABEL=PATH); default the suite's.
+    pub policies: Option<String>,
+    /// Episode length (default: the scenario's; 60 with `quick`).
+    pub steps: Option<u64>,
+    /// Where the CSV, summaries and figures go.
+    pub out: PathBuf,
+    /// CI-sized: 60 steps and 2 seeds unless `steps`/`seeds` say otherwise.
+    pub quick: bool,
+    /// Ablation: training curves (`curve.csv` files), comma-separated.
+    pub curves: Option<String>,
+    /// Ablation: the credit-assignment study's runs (`LABEL=DIR[,DIR...];...`, see [`study`]).
+    pub runs: Option<String>,
+}
+
+impl Evaluation {
+    /// `suite` with its defaults, written to `out`.
+    pub fn new(suite: Suite, out: impl Into<PathBuf>) -> Self {
+        Evaluation {
+            suite,
+            seeds: None,
+            first_seed: 1000,
+            policies: None,
+            steps: None,
+            out: out.into(),
+            quick: false,
+            curves: None,
+            runs: None,
+        }
+    }
+}
+
+/// What [`evaluate`] wrote.
+#[derive(Clone, Debug)]
+pub struct Evaluated {
+    /// `summary.json` (what `--json` prints).
+    pub json: String,
+    /// `summary.md`.
+    pub markdown: String,
+    /// The files written, relative to `out`.
+    pub files: Vec<String>,
+    pub out: PathBuf,
+}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Suite {

@@ -130,6 +130,18 @@ pub enum Error {
         #[source]
         source: Box<Error>,
     },
+    /// A file or system call failed; a [`Context`] around it says on what.
+    #[error(transparent)]
+    Os(#[from] std::io::Error),
+    #[error(transparent)]
+    Serde(#[from] serde_json::Error),
+    /// A figure could not be drawn or written.
+    #[error("figure {}", path.display())]
+    Figure {
+        path: std::path::PathBuf,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error("{0}")]
     Other(String),
 }
@@ -164,6 +176,30 @@ impl Error {
         move |source| Error::Io { context, source }
     }
 }
+
+/// A context in front of an error, as `anyhow::Context` puts it (the cause stays the source).
+pub trait Context<T> {
+    fn context(self, context: impl Into<String>) -> Result<T>;
+    fn with_context<S: Into<String>>(self, context: impl FnOnce() -> S) -> Result<T>;
+}
+
+impl<T, E: Into<Error>> Context<T> for std::result::Result<T, E> {
+    fn context(self, context: impl Into<String>) -> Result<T> {
+        self.map_err(|e| e.into().context(context))
+    }
+
+    fn with_context<S: Into<String>>(self, context: impl FnOnce() -> S) -> Result<T> {
+        self.map_err(|e| e.into().context(context()))
+    }
+}
+
+/// An [`Error::Other`] from a format string.
+macro_rules! err {
+    ($($t:tt)*) => {
+        $crate::error::Error::Other(format!($($t)*))
+    };
+}
+pub(crate) use err;
 
 /// `bail!`, for the library's [`Error::Other`].
 macro_rules! fail {

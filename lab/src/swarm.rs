@@ -47,6 +47,15 @@ pub enum Wake {
     Event,
 }
 
+impl Wake {
+    pub fn name(self) -> &'static str {
+        match self {
+            Wake::Futex => "futex",
+            Wake::Event => "event",
+        }
+    }
+}
+
 /// Real time: when in the control period the agents decide.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -57,6 +66,15 @@ pub enum AgentClock {
     Spread,
     /// Every agent decides at the same instant of the period (a burst of N decisions).
     Aligned,
+}
+
+impl AgentClock {
+    pub fn name(self) -> &'static str {
+        match self {
+            AgentClock::Spread => "spread",
+            AgentClock::Aligned => "aligned",
+        }
+    }
 }
 
 /// How a swarm run is carried out (its trajectory is the [`RunSpec`]'s).

@@ -9,10 +9,10 @@
 //! `config.toml`, so the claims know which variant is the paper's DTDE with local rewards
 //! whatever the labels.
 
-use super::plot::{Curve, Line, LinePanel};
-use anyhow::{bail, Context, Result};
-use murmur::eval::Stat;
-use murmur::RunReport;
+use super::Stat;
+use crate::error::{fail, Context, Result};
+use crate::figure::{Curve, Line, LinePanel};
+use crate::RunReport;
 use murmur_policies::ppo::{Algorithm, RewardMode, TrainConfig};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -55,14 +55,14 @@ pub fn parse_runs(spec: &str) -> Result<Vec<Variant>> {
     let mut out: Vec<Variant> = Vec::new();
     for part in spec.split(';').map(str::trim).filter(|p| !p.is_empty()) {
         let Some((label, dirs)) = part.split_once('=') else {
-            bail!("--runs: `{part}` is not LABEL=DIR[,DIR...]");
+            fail!("--runs: `{part}` is not LABEL=DIR[,DIR...]");
         };
         let label = label.trim();
         if label.is_empty() || label.contains('/') {
-            bail!("--runs: `{part}` needs a label without `/` before `=`");
+            fail!("--runs: `{part}` needs a label without `/` before `=`");
         }
         if out.iter().any(|v| v.label == label) {
-            bail!("--runs: `{label}` is listed twice");
+            fail!("--runs: `{label}` is listed twice");
         }
         let mut runs = Vec::new();
         for d in dirs.split(',').map(str::trim).filter(|d| !d.is_empty()) {
@@ -73,16 +73,15 @@ pub fn parse_runs(spec: &str) -> Result<Vec<Variant>> {
                 .unwrap_or(d)
                 .to_string();
             if runs.iter().any(|r: &Run| r.name == name) {
-                bail!("--runs: `{label}` has two runs named `{name}`");
+                fail!("--runs: `{label}` has two runs named `{name}`");
             }
             let curve = Curve::load(&format!("{label}/{name}"), &dir.join("curve.csv"))
                 .with_context(|| format!("--runs: `{label}`"))?;
             let config = TrainConfig::load(&dir.join("config.toml"))
-                .map_err(anyhow::Error::msg)
                 .with_context(|| format!("--runs: `{label}`"))?;
             let policy = dir.join("policy.safetensors");
             if !policy.exists() {
-                bail!("--runs: `{label}`: {} does not exist", policy.display());
+                fail!("--runs: `{label}`: {} does not exist", policy.display());
             }
             runs.push(Run {
                 dir,
@@ -92,13 +91,13 @@ pub fn parse_runs(spec: &str) -> Result<Vec<Variant>> {
             });
         }
         if runs.is_empty() {
-            bail!("--runs: `{label}` names no run directory");
+            fail!("--runs: `{label}` names no run directory");
         }
         if let Some(r) = runs.iter().find(|r| {
             (r.config.algorithm, r.config.reward)
                 != (runs[0].config.algorithm, runs[0].config.reward)
         }) {
-            bail!(
+            fail!(
                 "--runs: `{label}` mixes algorithms or rewards ({} is not like {})",
                 r.dir.display(),
                 runs[0].dir.display()
@@ -110,7 +109,7 @@ pub fn parse_runs(spec: &str) -> Result<Vec<Variant>> {
         });
     }
     if out.is_empty() {
-        bail!("--runs: no variant in `{spec}`");
+        fail!("--runs: no variant in `{spec}`");
     }
     Ok(out)
 }
@@ -181,7 +180,7 @@ const GRID_POINTS: usize = 100;
 /// A run's metric `y` as a trailing moving mean over 1/50 of its episodes.
 fn smooth(c: &Curve, y: &[f64]) -> Vec<f64> {
     let w = (c.world_steps.len() / 50).max(1);
-    super::plot::smooth(&c.world_steps, y, w)
+    crate::figure::smooth(&c.world_steps, y, w)
         .into_iter()
         .map(|p| p.1)
         .collect()
@@ -272,7 +271,7 @@ pub fn write_curves(out: &Path, variants: &[Variant]) -> Result<Vec<String>> {
                 .collect(),
         })
         .collect();
-    super::plot::line_panels(
+    crate::figure::line_panels(
         &out.join("curves.png"),
         "thousand world-steps (each seed a trailing mean over 1/50 of its episodes; band: ±1 std over seeds)",
         &panels,

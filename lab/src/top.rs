@@ -1,4 +1,4 @@
-//! `murmur launch --top`: a terminal dashboard of a live launch, after the manner of `dora
+//! A terminal dashboard of a live launch (`murmur launch --top`, feature `top`), after the manner of `dora
 //! top`. It draws a [`Monitor`] (the world's status board, the launcher's restarts, the
 //! children's log) with ratatui on its own thread, about 10 times a second: step counter and
 //! steps/s, per-stage latency percentiles of the latest samples, failed and restarted robots,
@@ -8,9 +8,9 @@
 //! panic hook). `q`, Esc and Ctrl-C (the terminal is in raw mode, so Ctrl-C is a key here, not
 //! a signal) cancel the run: it ends at its next step boundary with its report, as on SIGINT.
 
-use anyhow::{Context, Result};
-use murmur::monitor::{Phase, Snapshot, Stage};
-use murmur::{Cancel, Monitor};
+use crate::error::{fail, Context, Result};
+use crate::monitor::{Monitor, Phase, Snapshot, Stage};
+use crate::Cancel;
 use murmur_runtime::kind::RunMode;
 use murmur_runtime::status::RING;
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
@@ -81,7 +81,7 @@ impl Dashboard {
         ratatui::restore();
         match drawn {
             Some(Ok(Err(e))) => Err(e).context("--top: the dashboard failed"),
-            Some(Err(_)) => anyhow::bail!("--top: the dashboard's thread panicked"),
+            Some(Err(_)) => fail!("--top: the dashboard's thread panicked"),
             _ => Ok(()),
         }
     }

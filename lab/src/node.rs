@@ -5,7 +5,7 @@
 //!
 //! ```no_run
 //! // First thing in `main`:
-//! murmur::node::serve_if_node();
+//! murmur_lab::node::serve_if_node(); // (or murmur::node::…, its re-export)
 //! // … then the program's own work, which may launch swarms with `murmur::Launcher` …
 //! ```
 

@@ -4,22 +4,26 @@
 //! the faults are the seeded model of `murmur_world::faults`, the same one lock-step agents
 //! apply.
 
-use super::plot::{self, Line, LinePanel};
-use super::run::progress_bar;
-use super::EvalArgs;
-use anyhow::{bail, Context, Result};
-use murmur::eval::{
+use super::{
     parse_policy_list, run_episodes, Fault, FaultsSummary, Point, DROPS, FAULTS_HEADER,
     FAULT_POLICIES, LATENCIES,
 };
-use murmur::{RunReport, RunSpec};
+use super::{Evaluated, Evaluation, Progress};
+use crate::error::{fail, Context, Result};
+use crate::figure::{self as plot, Line, LinePanel};
+use crate::{RunReport, RunSpec};
 use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
-pub fn run(args: &EvalArgs, seeds: u64, steps: Option<u64>) -> Result<()> {
+pub(super) fn run(
+    args: &Evaluation,
+    seeds: u64,
+    steps: Option<u64>,
+    progress: &dyn Progress,
+) -> Result<Evaluated> {
     if args.curves.is_some() {
-        bail!("--curves is only for --suite ablation");
+        fail!("--curves is only for --suite ablation");
     }
     let list = args.policies.as_deref().unwrap_or(FAULT_POLICIES);
     let policies = parse_policy_list(list, "paper-grid")?;
@@ -48,23 +52,23 @@ pub fn run(args: &EvalArgs, seeds: u64, steps: Option<u64>) -> Result<()> {
         }
     }
     let episode_steps = jobs[0].3.resolve()?.scenario.steps;
-    eprintln!(
-        "murmur eval: suite faults — {} episodes ({} policies × {} fault levels × {seeds} seeds \
+    let plan = format!(
+        "suite faults — {} episodes ({} policies × {} fault levels × {seeds} seeds \
          from {}), paper-grid {robots}×{obstacles}, {episode_steps} steps",
         jobs.len(),
         policies.len(),
         levels(&DROPS).len() + levels(&LATENCIES).len(),
         args.first_seed
     );
-    let bar = progress_bar("eval faults", "episodes", jobs.len() as u64);
+    progress.start("eval faults", "episodes", &plan, jobs.len() as u64);
     let start = Instant::now();
     let labelled: Vec<(String, RunSpec)> = jobs
         .iter()
         .map(|(k, _, _, a)| (policies[*k].label.clone(), a.clone()))
         .collect();
     // Every episode costs about the same: in job order.
-    let reports = run_episodes(&labelled, &vec![0.0; jobs.len()], &|| bar.inc(1))?;
-    bar.finish_and_clear();
+    let reports = run_episodes(&labelled, &vec![0.0; jobs.len()], &|| progress.tick())?;
+    progress.finish();
     let wall_s = start.elapsed().as_secs_f64();
 
     let mut csv = format!("{FAULTS_HEADER}\n");
@@ -151,13 +155,12 @@ pub fn run(args: &EvalArgs, seeds: u64, steps: Option<u64>) -> Result<()> {
     write("summary.md", &md)?;
     let json = serde_json::to_string(&summary)?;
     write("summary.json", &json)?;
-    if args.json {
-        println!("{json}");
-    } else {
-        print!("{md}");
-        println!("\nwrote {} in {}", summary.files.join(", "), summary.out);
-    }
-    Ok(())
+    Ok(Evaluated {
+        json,
+        markdown: md,
+        files: summary.files,
+        out: args.out.clone(),
+    })
 }
 
 fn plot_fault(path: &Path, x_label: &str, fault: Fault, points: &[Point]) -> Result<()> {
