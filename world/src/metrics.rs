@@ -8,6 +8,8 @@
 //! - Φ_t(t) = mean over robots of |p_i - p_c|, averaged the same way over never-collided
 //!   robots and all steps.
 //! - Φ_s = |V_s| / |V|, V_s the robots that never touched an obstacle or another robot.
+//! - When every robot collided (V_s empty), Φ_o and Φ_t are taken over all robots instead:
+//!   the paper leaves them undefined there, and 0 would read as perfect tracking.
 //!
 //! The `final_*` values are Φ_o and Φ_t at the last step only.
 
@@ -137,7 +139,16 @@ impl MetricsAccumulator {
 
     pub fn finish(&self) -> Metrics {
         let n = self.robots.len();
-        let safe: Vec<&RobotSums> = self.robots.iter().filter(|r| !r.collided).collect();
+        let mut safe: Vec<&RobotSums> = self.robots.iter().filter(|r| !r.collided).collect();
+        let success_rate = if n > 0 {
+            safe.len() as f64 / n as f64
+        } else {
+            0.0
+        };
+        // No robot without a collision: order and tracking of all of them (see the module).
+        if safe.is_empty() {
+            safe = self.robots.iter().collect();
+        }
         let ratio = |s: f64, k: u64| if k > 0 { s / k as f64 } else { 0.0 };
         let order = ratio(
             safe.iter().map(|r| r.order_sum).sum(),
@@ -156,11 +167,7 @@ impl MetricsAccumulator {
         Metrics {
             robots: n,
             steps: self.steps,
-            success_rate: if n > 0 {
-                safe.len() as f64 / n as f64
-            } else {
-                0.0
-            },
+            success_rate,
             order,
             tracking,
             final_order,
@@ -227,6 +234,25 @@ mod tests {
         assert_eq!(r.collisions, 1);
         assert_eq!(r.steps, 4);
         assert_eq!(r.min_distance, None);
+    }
+
+    #[test]
+    fn when_every_robot_collided_order_and_tracking_are_over_all_of_them() {
+        let mut m = MetricsAccumulator::new(2);
+        let v = Vec2::new(0.2, 0.0);
+        for _ in 0..3 {
+            m.robot(0, Vec2::new(3.0, 0.0), v, Vec2::ZERO, [v].into_iter());
+            m.robot(1, Vec2::new(0.0, 4.0), v, Vec2::ZERO, [-v].into_iter());
+            m.end_step();
+        }
+        m.collided(0);
+        m.collided(1);
+        let r = m.finish();
+        assert_eq!(r.success_rate, 0.0);
+        // Not 0 m (which would read as perfect): the mean distance of both robots.
+        assert!((r.tracking - 3.5).abs() < 1e-6, "{}", r.tracking);
+        assert!((r.final_tracking - 3.5).abs() < 1e-6);
+        assert_eq!(r.order, 0.0); // one aligned neighbour (+1), one opposed (-1)
     }
 
     #[test]
