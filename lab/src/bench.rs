@@ -12,7 +12,7 @@
 //!
 //! Both return their entries; [`latency_table`] and [`realtime_table`] say them as text.
 
-use crate::error::{err, fail, Error, Result};
+use crate::error::{err, fail, Context, Result};
 use crate::launch::Launcher;
 use crate::progress::Progress;
 use crate::spec::{Mode, RunSpec};
@@ -132,23 +132,6 @@ pub struct RealtimeEntry {
     pub lockstep_success_rate: f64,
 }
 
-/// A benchmark run: `n` robots, no injected faults.
-fn fault_free(
-    scenario: &str,
-    policy: &str,
-    n: usize,
-    obstacles: Option<usize>,
-    seed: u64,
-    steps: u64,
-) -> RunSpec {
-    RunSpec {
-        robots: Some(n),
-        obstacles,
-        steps: Some(steps),
-        ..RunSpec::new(scenario).seed(seed).policy(policy)
-    }
-}
-
 fn pcts(v: &Value) -> Result<Pcts> {
     let f = |k: &str| {
         v[k].as_f64()
@@ -169,10 +152,6 @@ fn check_robots(robots: &[usize]) -> Result<()> {
 }
 
 /// A launcher that ends at a step boundary on SIGINT, SIGTERM, SIGQUIT and SIGHUP.
-fn launcher(spec: RunSpec, swarm: SwarmSpec) -> Launcher {
-    Launcher::new(spec, swarm).cancel(Cancel::on_signals())
-}
-
 /// Run [`RealtimeBench`]: per robot count a lock-step reference, then one real-time launch
 /// per (`rt`, agent clock).
 pub fn realtime(a: &RealtimeBench, progress: &dyn Progress) -> Result<Vec<RealtimeEntry>> {
@@ -181,14 +160,10 @@ pub fn realtime(a: &RealtimeBench, progress: &dyn Progress) -> Result<Vec<Realti
         fail!("--rt and --agent-clock each need at least one value");
     }
     let spec = |n: usize| {
-        fault_free(
-            &a.scenario,
-            &a.policy,
-            n,
-            Some(a.obstacles),
-            a.seed,
-            a.steps,
-        )
+        RunSpec::new(&a.scenario)
+            .seed(a.seed)
+            .policy(&a.policy)
+            .sized(Some(n), Some(a.obstacles), Some(a.steps))
     };
     let runs = a.robots.len() * (1 + a.rt.len() * a.agent_clocks.len());
     progress.start("bench realtime", "runs", "", runs as u64);
@@ -218,7 +193,7 @@ pub fn realtime(a: &RealtimeBench, progress: &dyn Progress) -> Result<Vec<Realti
                 };
                 swarm.check()?;
                 progress.message(&format!("N={n} rt={rt} clock={}", clock.name()));
-                let r = launcher(spec(n), swarm).run()?;
+                let r = Launcher::on_signals(spec(n), swarm).run()?;
                 progress.tick();
                 let v = r
                     .realtime
@@ -355,7 +330,11 @@ pub fn latency(a: &LatencyBench, progress: &dyn Progress) -> Result<Vec<LatencyE
     for &n in &a.robots {
         let first = results.len();
         for &(t, wake, netns) in &kinds {
-            let spec = fault_free(&a.scenario, &a.policy, n, None, 1, a.steps + a.warmup);
+            let spec = RunSpec::new(&a.scenario).seed(1).policy(&a.policy).sized(
+                Some(n),
+                None,
+                Some(a.steps + a.warmup),
+            );
             let swarm = SwarmSpec {
                 transport: t,
                 wait: a.wait,
@@ -368,7 +347,7 @@ pub fn latency(a: &LatencyBench, progress: &dyn Progress) -> Result<Vec<LatencyE
             let label = label(t, wake_name.as_deref(), netns);
             // A fresh port per run: the last run's may still be in TIME_WAIT.
             let mut launcher = || {
-                let l = launcher(spec.clone(), swarm.clone());
+                let l = Launcher::on_signals(spec.clone(), swarm.clone());
                 match (&testbed, netns) {
                     (Some(tb), true) => {
                         port += 1;
@@ -389,10 +368,8 @@ pub fn latency(a: &LatencyBench, progress: &dyn Progress) -> Result<Vec<LatencyE
                 progress.message(&format!("floor {label} N={n}"));
                 let out = launcher().floor(a.steps)?;
                 progress.tick();
-                let v: Value = serde_json::from_str(out.trim()).map_err(|e| Error::Json {
-                    context: format!("floor report `{}`", out.trim()),
-                    source: e,
-                })?;
+                let v: Value = serde_json::from_str(out.trim())
+                    .with_context(|| format!("floor report `{}`", out.trim()))?;
                 Some(pcts(&v["floor_us"])?)
             } else {
                 None

@@ -111,18 +111,6 @@ pub enum Error {
     /// A run ended early on request (SIGINT, SIGTERM, SIGQUIT, SIGHUP, or a cancelled token).
     #[error("interrupted: {0}")]
     Interrupted(String),
-    #[error("{context}")]
-    Io {
-        context: String,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{context}")]
-    Json {
-        context: String,
-        #[source]
-        source: serde_json::Error,
-    },
     /// Something with a context around its cause.
     #[error("{context}")]
     Context {
@@ -133,6 +121,7 @@ pub enum Error {
     /// A file or system call failed; a [`Context`] around it says on what.
     #[error(transparent)]
     Os(#[from] std::io::Error),
+    /// JSON could not be read or written; a [`Context`] around it says which.
     #[error(transparent)]
     Serde(#[from] serde_json::Error),
     /// A figure could not be drawn or written.
@@ -169,11 +158,6 @@ impl Error {
             context: context.into(),
             source: Box::new(self),
         }
-    }
-
-    pub(crate) fn io(context: impl Into<String>) -> impl FnOnce(std::io::Error) -> Error {
-        let context = context.into();
-        move |source| Error::Io { context, source }
     }
 }
 

@@ -3,7 +3,7 @@
 //! restarted by a [`RestartPolicy`]; the run's shared memory and sockets are removed on every
 //! exit path.
 
-use crate::error::{fail, Error, Result, Setting};
+use crate::error::{fail, Context, Error, Result, Setting};
 use crate::monitor::Monitor;
 pub use crate::monitor::Restart;
 use crate::node::{NodeSpec, Role};
@@ -151,6 +151,12 @@ impl Launcher {
         }
     }
 
+    /// A launcher that ends its run at the next step boundary on SIGINT or SIGTERM (what a
+    /// command line or a benchmark wants).
+    pub fn on_signals(spec: RunSpec, swarm: SwarmSpec) -> Self {
+        Launcher::new(spec, swarm).cancel(Cancel::on_signals())
+    }
+
     /// The run id (default: a fresh one).
     pub fn run_id(mut self, run: impl Into<String>) -> Self {
         self.run = Some(run.into());
@@ -209,10 +215,8 @@ impl Launcher {
         if let Some(p) = &self.swarm.record {
             // Fail here, in one line, rather than in the world process after the agents started.
             run.check_output(Setting::Record, p)?;
-            std::fs::File::create(p).map_err(Error::io(format!(
-                "--record {}: cannot create",
-                p.display()
-            )))?;
+            std::fs::File::create(p)
+                .with_context(|| format!("--record {}: cannot create", p.display()))?;
         }
         if let Some(bad) = self.kills.iter().find(|k| k.robot as usize >= run.robots()) {
             fail!(
@@ -245,10 +249,8 @@ impl Launcher {
             return self.run_threads(&run);
         }
         let (out, restarts) = self.processes(&run, None, &kills)?;
-        let mut r: RunReport = serde_json::from_str(out.trim()).map_err(|source| Error::Json {
-            context: format!("unreadable world report: {}", out.trim()),
-            source,
-        })?;
+        let mut r: RunReport = serde_json::from_str(out.trim())
+            .with_context(|| format!("unreadable world report: {}", out.trim()))?;
         r.restarts = Some(serde_json::to_value(&restarts).expect("plain values"));
         Ok(r)
     }
@@ -313,8 +315,9 @@ impl Launcher {
         };
         let exe = match &self.exe {
             Some(p) => p.clone(),
-            None => std::env::current_exe()
-                .map_err(Error::io("cannot find the executable to start nodes with"))?,
+            None => {
+                std::env::current_exe().context("cannot find the executable to start nodes with")?
+            }
         };
         // Zenoh: the world listens on loopback, the agents connect to it (unless placed).
         let placement = match (self.swarm.transport, &self.placement) {
@@ -493,7 +496,7 @@ impl Launcher {
         let out = reader
             .join()
             .map_err(|_| Error::Other("world output reader panicked".into()))?
-            .map_err(Error::io("cannot read the world's report"))?;
+            .context("cannot read the world's report")?;
         if !world_status.success() && stopping.is_some() {
             // Stopped before its first step (while it opened the transport or waited for
             // the agents): there is no report, but the run was asked to end, not broken.
@@ -527,7 +530,7 @@ impl Launcher {
                         run_agent(&mut port, &o?)?;
                         Ok(())
                     })
-                    .map_err(Error::io(format!("cannot start agent thread {i}")))
+                    .with_context(|| format!("cannot start agent thread {i}"))
             })
             .collect::<Result<_>>()?;
         let status = match &self.monitor {
@@ -566,7 +569,7 @@ struct ChildLogs {
 
 fn log_to(m: &Monitor) -> Result<ChildLogs> {
     let (reader, writer) =
-        std::io::pipe().map_err(Error::io("cannot make a pipe for the children's stderr"))?;
+        std::io::pipe().context("cannot make a pipe for the children's stderr")?;
     let (tx, done) = std::sync::mpsc::channel();
     let m = m.clone();
     std::thread::Builder::new()
@@ -579,7 +582,7 @@ fn log_to(m: &Monitor) -> Result<ChildLogs> {
             }
             let _ = tx.send(());
         })
-        .map_err(Error::io("cannot start the children's log reader"))?;
+        .context("cannot start the children's log reader")?;
     Ok(ChildLogs { writer, done })
 }
 
@@ -593,11 +596,10 @@ impl ChildLogs {
 
 /// A loopback endpoint with a port that was free a moment ago (the world of a zenoh launch).
 fn free_loopback_endpoint() -> Result<String> {
-    let l = std::net::TcpListener::bind("127.0.0.1:0")
-        .map_err(Error::io("cannot find a free TCP port"))?;
+    let l = std::net::TcpListener::bind("127.0.0.1:0").context("cannot find a free TCP port")?;
     let port = l
         .local_addr()
-        .map_err(Error::io("cannot find a free TCP port"))?
+        .context("cannot find a free TCP port")?
         .port();
     Ok(format!("tcp/127.0.0.1:{port}"))
 }

@@ -5,15 +5,16 @@
 //! B–C link. Needs `ip netns` (root, or CAP_NET_ADMIN and CAP_SYS_ADMIN). The namespaces are
 //! deleted on drop.
 
-use crate::error::{Error, Result};
+use crate::error::{Context, Error, Result};
 use crate::launch::{AgentPlace, Placement};
 use std::process::Command;
 
 /// Runs `ip` with these arguments.
 fn ip(args: &[&str]) -> Result<()> {
-    let out = Command::new("ip").args(args).output().map_err(Error::io(
-        "cannot run `ip` (iproute2) for network namespaces",
-    ))?;
+    let out = Command::new("ip")
+        .args(args)
+        .output()
+        .with_context(|| "cannot run `ip` (iproute2) for network namespaces")?;
     if out.status.success() {
         Ok(())
     } else {
@@ -105,7 +106,7 @@ impl Testbed {
                 self.b_to_c
             ))
             .output()
-            .map_err(Error::io("cannot run `ip netns exec`"))?;
+            .context("cannot run `ip netns exec`")?;
         let s = String::from_utf8_lossy(&out.stdout);
         s.trim().parse().map_err(|_| {
             Error::Other(format!(

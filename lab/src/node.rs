@@ -9,7 +9,7 @@
 //! // … then the program's own work, which may launch swarms with `murmur::Launcher` …
 //! ```
 
-use crate::error::{Error, Result};
+use crate::error::{Context, Error, Result};
 use crate::spec::RunSpec;
 use crate::swarm::{run_agent_node, run_world, AgentNode, SwarmSpec, WorldNode, WorldOutcome};
 use murmur_runtime::Cancel;
@@ -57,10 +57,10 @@ impl NodeSpec {
             return None;
         }
         let json = args.get(4).map(String::as_str).unwrap_or_default();
-        Some(serde_json::from_str(json).map_err(|source| Error::Json {
-            context: format!("{NODE_ARG}: unreadable node specification"),
-            source,
-        }))
+        Some(
+            serde_json::from_str(json)
+                .with_context(|| format!("{NODE_ARG}: unreadable node specification")),
+        )
     }
 
     /// Run the node to its end. A world prints its report as one JSON line on stdout (what

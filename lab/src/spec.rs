@@ -183,6 +183,19 @@ impl RunSpec {
         self.policy = p.into();
         self
     }
+    /// Robots per flock, random obstacles and steps, each overriding the scenario's where it
+    /// is `Some` (an eval cell or a benchmark's size).
+    pub fn sized(
+        mut self,
+        robots: Option<usize>,
+        obstacles: Option<usize>,
+        steps: Option<u64>,
+    ) -> Self {
+        self.robots = robots;
+        self.obstacles = obstacles;
+        self.steps = steps;
+        self
+    }
 
     /// The scenario with the overrides applied; errors name the file and field, or the
     /// setting that set it.

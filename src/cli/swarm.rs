@@ -281,7 +281,7 @@ pub fn agent(args: AgentArgs) -> Result<()> {
 /// The launcher of a swarm run with these flags; SIGINT, SIGTERM, SIGQUIT and SIGHUP end
 /// it at a step boundary.
 pub fn launcher(a: &SwarmArgs, run: Option<String>) -> Launcher {
-    let l = Launcher::new(a.scenario.spec(), a.swarm()).cancel(Cancel::on_signals());
+    let l = Launcher::on_signals(a.scenario.spec(), a.swarm());
     match run {
         Some(r) => l.run_id(r),
         None => l,
@@ -343,7 +343,7 @@ fn launch_top(l: Launcher, args: &LaunchArgs) -> Result<()> {
     let monitor = murmur::Monitor::new();
     let l = l.monitor(monitor.clone());
     let spec = args.swarm.scenario.spec();
-    let mut title = format!(
+    let title = format!(
         "murmur launch · {} · {} · {} · seed {} · policy {}",
         spec.scenario,
         args.swarm.transport,
@@ -351,9 +351,6 @@ fn launch_top(l: Launcher, args: &LaunchArgs) -> Result<()> {
         spec.seed,
         spec.policy
     );
-    if let Some(addr) = &args.swarm.view.live {
-        title.push_str(&format!(" · live ws://{addr}"));
-    }
     logs::capture(Some(monitor.clone()));
     let dashboard = top::Dashboard::start(monitor.clone(), Cancel::on_signals(), title);
     let report = dashboard.and_then(|d| {

@@ -34,14 +34,11 @@ pub(super) fn run(
         for (fault, values) in [(Fault::Drop, &DROPS[..]), (Fault::Latency, &LATENCIES[..])] {
             for &level in levels(values) {
                 for seed in args.first_seed..args.first_seed + seeds {
-                    let mut a = RunSpec {
+                    let mut a = RunSpec::new("paper-grid").seed(seed).policy(&p.spec).sized(
+                        Some(robots),
+                        Some(obstacles),
                         steps,
-                        ..RunSpec::new("paper-grid")
-                            .robots(robots)
-                            .obstacles(obstacles)
-                            .seed(seed)
-                            .policy(&p.spec)
-                    };
+                    );
                     match fault {
                         Fault::Drop => a.faults.drop = Some(level),
                         Fault::Latency => a.faults.latency_ms = Some(level),

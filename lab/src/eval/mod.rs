@@ -368,12 +368,10 @@ impl Suite {
         steps: Option<u64>,
         policy: &str,
     ) -> RunSpec {
-        RunSpec {
-            robots,
-            obstacles,
-            steps,
-            ..RunSpec::new(self.scenario()).seed(seed).policy(policy)
-        }
+        RunSpec::new(self.scenario())
+            .seed(seed)
+            .policy(policy)
+            .sized(robots, obstacles, steps)
     }
 }
 

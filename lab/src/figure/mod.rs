@@ -17,7 +17,6 @@ pub mod render;
 const FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 pub const FAMILY: &str = "sans-serif";
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
-type DrawError = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>;
 
 pub fn register_font() {
     static ONCE: Once = Once::new();
@@ -45,7 +44,10 @@ pub fn colour(k: usize) -> RGBColor {
     C[k % C.len()]
 }
 
-fn plot_err(path: &Path) -> impl Fn(DrawError) -> Error + '_ {
+/// The error of drawing figure `path` (any plotters backend's error).
+fn plot_err<E: std::error::Error + Send + Sync + 'static>(
+    path: &Path,
+) -> impl Fn(E) -> Error + Copy + '_ {
     move |e| Error::Figure {
         path: path.to_path_buf(),
         source: Box::new(e),

@@ -5,8 +5,8 @@
 //! first collision (red cross) and failure (black square), each flock's target path (black
 //! line) and the arena walls (grey).
 
-use super::{legend_box, register_font, writable, FAMILY};
-use crate::error::{fail, Error, Result};
+use super::{legend_box, plot_err, register_font, writable, FAMILY};
+use crate::error::{fail, Result};
 use crate::recording;
 use murmur_world::observation::{STATUS_COLLIDED, STATUS_FAILED};
 use murmur_world::obstacle::Boundary;
@@ -212,10 +212,7 @@ fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, s: &Scene, out: &Path)
 where
     DB::ErrorType: 'static,
 {
-    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| Error::Figure {
-        path: out.to_path_buf(),
-        source: Box::new(e),
-    };
+    let err = plot_err::<DrawingAreaErrorKind<DB::ErrorType>>(out);
     root.fill(&WHITE).map_err(err)?;
     let (x0, x1, y0, y1) = s.bounds();
     let mut chart = ChartBuilder::on(&root)
