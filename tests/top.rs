@@ -318,7 +318,13 @@ fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory(
     let reference = hash_of(&murmur(&[&["run", "--json"][..], &FLAGS].concat()));
     let run = run_id("top");
     let _guard = Guard(run.clone());
-    let mut d = Dashboard::start(&[&["--json", "--run", &run][..], &FLAGS].concat());
+    // With the live view on a port the system chooses, the dashboard shows the one it chose.
+    let live: &[&str] = if cfg!(feature = "live") {
+        &["--live", "127.0.0.1:0"]
+    } else {
+        &[]
+    };
+    let mut d = Dashboard::start(&[&["--json", "--run", &run][..], live, &FLAGS].concat());
     let (code, v) = d.finish("step");
     assert_eq!(code, Some(0), "{}", d.raw);
     assert_eq!(
@@ -327,6 +333,19 @@ fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory(
         "{v}"
     );
     assert_eq!(v["steps"], 4000);
+    if cfg!(feature = "live") {
+        let shown = d.last.split("live ws://127.0.0.1:").nth(1);
+        let port: String = shown
+            .unwrap_or_default()
+            .chars()
+            .take_while(char::is_ascii_digit)
+            .collect();
+        assert!(
+            port.parse::<u16>().is_ok_and(|p| p != 0),
+            "the bound live port is not shown:\n{}",
+            d.last
+        );
+    }
     // The counter went up screen after screen, and was seen between the start and the end.
     let shown = &d.shown;
     assert!(

@@ -2,7 +2,7 @@
 //! [`RunSpec`] and a [`SwarmSpec`] describe them. [`crate::Launcher`] starts one world and
 //! one agent per robot; [`crate::node`] is how a process it started serves as either.
 
-use crate::error::{fail, Error, Result, Setting};
+use crate::error::{fail, Context, Error, Result, Setting};
 use crate::recording;
 use crate::report::RunReport;
 use crate::spec::Mode;
@@ -429,6 +429,19 @@ pub(crate) struct Driven<'a> {
     pub progress: &'a mut dyn FnMut(u64, u64),
 }
 
+/// The writer of a monitor's status board, which also shows where the live view listens.
+fn shown(
+    board: Arc<StatusBoard>,
+    live: Option<&recording::Live>,
+    mode: RunMode,
+    planned: u64,
+) -> StatusWriter {
+    if let Some(live) = live {
+        board.set_live(live.addr());
+    }
+    StatusWriter::new(board, mode, planned)
+}
+
 /// A lock-step world on `port` (recording if the swarm spec says so).
 pub(crate) fn world_lockstep(
     run: &Resolved,
@@ -445,7 +458,7 @@ pub(crate) fn world_lockstep(
     let mut live = recording::start_live(swarm.live.as_deref(), world, swarm.view_lidar)?;
     let mut status = d
         .status
-        .map(|b| StatusWriter::new(b, RunMode::Lockstep, steps));
+        .map(|b| shown(b, live.as_ref(), RunMode::Lockstep, steps));
     // After the recorder: its writer thread stays at normal priority.
     let thread = WorldThread::new(swarm)?;
     let progress = d.progress;
@@ -510,7 +523,7 @@ pub(crate) fn world_realtime(
     let mut live = recording::start_live(swarm.live.as_deref(), &world, swarm.view_lidar)?;
     let mut status = d
         .status
-        .map(|b| StatusWriter::new(b, RunMode::Realtime, ticks));
+        .map(|b| shown(b, live.as_ref(), RunMode::Realtime, ticks));
     let thread = WorldThread::new(swarm)?;
     let progress = d.progress;
     let rt = {
@@ -664,7 +677,7 @@ pub(crate) fn agent_options(
 
 /// This process's membership of run `run` ([`runs::RunMember`]).
 fn join_run(run: &str) -> Result<runs::RunMember> {
-    runs::join(run).map_err(Error::io(format!("--run {run}: cannot join the run")))
+    runs::join(run).with_context(|| format!("--run {run}: cannot join the run"))
 }
 
 /// Run one agent node until its world ends the run.

@@ -233,10 +233,14 @@ impl View<'_> {
             Phase::Ended => format!("ended after {:.1} s", s.running_s),
         };
         let rate = self.per_s.map_or_else(|| "-".into(), |r| format!("{r:.0}"));
+        // The live view's bound address (a requested port 0 is the one the system chose).
+        let live = s
+            .live
+            .map_or_else(String::new, |addr| format!("   live ws://{addr}"));
         let line = Line::from(vec![
             Span::styled(format!("{unit} {} / {planned}", s.steps), bold()),
             Span::raw(format!(
-                "   {rate} {unit}s/s   {state}   {} commands",
+                "   {rate} {unit}s/s   {state}   {} commands{live}",
                 s.commands
             )),
         ]);

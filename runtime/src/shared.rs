@@ -31,22 +31,78 @@ pub fn content_hash(bytes: &[u8]) -> u64 {
     })
 }
 
-/// A segment mapped read-only (page-aligned); unmapped when dropped.
-pub struct Segment {
-    ptr: *mut libc::c_void,
+/// A shared memory mapping of `len` bytes (page-aligned): of a file, or anonymous and
+/// zero-filled; unmapped when dropped. The one place the runtime calls `mmap` (the doorbell
+/// page, the status board and the read-only segments all hold one); what is read or written
+/// through [`Mapping::as_ptr`] and how is its owner's to justify.
+pub(crate) struct Mapping {
+    ptr: std::ptr::NonNull<u8>,
     len: usize,
-    inode: u64,
 }
 
-// SAFETY: the mapping is read-only and lives as long as the Segment; reading it from any
-// thread is sound.
-unsafe impl Send for Segment {}
-unsafe impl Sync for Segment {}
+// SAFETY: a Mapping only hands out a raw pointer; every dereference is its owner's `unsafe`
+// (through atomics, or of read-only bytes), so moving or sharing the handle itself is sound.
+unsafe impl Send for Mapping {}
+unsafe impl Sync for Mapping {}
+
+impl Mapping {
+    /// Map `len` bytes of `file` from its start (it must be that long), or `len` anonymous
+    /// zero bytes; writable or read-only. The mapping outlives `file`'s descriptor.
+    pub(crate) fn new(
+        file: Option<&std::fs::File>,
+        len: usize,
+        writable: bool,
+    ) -> std::io::Result<Self> {
+        let (flags, fd) = match file {
+            Some(f) => (libc::MAP_SHARED, std::os::fd::AsRawFd::as_raw_fd(f)),
+            None => (libc::MAP_SHARED | libc::MAP_ANONYMOUS, -1),
+        };
+        let prot = if writable {
+            libc::PROT_READ | libc::PROT_WRITE
+        } else {
+            libc::PROT_READ
+        };
+        // SAFETY: a fresh mapping chosen by the kernel (no address hint), of an open
+        // descriptor or anonymous; nothing else refers to it yet.
+        let ptr = unsafe { libc::mmap(std::ptr::null_mut(), len, prot, flags, fd, 0) };
+        if ptr == libc::MAP_FAILED {
+            return Err(std::io::Error::last_os_error());
+        }
+        let ptr = std::ptr::NonNull::new(ptr as *mut u8)
+            .ok_or_else(|| std::io::Error::other("mmap returned address 0"))?;
+        Ok(Mapping { ptr, len })
+    }
+
+    /// The first mapped byte (page-aligned).
+    pub(crate) fn as_ptr(&self) -> *mut u8 {
+        self.ptr.as_ptr()
+    }
+
+    pub(crate) fn len(&self) -> usize {
+        self.len
+    }
+}
+
+impl Drop for Mapping {
+    fn drop(&mut self) {
+        // SAFETY: unmaps exactly the mapping made in `new`; its owner holds no reference
+        // into it past its own drop.
+        unsafe {
+            libc::munmap(self.ptr.as_ptr() as *mut libc::c_void, self.len);
+        }
+    }
+}
+
+/// A segment mapped read-only (page-aligned); unmapped when dropped.
+pub struct Segment {
+    map: Mapping,
+    inode: u64,
+}
 
 impl std::fmt::Debug for Segment {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Segment")
-            .field("len", &self.len)
+            .field("len", &self.map.len())
             .field("inode", &self.inode)
             .finish()
     }
@@ -91,27 +147,10 @@ impl Segment {
                 bytes.len()
             ));
         }
-        // SAFETY: a private read-only shared mapping of an open file of `len` bytes; the
-        // file stays mapped after `file` closes.
-        let ptr = unsafe {
-            libc::mmap(
-                std::ptr::null_mut(),
-                bytes.len(),
-                libc::PROT_READ,
-                libc::MAP_SHARED,
-                std::os::fd::AsRawFd::as_raw_fd(&file),
-                0,
-            )
-        };
-        if ptr == libc::MAP_FAILED {
-            return Err(crate::Error::io(
-                format!("{shown}: cannot map it"),
-                std::io::Error::last_os_error(),
-            ));
-        }
+        let map = Mapping::new(Some(&file), bytes.len(), false)
+            .map_err(|e| crate::Error::io(format!("{shown}: cannot map it"), e))?;
         let seg = Segment {
-            ptr,
-            len: bytes.len(),
+            map,
             inode: meta.ino(),
         };
         if seg.bytes() != bytes {
@@ -124,22 +163,14 @@ impl Segment {
 
     /// The mapped bytes (page-aligned).
     pub fn bytes(&self) -> &[u8] {
-        // SAFETY: `ptr` maps `len` readable bytes until drop.
-        unsafe { std::slice::from_raw_parts(self.ptr as *const u8, self.len) }
+        // SAFETY: the mapping holds `len` read-only bytes until drop, and no process writes
+        // a segment after it is linked into place.
+        unsafe { std::slice::from_raw_parts(self.map.as_ptr(), self.map.len()) }
     }
 
     /// The segment file's inode (processes that share a segment see the same one).
     pub fn inode(&self) -> u64 {
         self.inode
-    }
-}
-
-impl Drop for Segment {
-    fn drop(&mut self) {
-        // SAFETY: unmaps exactly the mapping made in open_or_create.
-        unsafe {
-            libc::munmap(self.ptr, self.len);
-        }
     }
 }
 

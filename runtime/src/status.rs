@@ -35,7 +35,7 @@ pub const RING: usize = 2048;
 pub const STAGES: usize = 4;
 /// The most robots a board holds.
 pub const MAX_ROBOTS: usize = 65_536;
-const MAGIC: u64 = u64::from_le_bytes(*b"murmtop1");
+const MAGIC: u64 = u64::from_le_bytes(*b"murmtop2");
 /// The name of a run's board among its shared segments.
 const SEGMENT: &str = "status";
 
@@ -101,6 +101,9 @@ struct Head {
     failed: AtomicU64,
     /// Samples written per stage (ring position = written % RING).
     written: [AtomicU64; STAGES],
+    /// Where the live view (`--live`) listens: the IP as an IPv6 address (IPv4 mapped), high
+    /// and low half, then `1 << 16 | port` once written (0: no live view).
+    live: [AtomicU64; 3],
 }
 
 /// Per robot: smoothed round trip and decision time (ns), its `STATUS_*` bits.
@@ -112,15 +115,10 @@ fn size_for(robots: usize) -> usize {
 
 /// A mapped status board (see the module's documentation); unmapped when dropped.
 pub struct StatusBoard {
-    ptr: *mut libc::c_void,
-    len: usize,
+    /// Every access goes through atomics.
+    map: crate::shared::Mapping,
     robots: usize,
 }
-
-// SAFETY: every access to the mapping goes through atomics; the mapping lives as long as the
-// board.
-unsafe impl Send for StatusBoard {}
-unsafe impl Sync for StatusBoard {}
 
 impl std::fmt::Debug for StatusBoard {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -187,29 +185,9 @@ impl StatusBoard {
     }
 
     fn map(file: Option<&std::fs::File>, len: usize, robots: usize, shown: &str) -> Result<Self> {
-        let (flags, fd) = match file {
-            Some(f) => (libc::MAP_SHARED, std::os::fd::AsRawFd::as_raw_fd(f)),
-            None => (libc::MAP_SHARED | libc::MAP_ANONYMOUS, -1),
-        };
-        // SAFETY: a fresh shared mapping of `len` bytes (of an open file of that size, or
-        // anonymous, zero-filled); it stays mapped after the file closes.
-        let ptr = unsafe {
-            libc::mmap(
-                std::ptr::null_mut(),
-                len,
-                libc::PROT_READ | libc::PROT_WRITE,
-                flags,
-                fd,
-                0,
-            )
-        };
-        if ptr == libc::MAP_FAILED {
-            return Err(Error::io(
-                format!("{shown}: cannot map it"),
-                std::io::Error::last_os_error(),
-            ));
-        }
-        Ok(StatusBoard { ptr, len, robots })
+        let map = crate::shared::Mapping::new(file, len, true)
+            .map_err(|e| Error::io(format!("{shown}: cannot map it"), e))?;
+        Ok(StatusBoard { map, robots })
     }
 
     fn init(&self) {
@@ -221,14 +199,14 @@ impl StatusBoard {
     fn head(&self) -> &Head {
         // SAFETY: the mapping is page-aligned and starts with a Head; all-zero bytes are a
         // valid Head (atomics).
-        unsafe { &*(self.ptr as *const Head) }
+        unsafe { &*(self.map.as_ptr() as *const Head) }
     }
 
     fn words(&self) -> &[AtomicU32] {
         // SAFETY: after the head (whose size is a multiple of 8) come the rings' and the
         // robots' u32 words, `size_for` bytes in all; zero is a valid AtomicU32.
         unsafe {
-            let at = (self.ptr as *const u8).add(std::mem::size_of::<Head>());
+            let at = (self.map.as_ptr() as *const u8).add(std::mem::size_of::<Head>());
             std::slice::from_raw_parts(
                 at as *const AtomicU32,
                 STAGES * RING + ROBOT_WORDS * self.robots,
@@ -247,6 +225,31 @@ impl StatusBoard {
 
     pub fn robots(&self) -> usize {
         self.robots
+    }
+
+    /// The run's live view listens on `addr` (the bound address: a requested port 0 is the
+    /// port the system chose), for a dashboard to show.
+    pub fn set_live(&self, addr: std::net::SocketAddr) {
+        let ip = match addr.ip() {
+            std::net::IpAddr::V4(v4) => v4.to_ipv6_mapped(),
+            std::net::IpAddr::V6(v6) => v6,
+        }
+        .to_bits();
+        let h = self.head();
+        h.live[0].store((ip >> 64) as u64, Relaxed);
+        h.live[1].store(ip as u64, Relaxed);
+        h.live[2].store(1 << 16 | addr.port() as u64, Release);
+    }
+
+    fn live(&self) -> Option<std::net::SocketAddr> {
+        let h = self.head();
+        let port = h.live[2].load(Acquire);
+        if port == 0 {
+            return None;
+        }
+        let ip = (h.live[0].load(Relaxed) as u128) << 64 | h.live[1].load(Relaxed) as u128;
+        let ip = std::net::Ipv6Addr::from_bits(ip).to_canonical();
+        Some(std::net::SocketAddr::new(ip, port as u16))
     }
 
     /// What the board shows now, with the `slowest` agents by smoothed round trip.
@@ -306,15 +309,7 @@ impl StatusBoard {
             stages,
             failed,
             slowest: agents,
-        }
-    }
-}
-
-impl Drop for StatusBoard {
-    fn drop(&mut self) {
-        // SAFETY: unmaps exactly the mapping made in `map`.
-        unsafe {
-            libc::munmap(self.ptr, self.len);
+            live: self.live(),
         }
     }
 }
@@ -381,6 +376,8 @@ pub struct Snapshot {
     pub failed: Vec<u32>,
     /// The slowest agents by smoothed round trip, slowest first.
     pub slowest: Vec<AgentLatency>,
+    /// Where the run's live view listens, once it does.
+    pub live: Option<std::net::SocketAddr>,
 }
 
 /// The world's side of a board: a [`StepSink`] that writes what it sees.
@@ -533,6 +530,7 @@ mod tests {
         let made = StatusBoard::create(&run, 3).unwrap();
         assert_eq!(made.snapshot(5).phase, Phase::Starting);
         let world = Arc::new(StatusBoard::open(&run, 3).unwrap());
+        let world_board = world.clone();
         assert!(StatusBoard::open(&run, 4)
             .unwrap_err()
             .to_string()
@@ -580,6 +578,13 @@ mod tests {
             (50.0, 30.0)
         );
         assert_eq!(made.snapshot(1).slowest.len(), 1);
+        // Where the live view listens, as the world bound it, IPv4 or IPv6.
+        assert_eq!(s.live, None);
+        for addr in ["127.0.0.1:40123", "[::1]:8765", "0.0.0.0:1"] {
+            let addr: std::net::SocketAddr = addr.parse().unwrap();
+            world_board.set_live(addr);
+            assert_eq!(made.snapshot(0).live, Some(addr));
+        }
         drop(w);
         assert_eq!(made.snapshot(5).phase, Phase::Ended);
         crate::shared::remove_all(&run);

@@ -22,7 +22,6 @@
 //! wake-up is harmless.
 
 use std::fs::OpenOptions;
-use std::os::fd::AsRawFd;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, Ordering::SeqCst};
 use std::time::Duration;
@@ -54,11 +53,9 @@ pub fn path(run_id: &str) -> PathBuf {
 
 /// A process's mapping of its run's doorbell page.
 pub struct Doorbells {
-    page: *const Page,
+    /// PAGE bytes, only accessed through atomics.
+    page: crate::shared::Mapping,
 }
-
-// SAFETY: the page is only accessed through atomics; the mapping lives as long as `self`.
-unsafe impl Send for Doorbells {}
 
 impl Doorbells {
     /// Map run `run_id`'s page, creating it if this process comes first (world or agent:
@@ -79,28 +76,15 @@ impl Doorbells {
         if file.metadata().map_err(|err| e("stat", err))?.len() < PAGE as u64 {
             file.set_len(PAGE as u64).map_err(|err| e("resize", err))?;
         }
-        // SAFETY: a fresh shared mapping of a file of at least PAGE bytes; checked below.
-        let p = unsafe {
-            libc::mmap(
-                std::ptr::null_mut(),
-                PAGE,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_SHARED,
-                file.as_raw_fd(),
-                0,
-            )
-        };
-        if p == libc::MAP_FAILED {
-            return Err(e("mmap", std::io::Error::last_os_error()));
-        }
-        Ok(Self {
-            page: p as *const Page,
-        })
+        let page =
+            crate::shared::Mapping::new(Some(&file), PAGE, true).map_err(|err| e("mmap", err))?;
+        Ok(Self { page })
     }
 
     fn page(&self) -> &Page {
-        // SAFETY: mapped in `open`, unmapped only in `drop`.
-        unsafe { &*self.page }
+        // SAFETY: PAGE bytes (at least a Page) mapped in `open` until drop, page-aligned; all
+        // zeros is a valid Page (atomics).
+        unsafe { &*(self.page.as_ptr() as *const Page) }
     }
 
     /// World: a new frame is there; wake every agent that sleeps.
@@ -168,15 +152,6 @@ impl Doorbells {
         };
         b.waiters.store(0, SeqCst);
         r
-    }
-}
-
-impl Drop for Doorbells {
-    fn drop(&mut self) {
-        // SAFETY: mapped in `open` with this length; no reference outlives `self`.
-        unsafe {
-            libc::munmap(self.page as *mut libc::c_void, PAGE);
-        }
     }
 }
 
