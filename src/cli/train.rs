@@ -91,6 +91,15 @@ pub fn run(args: TrainArgs) -> Result<()> {
         summary.wall_secs,
         summary.world_steps_per_hour / 1e6
     );
+    let busy = (summary.rollout_secs + summary.update_secs).max(1e-9);
+    println!(
+        "  time      {:.0} k robot-steps/s; rollout {:.0} %, update {:.0} % ({:.0} / {:.0} s)",
+        summary.robot_steps_per_s / 1e3,
+        100.0 * summary.rollout_secs / busy,
+        100.0 * summary.update_secs / busy,
+        summary.rollout_secs,
+        summary.update_secs
+    );
     println!("  weights   {}", summary.weights.display());
     println!("  critic    {}", summary.critic.display());
     println!("  curve     {}", summary.curve.display());

@@ -117,6 +117,13 @@ pub struct TrainSummary {
     pub wall_secs: f64,
     /// World steps per hour of this call.
     pub world_steps_per_hour: f64,
+    /// Robot-steps (samples: robots × world steps) this call simulated, and per second.
+    pub robot_steps: u64,
+    pub robot_steps_per_s: f64,
+    /// Seconds of this call in rollouts (simulation, the actor deciding for every robot, the
+    /// critic's values and GAE) and in updates (forward, backward, Adam), summed over batches.
+    pub rollout_secs: f64,
+    pub update_secs: f64,
     /// `out/policy.safetensors`: the trained actor.
     pub weights: PathBuf,
     pub critic: PathBuf,
@@ -418,6 +425,7 @@ fn train_inner(
     let steps_before = state.world_steps;
     let mut last_checkpoint = None;
     let mut last = None;
+    let (mut robot_steps, mut rollout_total, mut update_total) = (0u64, 0.0f64, 0.0f64);
     while state.episodes < config.episodes {
         let n_eps = (config.episodes - state.episodes).min(config.episodes_per_batch as u64);
         let t0 = Instant::now();
@@ -543,6 +551,12 @@ fn train_inner(
             }
         };
         let update_secs = t1.elapsed().as_secs_f64();
+        rollout_total += rollout_secs;
+        update_total += update_secs;
+        robot_steps += episodes
+            .iter()
+            .map(|e| (e.robots * e.steps) as u64)
+            .sum::<u64>();
         state.batches += 1;
         let wall = wall_before + start.elapsed().as_secs_f64();
         state.wall_secs = wall;
@@ -624,6 +638,10 @@ fn train_inner(
         world_steps: state.world_steps,
         wall_secs: state.wall_secs,
         world_steps_per_hour: (state.world_steps - steps_before) as f64 / elapsed * 3600.0,
+        robot_steps,
+        robot_steps_per_s: robot_steps as f64 / elapsed,
+        rollout_secs: rollout_total,
+        update_secs: update_total,
         weights: out.join("policy.safetensors"),
         critic: out.join(s.critic.file_name()),
         curve: curve_path,
