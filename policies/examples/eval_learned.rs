@@ -31,10 +31,10 @@ fn play(world: &mut World, steps: u64, weights: &Path, sel: ActionSelection, see
     for _ in 0..steps {
         for i in 0..n {
             world.observe(i, &mut obs);
-            let nd: Vec<&ActionDist> = obs
+            let nd: Vec<ActionDist> = obs
                 .neighbors
                 .iter()
-                .map(|nb| &dists[nb.id as usize])
+                .map(|nb| dists[nb.id as usize])
                 .collect();
             let d = decide(&mut pols[i], &obs, &nd, &mut rngs[i], a_max);
             next[i] = d.dist;

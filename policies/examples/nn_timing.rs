@@ -65,15 +65,14 @@ fn inference() {
     };
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let dists: Vec<ActionDist> = (0..10).map(|_| random_dist(&mut rng)).collect();
-    let refs: Vec<&ActionDist> = dists.iter().collect();
     let mut prng = policy_rng(0, 0);
     for _ in 0..2000 {
-        std::hint::black_box(pol.act(&obs, &refs, &mut prng));
+        std::hint::black_box(pol.act(&obs, &dists, &mut prng));
     }
     let times: Vec<f64> = (0..20_000)
         .map(|_| {
             let t = Instant::now();
-            std::hint::black_box(pol.act(&obs, &refs, &mut prng));
+            std::hint::black_box(pol.act(&obs, &dists, &mut prng));
             t.elapsed().as_secs_f64() * 1e6
         })
         .collect();
@@ -92,7 +91,7 @@ fn inference() {
                 .for_each(|b| *b = b.wrapping_add(k as u8));
             std::hint::black_box(&junk);
             let t = Instant::now();
-            std::hint::black_box(pol.act(&obs, &refs, &mut prng));
+            std::hint::black_box(pol.act(&obs, &dists, &mut prng));
             t.elapsed().as_secs_f64() * 1e6
         })
         .collect();

@@ -120,11 +120,7 @@ impl LearnedPolicy {
     }
 
     /// π(·|o_i) only.
-    pub fn distribution(
-        &mut self,
-        obs: &Observation,
-        neighbor_dists: &[&ActionDist],
-    ) -> ActionDist {
+    pub fn distribution(&mut self, obs: &Observation, neighbor_dists: &[ActionDist]) -> ActionDist {
         let mut dist = [0.0; N_ACTIONS];
         self.net
             .forward(obs, neighbor_dists, &mut self.scratch, &mut dist);
@@ -140,7 +136,7 @@ impl Policy for LearnedPolicy {
     fn act(
         &mut self,
         obs: &Observation,
-        neighbor_dists: &[&ActionDist],
+        neighbor_dists: &[ActionDist],
         rng: &mut PolicyRng,
     ) -> Decision {
         let dist = self.distribution(obs, neighbor_dists);
@@ -249,8 +245,7 @@ mod tests {
             let mut max_err = 0.0f32;
             let mut spread = 0.0f32;
             for (b, (obs, dists)) in cases.iter().enumerate() {
-                let refs: Vec<&ActionDist> = dists.iter().collect();
-                let d = pol.distribution(obs, &refs);
+                let d = pol.distribution(obs, dists);
                 let s: f32 = d.iter().sum();
                 assert!((s - 1.0).abs() < 1e-5);
                 let logp = &cache.logp[b * N_ACTIONS..(b + 1) * N_ACTIONS];
@@ -280,8 +275,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         for n in [0, 3, 9] {
             let (obs, dists) = random_obs(n, &mut rng);
-            let refs: Vec<&ActionDist> = dists.iter().collect();
-            let (da, db) = (a.distribution(&obs, &refs), b.distribution(&obs, &refs));
+            let (da, db) = (a.distribution(&obs, &dists), b.distribution(&obs, &dists));
             assert!(da.iter().zip(&db).all(|(x, y)| x.to_bits() == y.to_bits()));
         }
         let mut other = own.packed().to_vec();
@@ -299,9 +293,8 @@ mod tests {
         let mut pol = LearnedPolicy::from_params(&net, &params, scales, ActionSelection::Greedy);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let (obs, dists) = random_obs(4, &mut rng);
-        let refs: Vec<&ActionDist> = dists.iter().collect();
         let mut prng = policy_rng(1, 0);
-        let d = decide(&mut pol, &obs, &refs, &mut prng, 1.0);
+        let d = decide(&mut pol, &obs, &dists, &mut prng, 1.0);
         assert_eq!(
             d.accel,
             action::decode(argmax(&d.dist), obs.v, obs.target_v).clamp_length_max(1.0)
@@ -314,8 +307,8 @@ mod tests {
         let mut r2 = policy_rng(2, 0);
         let trials = 20_000;
         for _ in 0..trials {
-            let a = pol.act(&obs, &refs, &mut r1);
-            let b = pol.act(&obs, &refs, &mut r2);
+            let a = pol.act(&obs, &dists, &mut r1);
+            let b = pol.act(&obs, &dists, &mut r2);
             assert_eq!(a, b);
             counts[action::nearest(a.accel, obs.v, obs.target_v)] += 1;
         }
@@ -397,8 +390,6 @@ mod tests {
                 .iter()
                 .map(|&n| random_obs(n, &mut rng))
                 .collect();
-            let refs: Vec<Vec<&ActionDist>> =
-                cases.iter().map(|(_, d)| d.iter().collect()).collect();
             let mut prng = policy_rng(3, 1);
             // The counter sees this thread's allocations.
             let probe = alloc_count::allocations();
@@ -407,7 +398,7 @@ mod tests {
             let before = alloc_count::allocations();
             let mut sum = 0.0;
             for _ in 0..50 {
-                for ((obs, _), r) in cases.iter().zip(&refs) {
+                for (obs, r) in &cases {
                     let d = decide(&mut pol, obs, r, &mut prng, 1.0);
                     sum += d.accel.x;
                 }
@@ -416,6 +407,34 @@ mod tests {
                 alloc_count::allocations() - before,
                 0,
                 "{variant:?}: LearnedPolicy::act allocated"
+            );
+            // The whole step of an agent or a run: the Decider gathering the neighbours'
+            // distributions too (its buffer grows in the first round, then never again).
+            let mut decider = crate::step::Decider::with_policy(
+                Box::new(LearnedPolicy::from_params(
+                    &net,
+                    &params,
+                    scales,
+                    ActionSelection::Sample,
+                )),
+                policy_rng(3, 2),
+                1.0,
+            );
+            let mut round = |sum: &mut f32| {
+                for (obs, r) in &cases {
+                    let d = decider.decide(obs, |j| r.get(j as usize % r.len().max(1)).copied());
+                    *sum += d.accel.x;
+                }
+            };
+            round(&mut sum);
+            let before = alloc_count::allocations();
+            for _ in 0..50 {
+                round(&mut sum);
+            }
+            assert_eq!(
+                alloc_count::allocations() - before,
+                0,
+                "{variant:?}: Decider::decide allocated"
             );
             assert!(sum.is_finite());
         }
@@ -431,12 +450,11 @@ mod tests {
         let mut pol = LearnedPolicy::from_params(&net, &params, scales, ActionSelection::Sample);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let (obs, dists) = random_obs(10, &mut rng);
-        let refs: Vec<&ActionDist> = dists.iter().collect();
         let mut prng = policy_rng(0, 0);
         let mut times = Vec::with_capacity(20_000);
         for _ in 0..20_000 {
             let t = Instant::now();
-            std::hint::black_box(pol.act(&obs, &refs, &mut prng));
+            std::hint::black_box(pol.act(&obs, &dists, &mut prng));
             times.push(t.elapsed().as_nanos() as u64);
         }
         times.sort_unstable();

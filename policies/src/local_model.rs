@@ -167,7 +167,7 @@ mod tests {
         for name in ["olfati-saber", "vasarhelyi", "cfdc", "hpfc", "dmpc"] {
             let mut p = crate::make(name, &params).unwrap();
             let u = murmur_world::action::uniform();
-            let nd: Vec<&murmur_world::ActionDist> = o.neighbors.iter().map(|_| &u).collect();
+            let nd = vec![u; o.neighbors.len()];
             let reps = if name == "dmpc" { 200 } else { 20_000 };
             for _ in 0..reps / 10 {
                 p.act(&o, &nd, &mut rng);

@@ -44,7 +44,7 @@ pub trait Policy: Send {
     fn act(
         &mut self,
         obs: &Observation,
-        neighbor_dists: &[&ActionDist],
+        neighbor_dists: &[ActionDist],
         rng: &mut PolicyRng,
     ) -> Decision;
 }
@@ -65,7 +65,7 @@ impl<T: RuleBased> Policy for T {
     fn act(
         &mut self,
         obs: &Observation,
-        _neighbor_dists: &[&ActionDist],
+        _neighbor_dists: &[ActionDist],
         _rng: &mut PolicyRng,
     ) -> Decision {
         Decision::from_accel(self.accelerate(obs), obs)
@@ -78,7 +78,7 @@ impl<T: RuleBased> Policy for T {
 pub fn decide(
     policy: &mut dyn Policy,
     obs: &Observation,
-    neighbor_dists: &[&ActionDist],
+    neighbor_dists: &[ActionDist],
     rng: &mut PolicyRng,
     a_max: f32,
 ) -> Decision {

@@ -100,8 +100,13 @@ impl Decider {
             self.dists
                 .push(prev(nb.id)?.unwrap_or_else(action::uniform));
         }
-        let refs: Vec<&ActionDist> = self.dists.iter().collect();
-        let d = decide(self.policy.as_mut(), obs, &refs, &mut self.rng, self.a_max);
+        let d = decide(
+            self.policy.as_mut(),
+            obs,
+            &self.dists,
+            &mut self.rng,
+            self.a_max,
+        );
         self.last = d.clone();
         Ok(d)
     }
@@ -132,8 +137,8 @@ mod tests {
         fn name(&self) -> &'static str {
             "spy"
         }
-        fn act(&mut self, _: &Observation, nd: &[&ActionDist], _: &mut PolicyRng) -> Decision {
-            *self.0.lock().unwrap() = nd.iter().map(|d| **d).collect();
+        fn act(&mut self, _: &Observation, nd: &[ActionDist], _: &mut PolicyRng) -> Decision {
+            *self.0.lock().unwrap() = nd.to_vec();
             Decision {
                 dist: action::one_hot(0),
                 accel: Vec2::new(nd.first().map_or(0.0, |d| d[0]), 0.0),

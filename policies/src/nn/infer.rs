@@ -218,7 +218,7 @@ impl ActorInference {
     pub fn forward(
         &self,
         obs: &Observation,
-        keys: &[&ActionDist],
+        keys: &[ActionDist],
         s: &mut InferScratch,
         out: &mut ActionDist,
     ) {

@@ -125,8 +125,7 @@ fn tiny_run_learns_writes_its_curve_and_a_loadable_policy() {
     let mut obs = murmur_world::Observation::default();
     world.observe(0, &mut obs);
     let dists = vec![murmur_world::action::uniform(); obs.neighbors.len()];
-    let refs: Vec<_> = dists.iter().collect();
-    let d = crate::decide(&mut pol, &obs, &refs, &mut crate::policy_rng(0, 0), 1.0);
+    let d = crate::decide(&mut pol, &obs, &dists, &mut crate::policy_rng(0, 0), 1.0);
     assert!((d.dist.iter().sum::<f32>() - 1.0).abs() < 1e-4);
     world.step(&vec![d.accel; world.len()]);
     std::fs::remove_dir_all(&out).ok();
@@ -470,8 +469,7 @@ fn every_algorithm_trains_a_loadable_policy_and_resumes_bit_identically() {
         let mut obs = murmur_world::Observation::default();
         world.observe(0, &mut obs);
         let dists = vec![murmur_world::action::uniform(); obs.neighbors.len()];
-        let refs: Vec<_> = dists.iter().collect();
-        let d = crate::decide(&mut pol, &obs, &refs, &mut crate::policy_rng(0, 0), 1.0);
+        let d = crate::decide(&mut pol, &obs, &dists, &mut crate::policy_rng(0, 0), 1.0);
         assert!((d.dist.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{name}");
         // Resume from the first checkpoint on one thread: the same run.
         let b = tmp(&format!("algo-{name}-b"));
