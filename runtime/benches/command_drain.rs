@@ -1,8 +1,9 @@
 //! What it costs the world to drain one step's N commands from iceoryx2, as the transport
 //! does today (one `cmd` service with N publishers and one subscriber: every `receive()` scans
 //! the publishers' connections from the first) against one service per robot (N subscribers,
-//! each `receive()` looks at one connection). Same process, same payload, only the drain timed;
-//! the ratio is the point.
+//! each `receive()` looks at one connection) and against the command table the transport
+//! uses now (`murmur_runtime::transport::cmd_table`: one slot per robot, one pass of loads).
+//! Same process, same payload, only the drain timed; the ratios are the point.
 //!
 //!     cargo bench -p murmur-runtime --bench command_drain
 
@@ -12,6 +13,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use murmur_runtime::msg::Command;
 use murmur_runtime::runs;
+use murmur_runtime::transport::cmd_table::CommandTable;
 use std::time::{Duration, Instant};
 
 type Svc = ipc::Service;
@@ -96,6 +98,35 @@ fn drain(c: &mut Criterion) {
             drop(p);
             runs::cleanup(&run);
         }
+        let run = format!("bench-drain-{}-{n}-table", std::process::id());
+        let table = CommandTable::create(&run, n).expect("command table");
+        let mut taken = vec![0u64; n];
+        g.bench_with_input(BenchmarkId::new("command table", n), &n, |b, &n| {
+            b.iter_custom(|iters| {
+                let mut total = Duration::ZERO;
+                for _ in 0..iters {
+                    for i in 0..n {
+                        table.write(&Command {
+                            robot: i as u32,
+                            ..Command::default()
+                        });
+                    }
+                    let t = Instant::now();
+                    let mut got = 0;
+                    for (i, seen) in taken.iter_mut().enumerate() {
+                        if let Some(c) = table.take(i, seen) {
+                            std::hint::black_box(c);
+                            got += 1;
+                        }
+                    }
+                    total += t.elapsed();
+                    assert_eq!(got, n);
+                }
+                total
+            })
+        });
+        drop(table);
+        runs::cleanup(&run);
     }
     g.finish();
 }

@@ -7,7 +7,11 @@
 //! - `frame_ready` (event): wakes the agents that sleep on iceoryx2 events ([`Wake::Event`]);
 //!   by default they sleep on the run's futex doorbell instead ([`super::doorbell`], rung
 //!   by every publish too: one `FUTEX_WAKE` for all agents instead of a datagram each).
-//! - `cmd` (publish-subscribe, [`Command`]): every agent publishes, the world subscribes.
+//! - `cmd` (publish-subscribe, [`Command`]): an agent publishes its hellos, and its commands
+//!   too when its world made no command table; the world subscribes.
+//! - the command table ([`super::cmd_table`], murmur's own shared memory): from its first
+//!   frame on, an agent writes its commands into its robot's slot; the world takes a step's N
+//!   commands with N loads instead of N `receive()`s that each scan every publisher.
 //! - `cmd_ready` (event): wakes a world that sleeps on events; by default it sleeps on the
 //!   doorbell until all the commands it waits for are in.
 //! - `agent/{i}/dist/{g}` (blackboard, keys 0 and 1 = step parity, value [`DistMsg`]): agent i
@@ -19,10 +23,12 @@
 //!   entries, eclipse-iceoryx/iceoryx2#2008), so it creates the next generation, and a reader
 //!   whose peer has gone stale looks for a newer one.
 
+use super::cmd_table::CommandTable;
 use super::doorbell::Doorbells;
 use super::{AgentPort, Next, RecvClock, Wait, WorldPort};
 use crate::error::ipc;
 use crate::msg::{Command, DistMsg, FrameHeader};
+use crate::world_node::HELLO_STEP;
 use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
@@ -167,6 +173,11 @@ pub struct IpcWorld {
     publisher: Publisher<Svc, [u32], FrameHeader>,
     notifier: Notifier<Svc>,
     subscriber: Subscriber<Svc, Command, ()>,
+    /// Per robot its newest command, and the `seq` of the one taken last; where the next
+    /// look starts.
+    table: CommandTable,
+    taken: Vec<u64>,
+    cursor: usize,
     /// Only with [`Wake::Event`].
     listener: Option<Listener<Svc>>,
     bells: Doorbells,
@@ -213,6 +224,9 @@ impl IpcWorld {
             publisher,
             notifier,
             subscriber,
+            table: CommandTable::create(run_id, n_robots)?,
+            taken: vec![0; n_robots],
+            cursor: 0,
             listener,
             bells: Doorbells::open(run_id)?,
             wait,
@@ -244,6 +258,16 @@ impl WorldPort for IpcWorld {
     }
 
     fn try_recv_command(&mut self) -> Result<Option<Command>, crate::Error> {
+        // The table first, going round from where the last look stopped: draining a step's
+        // N commands is one pass over the N slots.
+        let n = self.taken.len();
+        for _ in 0..n {
+            let i = self.cursor;
+            self.cursor = (i + 1) % n;
+            if let Some(c) = self.table.take(i, &mut self.taken[i]) {
+                return Ok(Some(c));
+            }
+        }
         Ok(self
             .subscriber
             .receive()
@@ -252,24 +276,21 @@ impl WorldPort for IpcWorld {
     }
 
     fn wait_command(&mut self, pending: usize, timeout: Duration) -> Result<(), crate::Error> {
+        let (table, taken, subscriber) = (&self.table, &self.taken, &self.subscriber);
+        let mut ready = || -> Result<bool, crate::Error> {
+            Ok(table.any_new(taken) || subscriber.has_samples().map_err(ipc("poll commands"))?)
+        };
         if let Wait::SpinThenBlock(spin) = self.wait {
             let until = Instant::now() + spin.min(timeout);
             while Instant::now() < until {
-                if self
-                    .subscriber
-                    .has_samples()
-                    .map_err(ipc("poll commands"))?
-                {
+                if ready()? {
                     return Ok(());
                 }
                 std::hint::spin_loop();
             }
         }
         let Some(listener) = &self.listener else {
-            let subscriber = &self.subscriber;
-            return self.bells.wait_cmds(pending, timeout, &mut || {
-                subscriber.has_samples().map_err(ipc("poll commands"))
-            });
+            return self.bells.wait_cmds(pending, timeout, &mut ready);
         };
         match listener.timed_wait(|_| {}, timeout) {
             // A signal (SIGTERM to stop the run) is a wake-up like any other.
@@ -445,7 +466,14 @@ pub struct IpcAgent {
     /// Only with [`Wake::Event`].
     listener: Option<Listener<Svc>>,
     bells: Doorbells,
-    publisher: Publisher<Svc, Command, ()>,
+    /// Hellos, and commands while there is no command table (dropped once there is one, so
+    /// the world's subscriber has one connection fewer to look at).
+    publisher: Option<Publisher<Svc, Command, ()>>,
+    /// The world's command table, looked for once after the first frame (its world made it
+    /// before that frame, so it is never an earlier run's).
+    table: Option<CommandTable>,
+    looked_for_table: bool,
+    n_robots: usize,
     notifier: Notifier<Svc>,
     _dist_service: iceoryx2::service::port_factory::blackboard::PortFactory<Svc, u32>,
     dist_slots: [EntryHandleMut<Svc, u32, DistMsg>; 2],
@@ -546,7 +574,10 @@ impl IpcAgent {
             subscriber,
             listener,
             bells: Doorbells::open(run_id)?,
-            publisher,
+            publisher: Some(publisher),
+            table: None,
+            looked_for_table: false,
+            n_robots,
             notifier,
             _dist_service: dist_service,
             dist_slots,
@@ -679,9 +710,28 @@ impl AgentPort for IpcAgent {
     }
 
     fn send_command(&mut self, cmd: &Command) -> Result<(), crate::Error> {
+        if !self.looked_for_table && self.last_step.is_some() && cmd.step != HELLO_STEP {
+            self.looked_for_table = true;
+            self.table = CommandTable::open(&self.run_id, self.n_robots)?;
+            if self.table.is_some() {
+                self.publisher = None;
+            }
+        }
         let mut c = *cmd;
         c.sent_ns = crate::clock::monotonic_ns();
-        self.publisher.send_copy(c).map_err(ipc("send command"))?;
+        match (&self.table, &self.publisher) {
+            (Some(table), _) if (c.robot as usize) < table.robots() => table.write(&c),
+            (_, Some(publisher)) => publisher
+                .send_copy(c)
+                .map(drop)
+                .map_err(ipc("send command"))?,
+            _ => {
+                return Err(crate::error::failed!(
+                    "robot {} is not in this run's command table",
+                    c.robot
+                ))
+            }
+        }
         self.bells.ring_cmd();
         // A world sleeping on events (none by default: then this touches no socket).
         self.notifier.notify().map_err(ipc("notify command"))?;

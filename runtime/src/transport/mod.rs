@@ -14,6 +14,7 @@
 //! process over crossbeam channels: no isolation, the lower bound), [`zenoh`] (Zenoh over
 //! TCP: across machines; behind the `zenoh` cargo feature).
 
+pub mod cmd_table;
 pub mod config;
 pub mod doorbell;
 pub mod ipc;
