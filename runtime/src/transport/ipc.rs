@@ -738,3 +738,56 @@ impl AgentPort for IpcAgent {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world_node::hello;
+
+    /// The world's next command, waiting up to 5 s for it.
+    fn next_command(world: &mut IpcWorld) -> Command {
+        let until = Instant::now() + Duration::from_secs(5);
+        loop {
+            if let Some(c) = world.try_recv_command().unwrap() {
+                return c;
+            }
+            assert!(Instant::now() < until, "no command came");
+            world.wait_command(1, Duration::from_millis(20)).unwrap();
+        }
+    }
+
+    #[test]
+    fn an_agent_says_hello_on_cmd_and_writes_its_commands_into_the_table_after_a_frame() {
+        let run = format!("ipc-table-test-{}", std::process::id());
+        crate::runs::cleanup(&run);
+        let mut world = IpcWorld::new(&run, 2, 8, Wait::Block, Wake::Futex).unwrap();
+        let mut agent = IpcAgent::new(&run, 1, 2, Wait::Block, Wake::Futex).unwrap();
+        agent.send_command(&hello(1)).unwrap();
+        assert_eq!(next_command(&mut world).step, HELLO_STEP);
+        assert!(agent.table.is_none() && agent.publisher.is_some());
+        world
+            .publish_frame(&FrameHeader::default(), 8, &mut |w| w.fill(0))
+            .unwrap();
+        assert!(agent
+            .recv_frame(Duration::from_secs(5), &mut |h, _| assert_eq!(h.step, 0))
+            .unwrap());
+        let cmd = Command {
+            version: 1,
+            robot: 1,
+            step: 0,
+            accel: [0.25, -0.5],
+            ..Default::default()
+        };
+        agent.send_command(&cmd).unwrap();
+        // From now on through the table, and the agent's cmd publisher is gone.
+        assert!(agent.table.is_some() && agent.publisher.is_none());
+        let got = next_command(&mut world);
+        assert_eq!((got.robot, got.step, got.accel), (1, 0, [0.25, -0.5]));
+        assert_ne!(world.taken[1], 0, "taken from the table");
+        assert!(!world.subscriber.has_samples().unwrap());
+        assert_eq!(world.try_recv_command().unwrap(), None, "taken once");
+        drop((agent, world));
+        crate::runs::cleanup(&run);
+        assert!(!super::super::cmd_table::path(&run).exists());
+    }
+}
