@@ -21,7 +21,8 @@
 //!   over a robot's neighbours, so one neighbour in contact among six costs it ≈ 2 % of its
 //!   reward and robot–robot contact goes almost unpunished.
 //! - `[[mix]]`: episodes drawn from several scenarios (each with robot and obstacle count
-//!   ranges and a weight) instead of the single `scenario`; `mix_draw = "stratified"` takes
+//!   ranges, a weight and optionally its own `collision_penalty`) instead of the single
+//!   `scenario`; `mix_draw = "stratified"` takes
 //!   the entries in turn instead of at random (every Σweight consecutive episodes hold each
 //!   entry `weight` times), so a batch of Σweight episodes is always the whole mixture.
 
@@ -100,6 +101,11 @@ pub struct MixEntry {
     /// `[lo, hi]` random obstacles (None: the scenario's draw).
     #[serde(default)]
     pub obstacles: Option<[usize; 2]>,
+    /// This entry's collision penalty (None: the config's `collision_penalty`), so contact
+    /// can cost more in the episodes built to teach avoiding it (encounters, dense flocks)
+    /// than in those that teach order (train, paper grid).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub collision_penalty: Option<f64>,
 }
 
 /// How an episode's `[[mix]]` entry is chosen.
@@ -292,6 +298,9 @@ impl TrainConfig {
             }
             if m.robots.is_some_and(|[lo, _]| lo == 0) {
                 return Err(crate::error::invalid!("mix[{k}].robots must start at ≥ 1"));
+            }
+            if let Some(c) = m.collision_penalty {
+                in_range(&format!("mix[{k}].collision_penalty"), c, 0.0, 100.0, false)?;
             }
         }
         self.actor.validate()?;

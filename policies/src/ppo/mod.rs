@@ -177,15 +177,15 @@ struct Setup {
 }
 
 impl Setup {
-    /// The world of episode `e` (and its step count): the mixture entry (drawn from `seed`,
-    /// or episode `e`'s turn, as `config.mix_draw` says) and the robot and obstacle counts
-    /// (drawn from `seed`); the world is built from `seed`.
+    /// The world of episode `e`, its step count and its collision penalty: the mixture entry
+    /// (drawn from `seed`, or episode `e`'s turn, as `config.mix_draw` says) and the robot and
+    /// obstacle counts (drawn from `seed`); the world is built from `seed`.
     fn episode(
         &self,
         config: &TrainConfig,
         e: u64,
         seed: u64,
-    ) -> Result<(murmur_world::World, usize), crate::Error> {
+    ) -> Result<(murmur_world::World, usize, f64), crate::Error> {
         let total: u64 = self.mix.iter().map(|(_, m)| m.weight as u64).sum();
         let mut pick = match config.mix_draw {
             config::MixDraw::Random => mix(seed, 1) % total,
@@ -216,7 +216,8 @@ impl Setup {
             crate::Error::from(e).context(format!("train config: scenario `{}`", entry.scenario))
         })?;
         let world = sc.build(seed)?;
-        Ok((world, sc.steps as usize))
+        let penalty = entry.collision_penalty.unwrap_or(config.collision_penalty);
+        Ok((world, sc.steps as usize, penalty))
     }
 }
 
@@ -228,6 +229,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
             weight: 1,
             robots: None,
             obstacles: None,
+            collision_penalty: None,
         }]
     } else {
         config.mix.clone()
@@ -438,7 +440,7 @@ fn train_inner(
                 .into_par_iter()
                 .map(|k| {
                     let e = state.episodes + k;
-                    let (world, steps) = s.episode(config, e, mix(config.seed, 2 * e))?;
+                    let (world, steps, penalty) = s.episode(config, e, mix(config.seed, 2 * e))?;
                     Ok(rollout::collect(
                         world,
                         steps,
@@ -447,7 +449,7 @@ fn train_inner(
                         &s.scales,
                         rollout::RewardSpec {
                             mode: config.reward,
-                            collision_penalty: config.collision_penalty as f32,
+                            collision_penalty: penalty as f32,
                         },
                         behaviour,
                         mix(config.seed, 2 * e + 1),

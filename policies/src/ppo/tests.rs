@@ -267,22 +267,26 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             weight: 1,
             robots: Some([3, 5]),
             obstacles: Some([0, 2]),
+            collision_penalty: None,
         },
         config::MixEntry {
             scenario: "paper-grid".into(),
             weight: 3,
             robots: Some([6, 6]),
             obstacles: Some([4, 4]),
+            collision_penalty: Some(2.5),
         },
     ];
     let s = setup(&cfg).unwrap();
     let (mut train_eps, mut grid_eps) = (0, 0);
     for e in 0..40u64 {
-        let (w, steps) = s.episode(&cfg, e, mix(cfg.seed, 2 * e)).unwrap();
+        let (w, steps, penalty) = s.episode(&cfg, e, mix(cfg.seed, 2 * e)).unwrap();
         assert_eq!(steps, 30);
         if w.len() == 6 && w.scene().obstacles.len() == 4 {
+            assert_eq!(penalty, 2.5, "the entry's own penalty");
             grid_eps += 1;
         } else {
+            assert_eq!(penalty, cfg.collision_penalty, "the config's penalty");
             assert!((3..=5).contains(&w.len()), "{} robots", w.len());
             assert!(w.scene().obstacles.len() <= 2);
             train_eps += 1;
@@ -295,7 +299,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     strat.mix_draw = config::MixDraw::Stratified;
     let s2 = setup(&strat).unwrap();
     for e in 0..12u64 {
-        let (w, _) = s2.episode(&strat, e, mix(cfg.seed, 2 * e)).unwrap();
+        let (w, _, _) = s2.episode(&strat, e, mix(cfg.seed, 2 * e)).unwrap();
         let grid = w.len() == 6 && w.scene().obstacles.len() == 4;
         assert_eq!(grid, e % 4 != 0, "episode {e}: {} robots", w.len());
     }
@@ -308,6 +312,10 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     let e = setup(&cfg).err().unwrap().one_line();
     assert!(e.contains("mix[1].robots"), "{e}");
     cfg.mix[1].robots = Some([2, 2]);
+    cfg.mix[1].collision_penalty = Some(-1.0);
+    let e = setup(&cfg).err().unwrap().one_line();
+    assert!(e.contains("mix[1].collision_penalty"), "{e}");
+    cfg.mix[1].collision_penalty = None;
     cfg.mix[1].scenario = "no-such-scenario".into();
     assert!(setup(&cfg).is_err());
 }
