@@ -73,6 +73,59 @@ impl Mapping {
         Ok(Mapping { ptr, len })
     }
 
+    /// Make the file `at` afresh (removing one a stale run of the id left), `len` zero bytes
+    /// long, and map it writable; `what` ("status board of 3 robots") names it in errors.
+    pub(crate) fn create_file(
+        at: &std::path::Path,
+        len: usize,
+        what: &str,
+    ) -> Result<Self, crate::Error> {
+        let shown = at.display();
+        let _ = std::fs::remove_file(at);
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .open(at)
+            .map_err(|e| crate::Error::io(format!("{shown}: cannot create the {what}"), e))?;
+        file.set_len(len as u64)
+            .map_err(|e| crate::Error::io(format!("{shown}: cannot size the {what}"), e))?;
+        Self::new(Some(&file), len, true)
+            .map_err(|e| crate::Error::io(format!("{shown}: cannot map the {what}"), e))
+    }
+
+    /// Map the existing file `at` writable, which must be exactly `len` bytes long (else a
+    /// protocol error naming `what`), or `None` if there is no such file.
+    pub(crate) fn open_file(
+        at: &std::path::Path,
+        len: usize,
+        what: &str,
+    ) -> Result<Option<Self>, crate::Error> {
+        let shown = at.display();
+        let file = match std::fs::OpenOptions::new().read(true).write(true).open(at) {
+            Ok(f) => f,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => {
+                return Err(crate::Error::io(
+                    format!("{shown}: cannot open the {what}"),
+                    e,
+                ))
+            }
+        };
+        let actual = file
+            .metadata()
+            .map_err(|e| crate::Error::io(format!("{shown}: cannot open the {what}"), e))?
+            .len();
+        if actual != len as u64 {
+            return Err(crate::Error::Protocol(format!(
+                "{shown}: {actual} bytes where a {what} has {len}"
+            )));
+        }
+        Self::new(Some(&file), len, true)
+            .map(Some)
+            .map_err(|e| crate::Error::io(format!("{shown}: cannot map the {what}"), e))
+    }
+
     /// The first mapped byte (page-aligned).
     pub(crate) fn as_ptr(&self) -> *mut u8 {
         self.ptr.as_ptr()

@@ -132,19 +132,13 @@ impl StatusBoard {
     /// Make run `run`'s board for `robots` robots (replacing a stale one of the id).
     pub fn create(run: &str, robots: usize) -> Result<Self> {
         check_robots(robots)?;
-        let at = crate::shared::path(run, SEGMENT);
-        let shown = at.display().to_string();
-        let _ = std::fs::remove_file(&at);
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create_new(true)
-            .open(&at)
-            .map_err(|e| Error::io(format!("{shown}: cannot create the status board"), e))?;
-        let len = size_for(robots);
-        file.set_len(len as u64)
-            .map_err(|e| Error::io(format!("{shown}: cannot size the status board"), e))?;
-        let board = Self::map(Some(&file), len, robots, &shown)?;
+        let what = format!("status board of {robots} robots");
+        let map = crate::shared::Mapping::create_file(
+            &crate::shared::path(run, SEGMENT),
+            size_for(robots),
+            &what,
+        )?;
+        let board = StatusBoard { map, robots };
         board.init();
         Ok(board)
     }
@@ -153,25 +147,18 @@ impl StatusBoard {
     pub fn open(run: &str, robots: usize) -> Result<Self> {
         check_robots(robots)?;
         let at = crate::shared::path(run, SEGMENT);
-        let shown = at.display().to_string();
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .open(&at)
-            .map_err(|e| Error::io(format!("{shown}: cannot open the status board"), e))?;
-        let len = size_for(robots);
-        let actual = file.metadata().map_err(|e| Error::io(&shown, e))?.len();
-        if actual != len as u64 {
-            return Err(Error::Protocol(format!(
-                "{shown}: {actual} bytes where a board of {robots} robots has {len}"
-            )));
-        }
-        let board = Self::map(Some(&file), len, robots, &shown)?;
+        let what = format!("status board of {robots} robots");
+        let map =
+            crate::shared::Mapping::open_file(&at, size_for(robots), &what)?.ok_or_else(|| {
+                Error::io(
+                    format!("{}: cannot open the {what}", at.display()),
+                    std::io::Error::from_raw_os_error(libc::ENOENT),
+                )
+            })?;
+        let board = StatusBoard { map, robots };
         let h = board.head();
         if h.magic.load(Acquire) != MAGIC || h.robots.load(Relaxed) != robots as u64 {
-            return Err(Error::Protocol(format!(
-                "{shown}: not a status board of {robots} robots"
-            )));
+            return Err(Error::Protocol(format!("{}: not a {what}", at.display())));
         }
         Ok(board)
     }
@@ -179,15 +166,11 @@ impl StatusBoard {
     /// A board in this process's memory (a world that is a thread of the reader's process).
     pub fn anonymous(robots: usize) -> Result<Self> {
         check_robots(robots)?;
-        let board = Self::map(None, size_for(robots), robots, "the status board")?;
+        let map = crate::shared::Mapping::new(None, size_for(robots), true)
+            .map_err(|e| Error::io("the status board: cannot map it", e))?;
+        let board = StatusBoard { map, robots };
         board.init();
         Ok(board)
-    }
-
-    fn map(file: Option<&std::fs::File>, len: usize, robots: usize, shown: &str) -> Result<Self> {
-        let map = crate::shared::Mapping::new(file, len, true)
-            .map_err(|e| Error::io(format!("{shown}: cannot map it"), e))?;
-        Ok(StatusBoard { map, robots })
     }
 
     fn init(&self) {

@@ -61,22 +61,8 @@ impl CommandTable {
     /// World: make run `run_id`'s table for `robots` robots, replacing one an earlier run of
     /// the id left (an agent opens the table only after this world's first frame).
     pub fn create(run_id: &str, robots: usize) -> Result<Self, crate::Error> {
-        let at = path(run_id);
-        let shown = at.display().to_string();
-        let _ = std::fs::remove_file(&at);
-        let file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create_new(true)
-            .open(&at)
-            .map_err(|e| {
-                crate::Error::io(format!("{shown}: cannot create the command table"), e)
-            })?;
-        let len = size_for(robots);
-        file.set_len(len as u64)
-            .map_err(|e| crate::Error::io(format!("{shown}: cannot size the command table"), e))?;
-        let map = Mapping::new(Some(&file), len, true)
-            .map_err(|e| crate::Error::io(format!("{shown}: cannot map it"), e))?;
+        let what = format!("command table of {robots} robots");
+        let map = Mapping::create_file(&path(run_id), size_for(robots), &what)?;
         let t = CommandTable { map, robots };
         t.head().robots.store(robots as u64, Relaxed);
         t.head().magic.store(MAGIC, Release);
@@ -86,28 +72,15 @@ impl CommandTable {
     /// Agent: map run `run_id`'s table, or `None` if its world made none.
     pub fn open(run_id: &str, robots: usize) -> Result<Option<Self>, crate::Error> {
         let at = path(run_id);
-        let shown = at.display().to_string();
-        let file = match std::fs::OpenOptions::new().read(true).write(true).open(&at) {
-            Ok(f) => f,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(crate::Error::io(&shown, e)),
+        let what = format!("command table of {robots} robots");
+        let Some(map) = Mapping::open_file(&at, size_for(robots), &what)? else {
+            return Ok(None);
         };
-        let len = size_for(robots);
-        let actual = file
-            .metadata()
-            .map_err(|e| crate::Error::io(&shown, e))?
-            .len();
-        if actual != len as u64 {
-            return Err(crate::Error::Protocol(format!(
-                "{shown}: {actual} bytes where a command table of {robots} robots has {len}"
-            )));
-        }
-        let map = Mapping::new(Some(&file), len, true)
-            .map_err(|e| crate::Error::io(format!("{shown}: cannot map it"), e))?;
         let t = CommandTable { map, robots };
         if t.head().magic.load(Acquire) != MAGIC || t.head().robots.load(Relaxed) != robots as u64 {
             return Err(crate::Error::Protocol(format!(
-                "{shown}: not a command table of {robots} robots"
+                "{}: not a {what}",
+                at.display()
             )));
         }
         Ok(Some(t))

@@ -473,7 +473,6 @@ pub struct IpcAgent {
     /// before that frame, so it is never an earlier run's).
     table: Option<CommandTable>,
     looked_for_table: bool,
-    n_robots: usize,
     notifier: Notifier<Svc>,
     _dist_service: iceoryx2::service::port_factory::blackboard::PortFactory<Svc, u32>,
     dist_slots: [EntryHandleMut<Svc, u32, DistMsg>; 2],
@@ -577,7 +576,6 @@ impl IpcAgent {
             publisher: Some(publisher),
             table: None,
             looked_for_table: false,
-            n_robots,
             notifier,
             _dist_service: dist_service,
             dist_slots,
@@ -712,7 +710,7 @@ impl AgentPort for IpcAgent {
     fn send_command(&mut self, cmd: &Command) -> Result<(), crate::Error> {
         if !self.looked_for_table && self.last_step.is_some() && cmd.step != HELLO_STEP {
             self.looked_for_table = true;
-            self.table = CommandTable::open(&self.run_id, self.n_robots)?;
+            self.table = CommandTable::open(&self.run_id, self.readers.len())?;
             if self.table.is_some() {
                 self.publisher = None;
             }
