@@ -1,0 +1,85 @@
+//! Where a policy's contacts happen: play a scenario and split its contact onsets into
+//! robot–robot pairs of one flock, pairs of two flocks, and robot–obstacle contacts, by the
+//! time they begin (tenths of the episode) and by the pair's closing speed at onset.
+//!
+//! ```text
+//! cargo run -p murmur-policies --release --example contacts -- POLICY SCENARIO SEED [SEED...]
+//! ```
+//!
+//! POLICY is anything `murmur run --policy` takes (a name or an actor weights file).
+
+use murmur_policies::Rollout;
+use murmur_world::Scenario;
+use std::collections::HashSet;
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.len() < 3 {
+        eprintln!("usage: contacts POLICY SCENARIO SEED [SEED...]");
+        std::process::exit(2)
+    }
+    let fail = |e: &dyn std::fmt::Display| -> ! {
+        eprintln!("contacts: {e}");
+        std::process::exit(1)
+    };
+    let sc = Scenario::load(&args[1]).unwrap_or_else(|e| fail(&e));
+    let bins = 10usize;
+    // [same flock, two flocks, obstacle] onsets per tenth of the episode.
+    let mut by_time = vec![[0u64; 3]; bins];
+    // Closing speed at onset, pairs only: [same, two flocks] sums and counts.
+    let mut closing = [(0.0f64, 0u64); 2];
+    for seed in &args[2..] {
+        let seed: u64 = seed
+            .parse()
+            .unwrap_or_else(|_| fail(&format!("seed `{seed}`")));
+        let mut sc = sc.clone();
+        sc.resolve(seed).unwrap_or_else(|e| fail(&e));
+        let world = sc.build(seed).unwrap_or_else(|e| fail(&e));
+        let mut r = Rollout::new(world, &args[0], seed).unwrap_or_else(|e| fail(&e));
+        let (mut pairs, mut touching): (HashSet<(u32, u32)>, Vec<bool>) =
+            (HashSet::new(), vec![false; r.world().len()]);
+        let mut counts = [0u64; 3];
+        for k in 0..sc.steps {
+            r.step();
+            let w = r.world();
+            let bin = (k as usize * bins / sc.steps as usize).min(bins - 1);
+            let now: HashSet<(u32, u32)> = w.robot_contacts().iter().copied().collect();
+            for &(i, j) in now.difference(&pairs) {
+                let other = w.flocks()[i as usize] != w.flocks()[j as usize];
+                let s = other as usize;
+                by_time[bin][s] += 1;
+                counts[s] += 1;
+                let v = w.view();
+                let (dp, dv) = (
+                    v.p[j as usize] - v.p[i as usize],
+                    v.v[j as usize] - v.v[i as usize],
+                );
+                let speed = -(dp.dot(dv)) / dp.length().max(1e-6);
+                closing[s].0 += speed as f64;
+                closing[s].1 += 1;
+            }
+            pairs = now;
+            for (i, &c) in w.obstacle_contacts().iter().enumerate() {
+                if c && !touching[i] {
+                    by_time[bin][2] += 1;
+                    counts[2] += 1;
+                }
+                touching[i] = c;
+            }
+        }
+        let m = r.world().metrics();
+        println!(
+            "seed {seed}: success {:.3}, onsets: one flock {}, two flocks {}, obstacle {}",
+            m.success_rate, counts[0], counts[1], counts[2]
+        );
+    }
+    println!("tenth  one-flock  two-flocks  obstacle");
+    for (b, c) in by_time.iter().enumerate() {
+        println!("{b:>5}  {:>9}  {:>10}  {:>8}", c[0], c[1], c[2]);
+    }
+    for (name, (s, n)) in ["one flock", "two flocks"].iter().zip(closing) {
+        if n > 0 {
+            println!("closing speed at onset, {name}: {:.3} m/s", s / n as f64);
+        }
+    }
+}
