@@ -177,6 +177,10 @@ fn real_time_rates_that_would_never_end_are_refused_up_front() {
         ],
         "more than the 86400 s a real-time run may take",
     );
+    fails_with(
+        &["launch", "--mode", "realtime", "--tick-spin-us", "9000"],
+        "--tick-spin-us must be less than the tick period (8333 µs",
+    );
     // A CPU the process may not use: refused before anything starts.
     fails_with(
         &["launch", "--mode", "realtime", "--rt", "--cpu", "4096"],

@@ -104,6 +104,10 @@ pub struct SwarmSpec {
     pub cpu: Option<usize>,
     /// Real time: when in the control period the agents decide.
     pub agent_clock: AgentClock,
+    /// Real time: the world sleeps until this many µs before each tick and spins the rest
+    /// (0: it sleeps to the tick). Spinning costs that share of one core (1000 µs at 120 Hz:
+    /// 12 %) and takes the wake-up's lateness out of the tick's start.
+    pub tick_spin_us: u64,
     /// The view channels the recording gets.
     pub record_view: recording::ViewMode,
     /// Draw this robot's LiDAR rays in the view channels (recording and live view).
@@ -128,12 +132,16 @@ impl Default for SwarmSpec {
             rt: false,
             cpu: None,
             agent_clock: AgentClock::Spread,
+            tick_spin_us: DEFAULT_TICK_SPIN_US,
             record_view: recording::ViewMode::Scene,
             view_lidar: None,
             live: None,
         }
     }
 }
+
+/// Real time: the world's default spin before each tick (µs), see [`SwarmSpec::tick_spin_us`].
+pub const DEFAULT_TICK_SPIN_US: u64 = 1000;
 
 /// Real time: the slowest decision rate (Hz) a run may ask for.
 pub const MIN_CONTROL_HZ: f64 = 0.1;
@@ -198,6 +206,15 @@ impl SwarmSpec {
             fail!(
                 "--max-command-age must be in (0, 1000] control periods, got {}",
                 self.max_command_age
+            );
+        }
+        let period_us = 1e6 / self.rate_hz;
+        if self.tick_spin_us as f64 >= period_us {
+            fail!(
+                "--tick-spin-us must be less than the tick period ({period_us:.0} µs at \
+                 --rate-hz {}), got {}",
+                self.rate_hz,
+                self.tick_spin_us
             );
         }
         Ok(())
@@ -509,6 +526,10 @@ pub(crate) fn world_realtime(
     let mut s = run.scenario.clone();
     s.params.physics.dt = (1.0 / swarm.rate_hz) as f32;
     let mut world = s.build(run.seed)?;
+    // The tick's LiDAR pass on the world's own thread: rayon's workers would run at normal
+    // priority beside N agents, and a tick under `--rt` would wait for them (200 robots:
+    // integration p99 1.8-3.0 ms against p50 0.33 ms with the pool). Bit-identical either way.
+    world.set_parallel(false);
     swarm.check_steps(run.scenario.steps)?;
     let ticks = swarm.ticks(run.scenario.steps);
     let opts = RealtimeOptions {
@@ -517,6 +538,7 @@ pub(crate) fn world_realtime(
         max_command_age: swarm.control_period().mul_f64(swarm.max_command_age),
         config_hash: run.config_hash(),
         startup_timeout: d.startup,
+        spin: Duration::from_micros(swarm.tick_spin_us),
         cancel: d.cancel.clone(),
     };
     let mut rec = recorder(run, swarm, &world, Mode::Realtime, ticks, port)?;

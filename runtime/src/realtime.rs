@@ -35,6 +35,9 @@ pub struct RealtimeOptions {
     pub max_command_age: Duration,
     pub config_hash: u32,
     pub startup_timeout: Duration,
+    /// The world sleeps until this long before each tick and spins the rest (zero: sleeps to
+    /// the tick). Less than one period.
+    pub spin: Duration,
     /// Ends the run at the next tick once cancelled.
     pub cancel: crate::Cancel,
 }
@@ -196,9 +199,15 @@ pub fn run_realtime(
                 break;
             }
             let scheduled = start + period * tick as u32;
+            // Sleep to `spin` before the tick, then spin: a sleeping thread wakes up to ~1 ms
+            // late (200 robots, 2-core VM, SCHED_FIFO: tick jitter p99 0.69-0.73 ms sleeping
+            // to the tick, 0.13-0.18 ms with 300 µs of spin, ≤ 1 µs with 1 ms).
             let now = Instant::now();
-            if now < scheduled {
-                std::thread::sleep(scheduled - now);
+            if now + opts.spin < scheduled {
+                std::thread::sleep(scheduled - now - opts.spin);
+            }
+            while Instant::now() < scheduled {
+                std::hint::spin_loop();
             }
             let began = Instant::now();
             let late = began.saturating_duration_since(scheduled);

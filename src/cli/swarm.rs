@@ -93,6 +93,10 @@ pub struct SwarmArgs {
     /// Real-time mode: when in the control period the agents decide.
     #[arg(long, value_enum, default_value_t = AgentClockArg::Spread)]
     pub agent_clock: AgentClockArg,
+    /// Real-time mode: the world sleeps until this many µs before each tick and spins the
+    /// rest (0: sleep to the tick); spinning costs that share of one core.
+    #[arg(long, value_name = "US", default_value_t = murmur::swarm::DEFAULT_TICK_SPIN_US)]
+    pub tick_spin_us: u64,
     #[command(flatten)]
     pub view: ViewArgs,
 }
@@ -117,6 +121,7 @@ impl SwarmArgs {
             rt: self.rt,
             cpu: self.cpu,
             agent_clock: Self::clock_of(self.agent_clock),
+            tick_spin_us: self.tick_spin_us,
             record_view: self.view.record_view,
             view_lidar: self.view.view_lidar,
             live: self.view.live.clone(),
