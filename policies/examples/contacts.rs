@@ -1,6 +1,8 @@
 //! Where a policy's contacts happen: play a scenario and split its contact onsets into
 //! robot–robot pairs of one flock, pairs of two flocks, and robot–obstacle contacts, by the
-//! time they begin (tenths of the episode) and by the pair's closing speed at onset.
+//! time they begin (tenths of the episode), by the pair's closing speed at onset, and by
+//! whether one of the pair was standing still after touching an obstacle (a robot that
+//! touches one stops for the contact stop time; the robots behind it can run into it).
 //!
 //! ```text
 //! cargo run -p murmur-policies --release --example contacts -- POLICY SCENARIO SEED [SEED...]
@@ -28,6 +30,8 @@ fn main() {
     let mut by_time = vec![[0u64; 3]; bins];
     // Closing speed at onset, pairs only: [same, two flocks] sums and counts.
     let mut closing = [(0.0f64, 0u64); 2];
+    // Pair onsets where one robot of the pair was stopped at the step before: [same, two].
+    let mut behind_stopped = [0u64; 2];
     for seed in &args[2..] {
         let seed: u64 = seed
             .parse()
@@ -39,6 +43,7 @@ fn main() {
         let (mut pairs, mut touching): (HashSet<(u32, u32)>, Vec<bool>) =
             (HashSet::new(), vec![false; r.world().len()]);
         let mut counts = [0u64; 3];
+        let mut stopped = vec![false; r.world().len()];
         for k in 0..sc.steps {
             r.step();
             let w = r.world();
@@ -57,8 +62,14 @@ fn main() {
                 let speed = -(dp.dot(dv)) / dp.length().max(1e-6);
                 closing[s].0 += speed as f64;
                 closing[s].1 += 1;
+                if stopped[i as usize] || stopped[j as usize] {
+                    behind_stopped[s] += 1;
+                }
             }
             pairs = now;
+            for (i, st) in stopped.iter_mut().enumerate() {
+                *st = w.is_stopped(i);
+            }
             for (i, &c) in w.obstacle_contacts().iter().enumerate() {
                 if c && !touching[i] {
                     by_time[bin][2] += 1;
@@ -77,9 +88,17 @@ fn main() {
     for (b, c) in by_time.iter().enumerate() {
         println!("{b:>5}  {:>9}  {:>10}  {:>8}", c[0], c[1], c[2]);
     }
-    for (name, (s, n)) in ["one flock", "two flocks"].iter().zip(closing) {
+    for ((name, (s, n)), b) in ["one flock", "two flocks"]
+        .iter()
+        .zip(closing)
+        .zip(behind_stopped)
+    {
         if n > 0 {
-            println!("closing speed at onset, {name}: {:.3} m/s", s / n as f64);
+            println!(
+                "{name}: closing speed at onset {:.3} m/s; {b} of {n} onsets with a robot \
+                 stopped after an obstacle contact",
+                s / n as f64
+            );
         }
     }
 }
