@@ -17,7 +17,8 @@
 //!
 //! Beyond the paper (both off by default, so the defaults train the paper's setup):
 //! - `collision_penalty` c: a robot's reward is r_i − c at every step it touches another robot
-//!   and at the step it first touches an obstacle. The paper's r_i averages the pair energy
+//!   and at the step it first touches an obstacle (`obstacle_penalty`, if given, for the
+//!   latter). The paper's r_i averages the pair energy
 //!   over a robot's neighbours, so one neighbour in contact among six costs it ≈ 2 % of its
 //!   reward and robot–robot contact goes almost unpunished.
 //! - `[[mix]]`: episodes drawn from several scenarios (each with robot and obstacle count
@@ -106,6 +107,10 @@ pub struct MixEntry {
     /// than in those that teach order (train, paper grid).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub collision_penalty: Option<f64>,
+    /// This entry's obstacle contact penalty (None: the config's `obstacle_penalty`, else
+    /// this entry's collision penalty).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obstacle_penalty: Option<f64>,
 }
 
 /// How an episode's `[[mix]]` entry is chosen.
@@ -164,8 +169,13 @@ pub struct TrainConfig {
     /// `local` (r_i, DTDE, the paper's) or `global` (exp(-H) for all, the ablation).
     pub reward: RewardMode,
     /// Subtracted from a robot's reward at each step it touches a robot, and at an obstacle
-    /// contact onset (0: the paper's reward).
+    /// contact onset unless `obstacle_penalty` says otherwise (0: the paper's reward).
     pub collision_penalty: f64,
+    /// Subtracted at an obstacle contact onset instead of `collision_penalty` (None: that).
+    /// An obstacle contact stops the robot for the contact stop time, and the robots behind
+    /// it can run into it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub obstacle_penalty: Option<f64>,
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
     /// How an episode's mixture entry is chosen.
@@ -210,6 +220,7 @@ impl Default for TrainConfig {
             value_norm_beta: 0.95,
             reward: RewardMode::Local,
             collision_penalty: 0.0,
+            obstacle_penalty: None,
             mix: Vec::new(),
             mix_draw: MixDraw::Random,
             actor: ActorConfig::default(),
@@ -283,6 +294,9 @@ impl TrainConfig {
             100.0,
             false,
         )?;
+        if let Some(c) = self.obstacle_penalty {
+            in_range("obstacle_penalty", c, 0.0, 100.0, false)?;
+        }
         for (k, m) in self.mix.iter().enumerate() {
             if m.weight == 0 {
                 return Err(crate::error::invalid!("mix[{k}].weight must be ≥ 1, got 0"));
@@ -299,8 +313,13 @@ impl TrainConfig {
             if m.robots.is_some_and(|[lo, _]| lo == 0) {
                 return Err(crate::error::invalid!("mix[{k}].robots must start at ≥ 1"));
             }
-            if let Some(c) = m.collision_penalty {
-                in_range(&format!("mix[{k}].collision_penalty"), c, 0.0, 100.0, false)?;
+            for (field, c) in [
+                ("collision_penalty", m.collision_penalty),
+                ("obstacle_penalty", m.obstacle_penalty),
+            ] {
+                if let Some(c) = c {
+                    in_range(&format!("mix[{k}].{field}"), c, 0.0, 100.0, false)?;
+                }
             }
         }
         self.actor.validate()?;

@@ -177,7 +177,7 @@ struct Setup {
 }
 
 impl Setup {
-    /// The world of episode `e`, its step count and its collision penalty: the mixture entry
+    /// The world of episode `e`, its step count and its reward: the mixture entry
     /// (drawn from `seed`, or episode `e`'s turn, as `config.mix_draw` says) and the robot and
     /// obstacle counts (drawn from `seed`); the world is built from `seed`.
     fn episode(
@@ -185,7 +185,7 @@ impl Setup {
         config: &TrainConfig,
         e: u64,
         seed: u64,
-    ) -> Result<(murmur_world::World, usize, f64), crate::Error> {
+    ) -> Result<(murmur_world::World, usize, rollout::RewardSpec), crate::Error> {
         let total: u64 = self.mix.iter().map(|(_, m)| m.weight as u64).sum();
         let mut pick = match config.mix_draw {
             config::MixDraw::Random => mix(seed, 1) % total,
@@ -216,8 +216,17 @@ impl Setup {
             crate::Error::from(e).context(format!("train config: scenario `{}`", entry.scenario))
         })?;
         let world = sc.build(seed)?;
-        let penalty = entry.collision_penalty.unwrap_or(config.collision_penalty);
-        Ok((world, sc.steps as usize, penalty))
+        let collision = entry.collision_penalty.unwrap_or(config.collision_penalty);
+        let obstacle = entry
+            .obstacle_penalty
+            .or(config.obstacle_penalty)
+            .unwrap_or(collision);
+        let reward = rollout::RewardSpec {
+            mode: config.reward,
+            collision_penalty: collision as f32,
+            obstacle_penalty: obstacle as f32,
+        };
+        Ok((world, sc.steps as usize, reward))
     }
 }
 
@@ -230,6 +239,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
             robots: None,
             obstacles: None,
             collision_penalty: None,
+            obstacle_penalty: None,
         }]
     } else {
         config.mix.clone()
@@ -440,17 +450,14 @@ fn train_inner(
                 .into_par_iter()
                 .map(|k| {
                     let e = state.episodes + k;
-                    let (world, steps, penalty) = s.episode(config, e, mix(config.seed, 2 * e))?;
+                    let (world, steps, reward) = s.episode(config, e, mix(config.seed, 2 * e))?;
                     Ok(rollout::collect(
                         world,
                         steps,
                         &s.actor,
                         &state.actor_params,
                         &s.scales,
-                        rollout::RewardSpec {
-                            mode: config.reward,
-                            collision_penalty: penalty as f32,
-                        },
+                        reward,
                         behaviour,
                         mix(config.seed, 2 * e + 1),
                     ))

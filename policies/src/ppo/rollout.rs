@@ -45,12 +45,16 @@ pub enum Behaviour {
     EpsGreedy(f32),
 }
 
-/// The reward a robot learns from: the mode and the collision penalty (see
-/// [`super::TrainConfig::collision_penalty`]).
+/// The reward a robot learns from: the mode and the contact penalties (see
+/// [`super::TrainConfig::collision_penalty`] and [`super::TrainConfig::obstacle_penalty`]).
+/// A step with both a robot contact and an obstacle contact onset costs the larger of the two.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RewardSpec {
     pub mode: RewardMode,
+    /// At every step a robot touches another robot.
     pub collision_penalty: f32,
+    /// At the step a robot first touches an obstacle.
+    pub obstacle_penalty: f32,
 }
 
 impl From<RewardMode> for RewardSpec {
@@ -58,6 +62,7 @@ impl From<RewardMode> for RewardSpec {
         RewardSpec {
             mode,
             collision_penalty: 0.0,
+            obstacle_penalty: 0.0,
         }
     }
 }
@@ -182,7 +187,8 @@ pub fn collect(
     let keys = actor.uses_keys();
     // Per robot: touching a robot now or an obstacle for the first time (penalised), and
     // whether it touched an obstacle after the previous step (for the onset).
-    let mut hit = vec![false; n];
+    // The penalty each robot pays for this step's contacts.
+    let mut hit = vec![0.0f32; n];
     let mut on_obstacle = vec![false; n];
     for t in 0..steps {
         batch.clear();
@@ -227,20 +233,23 @@ pub fn collect(
             prev[i] = probs;
         }
         world.step(&accels);
-        if reward.collision_penalty > 0.0 {
-            hit.fill(false);
+        if reward.collision_penalty > 0.0 || reward.obstacle_penalty > 0.0 {
+            hit.fill(0.0);
             for (i, (&now, before)) in world
                 .obstacle_contacts()
                 .iter()
                 .zip(on_obstacle.iter_mut())
                 .enumerate()
             {
-                hit[i] = now && !*before;
+                if now && !*before {
+                    hit[i] = reward.obstacle_penalty;
+                }
                 *before = now;
             }
             for &(i, j) in world.robot_contacts() {
-                hit[i as usize] = true;
-                hit[j as usize] = true;
+                for k in [i as usize, j as usize] {
+                    hit[k] = hit[k].max(reward.collision_penalty);
+                }
             }
         }
         let e = world.energies();
@@ -250,11 +259,7 @@ pub fn collect(
             let r = match reward.mode {
                 RewardMode::Local => r_local,
                 RewardMode::Global => e.global_reward,
-            } - if hit[i] {
-                reward.collision_penalty
-            } else {
-                0.0
-            };
+            } - hit[i];
             local_sum += r_local as f64;
             reward_sum += r as f64;
             ep.rewards.push(r);

@@ -268,6 +268,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             robots: Some([3, 5]),
             obstacles: Some([0, 2]),
             collision_penalty: None,
+            obstacle_penalty: None,
         },
         config::MixEntry {
             scenario: "paper-grid".into(),
@@ -275,18 +276,21 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             robots: Some([6, 6]),
             obstacles: Some([4, 4]),
             collision_penalty: Some(2.5),
+            obstacle_penalty: Some(7.0),
         },
     ];
     let s = setup(&cfg).unwrap();
     let (mut train_eps, mut grid_eps) = (0, 0);
     for e in 0..40u64 {
-        let (w, steps, penalty) = s.episode(&cfg, e, mix(cfg.seed, 2 * e)).unwrap();
+        let (w, steps, reward) = s.episode(&cfg, e, mix(cfg.seed, 2 * e)).unwrap();
+        let penalties = (reward.collision_penalty, reward.obstacle_penalty);
         assert_eq!(steps, 30);
         if w.len() == 6 && w.scene().obstacles.len() == 4 {
-            assert_eq!(penalty, 2.5, "the entry's own penalty");
+            assert_eq!(penalties, (2.5, 7.0), "the entry's own penalties");
             grid_eps += 1;
         } else {
-            assert_eq!(penalty, cfg.collision_penalty, "the config's penalty");
+            let c = cfg.collision_penalty as f32;
+            assert_eq!(penalties, (c, c), "the config's penalty, for obstacles too");
             assert!((3..=5).contains(&w.len()), "{} robots", w.len());
             assert!(w.scene().obstacles.len() <= 2);
             train_eps += 1;
@@ -316,6 +320,10 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     let e = setup(&cfg).err().unwrap().one_line();
     assert!(e.contains("mix[1].collision_penalty"), "{e}");
     cfg.mix[1].collision_penalty = None;
+    cfg.mix[1].obstacle_penalty = Some(f64::NAN);
+    let e = setup(&cfg).err().unwrap().one_line();
+    assert!(e.contains("mix[1].obstacle_penalty"), "{e}");
+    cfg.mix[1].obstacle_penalty = None;
     cfg.mix[1].scenario = "no-such-scenario".into();
     assert!(setup(&cfg).is_err());
 }
@@ -350,7 +358,7 @@ fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
         World::new(WorldParams::default(), scene, None, vec![target], &robots).unwrap()
     };
     let params = s.actor.init(1);
-    let run = |penalty: f32| {
+    let run = |collision: f32, obstacle: f32| {
         rollout::collect(
             world(),
             30,
@@ -359,13 +367,14 @@ fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
             &s.scales,
             rollout::RewardSpec {
                 mode: RewardMode::Local,
-                collision_penalty: penalty,
+                collision_penalty: collision,
+                obstacle_penalty: obstacle,
             },
             rollout::Behaviour::Sample,
             9,
         )
     };
-    let (plain, penalised) = (run(0.0), run(0.5));
+    let (plain, penalised) = (run(0.0, 0.0), run(0.5, 2.0));
     // Same trajectory (the penalty only changes what is learned), same local rewards.
     assert_eq!(plain.actions, penalised.actions);
     assert_eq!(plain.mean_local_reward, penalised.mean_local_reward);
@@ -373,7 +382,7 @@ fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
     let mut w = world();
     let n = w.len();
     let mut before = vec![false; n];
-    let mut hits = 0;
+    let (mut robot_hits, mut obstacle_hits) = (0, 0);
     for t in 0..30 {
         let accels: Vec<Vec2> = (0..n)
             .map(|i| {
@@ -387,25 +396,37 @@ fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
             })
             .collect();
         w.step(&accels);
-        let mut hit: Vec<bool> = w
+        let onset: Vec<bool> = w
             .obstacle_contacts()
             .iter()
             .zip(&before)
             .map(|(&now, &b)| now && !b)
             .collect();
         before.copy_from_slice(w.obstacle_contacts());
+        let mut touching = vec![false; n];
         for &(i, j) in w.robot_contacts() {
-            hit[i as usize] = true;
-            hit[j as usize] = true;
+            touching[i as usize] = true;
+            touching[j as usize] = true;
         }
-        hits += hit.iter().filter(|&&h| h).count();
-        for (i, &h) in hit.iter().enumerate() {
+        for i in 0..n {
+            // The larger of the two when both happen at one step.
+            let want = if onset[i] {
+                2.0
+            } else if touching[i] {
+                0.5
+            } else {
+                0.0
+            };
+            robot_hits += touching[i] as usize;
+            obstacle_hits += onset[i] as usize;
             let d = plain.rewards[t * n + i] - penalised.rewards[t * n + i];
-            let want = if h { 0.5 } else { 0.0 };
             assert!((d - want).abs() < 1e-6, "step {t} robot {i}: {d}");
         }
     }
-    assert!(hits > 0, "the test scene must produce contacts");
+    assert!(
+        robot_hits > 0 && obstacle_hits > 0,
+        "the test scene must produce both contacts ({robot_hits}, {obstacle_hits})"
+    );
 }
 
 /// [`tiny`] for `algorithm`, with its algorithm's parts as small.
