@@ -18,14 +18,14 @@
 //! Beyond the paper (both off by default, so the defaults train the paper's setup):
 //! - `collision_penalty` c: a robot's reward is r_i − c at every step it touches another robot
 //!   and at the step it first touches an obstacle (`obstacle_penalty`, if given, for the
-//!   latter). The paper's r_i averages the pair energy
-//!   over a robot's neighbours, so one neighbour in contact among six costs it ≈ 2 % of its
-//!   reward and robot–robot contact goes almost unpunished.
+//!   latter; a step with both costs the larger). The paper's r_i averages the pair energy over
+//!   a robot's neighbours, so one neighbour in contact among six costs it ≈ 2 % of its reward
+//!   and robot–robot contact goes almost unpunished.
 //! - `[[mix]]`: episodes drawn from several scenarios (each with robot and obstacle count
-//!   ranges, a weight and optionally its own `collision_penalty`) instead of the single
-//!   `scenario`; `mix_draw = "stratified"` takes
-//!   the entries in turn instead of at random (every Σweight consecutive episodes hold each
-//!   entry `weight` times), so a batch of Σweight episodes is always the whole mixture.
+//!   ranges, a weight, and optionally its own `collision_penalty` and `obstacle_penalty`)
+//!   instead of the single `scenario`; `mix_draw = "stratified"` takes the entries in turn
+//!   instead of at random (every Σweight consecutive episodes hold each entry `weight` times),
+//!   so a batch of Σweight episodes is always the whole mixture.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
