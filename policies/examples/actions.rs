@@ -10,36 +10,19 @@
 //! POLICY is anything `murmur run --policy` takes (a name or an actor weights file). The
 //! chosen action is the distribution's argmax, as `murmur run` decides.
 
+mod play;
+
 use murmur_policies::learned::argmax;
-use murmur_policies::Rollout;
 use murmur_world::action::{ACTION_BRAKE, ACTION_FOLLOW, MAGNITUDES, N_DIRECTIONS};
-use murmur_world::Scenario;
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.len() < 3 {
-        eprintln!("usage: actions POLICY SCENARIO SEED [SEED...]");
-        std::process::exit(2)
-    }
-    let fail = |e: &dyn std::fmt::Display| -> ! {
-        eprintln!("actions: {e}");
-        std::process::exit(1)
-    };
-    let sc = Scenario::load(&args[1]).unwrap_or_else(|e| fail(&e));
     // brake, follow, then one per magnitude.
     let mut kinds = [0u64; 2 + MAGNITUDES.len()];
     let (mut sure, mut turns, mut discrete_pairs, mut decisions) = (0.0f64, 0u64, 0u64, 0u64);
     let mut orders = Vec::new();
-    for seed in &args[2..] {
-        let seed: u64 = seed
-            .parse()
-            .unwrap_or_else(|_| fail(&format!("seed `{seed}`")));
-        let mut sc = sc.clone();
-        sc.resolve(seed).unwrap_or_else(|e| fail(&e));
-        let world = sc.build(seed).unwrap_or_else(|e| fail(&e));
-        let mut r = Rollout::new(world, &args[0], seed).unwrap_or_else(|e| fail(&e));
+    play::each_seed("actions", |_, steps, r| {
         let mut last: Vec<Option<usize>> = vec![None; r.world().len()];
-        for _ in 0..sc.steps {
+        for _ in 0..steps {
             r.step();
             for (i, d) in r.distributions().iter().enumerate() {
                 let Some(d) = d else { continue };
@@ -62,7 +45,7 @@ fn main() {
             }
         }
         orders.push(r.world().metrics().order);
-    }
+    });
     let share = |c: u64| 100.0 * c as f64 / decisions.max(1) as f64;
     println!(
         "{} decisions; order Φo {:.3}",

@@ -10,21 +10,11 @@
 //!
 //! POLICY is anything `murmur run --policy` takes (a name or an actor weights file).
 
-use murmur_policies::Rollout;
-use murmur_world::Scenario;
+mod play;
+
 use std::collections::HashSet;
 
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.len() < 3 {
-        eprintln!("usage: contacts POLICY SCENARIO SEED [SEED...]");
-        std::process::exit(2)
-    }
-    let fail = |e: &dyn std::fmt::Display| -> ! {
-        eprintln!("contacts: {e}");
-        std::process::exit(1)
-    };
-    let sc = Scenario::load(&args[1]).unwrap_or_else(|e| fail(&e));
     let bins = 10usize;
     // [same flock, two flocks, obstacle] onsets per tenth of the episode.
     let mut by_time = vec![[0u64; 3]; bins];
@@ -32,22 +22,15 @@ fn main() {
     let mut closing = [(0.0f64, 0u64); 2];
     // Pair onsets where one robot of the pair was stopped at the step before: [same, two].
     let mut behind_stopped = [0u64; 2];
-    for seed in &args[2..] {
-        let seed: u64 = seed
-            .parse()
-            .unwrap_or_else(|_| fail(&format!("seed `{seed}`")));
-        let mut sc = sc.clone();
-        sc.resolve(seed).unwrap_or_else(|e| fail(&e));
-        let world = sc.build(seed).unwrap_or_else(|e| fail(&e));
-        let mut r = Rollout::new(world, &args[0], seed).unwrap_or_else(|e| fail(&e));
+    play::each_seed("contacts", |seed, steps, r| {
         let (mut pairs, mut touching): (HashSet<(u32, u32)>, Vec<bool>) =
             (HashSet::new(), vec![false; r.world().len()]);
         let mut counts = [0u64; 3];
         let mut stopped = vec![false; r.world().len()];
-        for k in 0..sc.steps {
+        for k in 0..steps {
             r.step();
             let w = r.world();
-            let bin = (k as usize * bins / sc.steps as usize).min(bins - 1);
+            let bin = (k as usize * bins / steps as usize).min(bins - 1);
             let now: HashSet<(u32, u32)> = w.robot_contacts().iter().copied().collect();
             for &(i, j) in now.difference(&pairs) {
                 let other = w.flocks()[i as usize] != w.flocks()[j as usize];
@@ -83,7 +66,7 @@ fn main() {
             "seed {seed}: success {:.3}, onsets: one flock {}, two flocks {}, obstacle {}",
             m.success_rate, counts[0], counts[1], counts[2]
         );
-    }
+    });
     println!("tenth  one-flock  two-flocks  obstacle");
     for (b, c) in by_time.iter().enumerate() {
         println!("{b:>5}  {:>9}  {:>10}  {:>8}", c[0], c[1], c[2]);
