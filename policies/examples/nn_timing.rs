@@ -153,6 +153,7 @@ fn minibatch() {
             Learner {
                 actor: &actor,
                 actor_params: &mut ap,
+                teacher: None,
                 actor_adam: &mut aa,
                 critic: &critic,
                 critic_params: &mut cp,

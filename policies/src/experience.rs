@@ -43,6 +43,8 @@ pub struct Episode {
     pub mean_global_reward: f64,
     /// Mean of the reward the robots learned from.
     pub mean_reward: f64,
+    /// β of the KL to the teacher for this episode's samples (PPO with a `teacher`; 0: none).
+    pub teacher_coef: f32,
 }
 
 impl Episode {

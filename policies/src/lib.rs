@@ -23,7 +23,7 @@ pub use hpfc::Hpfc;
 pub use olfati_saber::OlfatiSaber;
 pub use policy::{decide, policy_rng, Decision, Policy, PolicyRng, RuleBased};
 mod registry;
-pub use registry::{make, DEFAULT_POLICY, POLICY_NAMES};
+pub use registry::{learned_actor, make, DEFAULT_POLICY, POLICY_NAMES};
 pub use vasarhelyi::Vasarhelyi;
 pub mod rollout;
 pub use rollout::Rollout;

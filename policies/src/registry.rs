@@ -2,7 +2,7 @@
 //! files; [`make`] builds one robot's instance.
 
 use crate::learned::{ActionSelection, LearnedPolicy};
-use crate::nn::{load_actor_bytes, ActorInference, PackedStore};
+use crate::nn::{load_actor, load_actor_bytes, ActorInference, LoadedActor, PackedStore};
 use crate::policy::Policy;
 use murmur_world::WorldParams;
 use std::collections::HashMap;
@@ -84,18 +84,27 @@ pub fn make_with(
         path if path.ends_with(".safetensors") => learned(shared_weights(path, || {
             LearnedPolicy::load_shared(Path::new(path))
         })?),
-        other => match SHIPPED.iter().find(|(n, _)| *n == other) {
-            Some((n, bytes)) => learned(shared_weights(n, || {
-                let l = load_actor_bytes(
-                    Path::new(&format!("policies/weights/{n}.safetensors")),
-                    bytes,
-                )?;
-                Ok(Arc::new(ActorInference::new(&l.net, &l.params, l.scales)))
-            })?),
-            None => Err(crate::Error::UnknownPolicy {
-                name: other.to_string(),
-                known: POLICY_NAMES.join(", "),
-            }),
-        },
+        other => learned(shared_weights(other, || {
+            let l = learned_actor(other)?;
+            Ok(Arc::new(ActorInference::new(&l.net, &l.params, l.scales)))
+        })?),
+    }
+}
+
+/// A learned actor by name: a shipped policy's (`ppo-aa`, `ppo`; embedded) or a
+/// `.safetensors` actor file's (what training's `teacher` names).
+pub fn learned_actor(name: &str) -> Result<LoadedActor, crate::Error> {
+    if name.ends_with(".safetensors") {
+        return Ok(load_actor(Path::new(name))?);
+    }
+    match SHIPPED.iter().find(|(n, _)| *n == name) {
+        Some((n, bytes)) => Ok(load_actor_bytes(
+            Path::new(&format!("policies/weights/{n}.safetensors")),
+            bytes,
+        )?),
+        None => Err(crate::Error::UnknownPolicy {
+            name: name.to_string(),
+            known: POLICY_NAMES.join(", "),
+        }),
     }
 }

@@ -74,6 +74,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             order = p.order,
             tracking = p.tracking,
             steps_per_hour = p.world_steps_per_hour,
+            teacher_kl = p.update.teacher_kl,
             "batch"
         );
     })

@@ -26,6 +26,11 @@
 //!   instead of the single `scenario`; `mix_draw = "stratified"` takes the entries in turn
 //!   instead of at random (every Σweight consecutive episodes hold each entry `weight` times),
 //!   so a batch of Σweight episodes is always the whole mixture.
+//! - `teacher` and `teacher_coef` β (kickstarting, Schmitt et al. 2018): the policy loss gains
+//!   β · KL(π_teacher(·|o) ‖ π(·|o)) per active sample, the teacher an actor weights file or a
+//!   shipped policy's name (`ppo-aa`), read on the same observation and keys. A `[[mix]]` entry's
+//!   own `teacher_coef` overrides the config's, so a policy can be held to the shipped one on
+//!   the single-flock episodes it already masters while it learns the meetings by itself.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
@@ -111,6 +116,9 @@ pub struct MixEntry {
     /// this entry's collision penalty).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obstacle_penalty: Option<f64>,
+    /// This entry's weight β of the KL to the teacher (None: the config's `teacher_coef`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher_coef: Option<f64>,
 }
 
 /// How an episode's `[[mix]]` entry is chosen.
@@ -129,6 +137,10 @@ pub enum MixDraw {
 
 fn one() -> u32 {
     1
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -176,6 +188,14 @@ pub struct TrainConfig {
     /// it can run into it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub obstacle_penalty: Option<f64>,
+    /// The actor whose distribution the policy is pulled towards (a `.safetensors` actor file
+    /// or a shipped policy's name, [`crate::learned_actor`]); None: no teacher.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<String>,
+    /// β of β · KL(π_teacher ‖ π) in the policy loss, per active sample (a `[[mix]]` entry's
+    /// `teacher_coef` overrides it; 0: no pull).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub teacher_coef: f64,
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
     /// How an episode's mixture entry is chosen.
@@ -221,6 +241,8 @@ impl Default for TrainConfig {
             reward: RewardMode::Local,
             collision_penalty: 0.0,
             obstacle_penalty: None,
+            teacher: None,
+            teacher_coef: 0.0,
             mix: Vec::new(),
             mix_draw: MixDraw::Random,
             actor: ActorConfig::default(),
@@ -316,15 +338,41 @@ impl TrainConfig {
             for (field, c) in [
                 ("collision_penalty", m.collision_penalty),
                 ("obstacle_penalty", m.obstacle_penalty),
+                ("teacher_coef", m.teacher_coef),
             ] {
                 if let Some(c) = c {
                     in_range(&format!("mix[{k}].{field}"), c, 0.0, 100.0, false)?;
                 }
             }
         }
+        self.validate_teacher()?;
         self.actor.validate()?;
         self.critic.validate()?;
         self.validate_algorithm()
+    }
+
+    /// A teacher pull needs a teacher, a teacher needs a pull, and QMIX has no policy loss.
+    fn validate_teacher(&self) -> Result<(), crate::Error> {
+        in_range("teacher_coef", self.teacher_coef, 0.0, 100.0, false)?;
+        let pulled = self.teacher_coef > 0.0
+            || self
+                .mix
+                .iter()
+                .any(|m| m.teacher_coef.is_some_and(|c| c > 0.0));
+        match (&self.teacher, pulled) {
+            (None, true) => Err(
+                "teacher_coef > 0 needs `teacher` (an actor weights file or a \
+                 shipped policy's name)"
+                    .into(),
+            ),
+            (Some(t), false) => Err(crate::error::invalid!(
+                "teacher = \"{t}\" is unused: set teacher_coef (or a [[mix]] entry's) > 0"
+            )),
+            (Some(_), true) if self.algorithm == Algorithm::Qmix => {
+                Err("teacher is for the PPO family's policy loss, not algorithm = \"qmix\"".into())
+            }
+            _ => Ok(()),
+        }
     }
 
     /// The algorithm's own fields, and what it needs of the others.

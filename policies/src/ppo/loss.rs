@@ -10,6 +10,12 @@
 //! log π_b: -(w_b/N) ρ_b Â_b at the taken action when the unclipped term is the minimum,
 //! plus the entropy part (w_b/N) c_e π_k (log π_k + 1) for every k.
 //!
+//! Teacher (kickstarting, Schmitt et al. 2018; added to L_π when a teacher is configured):
+//!
+//!   L_T = (1/N) Σ_b β_b w_b KL(π_T,b ‖ π_b) = (1/N) Σ_b β_b w_b Σ_k π_T,k (log π_T,k - log π_k),
+//!
+//! gradient wrt log π_b,k: -(β_b w_b/N) π_T,k (the teacher is a constant).
+//!
 //! Value (critic, L_c = E[(G - V)²] on normalised returns):
 //!
 //!   L_V = (1/B) Σ_b ½ (V_b - G_b)²,   dL_V/dV_b = (V_b - G_b) / B.
@@ -99,6 +105,61 @@ pub fn policy_loss<T: Real>(
     st
 }
 
+/// Sums of one call's teacher term.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TeacherStats {
+    /// Σ β_b w_b KL_b / N (the term's share of the loss).
+    pub loss: f64,
+    /// Σ KL(π_T ‖ π) over the pulled samples (β_b w_b > 0).
+    pub kl: f64,
+    /// Number of pulled samples.
+    pub pulled: f64,
+}
+
+impl TeacherStats {
+    pub fn add(&mut self, o: &TeacherStats) {
+        self.loss += o.loss;
+        self.kl += o.kl;
+        self.pulled += o.pulled;
+    }
+}
+
+/// Add L_T's gradient to `dlogp` (B × 130) for the student's `logp` and the teacher's
+/// `teacher_logp` (both B × 130); `pull` is β_b w_b per sample, `norm` N as in
+/// [`policy_loss`].
+pub fn teacher_loss<T: Real>(
+    logp: &[T],
+    teacher_logp: &[T],
+    pull: &[T],
+    norm: f64,
+    dlogp: &mut [T],
+) -> TeacherStats {
+    let mut st = TeacherStats::default();
+    let inv_n = 1.0 / norm.max(1.0);
+    for (((lp, lt), d), &b) in logp
+        .chunks_exact(N_ACTIONS)
+        .zip(teacher_logp.chunks_exact(N_ACTIONS))
+        .zip(dlogp.chunks_exact_mut(N_ACTIONS))
+        .zip(pull)
+    {
+        let b = b.to_f64();
+        if b == 0.0 {
+            continue;
+        }
+        let scale = T::from_f64(b * inv_n);
+        let mut kl = 0.0;
+        for ((dk, &l), &t) in d.iter_mut().zip(lp).zip(lt) {
+            let pt = t.exp();
+            kl += (pt * (t - l)).to_f64();
+            *dk -= scale * pt;
+        }
+        st.loss += b * inv_n * kl;
+        st.kl += kl;
+        st.pulled += 1.0;
+    }
+    st
+}
+
 /// L_V (returned, summed then divided by `norm` = B of the whole minibatch) and dL_V/dV.
 pub fn value_loss<T: Real>(values: &[T], returns: &[T], norm: f64, dv: &mut Vec<T>) -> f64 {
     dv.clear();
@@ -160,6 +221,64 @@ mod tests {
         let st = policy_loss(&lp, &t, 0.2, 0.01, 1.0, &mut d);
         assert_eq!(st, PolicyStats::default());
         assert!(d.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn teacher_term_is_zero_at_the_teacher_and_pulls_towards_it() {
+        let z: Vec<f64> = rand_vec(2 * N_ACTIONS, 7).iter().map(|v| 3.0 * v).collect();
+        let mut lp = vec![0.0; z.len()];
+        log_softmax_rows(&z, N_ACTIONS, &mut lp);
+        let mut d = vec![0.0; lp.len()];
+        // The student is its own teacher: no loss; sample 1 is not pulled at all.
+        let st = teacher_loss(&lp, &lp, &[1.0, 0.0], 2.0, &mut d);
+        assert!(st.loss.abs() < 1e-12 && st.kl.abs() < 1e-12, "{st:?}");
+        assert_eq!(st.pulled, 1.0);
+        assert!(d[N_ACTIONS..].iter().all(|&v| v == 0.0));
+        // Against a uniform teacher the KL is positive and one gradient step lowers it.
+        let uniform = vec![-(N_ACTIONS as f64).ln(); lp.len()];
+        let mut d = vec![0.0; lp.len()];
+        let st = teacher_loss(&lp, &uniform, &[1.0, 1.0], 2.0, &mut d);
+        assert!(st.kl > 0.1, "{st:?}");
+        // Through the log-softmax: dL/dz_k = d_k - π_k Σ_j d_j.
+        let mut zs = z.clone();
+        for ((zr, dr), lr) in zs
+            .chunks_exact_mut(N_ACTIONS)
+            .zip(d.chunks_exact(N_ACTIONS))
+            .zip(lp.chunks_exact(N_ACTIONS))
+        {
+            let sum: f64 = dr.iter().sum();
+            for ((zk, &dk), &lk) in zr.iter_mut().zip(dr).zip(lr) {
+                *zk -= 5.0 * (dk - lk.exp() * sum);
+            }
+        }
+        let mut lq = vec![0.0; zs.len()];
+        log_softmax_rows(&zs, N_ACTIONS, &mut lq);
+        let mut d2 = vec![0.0; lp.len()];
+        assert!(teacher_loss(&lq, &uniform, &[1.0, 1.0], 2.0, &mut d2).kl < st.kl);
+    }
+
+    #[test]
+    fn teacher_loss_gradient_matches_finite_differences() {
+        let b = 3;
+        let z: Vec<f64> = rand_vec(b * N_ACTIONS, 51)
+            .iter()
+            .map(|v| 2.0 * v)
+            .collect();
+        let zt: Vec<f64> = rand_vec(b * N_ACTIONS, 52)
+            .iter()
+            .map(|v| 2.0 * v)
+            .collect();
+        let (mut lp, mut lt) = (vec![0.0; z.len()], vec![0.0; z.len()]);
+        log_softmax_rows(&z, N_ACTIONS, &mut lp);
+        log_softmax_rows(&zt, N_ACTIONS, &mut lt);
+        let pull = [0.7, 0.0, 1.9];
+        let f = |q: &[f64]| {
+            let mut d = vec![0.0; q.len()];
+            teacher_loss(q, &lt, &pull, b as f64, &mut d).loss
+        };
+        let mut d = vec![0.0; lp.len()];
+        teacher_loss(&lp, &lt, &pull, b as f64, &mut d);
+        assert_grad_close("teacher loss dlogp", &d, &fd_grad(&lp, f));
     }
 
     #[test]

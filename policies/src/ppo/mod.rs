@@ -23,6 +23,7 @@
 //! | `config.toml` | the configuration of the run |
 //! | `curve.csv` | one row per episode: [`CURVE_HEADER`] |
 //! | `updates.csv` | one row per batch: [`UPDATES_HEADER`] |
+//! | `teacher.csv` | with a `teacher`: one row per batch, [`TEACHER_HEADER`] |
 //! | `policy.safetensors` | the actor (a [`crate::LearnedPolicy`] weights file), at every checkpoint and at the end |
 //! | `critic.safetensors` | the critic (QMIX: `mixer.safetensors`, the mixing network) |
 //! | `checkpoints/batch-NNNNNN/` | the last `keep_checkpoints` checkpoints, each with the `config.toml` it was trained with (what `--resume` without `--config` continues with) |
@@ -66,6 +67,13 @@ global_reward,success_rate,order,tracking,collisions,wall_s";
 pub const UPDATES_HEADER: &str = "batch,episodes,world_steps,mean_reward,success_rate,\
 policy_loss,value_loss,entropy,approx_kl,clip_frac,grad_norm_actor,grad_norm_critic,\
 value_mean,value_std,rollout_s,update_s,wall_s";
+
+/// A run with a `teacher` also writes `teacher.csv`, one row per batch: [`TEACHER_HEADER`].
+pub const TEACHER_CSV: &str = "teacher.csv";
+
+/// `teacher_kl`: mean KL(π_teacher ‖ π) over the batch's pulled samples; `pulled_per_minibatch`:
+/// their mean count per minibatch.
+pub const TEACHER_HEADER: &str = "batch,teacher_kl,pulled_per_minibatch";
 
 const SHUFFLE: u64 = 0x5348_5546_464c_4521;
 const REPLAY: u64 = 0x5245_504c_4159_2121;
@@ -174,10 +182,21 @@ struct Setup {
     scales: FeatureScales,
     actor: ActorNet,
     critic: Critic,
+    /// The config's `teacher`, loaded.
+    teacher: Option<crate::nn::LoadedActor>,
+}
+
+/// One training episode before it is collected.
+struct EpisodeSpec {
+    world: murmur_world::World,
+    steps: usize,
+    reward: rollout::RewardSpec,
+    /// β of the KL to the teacher (0: not pulled).
+    teacher_coef: f32,
 }
 
 impl Setup {
-    /// The world of episode `e`, its step count and its reward: the mixture entry
+    /// The world of episode `e`, its step count, its reward and teacher pull: the mixture entry
     /// (drawn from `seed`, or episode `e`'s turn, as `config.mix_draw` says) and the robot and
     /// obstacle counts (drawn from `seed`); the world is built from `seed`.
     fn episode(
@@ -185,7 +204,7 @@ impl Setup {
         config: &TrainConfig,
         e: u64,
         seed: u64,
-    ) -> Result<(murmur_world::World, usize, rollout::RewardSpec), crate::Error> {
+    ) -> Result<EpisodeSpec, crate::Error> {
         let total: u64 = self.mix.iter().map(|(_, m)| m.weight as u64).sum();
         let mut pick = match config.mix_draw {
             config::MixDraw::Random => mix(seed, 1) % total,
@@ -226,7 +245,12 @@ impl Setup {
             collision_penalty: collision as f32,
             obstacle_penalty: obstacle as f32,
         };
-        Ok((world, sc.steps as usize, reward))
+        Ok(EpisodeSpec {
+            world,
+            steps: sc.steps as usize,
+            reward,
+            teacher_coef: entry.teacher_coef.unwrap_or(config.teacher_coef) as f32,
+        })
     }
 }
 
@@ -240,6 +264,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
             obstacles: None,
             collision_penalty: None,
             obstacle_penalty: None,
+            teacher_coef: None,
         }]
     } else {
         config.mix.clone()
@@ -282,11 +307,34 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
     }
     let actor = ActorNet::new(&config.actor)?;
     let critic = Critic::new(config)?;
+    let teacher = match &config.teacher {
+        Some(name) => {
+            let t = crate::learned_actor(name)
+                .map_err(|e| e.context(format!("train config: teacher `{name}`")))?;
+            if t.scales != scales {
+                return Err(crate::error::invalid!(
+                    "train config: teacher `{name}` scales its observations for other world \
+                     parameters than scenario `{}`",
+                    mixed[0].1.scenario
+                ));
+            }
+            if t.net.uses_keys() && !actor.uses_keys() {
+                return Err(crate::error::invalid!(
+                    "train config: teacher `{name}` reads its neighbours' distributions \
+                     (action attention) but actor.variant = \"{}\" does not",
+                    config.actor.variant.name()
+                ));
+            }
+            Some(t)
+        }
+        None => None,
+    };
     Ok(Setup {
         mix: mixed,
         scales,
         actor,
         critic,
+        teacher,
     })
 }
 
@@ -422,6 +470,15 @@ fn train_inner(
         },
         snap("updates.csv").as_deref(),
     )?;
+    // A run that gains a teacher on resume starts its teacher.csv there.
+    let mut teacher_csv = match &config.teacher {
+        Some(_) => Some(Csv::open(
+            out.join(TEACHER_CSV),
+            TEACHER_HEADER,
+            snap(TEACHER_CSV).filter(|p| p.exists()).as_deref(),
+        )?),
+        None => None,
+    };
     let up = update::UpdateParams {
         epochs: config.epochs,
         minibatch: config.minibatch,
@@ -450,17 +507,19 @@ fn train_inner(
                 .into_par_iter()
                 .map(|k| {
                     let e = state.episodes + k;
-                    let (world, steps, reward) = s.episode(config, e, mix(config.seed, 2 * e))?;
-                    Ok(rollout::collect(
-                        world,
-                        steps,
+                    let spec = s.episode(config, e, mix(config.seed, 2 * e))?;
+                    let mut ep = rollout::collect(
+                        spec.world,
+                        spec.steps,
                         &s.actor,
                         &state.actor_params,
                         &s.scales,
-                        reward,
+                        spec.reward,
                         behaviour,
                         mix(config.seed, 2 * e + 1),
-                    ))
+                    );
+                    ep.teacher_coef = spec.teacher_coef;
+                    Ok(ep)
                 })
                 .collect::<Result<_, crate::Error>>()
         })?;
@@ -487,6 +546,10 @@ fn train_inner(
                 let learner = update::Learner {
                     actor: &s.actor,
                     actor_params: &mut state.actor_params,
+                    teacher: s.teacher.as_ref().map(|t| update::Teacher {
+                        net: &t.net,
+                        params: &t.params,
+                    }),
                     actor_adam: &mut state.actor_adam,
                     critic,
                     critic_params: &mut state.critic_params,
@@ -603,6 +666,12 @@ fn train_inner(
             update_secs,
             wall
         ))?;
+        if let Some(t) = &mut teacher_csv {
+            t.row(&format!(
+                "{},{:.6},{:.1}",
+                state.batches, stats.teacher_kl, stats.teacher_pulled
+            ))?;
+        }
         let done = state.episodes >= config.episodes;
         let checkpoint = if done || state.batches % config.checkpoint_every == 0 {
             let dir = out

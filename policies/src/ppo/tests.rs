@@ -269,6 +269,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             obstacles: Some([0, 2]),
             collision_penalty: None,
             obstacle_penalty: None,
+            teacher_coef: None,
         },
         config::MixEntry {
             scenario: "paper-grid".into(),
@@ -277,14 +278,16 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             obstacles: Some([4, 4]),
             collision_penalty: Some(2.5),
             obstacle_penalty: Some(7.0),
+            teacher_coef: None,
         },
     ];
     let s = setup(&cfg).unwrap();
     let (mut train_eps, mut grid_eps) = (0, 0);
     for e in 0..40u64 {
-        let (w, steps, reward) = s.episode(&cfg, e, mix(cfg.seed, 2 * e)).unwrap();
+        let spec = s.episode(&cfg, e, mix(cfg.seed, 2 * e)).unwrap();
+        let (w, reward) = (&spec.world, spec.reward);
         let penalties = (reward.collision_penalty, reward.obstacle_penalty);
-        assert_eq!(steps, 30);
+        assert_eq!(spec.steps, 30);
         if w.len() == 6 && w.scene().obstacles.len() == 4 {
             assert_eq!(penalties, (2.5, 7.0), "the entry's own penalties");
             grid_eps += 1;
@@ -303,13 +306,13 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     strat.mix_draw = config::MixDraw::Stratified;
     let s2 = setup(&strat).unwrap();
     for e in 0..12u64 {
-        let (w, _, _) = s2.episode(&strat, e, mix(cfg.seed, 2 * e)).unwrap();
+        let w = s2.episode(&strat, e, mix(cfg.seed, 2 * e)).unwrap().world;
         let grid = w.len() == 6 && w.scene().obstacles.len() == 4;
         assert_eq!(grid, e % 4 != 0, "episode {e}: {} robots", w.len());
     }
     // The same episode seed gives the same world.
-    let a = s.episode(&cfg, 5, 77).unwrap().0;
-    let b = s.episode(&cfg, 5, 77).unwrap().0;
+    let a = s.episode(&cfg, 5, 77).unwrap().world;
+    let b = s.episode(&cfg, 5, 77).unwrap().world;
     assert_eq!(a.positions(), b.positions());
     // Bad mixtures are errors naming the entry.
     cfg.mix[1].robots = Some([5, 2]);
@@ -561,4 +564,90 @@ fn every_algorithm_trains_a_loadable_policy_and_resumes_bit_identically() {
             std::fs::remove_dir_all(d).ok();
         }
     }
+}
+
+#[test]
+fn a_teacher_pulls_the_policy_towards_it_and_resumes_bit_identically() {
+    // The shipped actor as the teacher of a tiny one: a strong pull closes the KL.
+    let cfg = TrainConfig {
+        teacher: Some("ppo-aa".into()),
+        teacher_coef: 5.0,
+        lr: 2e-3,
+        episodes: 8,
+        ..tiny()
+    };
+    let a = tmp("teacher-a");
+    let sa = train(&cfg, &a, None, &|p| {
+        assert!(p.update.teacher_kl > 0.0 && p.update.teacher_pulled > 0.0)
+    })
+    .unwrap();
+    let rows_a = rows(&a.join(TEACHER_CSV));
+    assert_eq!(rows_a[0], TEACHER_HEADER);
+    assert_eq!(rows_a.len(), 5);
+    let kl = |r: &str| r.split(',').nth(1).unwrap().parse::<f64>().unwrap();
+    let (first, last) = (kl(&rows_a[1]), kl(&rows_a[4]));
+    assert!(last < 0.8 * first, "KL to the teacher {first} -> {last}");
+    // Resumed from batch 2 (whose checkpoint holds teacher.csv): the same weights and rows.
+    let b = tmp("teacher-b");
+    let ckpt = a.join("checkpoints").join("batch-000002");
+    assert_eq!(rows(&ckpt.join(TEACHER_CSV)).len(), 3);
+    let sb = train(&cfg, &b, Some(&ckpt), &|_| {}).unwrap();
+    assert_eq!(
+        load_actor(&sa.weights).unwrap().params,
+        load_actor(&sb.weights).unwrap().params
+    );
+    assert_eq!(rows(&b.join(TEACHER_CSV)), rows_a);
+    // Without a teacher the pull is off and the run writes no teacher.csv.
+    let c = tmp("teacher-c");
+    let plain = TrainConfig {
+        episodes: 2,
+        ..tiny()
+    };
+    train(&plain, &c, None, &|p| assert_eq!(p.update.teacher_kl, 0.0)).unwrap();
+    assert!(!c.join(TEACHER_CSV).exists());
+    for d in [a, b, c] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
+
+#[test]
+fn teacher_configs_are_checked() {
+    let err = |c: &TrainConfig| c.validate().unwrap_err().one_line();
+    let mut c = tiny();
+    c.teacher_coef = 1.0;
+    assert!(err(&c).contains("needs `teacher`"), "{}", err(&c));
+    c.teacher_coef = 0.0;
+    c.teacher = Some("ppo-aa".into());
+    assert!(err(&c).contains("unused"), "{}", err(&c));
+    c.teacher_coef = -1.0;
+    assert!(err(&c).contains("teacher_coef"), "{}", err(&c));
+    // A mix entry's own coefficient counts as a pull and is range-checked.
+    c.teacher_coef = 0.0;
+    c.mix = vec![config::MixEntry {
+        scenario: "train".into(),
+        weight: 1,
+        robots: None,
+        obstacles: None,
+        collision_penalty: None,
+        obstacle_penalty: None,
+        teacher_coef: Some(0.5),
+    }];
+    c.validate().unwrap();
+    let s = setup(&c).unwrap();
+    assert_eq!(s.episode(&c, 0, 1).unwrap().teacher_coef, 0.5);
+    c.mix[0].teacher_coef = Some(f64::NAN);
+    assert!(err(&c).contains("mix[0].teacher_coef"), "{}", err(&c));
+    // An unknown teacher and a teacher with keys for an actor without them are errors that
+    // name it.
+    c.mix[0].teacher_coef = Some(0.5);
+    c.teacher = Some("no-such-policy".into());
+    let e = setup(&c).err().unwrap().one_line();
+    assert!(e.contains("teacher `no-such-policy`"), "{e}");
+    c.teacher = Some("ppo-aa".into());
+    c.actor.variant = Variant::Ppo;
+    let e = setup(&c).err().unwrap().one_line();
+    assert!(
+        e.contains("teacher `ppo-aa`") && e.contains("attention"),
+        "{e}"
+    );
 }

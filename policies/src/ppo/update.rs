@@ -12,7 +12,7 @@
 //! the constant.
 
 use super::critic::{ValueFn, ValueScratch};
-use super::loss::{policy_loss, value_loss, PolicyStats, PolicyTarget};
+use super::loss::{policy_loss, teacher_loss, value_loss, PolicyStats, PolicyTarget, TeacherStats};
 use super::rollout::Episode;
 use crate::nn::param::clip_global_norm;
 use crate::nn::{ActorCache, ActorNet, Adam, Batch};
@@ -97,6 +97,10 @@ pub struct UpdateStats {
     pub grad_norm_actor: f64,
     pub grad_norm_critic: f64,
     pub minibatches: u64,
+    /// Mean KL(π_teacher ‖ π) over the pulled samples (0 without a teacher).
+    pub teacher_kl: f64,
+    /// Pulled samples per minibatch (mean).
+    pub teacher_pulled: f64,
 }
 
 /// One shard's buffers, kept across minibatches.
@@ -111,6 +115,10 @@ struct Shard {
     robots: Vec<u32>,
     groups: HashMap<(u32, usize), u32>,
     dlogp: Vec<f32>,
+    /// Per sample β w of the teacher term, and the teacher's outputs.
+    pull: Vec<f32>,
+    teacher_cache: ActorCache<f32>,
+    teacher_stats: TeacherStats,
     dv: Vec<f32>,
     g_actor: Vec<f32>,
     g_critic: Vec<f32>,
@@ -126,6 +134,7 @@ struct Ctx<'a> {
     episodes: &'a [Episode],
     actor: &'a ActorNet,
     actor_params: &'a [f32],
+    teacher: Option<Teacher<'a>>,
     critic: &'a ValueFn,
     critic_params: &'a [f32],
     adv_norm: (f64, f64),
@@ -145,6 +154,7 @@ impl Shard {
         self.returns.clear();
         self.robots.clear();
         self.groups.clear();
+        self.pull.clear();
         for &(e, s) in idx {
             let ep = &c.episodes[e as usize];
             let s = s as usize;
@@ -165,6 +175,8 @@ impl Shard {
                 advantage: ((ep.advantages[s] as f64 - c.adv_norm.0) / c.adv_norm.1) as f32,
                 weight: if ep.active[s] { 1.0 } else { 0.0 },
             });
+            self.pull
+                .push(if ep.active[s] { ep.teacher_coef } else { 0.0 });
             self.returns
                 .push(((ep.returns[s] as f64 - c.value_norm.0) / c.value_norm.1) as f32);
         }
@@ -182,6 +194,18 @@ impl Shard {
             c.n_active,
             &mut self.dlogp,
         );
+        self.teacher_stats = TeacherStats::default();
+        if let Some(t) = c.teacher.filter(|_| self.pull.iter().any(|&b| b > 0.0)) {
+            t.net
+                .forward(t.params, &self.batch, &mut self.teacher_cache);
+            self.teacher_stats = teacher_loss(
+                &self.actor_cache.logp,
+                &self.teacher_cache.logp,
+                &self.pull,
+                c.n_active,
+                &mut self.dlogp,
+            );
+        }
         c.actor.backward(
             c.actor_params,
             &self.batch,
@@ -213,10 +237,18 @@ fn shuffle<T>(v: &mut [T], rng: &mut ChaCha8Rng) {
     }
 }
 
+/// The fixed actor a policy is pulled towards (`teacher` of the config).
+#[derive(Clone, Copy)]
+pub struct Teacher<'a> {
+    pub net: &'a ActorNet,
+    pub params: &'a [f32],
+}
+
 /// The trainable state an update changes.
 pub struct Learner<'a> {
     pub actor: &'a ActorNet,
     pub actor_params: &'a mut Vec<f32>,
+    pub teacher: Option<Teacher<'a>>,
     pub actor_adam: &'a mut Adam,
     pub critic: &'a ValueFn,
     pub critic_params: &'a mut Vec<f32>,
@@ -259,6 +291,7 @@ pub fn update(
     let mut g_actor = vec![0.0f32; l.actor.n_params()];
     let mut g_critic = vec![0.0f32; l.critic.n_params()];
     let mut st = UpdateStats::default();
+    let (mut teacher_kl, mut teacher_pulled) = (0.0f64, 0.0f64);
     for _ in 0..up.epochs {
         shuffle(&mut refs, &mut rng);
         for mb in refs.chunks(up.minibatch) {
@@ -271,6 +304,7 @@ pub fn update(
                 episodes,
                 actor: l.actor,
                 actor_params: l.actor_params,
+                teacher: l.teacher,
                 critic: l.critic,
                 critic_params: l.critic_params,
                 adv_norm: (adv_mean, adv_std),
@@ -287,6 +321,7 @@ pub fn update(
             g_actor.fill(0.0);
             g_critic.fill(0.0);
             let mut ps = PolicyStats::default();
+            let mut ts = TeacherStats::default();
             let mut vl = 0.0;
             for sh in &shards[..used] {
                 for (a, &b) in g_actor.iter_mut().zip(&sh.g_actor) {
@@ -296,6 +331,7 @@ pub fn update(
                     *a += b;
                 }
                 ps.add(&sh.stats);
+                ts.add(&sh.teacher_stats);
                 vl += sh.value_loss;
             }
             let na = clip_global_norm(&mut g_actor, up.max_grad_norm);
@@ -305,8 +341,10 @@ pub fn update(
                 l.actor_adam.step(l.actor_params, &g_actor, up.lr);
                 l.critic_adam.step(l.critic_params, &g_critic, up.lr);
             }
-            st.policy_loss += ps.loss;
+            st.policy_loss += ps.loss + ts.loss;
             st.value_loss += vl;
+            teacher_kl += ts.kl;
+            teacher_pulled += ts.pulled;
             let act = ps.active.max(1.0);
             st.entropy += ps.entropy / act;
             st.approx_kl += ps.approx_kl / act;
@@ -324,6 +362,8 @@ pub fn update(
     st.clip_frac /= k;
     st.grad_norm_actor /= k;
     st.grad_norm_critic /= k;
+    st.teacher_kl = teacher_kl / teacher_pulled.max(1.0);
+    st.teacher_pulled = teacher_pulled / k;
     st
 }
 
