@@ -45,6 +45,10 @@ pub struct Episode {
     pub mean_reward: f64,
     /// β of the KL to the teacher for this episode's samples (PPO with a `teacher`; 0: none).
     pub teacher_coef: f32,
+    /// Per sample the demonstrator's action in the robot's place (empty: no demonstrator).
+    pub demo: Vec<u8>,
+    /// β_d of the demonstrator's cross-entropy for this episode's samples (0: none).
+    pub demo_coef: f32,
 }
 
 impl Episode {

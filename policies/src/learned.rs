@@ -43,11 +43,11 @@ pub fn sample_index(probs: &[f32], rng: &mut PolicyRng) -> usize {
     last
 }
 
-/// Index of the largest probability (the lowest such index on ties).
-pub fn argmax(probs: &[f32]) -> usize {
+/// Index of the largest probability (or log-probability; the lowest such index on ties).
+pub fn argmax<T: PartialOrd>(probs: &[T]) -> usize {
     let mut best = 0;
-    for (k, &p) in probs.iter().enumerate() {
-        if p > probs[best] {
+    for (k, p) in probs.iter().enumerate() {
+        if *p > probs[best] {
             best = k;
         }
     }

@@ -75,6 +75,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
             tracking = p.tracking,
             steps_per_hour = p.world_steps_per_hour,
             teacher_kl = p.update.teacher_kl,
+            demo_agreement = p.update.demo_agreement,
             "batch"
         );
     })

@@ -6,7 +6,7 @@
 //! - `optim.safetensors`: the Adam moments, tensors `actor.m`, `actor.v`, `critic.m`,
 //!   `critic.v` (flat, in parameter-layout order), stored binary so they round-trip exactly;
 //! - `state.json`: counters, Adam step counts, the return normaliser, elapsed wall time;
-//! - `curve.csv`, `updates.csv` (and `teacher.csv` of a run with a teacher): the learning
+//! - `curve.csv`, `updates.csv` (and `teacher.csv`, `demonstrator.csv` of a run with them): the learning
 //!   curve up to this point (a resumed run starts its CSVs from these);
 //! - `config.toml`: the config the run was trained with (a resume without `--config`
 //!   continues with it).
@@ -21,7 +21,7 @@
 use super::config::Algorithm;
 use super::critic::Critic;
 use super::update::ValueNorm;
-use super::TEACHER_CSV;
+use super::{DEMONSTRATOR_CSV, TEACHER_CSV};
 use crate::nn::io::{load_params, read_tensors, save_params, write_tensors, FileLayout, Meta};
 use crate::nn::param::ParamLayout;
 use crate::nn::{load_actor, save_actor};
@@ -189,9 +189,10 @@ impl TrainState {
         for csv in ["curve.csv", "updates.csv"] {
             std::fs::copy(run.join(csv), tmp.join(csv)).map_err(err)?;
         }
-        let teacher = run.join(TEACHER_CSV);
-        if teacher.exists() {
-            std::fs::copy(&teacher, tmp.join(TEACHER_CSV)).map_err(err)?;
+        for csv in [TEACHER_CSV, DEMONSTRATOR_CSV] {
+            if run.join(csv).exists() {
+                std::fs::copy(run.join(csv), tmp.join(csv)).map_err(err)?;
+            }
         }
         if dir.exists() {
             std::fs::remove_dir_all(dir).map_err(err)?;

@@ -31,6 +31,11 @@
 //!   shipped policy's name (`ppo-aa`), read on the same observation and keys. A `[[mix]]` entry's
 //!   own `teacher_coef` overrides the config's, so a policy can be held to the shipped one on
 //!   the single-flock episodes it already masters while it learns the meetings by itself.
+//! - `demonstrator` and `demonstrator_coef` β_d: any policy by name (`hpfc`, …) is asked, at
+//!   every step of the collected episodes, what it would do in each robot's place; the policy
+//!   loss gains β_d · (−log π(a_demo|o)) per active sample, a_demo the action nearest the
+//!   demonstrator's acceleration (labels on the learner's own states, as DAgger's). Per
+//!   `[[mix]]` entry like `teacher_coef`.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
@@ -119,6 +124,10 @@ pub struct MixEntry {
     /// This entry's weight β of the KL to the teacher (None: the config's `teacher_coef`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher_coef: Option<f64>,
+    /// This entry's weight β_d of the demonstrator's cross-entropy (None: the config's
+    /// `demonstrator_coef`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demonstrator_coef: Option<f64>,
 }
 
 /// How an episode's `[[mix]]` entry is chosen.
@@ -196,6 +205,14 @@ pub struct TrainConfig {
     /// `teacher_coef` overrides it; 0: no pull).
     #[serde(skip_serializing_if = "is_zero")]
     pub teacher_coef: f64,
+    /// A policy by name ([`crate::POLICY_NAMES`] or an actor file) whose action in each robot's
+    /// place the policy is taught to take; None: no demonstrator.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub demonstrator: Option<String>,
+    /// β_d of β_d · (−log π(a_demo|o)) in the policy loss, per active sample (a `[[mix]]`
+    /// entry's `demonstrator_coef` overrides it; 0: none).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub demonstrator_coef: f64,
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
     /// How an episode's mixture entry is chosen.
@@ -243,6 +260,8 @@ impl Default for TrainConfig {
             obstacle_penalty: None,
             teacher: None,
             teacher_coef: 0.0,
+            demonstrator: None,
+            demonstrator_coef: 0.0,
             mix: Vec::new(),
             mix_draw: MixDraw::Random,
             actor: ActorConfig::default(),
@@ -339,6 +358,7 @@ impl TrainConfig {
                 ("collision_penalty", m.collision_penalty),
                 ("obstacle_penalty", m.obstacle_penalty),
                 ("teacher_coef", m.teacher_coef),
+                ("demonstrator_coef", m.demonstrator_coef),
             ] {
                 if let Some(c) = c {
                     in_range(&format!("mix[{k}].{field}"), c, 0.0, 100.0, false)?;
@@ -351,28 +371,49 @@ impl TrainConfig {
         self.validate_algorithm()
     }
 
-    /// A teacher pull needs a teacher, a teacher needs a pull, and QMIX has no policy loss.
+    /// A pull needs its teacher (or demonstrator), a teacher needs a pull, and QMIX has no
+    /// policy loss.
     fn validate_teacher(&self) -> Result<(), crate::Error> {
-        in_range("teacher_coef", self.teacher_coef, 0.0, 100.0, false)?;
-        let pulled = self.teacher_coef > 0.0
-            || self
-                .mix
-                .iter()
-                .any(|m| m.teacher_coef.is_some_and(|c| c > 0.0));
-        match (&self.teacher, pulled) {
-            (None, true) => Err(
-                "teacher_coef > 0 needs `teacher` (an actor weights file or a \
-                 shipped policy's name)"
-                    .into(),
+        type Coef = fn(&MixEntry) -> Option<f64>;
+        let kinds: [(&str, &Option<String>, f64, Coef, &str); 2] = [
+            (
+                "teacher",
+                &self.teacher,
+                self.teacher_coef,
+                |m| m.teacher_coef,
+                "an actor weights file or a shipped policy's name",
             ),
-            (Some(t), false) => Err(crate::error::invalid!(
-                "teacher = \"{t}\" is unused: set teacher_coef (or a [[mix]] entry's) > 0"
-            )),
-            (Some(_), true) if self.algorithm == Algorithm::Qmix => {
-                Err("teacher is for the PPO family's policy loss, not algorithm = \"qmix\"".into())
+            (
+                "demonstrator",
+                &self.demonstrator,
+                self.demonstrator_coef,
+                |m| m.demonstrator_coef,
+                "a policy's name",
+            ),
+        ];
+        for (kind, who, coef, entry, what) in kinds {
+            in_range(&format!("{kind}_coef"), coef, 0.0, 100.0, false)?;
+            let pulled = coef > 0.0 || self.mix.iter().any(|m| entry(m).is_some_and(|c| c > 0.0));
+            match (who, pulled) {
+                (None, true) => {
+                    return Err(crate::error::invalid!(
+                        "{kind}_coef > 0 needs `{kind}` ({what})"
+                    ))
+                }
+                (Some(t), false) => {
+                    return Err(crate::error::invalid!(
+                        "{kind} = \"{t}\" is unused: set {kind}_coef (or a [[mix]] entry's) > 0"
+                    ))
+                }
+                (Some(_), true) if self.algorithm == Algorithm::Qmix => {
+                    return Err(crate::error::invalid!(
+                        "{kind} is for the PPO family's policy loss, not algorithm = \"qmix\""
+                    ))
+                }
+                _ => {}
             }
-            _ => Ok(()),
         }
+        Ok(())
     }
 
     /// The algorithm's own fields, and what it needs of the others.

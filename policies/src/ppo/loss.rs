@@ -16,6 +16,11 @@
 //!
 //! gradient wrt log π_b,k: -(β_b w_b/N) π_T,k (the teacher is a constant).
 //!
+//! Demonstrator (behaviour cloning on the learner's states, DAgger-style labels):
+//!
+//!   L_D = (1/N) Σ_b β_b w_b (−log π(a_demo,b|o_b)),  gradient wrt log π_b,k: −β_b w_b/N at
+//!   k = a_demo,b.
+//!
 //! Value (critic, L_c = E[(G - V)²] on normalised returns):
 //!
 //!   L_V = (1/B) Σ_b ½ (V_b - G_b)²,   dL_V/dV_b = (V_b - G_b) / B.
@@ -160,6 +165,59 @@ pub fn teacher_loss<T: Real>(
     st
 }
 
+/// Sums of one call's demonstrator term.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DemoStats {
+    /// Σ β_b w_b CE_b / N (the term's share of the loss).
+    pub loss: f64,
+    /// Σ −log π(a_demo) over the pulled samples.
+    pub cross_entropy: f64,
+    /// Pulled samples whose most probable action is the demonstrator's.
+    pub agree: f64,
+    pub pulled: f64,
+}
+
+impl DemoStats {
+    pub fn add(&mut self, o: &DemoStats) {
+        self.loss += o.loss;
+        self.cross_entropy += o.cross_entropy;
+        self.agree += o.agree;
+        self.pulled += o.pulled;
+    }
+}
+
+/// Add L_D's gradient to `dlogp` (B × 130) for the student's `logp`, the demonstrator's
+/// actions `demo` and `pull` = β_b w_b per sample; `norm` N as in [`policy_loss`].
+pub fn demo_loss<T: Real>(
+    logp: &[T],
+    demo: &[u8],
+    pull: &[T],
+    norm: f64,
+    dlogp: &mut [T],
+) -> DemoStats {
+    let mut st = DemoStats::default();
+    let inv_n = 1.0 / norm.max(1.0);
+    for (((lp, &a), d), &b) in logp
+        .chunks_exact(N_ACTIONS)
+        .zip(demo)
+        .zip(dlogp.chunks_exact_mut(N_ACTIONS))
+        .zip(pull)
+    {
+        let b = b.to_f64();
+        if b == 0.0 {
+            continue;
+        }
+        let a = a as usize;
+        let ce = -lp[a].to_f64();
+        d[a] -= T::from_f64(b * inv_n);
+        st.loss += b * inv_n * ce;
+        st.cross_entropy += ce;
+        st.agree += f64::from(u8::from(crate::learned::argmax(lp) == a));
+        st.pulled += 1.0;
+    }
+    st
+}
+
 /// L_V (returned, summed then divided by `norm` = B of the whole minibatch) and dL_V/dV.
 pub fn value_loss<T: Real>(values: &[T], returns: &[T], norm: f64, dv: &mut Vec<T>) -> f64 {
     dv.clear();
@@ -279,6 +337,29 @@ mod tests {
         let mut d = vec![0.0; lp.len()];
         teacher_loss(&lp, &lt, &pull, b as f64, &mut d);
         assert_grad_close("teacher loss dlogp", &d, &fd_grad(&lp, f));
+    }
+
+    #[test]
+    fn demo_loss_gradient_matches_finite_differences_and_counts_agreement() {
+        let b = 3;
+        let z: Vec<f64> = rand_vec(b * N_ACTIONS, 61)
+            .iter()
+            .map(|v| 2.0 * v)
+            .collect();
+        let mut lp = vec![0.0; z.len()];
+        log_softmax_rows(&z, N_ACTIONS, &mut lp);
+        let top = crate::learned::argmax(&lp[..N_ACTIONS]) as u8;
+        let demo = [top, 7, 129];
+        let pull = [1.5, 0.0, 0.4];
+        let f = |q: &[f64]| {
+            let mut d = vec![0.0; q.len()];
+            demo_loss(q, &demo, &pull, b as f64, &mut d).loss
+        };
+        let mut d = vec![0.0; lp.len()];
+        let st = demo_loss(&lp, &demo, &pull, b as f64, &mut d);
+        assert_grad_close("demo loss dlogp", &d, &fd_grad(&lp, f));
+        assert_eq!((st.pulled, st.agree), (2.0, 1.0));
+        assert!((st.cross_entropy + lp[top as usize] + lp[2 * N_ACTIONS + 129]).abs() < 1e-12);
     }
 
     #[test]

@@ -24,6 +24,7 @@
 //! | `curve.csv` | one row per episode: [`CURVE_HEADER`] |
 //! | `updates.csv` | one row per batch: [`UPDATES_HEADER`] |
 //! | `teacher.csv` | with a `teacher`: one row per batch, [`TEACHER_HEADER`] |
+//! | `demonstrator.csv` | with a `demonstrator`: one row per batch, [`DEMONSTRATOR_HEADER`] |
 //! | `policy.safetensors` | the actor (a [`crate::LearnedPolicy`] weights file), at every checkpoint and at the end |
 //! | `critic.safetensors` | the critic (QMIX: `mixer.safetensors`, the mixing network) |
 //! | `checkpoints/batch-NNNNNN/` | the last `keep_checkpoints` checkpoints, each with the `config.toml` it was trained with (what `--resume` without `--config` continues with) |
@@ -74,6 +75,15 @@ pub const TEACHER_CSV: &str = "teacher.csv";
 /// `teacher_kl`: mean KL(π_teacher ‖ π) over the batch's pulled samples; `pulled_per_minibatch`:
 /// their mean count per minibatch.
 pub const TEACHER_HEADER: &str = "batch,teacher_kl,pulled_per_minibatch";
+
+/// A run with a `demonstrator` also writes `demonstrator.csv`, one row per batch:
+/// [`DEMONSTRATOR_HEADER`].
+pub const DEMONSTRATOR_CSV: &str = "demonstrator.csv";
+
+/// `cross_entropy`: mean −log π(a_demo) over the batch's demonstrated samples; `agreement`: the
+/// share whose most probable action is the demonstrator's; `pulled_per_minibatch` as in
+/// [`TEACHER_HEADER`].
+pub const DEMONSTRATOR_HEADER: &str = "batch,cross_entropy,agreement,pulled_per_minibatch";
 
 const SHUFFLE: u64 = 0x5348_5546_464c_4521;
 const REPLAY: u64 = 0x5245_504c_4159_2121;
@@ -193,6 +203,8 @@ struct EpisodeSpec {
     reward: rollout::RewardSpec,
     /// β of the KL to the teacher (0: not pulled).
     teacher_coef: f32,
+    /// β_d of the demonstrator's cross-entropy (0: no demonstrator asked).
+    demo_coef: f32,
 }
 
 impl Setup {
@@ -250,6 +262,7 @@ impl Setup {
             steps: sc.steps as usize,
             reward,
             teacher_coef: entry.teacher_coef.unwrap_or(config.teacher_coef) as f32,
+            demo_coef: entry.demonstrator_coef.unwrap_or(config.demonstrator_coef) as f32,
         })
     }
 }
@@ -265,6 +278,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
             collision_penalty: None,
             obstacle_penalty: None,
             teacher_coef: None,
+            demonstrator_coef: None,
         }]
     } else {
         config.mix.clone()
@@ -329,6 +343,10 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
         }
         None => None,
     };
+    if let Some(name) = &config.demonstrator {
+        crate::make(name, &scenario.params)
+            .map_err(|e| e.context(format!("train config: demonstrator `{name}`")))?;
+    }
     Ok(Setup {
         mix: mixed,
         scales,
@@ -470,15 +488,23 @@ fn train_inner(
         },
         snap("updates.csv").as_deref(),
     )?;
-    // A run that gains a teacher on resume starts its teacher.csv there.
-    let mut teacher_csv = match &config.teacher {
-        Some(_) => Some(Csv::open(
-            out.join(TEACHER_CSV),
-            TEACHER_HEADER,
-            snap(TEACHER_CSV).filter(|p| p.exists()).as_deref(),
-        )?),
-        None => None,
+    // A run that gains a teacher or demonstrator on resume starts its CSV there.
+    let extra_csv = |on: bool, name: &str, header: &str| -> Result<Option<Csv>, crate::Error> {
+        on.then(|| {
+            Csv::open(
+                out.join(name),
+                header,
+                snap(name).filter(|p| p.exists()).as_deref(),
+            )
+        })
+        .transpose()
     };
+    let mut teacher_csv = extra_csv(config.teacher.is_some(), TEACHER_CSV, TEACHER_HEADER)?;
+    let mut demo_csv = extra_csv(
+        config.demonstrator.is_some(),
+        DEMONSTRATOR_CSV,
+        DEMONSTRATOR_HEADER,
+    )?;
     let up = update::UpdateParams {
         epochs: config.epochs,
         minibatch: config.minibatch,
@@ -508,6 +534,14 @@ fn train_inner(
                 .map(|k| {
                     let e = state.episodes + k;
                     let spec = s.episode(config, e, mix(config.seed, 2 * e))?;
+                    let mut demos = match &config.demonstrator {
+                        Some(name) if spec.demo_coef > 0.0 => Some(
+                            (0..spec.world.len())
+                                .map(|_| crate::make(name, spec.world.params()))
+                                .collect::<Result<Vec<_>, _>>()?,
+                        ),
+                        _ => None,
+                    };
                     let mut ep = rollout::collect(
                         spec.world,
                         spec.steps,
@@ -517,8 +551,10 @@ fn train_inner(
                         spec.reward,
                         behaviour,
                         mix(config.seed, 2 * e + 1),
+                        demos.as_deref_mut(),
                     );
                     ep.teacher_coef = spec.teacher_coef;
+                    ep.demo_coef = spec.demo_coef;
                     Ok(ep)
                 })
                 .collect::<Result<_, crate::Error>>()
@@ -670,6 +706,12 @@ fn train_inner(
             t.row(&format!(
                 "{},{:.6},{:.1}",
                 state.batches, stats.teacher_kl, stats.teacher_pulled
+            ))?;
+        }
+        if let Some(d) = &mut demo_csv {
+            d.row(&format!(
+                "{},{:.6},{:.4},{:.1}",
+                state.batches, stats.demo_cross_entropy, stats.demo_agreement, stats.demo_pulled
             ))?;
         }
         let done = state.episodes >= config.episodes;

@@ -17,7 +17,10 @@
 use super::critic::{ValueFn, ValueScratch};
 use crate::learned::{argmax, sample_index};
 use crate::nn::{ActorCache, ActorNet, Batch, FeatureScales, N_NBR, N_OWN};
-use crate::policy::policy_rng;
+use crate::policy::{decide, policy_rng, Policy};
+
+/// Xored into an episode's policy seed for its demonstrators' streams.
+const DEMO_STREAM: u64 = 0x4445_4d4f_4e53_5452;
 use murmur_world::action::{self, ActionDist};
 use murmur_world::{Observation, Vec2, World, N_ACTIONS};
 use rand::RngExt;
@@ -141,7 +144,10 @@ impl Episode {
 }
 
 /// Run one episode of `world` with the actor `params`, sampling with policy streams seeded by
-/// `policy_seed`.
+/// `policy_seed`. With a `demonstrator` (one policy per robot) every sample also records the
+/// action the demonstrator would take in the robot's place ([`Episode::demo`]: the action
+/// nearest its acceleration), on the states the learner visits (as DAgger labels them); it
+/// does not change what happens.
 // Robot-indexed parallel arrays (rngs, kin, accels, prev) read better indexed by robot id.
 #[allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 pub fn collect(
@@ -153,6 +159,7 @@ pub fn collect(
     reward: impl Into<RewardSpec>,
     behaviour: Behaviour,
     policy_seed: u64,
+    mut demonstrator: Option<&mut [Box<dyn Policy>]>,
 ) -> Episode {
     let reward = reward.into();
     world.set_parallel(false);
@@ -160,6 +167,17 @@ pub fn collect(
     assert!(n > 0, "an episode needs robots");
     let a_max = world.params().physics.a_max;
     let mut rngs: Vec<_> = (0..n as u32).map(|i| policy_rng(policy_seed, i)).collect();
+    if let Some(d) = &demonstrator {
+        assert_eq!(d.len(), n, "one demonstrator per robot");
+    }
+    // The demonstrators' own streams (rule-based ones ignore theirs).
+    let mut demo_rngs: Vec<_> = match demonstrator {
+        Some(_) => (0..n as u32)
+            .map(|i| policy_rng(policy_seed ^ DEMO_STREAM, i))
+            .collect(),
+        None => Vec::new(),
+    };
+    let mut demo_keys: Vec<ActionDist> = Vec::new();
     let mut ep = Episode {
         robots: n,
         steps,
@@ -210,6 +228,12 @@ pub fn collect(
             ep.offsets.push((ep.nbr.len() / N_NBR) as u32);
             ep.active.push(!obs.stopped);
             kin[i] = (obs.v, obs.target_v);
+            if let Some(d) = demonstrator.as_deref_mut() {
+                demo_keys.clear();
+                demo_keys.extend(obs.neighbors.iter().map(|nb| prev[nb.id as usize]));
+                let a = decide(&mut *d[i], &obs, &demo_keys, &mut demo_rngs[i], a_max).accel;
+                ep.demo.push(action::nearest(a, obs.v, obs.target_v) as u8);
+            }
         }
         actor.forward(params, &batch, &mut cache);
         for i in 0..n {
@@ -315,6 +339,7 @@ mod tests {
             RewardMode::Local,
             Behaviour::Sample,
             9,
+            None,
         );
         let b = collect(
             world(6, 3),
@@ -325,6 +350,7 @@ mod tests {
             RewardMode::Local,
             Behaviour::Sample,
             9,
+            None,
         );
         assert_eq!(a.actions, b.actions);
         assert_eq!(a.rewards, b.rewards);
@@ -356,6 +382,7 @@ mod tests {
             RewardMode::Local,
             Behaviour::Sample,
             10,
+            None,
         );
         assert_ne!(a.actions, c.actions);
         // Global reward mode: every robot gets the same reward at a step.
@@ -368,10 +395,61 @@ mod tests {
             RewardMode::Global,
             Behaviour::Sample,
             9,
+            None,
         );
         assert_eq!(g.actions, a.actions);
         assert!(g.rewards[..n].iter().all(|&r| r == g.rewards[0]));
         assert!((g.mean_local_reward - a.mean_local_reward).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_demonstrator_labels_the_learners_states_without_changing_them() {
+        let actor = ActorNet::new(&ActorConfig::default()).unwrap();
+        let params = actor.init(4);
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        let run = |demo: Option<&mut [Box<dyn Policy>]>| {
+            collect(
+                world(5, 2),
+                10,
+                &actor,
+                &params,
+                &scales,
+                RewardMode::Local,
+                Behaviour::Sample,
+                3,
+                demo,
+            )
+        };
+        let plain = run(None);
+        let w = world(5, 2);
+        let mut demos: Vec<Box<dyn Policy>> = (0..5)
+            .map(|_| crate::make("olfati-saber", w.params()).unwrap())
+            .collect();
+        let labelled = run(Some(&mut demos));
+        assert!(plain.demo.is_empty());
+        assert_eq!(
+            labelled.actions, plain.actions,
+            "the demonstrator only watches"
+        );
+        assert_eq!(labelled.rewards, plain.rewards);
+        assert_eq!(labelled.demo.len(), labelled.samples());
+        // Step 0's labels are what the demonstrator decides from step 0's observations.
+        let mut fresh = crate::make("olfati-saber", w.params()).unwrap();
+        let mut obs = Observation::default();
+        for i in 0..5 {
+            w.observe(i, &mut obs);
+            let keys = vec![action::uniform(); obs.neighbors.len()];
+            let d = decide(&mut *fresh, &obs, &keys, &mut policy_rng(0, 0), 1e9);
+            assert_eq!(
+                labelled.demo[i] as usize,
+                action::nearest(
+                    d.accel.clamp_length_max(w.params().physics.a_max),
+                    obs.v,
+                    obs.target_v
+                )
+            );
+        }
+        assert!(labelled.demo.iter().any(|&a| a != labelled.demo[0]));
     }
 
     #[test]
@@ -413,6 +491,7 @@ mod tests {
             RewardMode::Local,
             Behaviour::Sample,
             1,
+            None,
         );
         let cp = critic.init(3);
         let mut scratch = ValueScratch::default();
@@ -465,6 +544,7 @@ mod tests {
                 RewardMode::Global,
                 Behaviour::EpsGreedy(eps),
                 3,
+                None,
             )
         };
         let greedy = run(0.0);

@@ -270,6 +270,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             collision_penalty: None,
             obstacle_penalty: None,
             teacher_coef: None,
+            demonstrator_coef: None,
         },
         config::MixEntry {
             scenario: "paper-grid".into(),
@@ -279,6 +280,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             collision_penalty: Some(2.5),
             obstacle_penalty: Some(7.0),
             teacher_coef: None,
+            demonstrator_coef: None,
         },
     ];
     let s = setup(&cfg).unwrap();
@@ -375,6 +377,7 @@ fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
             },
             rollout::Behaviour::Sample,
             9,
+            None,
         )
     };
     let (plain, penalised) = (run(0.0, 0.0), run(0.5, 2.0));
@@ -631,6 +634,7 @@ fn teacher_configs_are_checked() {
         collision_penalty: None,
         obstacle_penalty: None,
         teacher_coef: Some(0.5),
+        demonstrator_coef: None,
     }];
     c.validate().unwrap();
     let s = setup(&c).unwrap();
@@ -650,4 +654,57 @@ fn teacher_configs_are_checked() {
         e.contains("teacher `ppo-aa`") && e.contains("attention"),
         "{e}"
     );
+}
+
+#[test]
+fn a_demonstrator_teaches_its_actions_and_is_checked() {
+    let cfg = TrainConfig {
+        demonstrator: Some("olfati-saber".into()),
+        demonstrator_coef: 5.0,
+        lr: 2e-3,
+        episodes: 40,
+        ..tiny()
+    };
+    let a = tmp("demo-a");
+    let sa = train(&cfg, &a, None, &|p| assert!(p.update.demo_pulled > 0.0)).unwrap();
+    let rows_a = rows(&a.join(DEMONSTRATOR_CSV));
+    assert_eq!(rows_a[0], DEMONSTRATOR_HEADER);
+    assert_eq!(rows_a.len(), 21);
+    // The cross-entropy to the demonstrator's actions falls (noisily: new states each batch).
+    let ce = |r: &[String]| {
+        r.iter()
+            .map(|r| r.split(',').nth(1).unwrap().parse::<f64>().unwrap())
+            .sum::<f64>()
+            / r.len() as f64
+    };
+    let (first, last) = (ce(&rows_a[1..4]), ce(&rows_a[18..]));
+    assert!(last < first - 0.3, "cross-entropy {first} -> {last}");
+    // Resumes bit for bit.
+    let b = tmp("demo-b");
+    let ckpt = a.join("checkpoints").join("batch-000018");
+    let sb = train(&cfg, &b, Some(&ckpt), &|_| {}).unwrap();
+    assert_eq!(
+        load_actor(&sa.weights).unwrap().params,
+        load_actor(&sb.weights).unwrap().params
+    );
+    assert_eq!(rows(&b.join(DEMONSTRATOR_CSV)), rows_a);
+    for d in [a, b] {
+        std::fs::remove_dir_all(d).ok();
+    }
+    // Checked like the teacher; an unknown demonstrator is named.
+    let err = |c: &TrainConfig| c.validate().unwrap_err().one_line();
+    let mut c = tiny();
+    c.demonstrator_coef = 1.0;
+    assert!(err(&c).contains("needs `demonstrator`"), "{}", err(&c));
+    c.demonstrator_coef = 0.0;
+    c.demonstrator = Some("hpfc".into());
+    assert!(
+        err(&c).contains("demonstrator = \"hpfc\" is unused"),
+        "{}",
+        err(&c)
+    );
+    c.demonstrator_coef = 1.0;
+    c.demonstrator = Some("no-such".into());
+    let e = setup(&c).err().unwrap().one_line();
+    assert!(e.contains("demonstrator `no-such`"), "{e}");
 }

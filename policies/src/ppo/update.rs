@@ -12,7 +12,10 @@
 //! the constant.
 
 use super::critic::{ValueFn, ValueScratch};
-use super::loss::{policy_loss, teacher_loss, value_loss, PolicyStats, PolicyTarget, TeacherStats};
+use super::loss::{
+    demo_loss, policy_loss, teacher_loss, value_loss, DemoStats, PolicyStats, PolicyTarget,
+    TeacherStats,
+};
 use super::rollout::Episode;
 use crate::nn::param::clip_global_norm;
 use crate::nn::{ActorCache, ActorNet, Adam, Batch};
@@ -101,6 +104,12 @@ pub struct UpdateStats {
     pub teacher_kl: f64,
     /// Pulled samples per minibatch (mean).
     pub teacher_pulled: f64,
+    /// Mean −log π(a_demo) over the demonstrated samples (0 without a demonstrator).
+    pub demo_cross_entropy: f64,
+    /// Share of the demonstrated samples whose most probable action is the demonstrator's.
+    pub demo_agreement: f64,
+    /// Demonstrated samples per minibatch (mean).
+    pub demo_pulled: f64,
 }
 
 /// One shard's buffers, kept across minibatches.
@@ -119,6 +128,10 @@ struct Shard {
     pull: Vec<f32>,
     teacher_cache: ActorCache<f32>,
     teacher_stats: TeacherStats,
+    /// Per sample β_d w of the demonstrator term and the demonstrator's action.
+    demo_pull: Vec<f32>,
+    demo: Vec<u8>,
+    demo_stats: DemoStats,
     dv: Vec<f32>,
     g_actor: Vec<f32>,
     g_critic: Vec<f32>,
@@ -155,6 +168,8 @@ impl Shard {
         self.robots.clear();
         self.groups.clear();
         self.pull.clear();
+        self.demo_pull.clear();
+        self.demo.clear();
         for &(e, s) in idx {
             let ep = &c.episodes[e as usize];
             let s = s as usize;
@@ -177,6 +192,12 @@ impl Shard {
             });
             self.pull
                 .push(if ep.active[s] { ep.teacher_coef } else { 0.0 });
+            let demo = ep.demo.get(s).copied();
+            self.demo.push(demo.unwrap_or(0));
+            self.demo_pull.push(match demo {
+                Some(_) if ep.active[s] => ep.demo_coef,
+                _ => 0.0,
+            });
             self.returns
                 .push(((ep.returns[s] as f64 - c.value_norm.0) / c.value_norm.1) as f32);
         }
@@ -202,6 +223,16 @@ impl Shard {
                 &self.actor_cache.logp,
                 &self.teacher_cache.logp,
                 &self.pull,
+                c.n_active,
+                &mut self.dlogp,
+            );
+        }
+        self.demo_stats = DemoStats::default();
+        if self.demo_pull.iter().any(|&b| b > 0.0) {
+            self.demo_stats = demo_loss(
+                &self.actor_cache.logp,
+                &self.demo,
+                &self.demo_pull,
                 c.n_active,
                 &mut self.dlogp,
             );
@@ -292,6 +323,7 @@ pub fn update(
     let mut g_critic = vec![0.0f32; l.critic.n_params()];
     let mut st = UpdateStats::default();
     let (mut teacher_kl, mut teacher_pulled) = (0.0f64, 0.0f64);
+    let mut demo = DemoStats::default();
     for _ in 0..up.epochs {
         shuffle(&mut refs, &mut rng);
         for mb in refs.chunks(up.minibatch) {
@@ -322,6 +354,7 @@ pub fn update(
             g_critic.fill(0.0);
             let mut ps = PolicyStats::default();
             let mut ts = TeacherStats::default();
+            let mut ds = DemoStats::default();
             let mut vl = 0.0;
             for sh in &shards[..used] {
                 for (a, &b) in g_actor.iter_mut().zip(&sh.g_actor) {
@@ -332,6 +365,7 @@ pub fn update(
                 }
                 ps.add(&sh.stats);
                 ts.add(&sh.teacher_stats);
+                ds.add(&sh.demo_stats);
                 vl += sh.value_loss;
             }
             let na = clip_global_norm(&mut g_actor, up.max_grad_norm);
@@ -341,7 +375,8 @@ pub fn update(
                 l.actor_adam.step(l.actor_params, &g_actor, up.lr);
                 l.critic_adam.step(l.critic_params, &g_critic, up.lr);
             }
-            st.policy_loss += ps.loss + ts.loss;
+            st.policy_loss += ps.loss + ts.loss + ds.loss;
+            demo.add(&ds);
             st.value_loss += vl;
             teacher_kl += ts.kl;
             teacher_pulled += ts.pulled;
@@ -364,6 +399,9 @@ pub fn update(
     st.grad_norm_critic /= k;
     st.teacher_kl = teacher_kl / teacher_pulled.max(1.0);
     st.teacher_pulled = teacher_pulled / k;
+    st.demo_cross_entropy = demo.cross_entropy / demo.pulled.max(1.0);
+    st.demo_agreement = demo.agree / demo.pulled.max(1.0);
+    st.demo_pulled = demo.pulled / k;
     st
 }
 

@@ -26,6 +26,7 @@ fn episode(robots: usize, steps: usize, actor: &ActorNet, params: &[f32], eps: f
         RewardMode::Global,
         Behaviour::EpsGreedy(eps),
         5,
+        None,
     )
 }
 
