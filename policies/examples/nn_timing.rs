@@ -146,6 +146,7 @@ fn minibatch() {
         value_coef: 0.5,
         max_grad_norm: 0.5,
         lr: 5e-4,
+        demo_sigma: 0.0,
     };
     let mut run = |seed| {
         let t = Instant::now();

@@ -45,8 +45,11 @@ pub struct Episode {
     pub mean_reward: f64,
     /// β of the KL to the teacher for this episode's samples (PPO with a `teacher`; 0: none).
     pub teacher_coef: f32,
-    /// Per sample the demonstrator's action in the robot's place (empty: no demonstrator).
+    /// Per sample the demonstrator's action in the robot's place (empty: no demonstrator):
+    /// the nearest action, and its acceleration with the robot's velocity and target
+    /// velocity (which decode the actions), for a smoothed target.
     pub demo: Vec<u8>,
+    pub demo_accel: Vec<[f32; 6]>,
     /// β_d of the demonstrator's cross-entropy for this episode's samples (0: none).
     pub demo_coef: f32,
 }

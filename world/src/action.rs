@@ -61,6 +61,24 @@ pub fn nearest(a: Vec2, v: Vec2, v_c: Vec2) -> usize {
     best
 }
 
+/// The actions weighted by how close their commanded acceleration is to `a`:
+/// p_k ∝ exp(−|decode(k) − a|² / 2σ²) (σ in m/s²), into `out`. Neighbouring directions and
+/// magnitudes are nearly the same command, so this is a demonstrator's acceleration as a
+/// target distribution; as σ → 0 it becomes [`one_hot`] of [`nearest`].
+pub fn soft_nearest(a: Vec2, v: Vec2, v_c: Vec2, sigma: f32, out: &mut ActionDist) {
+    let inv = 1.0 / (2.0 * sigma * sigma);
+    let d2: [f32; N_ACTIONS] = std::array::from_fn(|k| (decode(k, v, v_c) - a).length_squared());
+    let min = d2.iter().copied().fold(f32::INFINITY, f32::min);
+    let mut sum = 0.0;
+    for (o, &d) in out.iter_mut().zip(&d2) {
+        *o = (-(d - min) * inv).exp();
+        sum += *o;
+    }
+    for o in out.iter_mut() {
+        *o /= sum;
+    }
+}
+
 /// A distribution with all mass on `index`.
 pub fn one_hot(index: usize) -> ActionDist {
     let mut d = [0.0; N_ACTIONS];
@@ -76,6 +94,29 @@ pub fn uniform() -> ActionDist {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn soft_nearest_peaks_at_the_nearest_and_spreads_over_similar_commands() {
+        let (v, vc) = (Vec2::new(0.1, 0.0), Vec2::new(0.2, 0.0));
+        let a = 0.5 * direction(3) + Vec2::new(0.01, 0.0);
+        let mut p = [0.0; N_ACTIONS];
+        soft_nearest(a, v, vc, 0.05, &mut p);
+        assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        let k = nearest(a, v, vc);
+        assert_eq!(k, 3 + 3 * N_DIRECTIONS);
+        assert!(p.iter().all(|&q| q <= p[k]));
+        // The neighbouring directions at 0.5 m/s² share some mass, far ones none.
+        assert!(
+            p[k + 1] > 0.01 && p[k - 1] > 0.01,
+            "{} {}",
+            p[k + 1],
+            p[k - 1]
+        );
+        assert!(p[3 * N_DIRECTIONS + 19] < 1e-6);
+        // A tiny σ is the one-hot of the nearest action.
+        soft_nearest(a, v, vc, 1e-4, &mut p);
+        assert!((p[k] - 1.0).abs() < 1e-6);
+    }
 
     #[test]
     fn layout_is_130_actions() {

@@ -34,8 +34,9 @@
 //! - `demonstrator` and `demonstrator_coef` β_d: any policy by name (`hpfc`, …) is asked, at
 //!   every step of the collected episodes, what it would do in each robot's place; the policy
 //!   loss gains β_d · (−log π(a_demo|o)) per active sample, a_demo the action nearest the
-//!   demonstrator's acceleration (labels on the learner's own states, as DAgger's). Per
-//!   `[[mix]]` entry like `teacher_coef`.
+//!   demonstrator's acceleration (labels on the learner's own states, as DAgger's), or with
+//!   `demonstrator_sigma` σ > 0 the cross-entropy to the actions weighted by how close their
+//!   acceleration is to the demonstrator's. Per `[[mix]]` entry like `teacher_coef`.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
@@ -213,6 +214,11 @@ pub struct TrainConfig {
     /// entry's `demonstrator_coef` overrides it; 0: none).
     #[serde(skip_serializing_if = "is_zero")]
     pub demonstrator_coef: f64,
+    /// σ (m/s²) of the demonstrator's target: the actions weighted by
+    /// exp(−|a_k − a_demo|² / 2σ²), so that directions and magnitudes commanding nearly the
+    /// demonstrator's acceleration share its mass (0: one-hot on the nearest action).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub demonstrator_sigma: f64,
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
     /// How an episode's mixture entry is chosen.
@@ -262,6 +268,7 @@ impl Default for TrainConfig {
             teacher_coef: 0.0,
             demonstrator: None,
             demonstrator_coef: 0.0,
+            demonstrator_sigma: 0.0,
             mix: Vec::new(),
             mix_draw: MixDraw::Random,
             actor: ActorConfig::default(),
@@ -391,6 +398,16 @@ impl TrainConfig {
                 "a policy's name",
             ),
         ];
+        in_range(
+            "demonstrator_sigma",
+            self.demonstrator_sigma,
+            0.0,
+            10.0,
+            false,
+        )?;
+        if self.demonstrator_sigma > 0.0 && self.demonstrator.is_none() {
+            return Err("demonstrator_sigma is for a `demonstrator`'s target".into());
+        }
         for (kind, who, coef, entry, what) in kinds {
             in_range(&format!("{kind}_coef"), coef, 0.0, 100.0, false)?;
             let pulled = coef > 0.0 || self.mix.iter().any(|m| entry(m).is_some_and(|c| c > 0.0));

@@ -16,10 +16,11 @@
 //!
 //! gradient wrt log π_b,k: -(β_b w_b/N) π_T,k (the teacher is a constant).
 //!
-//! Demonstrator (behaviour cloning on the learner's states, DAgger-style labels):
+//! Demonstrator (behaviour cloning on the learner's states, DAgger-style labels), the
+//! cross-entropy to a target distribution p_b (one-hot on the demonstrator's action, or
+//! smoothed over actions that command similar accelerations):
 //!
-//!   L_D = (1/N) Σ_b β_b w_b (−log π(a_demo,b|o_b)),  gradient wrt log π_b,k: −β_b w_b/N at
-//!   k = a_demo,b.
+//!   L_D = (1/N) Σ_b β_b w_b (−Σ_k p_b,k log π_b,k),  gradient wrt log π_b,k: −β_b w_b p_b,k/N.
 //!
 //! Value (critic, L_c = E[(G - V)²] on normalised returns):
 //!
@@ -186,10 +187,12 @@ impl DemoStats {
     }
 }
 
-/// Add L_D's gradient to `dlogp` (B × 130) for the student's `logp`, the demonstrator's
-/// actions `demo` and `pull` = β_b w_b per sample; `norm` N as in [`policy_loss`].
+/// Add L_D's gradient to `dlogp` (B × 130) for the student's `logp`, the target
+/// distributions `target` (B × 130), the demonstrator's actions `demo` (for the agreement) and
+/// `pull` = β_b w_b per sample; `norm` N as in [`policy_loss`].
 pub fn demo_loss<T: Real>(
     logp: &[T],
+    target: &[T],
     demo: &[u8],
     pull: &[T],
     norm: f64,
@@ -197,8 +200,9 @@ pub fn demo_loss<T: Real>(
 ) -> DemoStats {
     let mut st = DemoStats::default();
     let inv_n = 1.0 / norm.max(1.0);
-    for (((lp, &a), d), &b) in logp
+    for ((((lp, p), &a), d), &b) in logp
         .chunks_exact(N_ACTIONS)
+        .zip(target.chunks_exact(N_ACTIONS))
         .zip(demo)
         .zip(dlogp.chunks_exact_mut(N_ACTIONS))
         .zip(pull)
@@ -207,12 +211,15 @@ pub fn demo_loss<T: Real>(
         if b == 0.0 {
             continue;
         }
-        let a = a as usize;
-        let ce = -lp[a].to_f64();
-        d[a] -= T::from_f64(b * inv_n);
+        let scale = T::from_f64(b * inv_n);
+        let mut ce = 0.0;
+        for ((dk, &l), &pk) in d.iter_mut().zip(lp).zip(p) {
+            ce -= (pk * l).to_f64();
+            *dk -= scale * pk;
+        }
         st.loss += b * inv_n * ce;
         st.cross_entropy += ce;
-        st.agree += f64::from(u8::from(crate::learned::argmax(lp) == a));
+        st.agree += f64::from(u8::from(crate::learned::argmax(lp) == a as usize));
         st.pulled += 1.0;
     }
     st
@@ -351,15 +358,22 @@ mod tests {
         let top = crate::learned::argmax(&lp[..N_ACTIONS]) as u8;
         let demo = [top, 7, 129];
         let pull = [1.5, 0.0, 0.4];
+        // One-hot targets for samples 0 and 1, a smoothed one for sample 2.
+        let mut target = vec![0.0; b * N_ACTIONS];
+        target[top as usize] = 1.0;
+        target[N_ACTIONS + 7] = 1.0;
+        target[2 * N_ACTIONS + 129] = 0.75;
+        target[2 * N_ACTIONS + 128] = 0.25;
         let f = |q: &[f64]| {
             let mut d = vec![0.0; q.len()];
-            demo_loss(q, &demo, &pull, b as f64, &mut d).loss
+            demo_loss(q, &target, &demo, &pull, b as f64, &mut d).loss
         };
         let mut d = vec![0.0; lp.len()];
-        let st = demo_loss(&lp, &demo, &pull, b as f64, &mut d);
+        let st = demo_loss(&lp, &target, &demo, &pull, b as f64, &mut d);
         assert_grad_close("demo loss dlogp", &d, &fd_grad(&lp, f));
         assert_eq!((st.pulled, st.agree), (2.0, 1.0));
-        assert!((st.cross_entropy + lp[top as usize] + lp[2 * N_ACTIONS + 129]).abs() < 1e-12);
+        let ce2 = -0.75 * lp[2 * N_ACTIONS + 129] - 0.25 * lp[2 * N_ACTIONS + 128];
+        assert!((st.cross_entropy + lp[top as usize] - ce2).abs() < 1e-12);
     }
 
     #[test]

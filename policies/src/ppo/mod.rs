@@ -514,6 +514,7 @@ fn train_inner(
         value_coef: config.value_coef,
         max_grad_norm: config.max_grad_norm,
         lr: config.lr,
+        demo_sigma: config.demonstrator_sigma,
     };
     let start = Instant::now();
     let wall_before = state.wall_secs;

@@ -233,6 +233,8 @@ pub fn collect(
                 demo_keys.extend(obs.neighbors.iter().map(|nb| prev[nb.id as usize]));
                 let a = decide(&mut *d[i], &obs, &demo_keys, &mut demo_rngs[i], a_max).accel;
                 ep.demo.push(action::nearest(a, obs.v, obs.target_v) as u8);
+                let (v, vc) = (obs.v, obs.target_v);
+                ep.demo_accel.push([a.x, a.y, v.x, v.y, vc.x, vc.y]);
             }
         }
         actor.forward(params, &batch, &mut cache);
@@ -433,6 +435,7 @@ mod tests {
         );
         assert_eq!(labelled.rewards, plain.rewards);
         assert_eq!(labelled.demo.len(), labelled.samples());
+        assert_eq!(labelled.demo_accel.len(), labelled.samples());
         // Step 0's labels are what the demonstrator decides from step 0's observations.
         let mut fresh = crate::make("olfati-saber", w.params()).unwrap();
         let mut obs = Observation::default();

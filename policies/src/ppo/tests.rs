@@ -688,7 +688,25 @@ fn a_demonstrator_teaches_its_actions_and_is_checked() {
         load_actor(&sb.weights).unwrap().params
     );
     assert_eq!(rows(&b.join(DEMONSTRATOR_CSV)), rows_a);
-    for d in [a, b] {
+    // A smoothed target (actions commanding nearly the demonstrator's acceleration share its
+    // mass) trains too, to other weights.
+    let c = tmp("demo-c");
+    let smooth = TrainConfig {
+        demonstrator_sigma: 0.05,
+        ..cfg.clone()
+    };
+    let sc = train(&smooth, &c, None, &|_| {}).unwrap();
+    let rows_c = rows(&c.join(DEMONSTRATOR_CSV));
+    let (first, last) = (ce(&rows_c[1..4]), ce(&rows_c[18..]));
+    assert!(
+        last < first - 0.1,
+        "smoothed cross-entropy {first} -> {last}"
+    );
+    assert_ne!(
+        load_actor(&sa.weights).unwrap().params,
+        load_actor(&sc.weights).unwrap().params
+    );
+    for d in [a, b, c] {
         std::fs::remove_dir_all(d).ok();
     }
     // Checked like the teacher; an unknown demonstrator is named.
@@ -703,6 +721,10 @@ fn a_demonstrator_teaches_its_actions_and_is_checked() {
         "{}",
         err(&c)
     );
+    c.demonstrator = None;
+    c.demonstrator_sigma = 0.05;
+    assert!(err(&c).contains("demonstrator_sigma"), "{}", err(&c));
+    c.demonstrator_sigma = 0.0;
     c.demonstrator_coef = 1.0;
     c.demonstrator = Some("no-such".into());
     let e = setup(&c).err().unwrap().one_line();

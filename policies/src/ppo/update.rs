@@ -19,6 +19,7 @@ use super::loss::{
 use super::rollout::Episode;
 use crate::nn::param::clip_global_norm;
 use crate::nn::{ActorCache, ActorNet, Adam, Batch};
+use murmur_world::{action, Vec2, N_ACTIONS};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -87,6 +88,8 @@ pub struct UpdateParams {
     pub value_coef: f64,
     pub max_grad_norm: f64,
     pub lr: f64,
+    /// σ (m/s²) of the demonstrator's smoothed target (0: one-hot on its action).
+    pub demo_sigma: f64,
 }
 
 /// Averages over the update's minibatches.
@@ -131,6 +134,8 @@ struct Shard {
     /// Per sample β_d w of the demonstrator term and the demonstrator's action.
     demo_pull: Vec<f32>,
     demo: Vec<u8>,
+    /// Per sample the target distribution (B × 130).
+    demo_target: Vec<f32>,
     demo_stats: DemoStats,
     dv: Vec<f32>,
     g_actor: Vec<f32>,
@@ -170,6 +175,7 @@ impl Shard {
         self.pull.clear();
         self.demo_pull.clear();
         self.demo.clear();
+        self.demo_target.clear();
         for &(e, s) in idx {
             let ep = &c.episodes[e as usize];
             let s = s as usize;
@@ -193,11 +199,28 @@ impl Shard {
             self.pull
                 .push(if ep.active[s] { ep.teacher_coef } else { 0.0 });
             let demo = ep.demo.get(s).copied();
-            self.demo.push(demo.unwrap_or(0));
-            self.demo_pull.push(match demo {
+            let pull = match demo {
                 Some(_) if ep.active[s] => ep.demo_coef,
                 _ => 0.0,
-            });
+            };
+            self.demo.push(demo.unwrap_or(0));
+            self.demo_pull.push(pull);
+            let mut p = [0.0f32; N_ACTIONS];
+            if let (Some(a), true) = (demo, pull > 0.0) {
+                match ep.demo_accel.get(s) {
+                    Some(&[ax, ay, vx, vy, cx, cy]) if c.up.demo_sigma > 0.0 => {
+                        action::soft_nearest(
+                            Vec2::new(ax, ay),
+                            Vec2::new(vx, vy),
+                            Vec2::new(cx, cy),
+                            c.up.demo_sigma as f32,
+                            &mut p,
+                        )
+                    }
+                    _ => p[a as usize] = 1.0,
+                }
+            }
+            self.demo_target.extend_from_slice(&p);
             self.returns
                 .push(((ep.returns[s] as f64 - c.value_norm.0) / c.value_norm.1) as f32);
         }
@@ -231,6 +254,7 @@ impl Shard {
         if self.demo_pull.iter().any(|&b| b > 0.0) {
             self.demo_stats = demo_loss(
                 &self.actor_cache.logp,
+                &self.demo_target,
                 &self.demo,
                 &self.demo_pull,
                 c.n_active,
