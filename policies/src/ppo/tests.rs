@@ -571,9 +571,15 @@ fn every_algorithm_trains_a_loadable_policy_and_resumes_bit_identically() {
 
 #[test]
 fn a_teacher_pulls_the_policy_towards_it_and_resumes_bit_identically() {
-    // The shipped actor as the teacher of a tiny one: a strong pull closes the KL.
+    // The single-flock actor (a file) as the teacher of a tiny one: a strong pull closes the KL.
     let cfg = TrainConfig {
-        teacher: Some("ppo-aa".into()),
+        teacher: Some(
+            concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/weights/ppo-aa-checkpoint/actor.safetensors"
+            )
+            .into(),
+        ),
         teacher_coef: 5.0,
         lr: 2e-3,
         episodes: 8,
