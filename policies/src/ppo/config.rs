@@ -22,7 +22,8 @@
 //!   a robot's neighbours, so one neighbour in contact among six costs it ≈ 2 % of its reward
 //!   and robot–robot contact goes almost unpunished.
 //! - `[[mix]]`: episodes drawn from several scenarios (each with robot and obstacle count
-//!   ranges, a weight, and optionally its own `collision_penalty` and `obstacle_penalty`)
+//!   ranges, a weight, and optionally its own `collision_penalty`, `obstacle_penalty`,
+//!   `teacher_coef` and `demonstrator_coef`)
 //!   instead of the single `scenario`; `mix_draw = "stratified"` takes the entries in turn
 //!   instead of at random (every Σweight consecutive episodes hold each entry `weight` times),
 //!   so a batch of Σweight episodes is always the whole mixture.

@@ -80,7 +80,8 @@ pub const TEACHER_HEADER: &str = "batch,teacher_kl,pulled_per_minibatch";
 /// [`DEMONSTRATOR_HEADER`].
 pub const DEMONSTRATOR_CSV: &str = "demonstrator.csv";
 
-/// `cross_entropy`: mean −log π(a_demo) over the batch's demonstrated samples; `agreement`: the
+/// `cross_entropy`: mean cross-entropy to the demonstrator's target (one-hot: −log π(a_demo))
+/// over the batch's demonstrated samples; `agreement`: the
 /// share whose most probable action is the demonstrator's; `pulled_per_minibatch` as in
 /// [`TEACHER_HEADER`].
 pub const DEMONSTRATOR_HEADER: &str = "batch,cross_entropy,agreement,pulled_per_minibatch";

@@ -107,7 +107,8 @@ pub struct UpdateStats {
     pub teacher_kl: f64,
     /// Pulled samples per minibatch (mean).
     pub teacher_pulled: f64,
-    /// Mean −log π(a_demo) over the demonstrated samples (0 without a demonstrator).
+    /// Mean cross-entropy −Σ_k p_k log π_k to the demonstrator's target (one-hot: −log π(a_demo))
+    /// over the demonstrated samples (0 without a demonstrator).
     pub demo_cross_entropy: f64,
     /// Share of the demonstrated samples whose most probable action is the demonstrator's.
     pub demo_agreement: f64,
