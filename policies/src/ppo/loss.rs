@@ -111,115 +111,83 @@ pub fn policy_loss<T: Real>(
     st
 }
 
-/// Sums of one call's teacher term.
+/// What a sample is pulled towards: its teacher's log-probabilities, or a target distribution
+/// (the demonstrator's).
+#[derive(Clone, Copy, Debug)]
+pub enum Target<'a, T> {
+    LogProbs(&'a [T]),
+    Probs(&'a [T]),
+}
+
+/// Sums of one call's pull towards targets.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct TeacherStats {
-    /// Σ β_b w_b KL_b / N (the term's share of the loss).
+pub struct TargetStats {
+    /// Σ β_b w_b L_b / N (the term's share of the loss), L_b the KL for a [`Target::LogProbs`]
+    /// and the cross-entropy for a [`Target::Probs`] (they differ by the target's entropy, a
+    /// constant).
     pub loss: f64,
-    /// Σ KL(π_T ‖ π) over the pulled samples (β_b w_b > 0).
-    pub kl: f64,
+    /// Σ L_b over the pulled samples (β_b w_b > 0).
+    pub sum: f64,
+    /// Pulled samples whose most probable action is their label (with labels).
+    pub agree: f64,
     /// Number of pulled samples.
     pub pulled: f64,
 }
 
-impl TeacherStats {
-    pub fn add(&mut self, o: &TeacherStats) {
+impl TargetStats {
+    pub fn add(&mut self, o: &TargetStats) {
         self.loss += o.loss;
-        self.kl += o.kl;
-        self.pulled += o.pulled;
-    }
-}
-
-/// Add L_T's gradient to `dlogp` (B × 130) for the student's `logp` and the teacher's
-/// `teacher_logp` (both B × 130); `pull` is β_b w_b per sample, `norm` N as in
-/// [`policy_loss`].
-pub fn teacher_loss<T: Real>(
-    logp: &[T],
-    teacher_logp: &[T],
-    pull: &[T],
-    norm: f64,
-    dlogp: &mut [T],
-) -> TeacherStats {
-    let mut st = TeacherStats::default();
-    let inv_n = 1.0 / norm.max(1.0);
-    for (((lp, lt), d), &b) in logp
-        .chunks_exact(N_ACTIONS)
-        .zip(teacher_logp.chunks_exact(N_ACTIONS))
-        .zip(dlogp.chunks_exact_mut(N_ACTIONS))
-        .zip(pull)
-    {
-        let b = b.to_f64();
-        if b == 0.0 {
-            continue;
-        }
-        let scale = T::from_f64(b * inv_n);
-        let mut kl = 0.0;
-        for ((dk, &l), &t) in d.iter_mut().zip(lp).zip(lt) {
-            let pt = t.exp();
-            kl += (pt * (t - l)).to_f64();
-            *dk -= scale * pt;
-        }
-        st.loss += b * inv_n * kl;
-        st.kl += kl;
-        st.pulled += 1.0;
-    }
-    st
-}
-
-/// Sums of one call's demonstrator term.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct DemoStats {
-    /// Σ β_b w_b CE_b / N (the term's share of the loss).
-    pub loss: f64,
-    /// Σ −log π(a_demo) over the pulled samples.
-    pub cross_entropy: f64,
-    /// Pulled samples whose most probable action is the demonstrator's.
-    pub agree: f64,
-    pub pulled: f64,
-}
-
-impl DemoStats {
-    pub fn add(&mut self, o: &DemoStats) {
-        self.loss += o.loss;
-        self.cross_entropy += o.cross_entropy;
+        self.sum += o.sum;
         self.agree += o.agree;
         self.pulled += o.pulled;
     }
 }
 
-/// Add L_D's gradient to `dlogp` (B × 130) for the student's `logp`, the target
-/// distributions `target` (B × 130), the demonstrator's actions `demo` (for the agreement) and
-/// `pull` = β_b w_b per sample; `norm` N as in [`policy_loss`].
-pub fn demo_loss<T: Real>(
+/// Add the gradient of L_T (teacher) or L_D (demonstrator) to `dlogp` (B × 130) for the
+/// student's `logp` and the `target` rows (B × 130); `pull` is β_b w_b per sample, `norm` N as
+/// in [`policy_loss`]; `labels` (one action per sample) count the agreement.
+pub fn target_loss<T: Real>(
     logp: &[T],
-    target: &[T],
-    demo: &[u8],
+    target: Target<T>,
+    labels: Option<&[u8]>,
     pull: &[T],
     norm: f64,
     dlogp: &mut [T],
-) -> DemoStats {
-    let mut st = DemoStats::default();
+) -> TargetStats {
+    let mut st = TargetStats::default();
     let inv_n = 1.0 / norm.max(1.0);
-    for ((((lp, p), &a), d), &b) in logp
+    let (rows, log) = match target {
+        Target::LogProbs(t) => (t, true),
+        Target::Probs(p) => (p, false),
+    };
+    for (b_idx, (((lp, t), d), &b)) in logp
         .chunks_exact(N_ACTIONS)
-        .zip(target.chunks_exact(N_ACTIONS))
-        .zip(demo)
+        .zip(rows.chunks_exact(N_ACTIONS))
         .zip(dlogp.chunks_exact_mut(N_ACTIONS))
         .zip(pull)
+        .enumerate()
     {
         let b = b.to_f64();
         if b == 0.0 {
             continue;
         }
         let scale = T::from_f64(b * inv_n);
-        let mut ce = 0.0;
-        for ((dk, &l), &pk) in d.iter_mut().zip(lp).zip(p) {
-            ce -= (pk * l).to_f64();
+        let mut l_b = 0.0;
+        for ((dk, &l), &t) in d.iter_mut().zip(lp).zip(t) {
+            let pk = if log { t.exp() } else { t };
+            l_b += if log {
+                (pk * (t - l)).to_f64()
+            } else {
+                -(pk * l).to_f64()
+            };
             *dk -= scale * pk;
         }
-        st.loss += b * inv_n * ce;
-        st.cross_entropy += ce;
-        st.agree += f64::from(u8::from(crate::learned::argmax(lp) == a as usize));
+        st.loss += b * inv_n * l_b;
+        st.sum += l_b;
+        if let Some(labels) = labels {
+            let hit = crate::learned::argmax(lp) == labels[b_idx] as usize;
+            st.agree += f64::from(u8::from(hit));
+        }
         st.pulled += 1.0;
     }
     st
@@ -295,15 +263,22 @@ mod tests {
         log_softmax_rows(&z, N_ACTIONS, &mut lp);
         let mut d = vec![0.0; lp.len()];
         // The student is its own teacher: no loss; sample 1 is not pulled at all.
-        let st = teacher_loss(&lp, &lp, &[1.0, 0.0], 2.0, &mut d);
-        assert!(st.loss.abs() < 1e-12 && st.kl.abs() < 1e-12, "{st:?}");
+        let st = target_loss(&lp, Target::LogProbs(&lp), None, &[1.0, 0.0], 2.0, &mut d);
+        assert!(st.loss.abs() < 1e-12 && st.sum.abs() < 1e-12, "{st:?}");
         assert_eq!(st.pulled, 1.0);
         assert!(d[N_ACTIONS..].iter().all(|&v| v == 0.0));
         // Against a uniform teacher the KL is positive and one gradient step lowers it.
         let uniform = vec![-(N_ACTIONS as f64).ln(); lp.len()];
         let mut d = vec![0.0; lp.len()];
-        let st = teacher_loss(&lp, &uniform, &[1.0, 1.0], 2.0, &mut d);
-        assert!(st.kl > 0.1, "{st:?}");
+        let st = target_loss(
+            &lp,
+            Target::LogProbs(&uniform),
+            None,
+            &[1.0, 1.0],
+            2.0,
+            &mut d,
+        );
+        assert!(st.sum > 0.1, "{st:?}");
         // Through the log-softmax: dL/dz_k = d_k - π_k Σ_j d_j.
         let mut zs = z.clone();
         for ((zr, dr), lr) in zs
@@ -319,7 +294,17 @@ mod tests {
         let mut lq = vec![0.0; zs.len()];
         log_softmax_rows(&zs, N_ACTIONS, &mut lq);
         let mut d2 = vec![0.0; lp.len()];
-        assert!(teacher_loss(&lq, &uniform, &[1.0, 1.0], 2.0, &mut d2).kl < st.kl);
+        assert!(
+            target_loss(
+                &lq,
+                Target::LogProbs(&uniform),
+                None,
+                &[1.0, 1.0],
+                2.0,
+                &mut d2
+            )
+            .sum < st.sum
+        );
     }
 
     #[test]
@@ -339,10 +324,10 @@ mod tests {
         let pull = [0.7, 0.0, 1.9];
         let f = |q: &[f64]| {
             let mut d = vec![0.0; q.len()];
-            teacher_loss(q, &lt, &pull, b as f64, &mut d).loss
+            target_loss(q, Target::LogProbs(&lt), None, &pull, b as f64, &mut d).loss
         };
         let mut d = vec![0.0; lp.len()];
-        teacher_loss(&lp, &lt, &pull, b as f64, &mut d);
+        target_loss(&lp, Target::LogProbs(&lt), None, &pull, b as f64, &mut d);
         assert_grad_close("teacher loss dlogp", &d, &fd_grad(&lp, f));
     }
 
@@ -366,14 +351,29 @@ mod tests {
         target[2 * N_ACTIONS + 128] = 0.25;
         let f = |q: &[f64]| {
             let mut d = vec![0.0; q.len()];
-            demo_loss(q, &target, &demo, &pull, b as f64, &mut d).loss
+            target_loss(
+                q,
+                Target::Probs(&target),
+                Some(&demo),
+                &pull,
+                b as f64,
+                &mut d,
+            )
+            .loss
         };
         let mut d = vec![0.0; lp.len()];
-        let st = demo_loss(&lp, &target, &demo, &pull, b as f64, &mut d);
+        let st = target_loss(
+            &lp,
+            Target::Probs(&target),
+            Some(&demo),
+            &pull,
+            b as f64,
+            &mut d,
+        );
         assert_grad_close("demo loss dlogp", &d, &fd_grad(&lp, f));
         assert_eq!((st.pulled, st.agree), (2.0, 1.0));
         let ce2 = -0.75 * lp[2 * N_ACTIONS + 129] - 0.25 * lp[2 * N_ACTIONS + 128];
-        assert!((st.cross_entropy + lp[top as usize] - ce2).abs() < 1e-12);
+        assert!((st.sum + lp[top as usize] - ce2).abs() < 1e-12);
     }
 
     #[test]

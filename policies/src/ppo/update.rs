@@ -13,8 +13,7 @@
 
 use super::critic::{ValueFn, ValueScratch};
 use super::loss::{
-    demo_loss, policy_loss, teacher_loss, value_loss, DemoStats, PolicyStats, PolicyTarget,
-    TeacherStats,
+    policy_loss, target_loss, value_loss, PolicyStats, PolicyTarget, Target, TargetStats,
 };
 use super::rollout::Episode;
 use crate::nn::param::clip_global_norm;
@@ -131,13 +130,13 @@ struct Shard {
     /// Per sample β w of the teacher term, and the teacher's outputs.
     pull: Vec<f32>,
     teacher_cache: ActorCache<f32>,
-    teacher_stats: TeacherStats,
+    teacher_stats: TargetStats,
     /// Per sample β_d w of the demonstrator term and the demonstrator's action.
     demo_pull: Vec<f32>,
     demo: Vec<u8>,
     /// Per sample the target distribution (B × 130).
     demo_target: Vec<f32>,
-    demo_stats: DemoStats,
+    demo_stats: TargetStats,
     dv: Vec<f32>,
     g_actor: Vec<f32>,
     g_critic: Vec<f32>,
@@ -239,24 +238,25 @@ impl Shard {
             c.n_active,
             &mut self.dlogp,
         );
-        self.teacher_stats = TeacherStats::default();
+        self.teacher_stats = TargetStats::default();
         if let Some(t) = c.teacher.filter(|_| self.pull.iter().any(|&b| b > 0.0)) {
             t.net
                 .forward(t.params, &self.batch, &mut self.teacher_cache);
-            self.teacher_stats = teacher_loss(
+            self.teacher_stats = target_loss(
                 &self.actor_cache.logp,
-                &self.teacher_cache.logp,
+                Target::LogProbs(&self.teacher_cache.logp),
+                None,
                 &self.pull,
                 c.n_active,
                 &mut self.dlogp,
             );
         }
-        self.demo_stats = DemoStats::default();
+        self.demo_stats = TargetStats::default();
         if self.demo_pull.iter().any(|&b| b > 0.0) {
-            self.demo_stats = demo_loss(
+            self.demo_stats = target_loss(
                 &self.actor_cache.logp,
-                &self.demo_target,
-                &self.demo,
+                Target::Probs(&self.demo_target),
+                Some(&self.demo),
                 &self.demo_pull,
                 c.n_active,
                 &mut self.dlogp,
@@ -347,8 +347,7 @@ pub fn update(
     let mut g_actor = vec![0.0f32; l.actor.n_params()];
     let mut g_critic = vec![0.0f32; l.critic.n_params()];
     let mut st = UpdateStats::default();
-    let (mut teacher_kl, mut teacher_pulled) = (0.0f64, 0.0f64);
-    let mut demo = DemoStats::default();
+    let (mut teacher, mut demo) = (TargetStats::default(), TargetStats::default());
     for _ in 0..up.epochs {
         shuffle(&mut refs, &mut rng);
         for mb in refs.chunks(up.minibatch) {
@@ -378,8 +377,8 @@ pub fn update(
             g_actor.fill(0.0);
             g_critic.fill(0.0);
             let mut ps = PolicyStats::default();
-            let mut ts = TeacherStats::default();
-            let mut ds = DemoStats::default();
+            let mut ts = TargetStats::default();
+            let mut ds = TargetStats::default();
             let mut vl = 0.0;
             for sh in &shards[..used] {
                 for (a, &b) in g_actor.iter_mut().zip(&sh.g_actor) {
@@ -403,8 +402,7 @@ pub fn update(
             st.policy_loss += ps.loss + ts.loss + ds.loss;
             demo.add(&ds);
             st.value_loss += vl;
-            teacher_kl += ts.kl;
-            teacher_pulled += ts.pulled;
+            teacher.add(&ts);
             let act = ps.active.max(1.0);
             st.entropy += ps.entropy / act;
             st.approx_kl += ps.approx_kl / act;
@@ -422,9 +420,9 @@ pub fn update(
     st.clip_frac /= k;
     st.grad_norm_actor /= k;
     st.grad_norm_critic /= k;
-    st.teacher_kl = teacher_kl / teacher_pulled.max(1.0);
-    st.teacher_pulled = teacher_pulled / k;
-    st.demo_cross_entropy = demo.cross_entropy / demo.pulled.max(1.0);
+    st.teacher_kl = teacher.sum / teacher.pulled.max(1.0);
+    st.teacher_pulled = teacher.pulled / k;
+    st.demo_cross_entropy = demo.sum / demo.pulled.max(1.0);
     st.demo_agreement = demo.agree / demo.pulled.max(1.0);
     st.demo_pulled = demo.pulled / k;
     st
