@@ -132,6 +132,14 @@ fn bad_input_is_one_line_and_non_zero() {
         &["run", "--policy", "telepathy"],
         "unknown policy `telepathy`",
     );
+    fails_with(
+        &["run", "--policy", "telepathy+shield"],
+        "unknown policy `telepathy`",
+    );
+    fails_with(
+        &["run", "--policy", "hpfc+shield+shield"],
+        "unknown policy `hpfc+shield+shield`",
+    );
     fails_with(&["run", "--robots", "0"], "--robots must be in 1..=");
     fails_with(
         &["run", "--robots", "100000000"],

@@ -5,7 +5,7 @@
 mod common;
 use common::{
     assert_left_nothing, files_of, hash_of, json, murmur, run_id, tiny_train_config, Guard,
-    EVERY_FAULT, SCENARIO, VARIANTS,
+    TempDir, EVERY_FAULT, SCENARIO, VARIANTS,
 };
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -1033,15 +1033,7 @@ fn flocks_that_meet_give_the_in_process_trajectory_in_lockstep() {
     // observation holds robots of the other flock; a freshly initialised policy has non-zero
     // weights on those inputs, so an agent that saw other flocks differently from the
     // simulator would diverge.
-    let dir = std::env::temp_dir().join(run_id("meet"));
-    std::fs::create_dir_all(&dir).unwrap();
-    struct Rm(std::path::PathBuf);
-    impl Drop for Rm {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
-    let _rm = Rm(dir.clone());
+    let dir = TempDir::new("meet");
     let scenario = dir.join("meet.toml");
     std::fs::write(
         &scenario,
@@ -1116,6 +1108,69 @@ target = { kind = "line", start = [1.2, 0.1], velocity = [-0.3, 0.0] }
         assert_eq!(hash_of(&murmur(&args)), reference, "{transport}");
         assert_left_nothing(&run, transport);
     }
+}
+
+#[test]
+fn the_shield_stops_contacts_and_runs_alike_in_lockstep() {
+    // Six robots sent at 0.5 m/s straight at a block, a cylinder beside their way: Vásárhelyi's
+    // controller (no obstacle term strong enough at this speed) touches the block; under the
+    // shield no robot touches anything, and the shielded run is the same in lock-step.
+    let dir = TempDir::new("shield");
+    let scenario = dir.join("block.toml");
+    std::fs::write(
+        &scenario,
+        r#"name = "block"
+steps = 100
+[[flocks]]
+robots = 6
+spawn = { kind = "cluster", center = [-1.5, 0.0], spacing = 0.6, jitter = 0.05 }
+target = { kind = "line", start = [-1.5, 0.0], velocity = [0.5, 0.0] }
+[[obstacles.fixed]]
+kind = "polygon"
+points = [[0.0, -0.4], [0.4, -0.4], [0.4, 0.4], [0.0, 0.4]]
+[[obstacles.fixed]]
+kind = "circle"
+center = [1.2, 1.0]
+radius = 0.3
+"#,
+    )
+    .unwrap();
+    let sc = scenario.to_str().unwrap();
+    let run = |policy: &str| json(&["run", "--json", "--scenario", sc, "--policy", policy]);
+    let raw = run("vasarhelyi");
+    assert!(raw["collisions"].as_u64().unwrap() > 0, "{raw}");
+    for policy in ["vasarhelyi+shield", "ppo+shield"] {
+        let shielded = run(policy);
+        assert_eq!(shielded["collisions"], 0, "{policy}: {shielded}");
+        assert!(
+            shielded["min_distance"].as_f64().unwrap() > 0.3,
+            "{policy}: {shielded}"
+        );
+        let id = run_id("shield-launch");
+        let _guard = Guard(id.clone());
+        let args = [
+            "launch",
+            "--json",
+            "--scenario",
+            sc,
+            "--policy",
+            policy,
+            "--run",
+            &id,
+        ];
+        let launched = murmur(&args);
+        assert_eq!(
+            hash_of(&launched),
+            shielded["trajectory_hash"].as_str().unwrap(),
+            "{policy}"
+        );
+        assert_left_nothing(&id, policy);
+    }
+    assert_ne!(
+        run("vasarhelyi+shield")["trajectory_hash"],
+        raw["trajectory_hash"],
+        "the shield intervened"
+    );
 }
 
 /// A launch of `flags` under `run` in the background, its output captured.

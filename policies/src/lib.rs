@@ -26,6 +26,7 @@ mod registry;
 pub use registry::{learned_actor, make, DEFAULT_POLICY, POLICY_NAMES};
 pub use vasarhelyi::Vasarhelyi;
 pub mod rollout;
+pub mod shield;
 pub use rollout::Rollout;
 mod step;
 pub use step::Decider;

@@ -4,6 +4,7 @@
 use crate::learned::{ActionSelection, LearnedPolicy};
 use crate::nn::{load_actor, load_actor_bytes, ActorInference, LoadedActor, PackedStore};
 use crate::policy::Policy;
+use crate::shield::{Shielded, SHIELD_SUFFIX};
 use murmur_world::WorldParams;
 use std::collections::HashMap;
 use std::path::Path;
@@ -55,7 +56,9 @@ pub type WeightsHome<'a> =
     &'a dyn Fn(&[f32]) -> Result<PackedStore, Box<dyn std::error::Error + Send + Sync>>;
 
 /// Build one robot's policy by name. A learned policy (`ppo-aa`, `ppo`, or a path to a weights
-/// file) picks its most probable action (deterministic evaluation).
+/// file) picks its most probable action (deterministic evaluation). Any name followed by
+/// [`SHIELD_SUFFIX`] (`ppo-aa+shield`, `hpfc+shield`) is that policy under the safety filter
+/// of [`crate::shield`].
 pub fn make(name: &str, params: &WorldParams) -> Result<Box<dyn Policy>, crate::Error> {
     make_with(name, params, None)
 }
@@ -66,6 +69,18 @@ pub fn make_with(
     params: &WorldParams,
     home: Option<WeightsHome>,
 ) -> Result<Box<dyn Policy>, crate::Error> {
+    if let Some(inner) = name.strip_suffix(SHIELD_SUFFIX) {
+        if inner.ends_with(SHIELD_SUFFIX) {
+            return Err(crate::Error::UnknownPolicy {
+                name: name.to_string(),
+                known: known_names(),
+            });
+        }
+        return Ok(Box::new(Shielded::new(
+            make_with(inner, params, home)?,
+            params,
+        )));
+    }
     let learned = |w: Arc<ActorInference>| -> Result<Box<dyn Policy>, crate::Error> {
         let w = match home {
             Some(home) => {
@@ -104,7 +119,15 @@ pub fn learned_actor(name: &str) -> Result<LoadedActor, crate::Error> {
         )?),
         None => Err(crate::Error::UnknownPolicy {
             name: name.to_string(),
-            known: POLICY_NAMES.join(", "),
+            known: known_names(),
         }),
     }
+}
+
+/// What an unknown policy name is told it could have been.
+fn known_names() -> String {
+    format!(
+        "{}, any of them followed by `{SHIELD_SUFFIX}`",
+        POLICY_NAMES.join(", ")
+    )
 }

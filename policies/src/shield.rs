@@ -1,0 +1,427 @@
+//! A safety filter around any policy: `<policy>+shield` (beyond the paper).
+//!
+//! The shield keeps a robot able to stop before it touches anything it can see. A state is
+//! safe when braking at full `a_max` from the velocity an acceleration leads to keeps the
+//! robot clear of
+//! - every obstacle point its LiDAR reports: sector k's reading d_k bounds every obstacle
+//!   point in that wedge from below, so the straight braking path of length L keeps
+//!   `d_k − L·cos⁺ ≥ r + margin`, cos⁺ being the largest cosine between the path and a
+//!   direction inside the wedge — sound for the whole wedge, not just its centre ray;
+//! - every robot it knows the velocity of (its neighbours and the robots of other flocks
+//!   within LiDAR range), assuming that robot also brakes at `a_max` from its present
+//!   velocity (both robots are shielded in a shielded swarm): the closest approach of the
+//!   two piecewise-linear paths stays `≥ 2r + margin`.
+//!
+//! Each step the policy decides first. If its acceleration is safe the decision is passed
+//! through untouched (a shielded policy in open space is bit-identical to the policy). If
+//! not, the unsafe actions are removed from its distribution and the robot takes the most
+//! probable safe action (what a learned policy ranks next); when the policy put no mass on
+//! any safe action (a rule-based controller's one-hot), the safe action nearest its command;
+//! when no action is safe, the one that keeps clear of the obstacles and closest to clear of
+//! the robots (obstacles do not move, the robots' clearance rests on what they do), else the
+//! one that violates the obstacles' clearance least — braking to a stop is one of the
+//! candidates. The distribution sent to the neighbours is the filtered one, so they read the
+//! intent the robot acts on. The shield uses only the robot's own observation; it is as
+//! decentralized as the policy, and `murmur run` equals a lock-step launch bit for bit.
+//!
+//! This is the shape of the safety layers that run under learned controllers on real robots
+//! (shielding, Alshiekh et al. 2018; braking-distance safety filters / discrete control
+//! barrier functions); it does not make the policy itself better, it makes its failures
+//! stops instead of contacts, and the runs report both.
+
+use crate::policy::{Decision, Policy, PolicyRng};
+use murmur_world::action::{self, ActionDist, N_ACTIONS};
+use murmur_world::lidar::N_SECTORS;
+use murmur_world::{Observation, Vec2, WorldParams};
+
+/// The suffix that wraps a policy name in the shield (`ppo-aa+shield`).
+pub const SHIELD_SUFFIX: &str = "+shield";
+
+/// Clearance kept beyond contact (m): covers the f32 rounding of positions and readings.
+pub const SHIELD_MARGIN: f32 = 0.02;
+
+/// The shield's model of the robot: the world's dynamics and contact rules.
+#[derive(Clone, Copy, Debug)]
+struct Model {
+    dt: f32,
+    a_max: f32,
+    v_max: f32,
+    radius: f32,
+    /// LiDAR range: a reading at the cap is free space.
+    d_o_max: f32,
+    margin: f32,
+    /// cos and sin of half a LiDAR sector.
+    half_cos: f32,
+    half_sin: f32,
+}
+
+impl Model {
+    fn new(params: &WorldParams) -> Self {
+        let half = std::f32::consts::PI / N_SECTORS as f32;
+        Model {
+            dt: params.physics.dt,
+            a_max: params.physics.a_max,
+            v_max: params.physics.v_max,
+            radius: params.physics.radius,
+            d_o_max: params.open.d_o_max,
+            margin: SHIELD_MARGIN,
+            half_cos: half.cos(),
+            half_sin: half.sin(),
+        }
+    }
+
+    /// The velocity after one step of `a` from `v` (the world's semi-implicit Euler).
+    fn next_velocity(&self, v: Vec2, a: Vec2) -> Vec2 {
+        (v + a.clamp_length_max(self.a_max) * self.dt).clamp_length_max(self.v_max)
+    }
+
+    /// The braking acceleration: to a stop as fast as `a_max` allows.
+    fn brake(&self, v: Vec2) -> Vec2 {
+        (-v / self.dt).clamp_length_max(self.a_max)
+    }
+
+    /// How far a robot moving at `speed` for this step and braking at `a_max` afterwards
+    /// travels in all (straight; the world's integration, step by step).
+    fn path_length(&self, speed: f32) -> f32 {
+        let dv = self.a_max * self.dt;
+        // Steps with positive speed after this one: speed − n·dv > 0 for n = 1..=m.
+        let m = ((speed / dv).ceil() as i64 - 1).max(0) as f32;
+        self.dt * (speed * (1.0 + m) - dv * m * (m + 1.0) * 0.5)
+    }
+
+    /// The least slack over the LiDAR wedges when this step's velocity is `v1`.
+    fn obstacle_slack(&self, lidar: &[f32; N_SECTORS], v1: Vec2) -> f32 {
+        let speed = v1.length();
+        let len = self.path_length(speed);
+        let dir = if speed > 0.0 { v1 / speed } else { Vec2::ZERO };
+        let keep = self.radius + self.margin;
+        let mut slack = f32::INFINITY;
+        for (k, &d) in lidar.iter().enumerate() {
+            if d >= self.d_o_max {
+                continue;
+            }
+            let u = action::direction(k);
+            // cos of the smallest angle between `dir` and a direction inside wedge k.
+            let (c, s) = (dir.dot(u), dir.perp_dot(u).abs());
+            let cos_in = if speed == 0.0 {
+                0.0
+            } else if c >= self.half_cos {
+                1.0
+            } else {
+                c * self.half_cos + s * self.half_sin
+            };
+            slack = slack.min(d - keep - len * cos_in.max(0.0));
+        }
+        slack
+    }
+
+    /// The closest approach to a robot at `rel_p` moving at `v_j` (both braking at `a_max`
+    /// after this step), less the contact distance, when this step's velocity is `v1`.
+    fn robot_slack(&self, rel_p: Vec2, v_j: Vec2, v1: Vec2) -> f32 {
+        let dv = self.a_max * self.dt;
+        let keep = 2.0 * self.radius + self.margin;
+        let (mut p, mut vi, mut vj) = (rel_p, v1, v_j);
+        let mut closest = p.length();
+        // At most enough steps to stop the faster of the two.
+        let steps = (vi.length().max(vj.length()) / dv).ceil() as usize + 1;
+        for _ in 0..steps {
+            let d = (vj - vi) * self.dt;
+            // Closest point of the segment p → p + d to the origin.
+            let t = if d.length_squared() > 0.0 {
+                (-p.dot(d) / d.length_squared()).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            closest = closest.min((p + d * t).length());
+            p += d;
+            vi = shrink(vi, dv);
+            vj = shrink(vj, dv);
+        }
+        closest - keep
+    }
+
+    /// The slack of acceleration `a` for the robot observing `obs`.
+    fn slack(&self, obs: &Observation, a: Vec2) -> Slack {
+        let v1 = self.next_velocity(obs.v, a);
+        let robots = obs.neighbors.iter().chain(&obs.others);
+        Slack {
+            obstacles: self.obstacle_slack(&obs.lidar, v1),
+            robots: robots.fold(f32::INFINITY, |s, n| {
+                s.min(self.robot_slack(n.rel_p, obs.v + n.rel_v, v1))
+            }),
+        }
+    }
+}
+
+/// How much clearance an acceleration keeps (m; negative: short of it).
+#[derive(Clone, Copy, Debug)]
+struct Slack {
+    /// To the obstacles the LiDAR sees (certain: they do not move).
+    obstacles: f32,
+    /// To the robots, under the assumption that they brake too.
+    robots: f32,
+}
+
+impl Slack {
+    fn safe(self) -> bool {
+        self.obstacles >= 0.0 && self.robots >= 0.0
+    }
+
+    /// When nothing is safe: obstacles first (their clearance is certain, the robots'
+    /// rests on what the robots do), then the most clearance to the robots.
+    fn rank(self) -> (bool, f32) {
+        if self.obstacles >= 0.0 {
+            (true, self.robots)
+        } else {
+            (false, self.obstacles)
+        }
+    }
+
+    fn better(self, other: Slack) -> bool {
+        let (a, b) = (self.rank(), other.rank());
+        (a.0 && !b.0) || (a.0 == b.0 && a.1 > b.1)
+    }
+}
+
+/// `v` shortened by `dv`, not past zero (one braking step).
+fn shrink(v: Vec2, dv: f32) -> Vec2 {
+    let s = v.length();
+    if s <= dv {
+        Vec2::ZERO
+    } else {
+        v * ((s - dv) / s)
+    }
+}
+
+/// A policy under the shield.
+pub struct Shielded {
+    inner: Box<dyn Policy>,
+    model: Model,
+}
+
+impl Shielded {
+    pub fn new(inner: Box<dyn Policy>, params: &WorldParams) -> Self {
+        Shielded {
+            inner,
+            model: Model::new(params),
+        }
+    }
+}
+
+impl Policy for Shielded {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+
+    fn act(
+        &mut self,
+        obs: &Observation,
+        neighbor_dists: &[ActionDist],
+        rng: &mut PolicyRng,
+    ) -> Decision {
+        let d = self.inner.act(obs, neighbor_dists, rng);
+        if obs.stopped || !d.accel.is_finite() || self.model.slack(obs, d.accel).safe() {
+            return d;
+        }
+        filter(&self.model, obs, d)
+    }
+}
+
+/// The decision that replaces an unsafe one (see the module's documentation).
+fn filter(m: &Model, obs: &Observation, d: Decision) -> Decision {
+    let accel: [Vec2; N_ACTIONS] = std::array::from_fn(|k| action::decode(k, obs.v, obs.target_v));
+    let slack: [Slack; N_ACTIONS] = std::array::from_fn(|k| m.slack(obs, accel[k]));
+    let safe = |k: usize| slack[k].safe();
+    let mut dist = d.dist;
+    for (k, p) in dist.iter_mut().enumerate() {
+        if !safe(k) {
+            *p = 0.0;
+        }
+    }
+    let mass: f32 = dist.iter().sum();
+    if mass > 0.0 && mass.is_finite() {
+        dist.iter_mut().for_each(|p| *p /= mass);
+        // The most probable safe action (ties to the lower index, as argmax elsewhere).
+        let k = crate::learned::argmax(&dist);
+        return Decision {
+            dist,
+            accel: accel[k],
+        };
+    }
+    let chosen = match (0..N_ACTIONS).filter(|&k| safe(k)).min_by(|&x, &y| {
+        let (dx, dy) = (
+            accel[x].distance_squared(d.accel),
+            accel[y].distance_squared(d.accel),
+        );
+        dx.total_cmp(&dy)
+    }) {
+        Some(k) => accel[k],
+        None => {
+            // Nothing is safe: the least violation, braking to a stop included.
+            let stop = m.brake(obs.v);
+            let best = (0..N_ACTIONS).fold(0, |b, k| if slack[k].better(slack[b]) { k } else { b });
+            if m.slack(obs, stop).better(slack[best]) {
+                stop
+            } else {
+                accel[best]
+            }
+        }
+    };
+    Decision {
+        dist: action::one_hot(action::nearest(chosen, obs.v, obs.target_v)),
+        accel: chosen,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use murmur_world::observation::Neighbor;
+
+    /// A policy that always commands the same acceleration.
+    struct Push(Vec2);
+    impl crate::RuleBased for Push {
+        const NAME: &'static str = "push";
+        fn accelerate(&mut self, _: &Observation) -> Vec2 {
+            self.0
+        }
+    }
+
+    fn obs(v: Vec2) -> Observation {
+        Observation {
+            v,
+            target_v: v,
+            lidar: [WorldParams::default().open.d_o_max; N_SECTORS],
+            ..Default::default()
+        }
+    }
+
+    fn shielded(a: Vec2) -> Shielded {
+        Shielded::new(Box::new(Push(a)), &WorldParams::default())
+    }
+
+    fn decide(p: &mut Shielded, o: &Observation) -> Decision {
+        p.act(o, &[], &mut crate::policy_rng(1, 0))
+    }
+
+    #[test]
+    fn path_length_is_the_worlds_braking_integration() {
+        let m = Model::new(&WorldParams::default());
+        for speed in [0.0f32, 0.05, 0.1, 0.35, 0.8] {
+            // Step the world's integration by hand: this step at `speed`, then full braking.
+            let (mut v, mut x) = (Vec2::new(speed, 0.0), speed * m.dt);
+            for _ in 0..100 {
+                v = m.next_velocity(v, m.brake(v));
+                x += v.x * m.dt;
+            }
+            assert!((m.path_length(speed) - x).abs() < 1e-5, "{speed}: {x}");
+        }
+    }
+
+    #[test]
+    fn open_space_passes_the_decision_through() {
+        let a = Vec2::new(0.5, 0.2);
+        let o = obs(Vec2::new(0.8, 0.0));
+        let mut raw = Push(a);
+        let want = Policy::act(&mut raw, &o, &[], &mut crate::policy_rng(1, 0));
+        assert_eq!(decide(&mut shielded(a), &o), want);
+    }
+
+    #[test]
+    fn a_wall_ahead_turns_a_push_into_braking() {
+        // Full speed towards a wall 0.4 m ahead: stopping takes 0.08 + 0.28 m > 0.4 − 0.17.
+        let mut o = obs(Vec2::new(0.8, 0.0));
+        for k in [31, 0, 1] {
+            o.lidar[k] = 0.4;
+        }
+        let mut p = shielded(Vec2::new(0.5, 0.0));
+        let d = decide(&mut p, &o);
+        assert!(d.accel.x < -0.4, "{:?}", d.accel);
+        assert_eq!(d.dist.iter().filter(|&&q| q > 0.0).count(), 1);
+        // Far enough away, the same push is left alone.
+        for k in [31, 0, 1] {
+            o.lidar[k] = 1.5;
+        }
+        assert_eq!(decide(&mut p, &o).accel, Vec2::new(0.5, 0.0));
+    }
+
+    #[test]
+    fn a_learned_distribution_keeps_its_safe_mass() {
+        // A distribution that prefers pushing on (+x), second choice sideways (+y).
+        struct Prefer;
+        impl Policy for Prefer {
+            fn name(&self) -> &'static str {
+                "prefer"
+            }
+            fn act(&mut self, o: &Observation, _: &[ActionDist], _: &mut PolicyRng) -> Decision {
+                let (push, side) = (3 * action::N_DIRECTIONS, 3 * action::N_DIRECTIONS + 8);
+                let mut dist = [0.0; N_ACTIONS];
+                dist[push] = 0.7;
+                dist[side] = 0.3;
+                Decision {
+                    dist,
+                    accel: action::decode(push, o.v, o.target_v),
+                }
+            }
+        }
+        // At 0.1 m/s, 0.185 m from a wall: pushing on needs 0.02 m to stop, 0.015 m are left;
+        // the sideways push closes in on the wall by 0.012 m.
+        let mut o = obs(Vec2::new(0.1, 0.0));
+        for k in [31, 0, 1] {
+            o.lidar[k] = 0.185;
+        }
+        let mut p = Shielded::new(Box::new(Prefer), &WorldParams::default());
+        let d = decide(&mut p, &o);
+        let side = 3 * action::N_DIRECTIONS + 8;
+        assert_eq!(d.accel, action::decode(side, o.v, o.target_v));
+        assert_eq!(d.dist[side], 1.0);
+    }
+
+    #[test]
+    fn cornered_between_a_wall_and_a_robot_it_keeps_off_the_wall() {
+        // At rest 0.172 m from a wall on the left, a robot 0.45 m to the right closing at
+        // 1 m/s: no action keeps clear of the robot, and backing away from it means the wall.
+        let mut o = obs(Vec2::ZERO);
+        for k in [15, 16, 17] {
+            o.lidar[k] = 0.172;
+        }
+        o.others.push(Neighbor {
+            id: 1,
+            rel_p: Vec2::new(0.45, 0.0),
+            rel_v: Vec2::new(-1.0, 0.0),
+        });
+        let m = Model::new(&WorldParams::default());
+        let left = Vec2::new(-0.5, 0.0);
+        let s = m.slack(&o, left);
+        assert!(s.robots < 0.0 && s.obstacles < 0.0, "{s:?}");
+        let d = decide(&mut shielded(left), &o);
+        let s = m.slack(&o, d.accel);
+        assert!(s.obstacles >= 0.0 && s.robots < 0.0, "{:?}: {s:?}", d.accel);
+    }
+
+    #[test]
+    fn two_robots_head_on_are_kept_apart() {
+        // Another robot 0.6 m ahead closing at 1.2 m/s: pushing on cannot stay clear of it.
+        let mut o = obs(Vec2::new(0.6, 0.0));
+        o.others.push(Neighbor {
+            id: 1,
+            rel_p: Vec2::new(0.6, 0.0),
+            rel_v: Vec2::new(-1.2, 0.0),
+        });
+        let m = Model::new(&WorldParams::default());
+        let push = m.slack(&o, Vec2::new(0.5, 0.0));
+        assert!(push.robots < 0.0 && push.obstacles == f32::INFINITY);
+        let d = decide(&mut shielded(Vec2::new(0.5, 0.0)), &o);
+        assert!(m.slack(&o, d.accel).better(push));
+        // Side by side at the same velocity nothing closes in: no intervention.
+        o.others[0] = Neighbor {
+            id: 1,
+            rel_p: Vec2::new(0.0, 0.4),
+            rel_v: Vec2::ZERO,
+        };
+        assert_eq!(
+            decide(&mut shielded(Vec2::new(0.5, 0.0)), &o).accel,
+            Vec2::new(0.5, 0.0)
+        );
+    }
+}
