@@ -1139,9 +1139,14 @@ radius = 0.3
     let run = |policy: &str| json(&["run", "--json", "--scenario", sc, "--policy", policy]);
     let raw = run("vasarhelyi");
     assert!(raw["collisions"].as_u64().unwrap() > 0, "{raw}");
+    assert!(raw.get("shield_interventions").is_none(), "{raw}");
     for policy in ["vasarhelyi+shield", "ppo+shield"] {
         let shielded = run(policy);
         assert_eq!(shielded["collisions"], 0, "{policy}: {shielded}");
+        assert!(
+            shielded["shield_interventions"].as_u64().unwrap() > 0,
+            "{policy}: {shielded}"
+        );
         assert!(
             shielded["min_distance"].as_f64().unwrap() > 0.3,
             "{policy}: {shielded}"

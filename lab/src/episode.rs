@@ -92,6 +92,9 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
     }
     let mut report = RunReport::from_world(&run, rollout.world(), start.elapsed());
     report.decide_us_per_robot = Some(rollout.mean_decide_time().as_secs_f64() * 1e6);
+    if run.policy.ends_with(murmur_policies::shield::SHIELD_SUFFIX) {
+        report.shield_interventions = Some(rollout.interventions());
+    }
     report.interrupted = interrupted;
     Ok(report)
 }

@@ -33,6 +33,9 @@ pub struct RunReport {
     /// In-process runs: mean decision time per robot.
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub decide_us_per_robot: Option<f64>,
+    /// In-process runs of a shielded policy (`<name>+shield`): decisions the shield replaced.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub shield_interventions: Option<u64>,
     pub wall_s: f64,
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub transport: Option<TransportKind>,
@@ -103,6 +106,7 @@ impl RunReport {
             control_effort: m.control_effort,
             trajectory_hash: w.trajectory_hash().hex(),
             decide_us_per_robot: None,
+            shield_interventions: None,
             wall_s: wall.as_secs_f64(),
             transport: None,
             mode: None,
@@ -158,6 +162,14 @@ impl std::fmt::Display for RunReport {
         writeln!(f, "  control effort    {:.3} m/s²", r.control_effort)?;
         if let Some(d) = r.decide_us_per_robot {
             writeln!(f, "  decide            {d:.2} µs per robot")?;
+        }
+        if let Some(n) = r.shield_interventions {
+            let decisions = (r.robots as u64 * r.steps).max(1);
+            writeln!(
+                f,
+                "  shield            {n} decisions replaced ({:.2} % of them)",
+                100.0 * n as f64 / decisions as f64
+            )?;
         }
         if let Some(lat) = &r.latency_us {
             writeln!(

@@ -47,6 +47,12 @@ pub trait Policy: Send {
         neighbor_dists: &[ActionDist],
         rng: &mut PolicyRng,
     ) -> Decision;
+
+    /// Decisions of this robot's policy a safety filter replaced so far ([`crate::shield`]);
+    /// 0 for a policy without one.
+    fn interventions(&self) -> u64 {
+        0
+    }
 }
 
 /// A rule-based controller: an acceleration from the observation alone. Each one is a

@@ -94,6 +94,11 @@ impl Rollout {
         &self.accels
     }
 
+    /// Decisions a safety filter replaced so far, over every robot (`<name>+shield`).
+    pub fn interventions(&self) -> u64 {
+        self.deciders.iter().map(Decider::interventions).sum()
+    }
+
     /// Mean wall time of one robot's decision so far.
     pub fn mean_decide_time(&self) -> Duration {
         if self.decisions == 0 {

@@ -12,6 +12,11 @@
 //!   velocity (both robots are shielded in a shielded swarm): the closest approach of the
 //!   two piecewise-linear paths stays `≥ 2r + margin`.
 //!
+//! The robot sees far enough for this with the default parameters: two robots at v_max
+//! head-on need 1.04 m to stop (0.72 m of braking paths plus the contact distance), within
+//! d_in = 1.2 m for its flock and the 2.15 m LiDAR range for the others; a world with a shorter
+//! range or faster robots weakens the guarantee accordingly.
+//!
 //! Each step the policy decides first. If its acceleration is safe the decision is passed
 //! through untouched (a shielded policy in open space is bit-identical to the policy). If
 //! not, the unsafe actions are removed from its distribution and the robot takes the most
@@ -100,6 +105,7 @@ impl Model {
             if d >= self.d_o_max {
                 continue;
             }
+            // LiDAR sector k is centred on azimuth kπ/16, the discrete actions' direction k.
             let u = action::direction(k);
             // cos of the smallest angle between `dir` and a direction inside wedge k.
             let (c, s) = (dir.dot(u), dir.perp_dot(u).abs());
@@ -197,6 +203,8 @@ fn shrink(v: Vec2, dv: f32) -> Vec2 {
 pub struct Shielded {
     inner: Box<dyn Policy>,
     model: Model,
+    /// Decisions replaced so far.
+    replaced: u64,
 }
 
 impl Shielded {
@@ -204,6 +212,7 @@ impl Shielded {
         Shielded {
             inner,
             model: Model::new(params),
+            replaced: 0,
         }
     }
 }
@@ -223,7 +232,12 @@ impl Policy for Shielded {
         if obs.stopped || !d.accel.is_finite() || self.model.slack(obs, d.accel).safe() {
             return d;
         }
+        self.replaced += 1;
         filter(&self.model, obs, d)
+    }
+
+    fn interventions(&self) -> u64 {
+        self.replaced
     }
 }
 
@@ -337,12 +351,14 @@ mod tests {
         let mut p = shielded(Vec2::new(0.5, 0.0));
         let d = decide(&mut p, &o);
         assert!(d.accel.x < -0.4, "{:?}", d.accel);
+        assert_eq!(p.interventions(), 1);
         assert_eq!(d.dist.iter().filter(|&&q| q > 0.0).count(), 1);
         // Far enough away, the same push is left alone.
         for k in [31, 0, 1] {
             o.lidar[k] = 1.5;
         }
         assert_eq!(decide(&mut p, &o).accel, Vec2::new(0.5, 0.0));
+        assert_eq!(p.interventions(), 1);
     }
 
     #[test]

@@ -120,6 +120,11 @@ impl Decider {
     pub fn policy_name(&self) -> &'static str {
         self.policy.name()
     }
+
+    /// Decisions a safety filter replaced so far ([`Policy::interventions`]).
+    pub fn interventions(&self) -> u64 {
+        self.policy.interventions()
+    }
 }
 
 #[cfg(test)]
