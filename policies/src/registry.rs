@@ -99,10 +99,20 @@ pub fn make_with(
         path if path.ends_with(".safetensors") => learned(shared_weights(path, || {
             LearnedPolicy::load_shared(Path::new(path))
         })?),
-        other => learned(shared_weights(other, || {
-            let l = learned_actor(other)?;
-            Ok(Arc::new(ActorInference::new(&l.net, &l.params, l.scales)))
-        })?),
+        other => learned(
+            shared_weights(other, || {
+                let l = learned_actor(other)?;
+                Ok(Arc::new(ActorInference::new(&l.net, &l.params, l.scales)))
+            })
+            .map_err(|e| match e {
+                // Here, unlike where a teacher is named, any policy may take the shield.
+                crate::Error::UnknownPolicy { name, .. } => crate::Error::UnknownPolicy {
+                    name,
+                    known: known_names(),
+                },
+                e => e,
+            })?,
+        ),
     }
 }
 
@@ -119,7 +129,7 @@ pub fn learned_actor(name: &str) -> Result<LoadedActor, crate::Error> {
         )?),
         None => Err(crate::Error::UnknownPolicy {
             name: name.to_string(),
-            known: known_names(),
+            known: POLICY_NAMES.join(", "),
         }),
     }
 }
