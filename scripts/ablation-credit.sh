@@ -12,7 +12,9 @@
 # Environment: SEEDS (default "1 2 3"), VARIANTS (default all five), MURMUR (the binary,
 # default target/release/murmur), NICE (niceness of the runs, default 0), EVAL_SEEDS
 # (evaluation seeds per paper-grid cell, default 10), EVAL (0: train only; to train seed by
-# seed with SEEDS=1, SEEDS=2, ... and evaluate once at the end).
+# seed with SEEDS=1, SEEDS=2, ... and evaluate once at the end), RECIPES (the directory of
+# VARIANT.toml recipes, default policies/recipes/ablation-credit; the action-attention
+# ablation of issue #12 is RECIPES=policies/recipes/ablation-aa VARIANTS="ppo-aa ppo").
 #
 # Stop it at any time (Ctrl-C, kill, a reboot) and run the same command again: every run
 # resumes bit for bit from its newest checkpoint (written every 10 batches), a finished run
@@ -28,7 +30,7 @@ MURMUR=${MURMUR:-target/release/murmur}
 NICE=${NICE:-0}
 EVAL_SEEDS=${EVAL_SEEDS:-10}
 EVAL=${EVAL:-1}
-RECIPES=policies/recipes/ablation-credit
+RECIPES=${RECIPES:-policies/recipes/ablation-credit}
 
 cd "$(dirname "$0")/.."
 if [ ! -x "$MURMUR" ]; then
