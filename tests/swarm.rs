@@ -1176,6 +1176,25 @@ radius = 0.3
         raw["trajectory_hash"],
         "the shield intervened"
     );
+    // A recording of a shielded run replays as shielded, bit for bit.
+    let rec = dir.join("shielded.mcap");
+    let rec = rec.to_str().unwrap();
+    json(&[
+        "run",
+        "--json",
+        "--scenario",
+        sc,
+        "--policy",
+        "vasarhelyi+shield",
+        "--record",
+        rec,
+    ]);
+    let verify = murmur(&["replay", "--verify", rec]);
+    assert!(
+        verify.status.success(),
+        "{}",
+        String::from_utf8_lossy(&verify.stderr)
+    );
 }
 
 /// A launch of `flags` under `run` in the background, its output captured.
