@@ -1091,23 +1091,22 @@ target = { kind = "line", start = [1.2, 0.1], velocity = [-0.3, 0.0] }
         pol,
     ]));
     for transport in ["iceoryx2", "uds"] {
-        let run = run_id(&format!("meet-{transport}"));
-        let _guard = Guard(run.clone());
-        let args = [
-            "launch",
-            "--json",
-            "--scenario",
-            sc,
-            "--policy",
-            pol,
-            "--transport",
-            transport,
-            "--run",
-            &run,
-        ];
-        assert_eq!(hash_of(&murmur(&args)), reference, "{transport}");
-        assert_left_nothing(&run, transport);
+        let flags = ["--scenario", sc, "--policy", pol, "--transport", transport];
+        let hash = lockstep_hash(&format!("meet-{transport}"), &flags);
+        assert_eq!(hash, reference, "{transport}");
     }
+}
+
+/// The trajectory hash of a lock-step launch of `flags` under a fresh run id for `tag`,
+/// which is checked to leave nothing behind.
+fn lockstep_hash(tag: &str, flags: &[&str]) -> String {
+    let run = run_id(tag);
+    let _guard = Guard(run.clone());
+    let hash = hash_of(&murmur(
+        &[&["launch", "--json", "--run", &run], flags].concat(),
+    ));
+    assert_left_nothing(&run, tag);
+    hash
 }
 
 #[test]
@@ -1151,31 +1150,19 @@ radius = 0.3
             shielded["min_distance"].as_f64().unwrap() > 0.3,
             "{policy}: {shielded}"
         );
-        let id = run_id("shield-launch");
-        let _guard = Guard(id.clone());
-        let args = [
-            "launch",
-            "--json",
-            "--scenario",
-            sc,
-            "--policy",
-            policy,
-            "--run",
-            &id,
-        ];
-        let launched = murmur(&args);
+        if policy == "vasarhelyi+shield" {
+            assert_ne!(
+                shielded["trajectory_hash"], raw["trajectory_hash"],
+                "the shield intervened"
+            );
+        }
+        let hash = lockstep_hash("shield-launch", &["--scenario", sc, "--policy", policy]);
         assert_eq!(
-            hash_of(&launched),
+            hash,
             shielded["trajectory_hash"].as_str().unwrap(),
             "{policy}"
         );
-        assert_left_nothing(&id, policy);
     }
-    assert_ne!(
-        run("vasarhelyi+shield")["trajectory_hash"],
-        raw["trajectory_hash"],
-        "the shield intervened"
-    );
     // A recording of a shielded run replays as shielded, bit for bit.
     let rec = dir.join("shielded.mcap");
     let rec = rec.to_str().unwrap();

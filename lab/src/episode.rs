@@ -92,7 +92,7 @@ pub fn run(spec: &RunSpec, opts: &RunOptions) -> Result<RunReport> {
     }
     let mut report = RunReport::from_world(&run, rollout.world(), start.elapsed());
     report.decide_us_per_robot = Some(rollout.mean_decide_time().as_secs_f64() * 1e6);
-    if run.policy.ends_with(murmur_policies::shield::SHIELD_SUFFIX) {
+    if murmur_policies::shield::inner_name(&run.policy).is_some() {
         report.shield_interventions = Some(rollout.interventions());
     }
     report.interrupted = interrupted;

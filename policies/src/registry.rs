@@ -4,7 +4,7 @@
 use crate::learned::{ActionSelection, LearnedPolicy};
 use crate::nn::{load_actor, load_actor_bytes, ActorInference, LoadedActor, PackedStore};
 use crate::policy::Policy;
-use crate::shield::{Shielded, SHIELD_SUFFIX};
+use crate::shield::{self, Shielded, SHIELD_SUFFIX};
 use murmur_world::WorldParams;
 use std::collections::HashMap;
 use std::path::Path;
@@ -69,8 +69,8 @@ pub fn make_with(
     params: &WorldParams,
     home: Option<WeightsHome>,
 ) -> Result<Box<dyn Policy>, crate::Error> {
-    if let Some(inner) = name.strip_suffix(SHIELD_SUFFIX) {
-        if inner.ends_with(SHIELD_SUFFIX) {
+    if let Some(inner) = shield::inner_name(name) {
+        if shield::inner_name(inner).is_some() {
             return Err(crate::Error::UnknownPolicy {
                 name: name.to_string(),
                 known: known_names(),

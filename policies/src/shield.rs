@@ -42,6 +42,11 @@ use murmur_world::{Observation, Vec2, WorldParams};
 /// The suffix that wraps a policy name in the shield (`ppo-aa+shield`).
 pub const SHIELD_SUFFIX: &str = "+shield";
 
+/// The policy a shielded name wraps (`ppo-aa+shield` → `ppo-aa`); `None` for a plain name.
+pub fn inner_name(name: &str) -> Option<&str> {
+    name.strip_suffix(SHIELD_SUFFIX)
+}
+
 /// Clearance kept beyond contact (m): covers the f32 rounding of positions and readings.
 pub const SHIELD_MARGIN: f32 = 0.02;
 
