@@ -4,6 +4,7 @@
 //! (`crate::ppo`) and QMIX's replay buffer (`crate::qmix`) both read it.
 
 use crate::nn::{Batch, N_NBR, N_OWN};
+use crate::shield::ActionSet;
 use murmur_world::{Metrics, N_ACTIONS};
 
 /// One episode's transitions, sample s = t · n + i for step t and robot i.
@@ -52,6 +53,11 @@ pub struct Episode {
     pub demo_accel: Vec<[f32; 6]>,
     /// β_d of the demonstrator's cross-entropy for this episode's samples (0: none).
     pub demo_coef: f32,
+    /// Per sample the actions the shield's check finds safe (empty: not checked;
+    /// [`ActionSet::ALL`] where nothing is near).
+    pub safe: Vec<ActionSet>,
+    /// β_s of the safety term −log Σ_{k safe} π_k for this episode's samples (0: none).
+    pub shield_coef: f32,
 }
 
 impl Episode {

@@ -151,6 +151,25 @@ impl Model {
         closest - keep
     }
 
+    /// Whether every acceleration is safe, by bounds alone: no wedge reads closer than the
+    /// longest braking path this step can start, and no robot is closer than both robots'
+    /// braking paths (1 mm of rounding to spare). Sound: true only where [`Model::slack`]
+    /// would find every action safe.
+    fn nothing_near(&self, obs: &Observation) -> bool {
+        const SPARE: f32 = 1e-3;
+        let speed = (obs.v.length() + self.a_max * self.dt).min(self.v_max);
+        let reach = self.path_length(speed) + SPARE;
+        let wall = self.radius + self.margin + reach;
+        if obs.lidar.iter().any(|&d| d < self.d_o_max && d < wall) {
+            return false;
+        }
+        let keep = 2.0 * self.radius + self.margin + reach;
+        obs.neighbors.iter().chain(&obs.others).all(|n| {
+            let other = self.path_length((obs.v + n.rel_v).length());
+            n.rel_p.length() >= keep + other
+        })
+    }
+
     /// The slack of acceleration `a` for the robot observing `obs`.
     fn slack(&self, obs: &Observation, a: Vec2) -> Slack {
         let v1 = self.next_velocity(obs.v, a);
@@ -201,6 +220,65 @@ fn shrink(v: Vec2, dv: f32) -> Vec2 {
         Vec2::ZERO
     } else {
         v * ((s - dv) / s)
+    }
+}
+
+/// A set of actions (bit k: action k), 130 bits.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ActionSet([u64; 3]);
+
+impl ActionSet {
+    /// Every action.
+    pub const ALL: ActionSet = {
+        let tail = (1u64 << (N_ACTIONS - 128)) - 1;
+        ActionSet([u64::MAX, u64::MAX, tail])
+    };
+
+    pub fn insert(&mut self, k: usize) {
+        self.0[k / 64] |= 1 << (k % 64);
+    }
+
+    pub fn contains(self, k: usize) -> bool {
+        self.0[k / 64] >> (k % 64) & 1 == 1
+    }
+
+    pub fn is_empty(self) -> bool {
+        self.0 == [0; 3]
+    }
+
+    pub fn len(self) -> usize {
+        self.0.iter().map(|w| w.count_ones() as usize).sum()
+    }
+}
+
+/// The shield's check on its own, for training (`shield_coef`): which actions a robot can
+/// take and still stop clear of everything it sees.
+#[derive(Clone, Copy, Debug)]
+pub struct SafetyCheck {
+    model: Model,
+}
+
+impl SafetyCheck {
+    pub fn new(params: &WorldParams) -> Self {
+        SafetyCheck {
+            model: Model::new(params),
+        }
+    }
+
+    /// The safe actions of the robot observing `obs` ([`ActionSet::ALL`] when nothing is
+    /// near; a stopped robot's commands take no effect, so all of them are safe).
+    pub fn safe_actions(&self, obs: &Observation) -> ActionSet {
+        let m = &self.model;
+        if obs.stopped || m.nothing_near(obs) {
+            return ActionSet::ALL;
+        }
+        let mut set = ActionSet::default();
+        for k in 0..N_ACTIONS {
+            if m.slack(obs, action::decode(k, obs.v, obs.target_v)).safe() {
+                set.insert(k);
+            }
+        }
+        set
     }
 }
 
@@ -444,5 +522,80 @@ mod tests {
             decide(&mut shielded(Vec2::new(0.5, 0.0)), &o).accel,
             Vec2::new(0.5, 0.0)
         );
+    }
+
+    #[test]
+    fn an_action_set_holds_all_130_actions() {
+        assert_eq!(ActionSet::ALL.len(), N_ACTIONS);
+        assert!((0..N_ACTIONS).all(|k| ActionSet::ALL.contains(k)));
+        let mut s = ActionSet::default();
+        assert!(s.is_empty());
+        for k in [0, 63, 64, 127, 128, 129] {
+            s.insert(k);
+        }
+        assert_eq!(s.len(), 6);
+        assert!(s.contains(129) && s.contains(64) && !s.contains(1));
+    }
+
+    #[test]
+    fn the_safe_set_leaves_out_what_the_shield_replaces() {
+        let check = SafetyCheck::new(&WorldParams::default());
+        assert_eq!(
+            check.safe_actions(&obs(Vec2::new(0.8, 0.0))),
+            ActionSet::ALL
+        );
+        // Full speed 0.5 m ahead of a wall: pushing on needs 0.36 m to stop, 0.33 m are left.
+        let mut o = obs(Vec2::new(0.8, 0.0));
+        for k in [31, 0, 1] {
+            o.lidar[k] = 0.5;
+        }
+        let set = check.safe_actions(&o);
+        let m = Model::new(&WorldParams::default());
+        for k in 0..N_ACTIONS {
+            let a = action::decode(k, o.v, o.target_v);
+            assert_eq!(set.contains(k), m.slack(&o, a).safe(), "action {k}");
+        }
+        assert!(
+            !set.contains(3 * action::N_DIRECTIONS),
+            "full push on is unsafe"
+        );
+        assert!(set.contains(action::ACTION_BRAKE), "braking is safe");
+    }
+
+    #[test]
+    fn nothing_near_holds_only_where_every_action_is_safe() {
+        use rand::{RngExt, SeedableRng};
+        let params = WorldParams::default();
+        let m = Model::new(&params);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut near = 0;
+        for _ in 0..4000 {
+            let mut v = || Vec2::new(rng.random_range(-0.9..0.9), rng.random_range(-0.9..0.9));
+            let mut o = obs(v().clamp_length_max(m.v_max));
+            o.target_v = v();
+            let mut rng2 = rand_chacha::ChaCha8Rng::seed_from_u64(rng.random());
+            for d in o.lidar.iter_mut() {
+                if rng2.random::<f32>() < 0.1 {
+                    *d = rng2.random_range(0.15..m.d_o_max);
+                }
+            }
+            for id in 0..rng2.random_range(0..4) {
+                o.others.push(Neighbor {
+                    id,
+                    rel_p: Vec2::new(rng2.random_range(-2.0..2.0), rng2.random_range(-2.0..2.0)),
+                    rel_v: Vec2::new(rng2.random_range(-1.5..1.5), rng2.random_range(-1.5..1.5)),
+                });
+            }
+            if m.nothing_near(&o) {
+                for k in 0..N_ACTIONS {
+                    let s = m.slack(&o, action::decode(k, o.v, o.target_v));
+                    assert!(s.safe(), "{o:?} action {k}: {s:?}");
+                }
+            } else {
+                near += 1;
+            }
+        }
+        // Both branches are exercised.
+        assert!(near > 400 && near < 3600, "{near} of 4000 near");
     }
 }

@@ -21,7 +21,7 @@
 use super::config::Algorithm;
 use super::critic::Critic;
 use super::update::ValueNorm;
-use super::{DEMONSTRATOR_CSV, TEACHER_CSV};
+use super::{DEMONSTRATOR_CSV, SHIELD_CSV, TEACHER_CSV};
 use crate::nn::io::{load_params, read_tensors, save_params, write_tensors, FileLayout, Meta};
 use crate::nn::param::ParamLayout;
 use crate::nn::{load_actor, save_actor};
@@ -189,7 +189,7 @@ impl TrainState {
         for csv in ["curve.csv", "updates.csv"] {
             std::fs::copy(run.join(csv), tmp.join(csv)).map_err(err)?;
         }
-        for csv in [TEACHER_CSV, DEMONSTRATOR_CSV] {
+        for csv in [TEACHER_CSV, DEMONSTRATOR_CSV, SHIELD_CSV] {
             if run.join(csv).exists() {
                 std::fs::copy(run.join(csv), tmp.join(csv)).map_err(err)?;
             }

@@ -38,6 +38,12 @@
 //!   demonstrator's acceleration (labels on the learner's own states, as DAgger's), or with
 //!   `demonstrator_sigma` σ > 0 the cross-entropy to the actions weighted by how close their
 //!   acceleration is to the demonstrator's. Per `[[mix]]` entry like `teacher_coef`.
+//! - `shield_coef` β_s: the safety filter of `<policy>+shield` ([`crate::shield`]) checks, at
+//!   every step, which actions would still let the robot stop clear of everything it sees; the
+//!   policy loss gains β_s · (−log Σ_{k safe} π(k|o)) on every active sample where some action
+//!   is unsafe (and some is safe): the probability of choosing an unsafe action is pushed down,
+//!   the safe actions keep their ratios. The shield only labels; the robots act on the policy's
+//!   own samples. Per `[[mix]]` entry like `teacher_coef`.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
@@ -130,6 +136,9 @@ pub struct MixEntry {
     /// `demonstrator_coef`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub demonstrator_coef: Option<f64>,
+    /// This entry's weight β_s of the safety term (None: the config's `shield_coef`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield_coef: Option<f64>,
 }
 
 /// How an episode's `[[mix]]` entry is chosen.
@@ -220,6 +229,11 @@ pub struct TrainConfig {
     /// demonstrator's acceleration share its mass (0: one-hot on the nearest action).
     #[serde(skip_serializing_if = "is_zero")]
     pub demonstrator_sigma: f64,
+    /// β_s of β_s · (−log Σ_{k safe} π(k|o)) in the policy loss, on the active samples where
+    /// the shield finds some action unsafe (a `[[mix]]` entry's `shield_coef` overrides it;
+    /// 0: the shield is not asked).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub shield_coef: f64,
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
     /// How an episode's mixture entry is chosen.
@@ -270,6 +284,7 @@ impl Default for TrainConfig {
             demonstrator: None,
             demonstrator_coef: 0.0,
             demonstrator_sigma: 0.0,
+            shield_coef: 0.0,
             mix: Vec::new(),
             mix_draw: MixDraw::Random,
             actor: ActorConfig::default(),
@@ -367,6 +382,7 @@ impl TrainConfig {
                 ("obstacle_penalty", m.obstacle_penalty),
                 ("teacher_coef", m.teacher_coef),
                 ("demonstrator_coef", m.demonstrator_coef),
+                ("shield_coef", m.shield_coef),
             ] {
                 if let Some(c) = c {
                     in_range(&format!("mix[{k}].{field}"), c, 0.0, 100.0, false)?;
@@ -406,6 +422,12 @@ impl TrainConfig {
             10.0,
             false,
         )?;
+        in_range("shield_coef", self.shield_coef, 0.0, 100.0, false)?;
+        if self.algorithm == Algorithm::Qmix && self.uses_shield() {
+            return Err(
+                "shield_coef is for the PPO family's policy loss, not algorithm = \"qmix\"".into(),
+            );
+        }
         if self.demonstrator_sigma > 0.0 && self.demonstrator.is_none() {
             return Err("demonstrator_sigma is for a `demonstrator`'s target".into());
         }
@@ -483,6 +505,15 @@ impl TrainConfig {
             ));
         }
         Ok(())
+    }
+
+    /// Whether any episode asks the shield for labels (`shield_coef` > 0 here or in an entry).
+    pub fn uses_shield(&self) -> bool {
+        self.shield_coef > 0.0
+            || self
+                .mix
+                .iter()
+                .any(|m| m.shield_coef.is_some_and(|c| c > 0.0))
     }
 
     /// Independent critics the PPO family trains (1: shared).

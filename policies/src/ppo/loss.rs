@@ -22,11 +22,20 @@
 //!
 //!   L_D = (1/N) Σ_b β_b w_b (−Σ_k p_b,k log π_b,k),  gradient wrt log π_b,k: −β_b w_b p_b,k/N.
 //!
+//! Shield (the safe set S_b of the shield's check, [`crate::shield::SafetyCheck`]):
+//!
+//!   L_S = (1/N) Σ_b β_b w_b (−log Σ_{k∈S_b} π_b,k),
+//!
+//! gradient wrt log π_b,k: −(β_b w_b/N) π_b,k / M_b for k ∈ S_b (M_b = Σ_{k∈S_b} π_b,k), 0
+//! elsewhere — through the log-softmax, the cross-entropy gradient towards π restricted to S_b
+//! and renormalised: unsafe actions lose their mass, the safe ones keep their ratios.
+//!
 //! Value (critic, L_c = E[(G - V)²] on normalised returns):
 //!
 //!   L_V = (1/B) Σ_b ½ (V_b - G_b)²,   dL_V/dV_b = (V_b - G_b) / B.
 
 use crate::nn::Real;
+use crate::shield::ActionSet;
 use murmur_world::N_ACTIONS;
 
 /// Per-sample inputs of the policy loss.
@@ -193,6 +202,47 @@ pub fn target_loss<T: Real>(
     st
 }
 
+/// Add the gradient of L_S to `dlogp` for `logp` (B × 130) and the samples' `safe` sets;
+/// `pull` is β_b w_b per sample (a sample with an empty set has nothing to move towards and
+/// must not be pulled), `norm` N as in [`policy_loss`]. The stats' `sum` is Σ −log M_b and
+/// `agree` counts the pulled samples whose most probable action is safe.
+pub fn safety_loss<T: Real>(
+    logp: &[T],
+    safe: &[ActionSet],
+    pull: &[T],
+    norm: f64,
+    dlogp: &mut [T],
+) -> TargetStats {
+    let mut st = TargetStats::default();
+    let inv_n = 1.0 / norm.max(1.0);
+    for (((lp, d), &b), &set) in logp
+        .chunks_exact(N_ACTIONS)
+        .zip(dlogp.chunks_exact_mut(N_ACTIONS))
+        .zip(pull)
+        .zip(safe)
+    {
+        let b = b.to_f64();
+        if b == 0.0 {
+            continue;
+        }
+        debug_assert!(!set.is_empty(), "a pulled sample has a safe action");
+        let mass: f64 = (0..N_ACTIONS)
+            .filter(|&k| set.contains(k))
+            .map(|k| lp[k].to_f64().exp())
+            .sum();
+        let l_b = -mass.max(f64::MIN_POSITIVE).ln();
+        let scale = b * inv_n / mass.max(f64::MIN_POSITIVE);
+        for k in (0..N_ACTIONS).filter(|&k| set.contains(k)) {
+            d[k] -= T::from_f64(scale * lp[k].to_f64().exp());
+        }
+        st.loss += b * inv_n * l_b;
+        st.sum += l_b;
+        st.agree += f64::from(u8::from(set.contains(crate::learned::argmax(lp))));
+        st.pulled += 1.0;
+    }
+    st
+}
+
 /// L_V (returned, summed then divided by `norm` = B of the whole minibatch) and dL_V/dV.
 pub fn value_loss<T: Real>(values: &[T], returns: &[T], norm: f64, dv: &mut Vec<T>) -> f64 {
     dv.clear();
@@ -211,6 +261,17 @@ mod tests {
     use super::*;
     use crate::nn::softmax::log_softmax_rows;
     use crate::nn::testutil::{assert_grad_close, fd_grad, rand_vec};
+
+    /// `b` rows of random logits in (−2, 2) and their log-softmax.
+    fn logits(b: usize, seed: u64) -> (Vec<f64>, Vec<f64>) {
+        let z: Vec<f64> = rand_vec(b * N_ACTIONS, seed)
+            .iter()
+            .map(|v| 2.0 * v)
+            .collect();
+        let mut lp = vec![0.0; z.len()];
+        log_softmax_rows(&z, N_ACTIONS, &mut lp);
+        (z, lp)
+    }
 
     #[test]
     fn clipped_surrogate_by_hand() {
@@ -310,17 +371,8 @@ mod tests {
     #[test]
     fn teacher_loss_gradient_matches_finite_differences() {
         let b = 3;
-        let z: Vec<f64> = rand_vec(b * N_ACTIONS, 51)
-            .iter()
-            .map(|v| 2.0 * v)
-            .collect();
-        let zt: Vec<f64> = rand_vec(b * N_ACTIONS, 52)
-            .iter()
-            .map(|v| 2.0 * v)
-            .collect();
-        let (mut lp, mut lt) = (vec![0.0; z.len()], vec![0.0; z.len()]);
-        log_softmax_rows(&z, N_ACTIONS, &mut lp);
-        log_softmax_rows(&zt, N_ACTIONS, &mut lt);
+        let (_, lp) = logits(b, 51);
+        let (_, lt) = logits(b, 52);
         let pull = [0.7, 0.0, 1.9];
         let f = |q: &[f64]| {
             let mut d = vec![0.0; q.len()];
@@ -334,12 +386,7 @@ mod tests {
     #[test]
     fn demo_loss_gradient_matches_finite_differences_and_counts_agreement() {
         let b = 3;
-        let z: Vec<f64> = rand_vec(b * N_ACTIONS, 61)
-            .iter()
-            .map(|v| 2.0 * v)
-            .collect();
-        let mut lp = vec![0.0; z.len()];
-        log_softmax_rows(&z, N_ACTIONS, &mut lp);
+        let (_, lp) = logits(b, 61);
         let top = crate::learned::argmax(&lp[..N_ACTIONS]) as u8;
         let demo = [top, 7, 129];
         let pull = [1.5, 0.0, 0.4];
@@ -377,14 +424,56 @@ mod tests {
     }
 
     #[test]
+    fn safety_loss_gradient_matches_finite_differences_and_moves_mass_to_the_safe_set() {
+        let b = 3;
+        let (z, lp) = logits(b, 71);
+        let top = crate::learned::argmax(&lp[..N_ACTIONS]);
+        // Sample 0: its favourite action is unsafe; sample 1 not pulled; sample 2: two safe.
+        let mut s0 = ActionSet::default();
+        (0..N_ACTIONS)
+            .filter(|&k| k != top)
+            .for_each(|k| s0.insert(k));
+        assert_eq!(s0.len(), N_ACTIONS - 1);
+        let mut s2 = ActionSet::default();
+        s2.insert(5);
+        s2.insert(129);
+        let safe = [s0, ActionSet::ALL, s2];
+        let pull = [1.2, 0.0, 0.5];
+        let f = |q: &[f64]| {
+            let mut d = vec![0.0; q.len()];
+            safety_loss(q, &safe, &pull, b as f64, &mut d).loss
+        };
+        let mut d = vec![0.0; lp.len()];
+        let st = safety_loss(&lp, &safe, &pull, b as f64, &mut d);
+        assert_grad_close("safety loss dlogp", &d, &fd_grad(&lp, f));
+        assert_eq!((st.pulled, st.agree), (2.0, 0.0));
+        let m2 = lp[2 * N_ACTIONS + 5].exp() + lp[2 * N_ACTIONS + 129].exp();
+        let m0 = 1.0 - lp[top].exp();
+        assert!((st.sum - (-m0.ln() - m2.ln())).abs() < 1e-9);
+        // A step along −gradient through the softmax raises the safe mass.
+        let mut z2 = z.clone();
+        for row in 0..b {
+            let r = row * N_ACTIONS..(row + 1) * N_ACTIONS;
+            let sum_d: f64 = d[r.clone()].iter().sum();
+            for k in r {
+                // dL/dz_k = dL/dl_k − π_k Σ_j dL/dl_j.
+                z2[k] -= 5.0 * (d[k] - lp[k].exp() * sum_d);
+            }
+        }
+        let mut lp2 = vec![0.0; z.len()];
+        log_softmax_rows(&z2, N_ACTIONS, &mut lp2);
+        assert!(1.0 - lp2[top].exp() > m0);
+        assert!(lp2[2 * N_ACTIONS + 5].exp() + lp2[2 * N_ACTIONS + 129].exp() > m2);
+        assert_eq!(
+            &lp2[N_ACTIONS..2 * N_ACTIONS],
+            &lp[N_ACTIONS..2 * N_ACTIONS]
+        );
+    }
+
+    #[test]
     fn policy_loss_gradient_matches_finite_differences() {
         let b = 4;
-        let z: Vec<f64> = rand_vec(b * N_ACTIONS, 41)
-            .iter()
-            .map(|v| 2.0 * v)
-            .collect();
-        let mut lp = vec![0.0; z.len()];
-        log_softmax_rows(&z, N_ACTIONS, &mut lp);
+        let (_, lp) = logits(b, 41);
         let noise = rand_vec(b, 42);
         let t: Vec<PolicyTarget<f64>> = (0..b)
             .map(|i| {

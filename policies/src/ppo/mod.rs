@@ -25,6 +25,7 @@
 //! | `updates.csv` | one row per batch: [`UPDATES_HEADER`] |
 //! | `teacher.csv` | with a `teacher`: one row per batch, [`TEACHER_HEADER`] |
 //! | `demonstrator.csv` | with a `demonstrator`: one row per batch, [`DEMONSTRATOR_HEADER`] |
+//! | `shield.csv` | with a `shield_coef`: one row per batch, [`SHIELD_HEADER`] |
 //! | `policy.safetensors` | the actor (a [`crate::LearnedPolicy`] weights file), at every checkpoint and at the end |
 //! | `critic.safetensors` | the critic (QMIX: `mixer.safetensors`, the mixing network) |
 //! | `checkpoints/batch-NNNNNN/` | the last `keep_checkpoints` checkpoints, each with the `config.toml` it was trained with (what `--resume` without `--config` continues with) |
@@ -85,6 +86,15 @@ pub const DEMONSTRATOR_CSV: &str = "demonstrator.csv";
 /// share whose most probable action is the demonstrator's; `pulled_per_minibatch` as in
 /// [`TEACHER_HEADER`].
 pub const DEMONSTRATOR_HEADER: &str = "batch,cross_entropy,agreement,pulled_per_minibatch";
+
+/// A run with a `shield_coef` also writes `shield.csv`, one row per batch: [`SHIELD_HEADER`].
+pub const SHIELD_CSV: &str = "shield.csv";
+
+/// `unsafe_logp`: mean −log Σ_{k safe} π_k over the batch's shield-labelled samples (those
+/// where some action is unsafe: 0 when the policy puts no mass on unsafe actions);
+/// `agreement`: the share whose most probable action is safe; `pulled_per_minibatch` as in
+/// [`TEACHER_HEADER`].
+pub const SHIELD_HEADER: &str = "batch,unsafe_logp,agreement,pulled_per_minibatch";
 
 const SHUFFLE: u64 = 0x5348_5546_464c_4521;
 const REPLAY: u64 = 0x5245_504c_4159_2121;
@@ -206,6 +216,8 @@ struct EpisodeSpec {
     teacher_coef: f32,
     /// β_d of the demonstrator's cross-entropy (0: no demonstrator asked).
     demo_coef: f32,
+    /// β_s of the safety term (0: the shield is not asked).
+    shield_coef: f32,
 }
 
 impl Setup {
@@ -264,6 +276,7 @@ impl Setup {
             reward,
             teacher_coef: entry.teacher_coef.unwrap_or(config.teacher_coef) as f32,
             demo_coef: entry.demonstrator_coef.unwrap_or(config.demonstrator_coef) as f32,
+            shield_coef: entry.shield_coef.unwrap_or(config.shield_coef) as f32,
         })
     }
 }
@@ -280,6 +293,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
             obstacle_penalty: None,
             teacher_coef: None,
             demonstrator_coef: None,
+            shield_coef: None,
         }]
     } else {
         config.mix.clone()
@@ -506,6 +520,7 @@ fn train_inner(
         DEMONSTRATOR_CSV,
         DEMONSTRATOR_HEADER,
     )?;
+    let mut shield_csv = extra_csv(config.uses_shield(), SHIELD_CSV, SHIELD_HEADER)?;
     let up = update::UpdateParams {
         epochs: config.epochs,
         minibatch: config.minibatch,
@@ -544,6 +559,8 @@ fn train_inner(
                         ),
                         _ => None,
                     };
+                    let safety = (spec.shield_coef > 0.0)
+                        .then(|| crate::shield::SafetyCheck::new(spec.world.params()));
                     let mut ep = rollout::collect(
                         spec.world,
                         spec.steps,
@@ -554,9 +571,11 @@ fn train_inner(
                         behaviour,
                         mix(config.seed, 2 * e + 1),
                         demos.as_deref_mut(),
+                        safety.as_ref(),
                     );
                     ep.teacher_coef = spec.teacher_coef;
                     ep.demo_coef = spec.demo_coef;
+                    ep.shield_coef = spec.shield_coef;
                     Ok(ep)
                 })
                 .collect::<Result<_, crate::Error>>()
@@ -714,6 +733,15 @@ fn train_inner(
             d.row(&format!(
                 "{},{:.6},{:.4},{:.1}",
                 state.batches, stats.demo_cross_entropy, stats.demo_agreement, stats.demo_pulled
+            ))?;
+        }
+        if let Some(d) = &mut shield_csv {
+            d.row(&format!(
+                "{},{:.6},{:.4},{:.1}",
+                state.batches,
+                stats.shield_unsafe_logp,
+                stats.shield_agreement,
+                stats.shield_pulled
             ))?;
         }
         let done = state.episodes >= config.episodes;

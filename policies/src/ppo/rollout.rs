@@ -18,6 +18,7 @@ use super::critic::{ValueFn, ValueScratch};
 use crate::learned::{argmax, sample_index};
 use crate::nn::{ActorCache, ActorNet, Batch, FeatureScales, N_NBR, N_OWN};
 use crate::policy::{decide, policy_rng, Policy};
+use crate::shield::SafetyCheck;
 
 /// Xored into an episode's policy seed for its demonstrators' streams.
 const DEMO_STREAM: u64 = 0x4445_4d4f_4e53_5452;
@@ -147,7 +148,8 @@ impl Episode {
 /// `policy_seed`. With a `demonstrator` (one policy per robot) every sample also records the
 /// action the demonstrator would take in the robot's place ([`Episode::demo`]: the action
 /// nearest its acceleration), on the states the learner visits (as DAgger labels them); it
-/// does not change what happens.
+/// does not change what happens. With a `safety` check every sample also records which
+/// actions the shield finds safe in the robot's place ([`Episode::safe`]); it only watches too.
 // Robot-indexed parallel arrays (rngs, kin, accels, prev) read better indexed by robot id.
 #[allow(clippy::needless_range_loop, clippy::too_many_arguments)]
 pub fn collect(
@@ -160,6 +162,7 @@ pub fn collect(
     behaviour: Behaviour,
     policy_seed: u64,
     mut demonstrator: Option<&mut [Box<dyn Policy>]>,
+    safety: Option<&SafetyCheck>,
 ) -> Episode {
     let reward = reward.into();
     world.set_parallel(false);
@@ -228,6 +231,9 @@ pub fn collect(
             ep.offsets.push((ep.nbr.len() / N_NBR) as u32);
             ep.active.push(!obs.stopped);
             kin[i] = (obs.v, obs.target_v);
+            if let Some(check) = safety {
+                ep.safe.push(check.safe_actions(&obs));
+            }
             if let Some(d) = demonstrator.as_deref_mut() {
                 demo_keys.clear();
                 demo_keys.extend(obs.neighbors.iter().map(|nb| prev[nb.id as usize]));
@@ -342,6 +348,7 @@ mod tests {
             Behaviour::Sample,
             9,
             None,
+            None,
         );
         let b = collect(
             world(6, 3),
@@ -352,6 +359,7 @@ mod tests {
             RewardMode::Local,
             Behaviour::Sample,
             9,
+            None,
             None,
         );
         assert_eq!(a.actions, b.actions);
@@ -385,6 +393,7 @@ mod tests {
             Behaviour::Sample,
             10,
             None,
+            None,
         );
         assert_ne!(a.actions, c.actions);
         // Global reward mode: every robot gets the same reward at a step.
@@ -397,6 +406,7 @@ mod tests {
             RewardMode::Global,
             Behaviour::Sample,
             9,
+            None,
             None,
         );
         assert_eq!(g.actions, a.actions);
@@ -420,6 +430,7 @@ mod tests {
                 Behaviour::Sample,
                 3,
                 demo,
+                None,
             )
         };
         let plain = run(None);
@@ -495,6 +506,7 @@ mod tests {
             Behaviour::Sample,
             1,
             None,
+            None,
         );
         let cp = critic.init(3);
         let mut scratch = ValueScratch::default();
@@ -547,6 +559,7 @@ mod tests {
                 RewardMode::Global,
                 Behaviour::EpsGreedy(eps),
                 3,
+                None,
                 None,
             )
         };

@@ -271,6 +271,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             obstacle_penalty: None,
             teacher_coef: None,
             demonstrator_coef: None,
+            shield_coef: None,
         },
         config::MixEntry {
             scenario: "paper-grid".into(),
@@ -281,6 +282,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             obstacle_penalty: Some(7.0),
             teacher_coef: None,
             demonstrator_coef: None,
+            shield_coef: None,
         },
     ];
     let s = setup(&cfg).unwrap();
@@ -377,6 +379,7 @@ fn the_collision_penalty_lowers_exactly_the_rewards_of_touching_robots() {
             },
             rollout::Behaviour::Sample,
             9,
+            None,
             None,
         )
     };
@@ -641,6 +644,7 @@ fn teacher_configs_are_checked() {
         obstacle_penalty: None,
         teacher_coef: Some(0.5),
         demonstrator_coef: None,
+        shield_coef: None,
     }];
     c.validate().unwrap();
     let s = setup(&c).unwrap();
@@ -735,4 +739,73 @@ fn a_demonstrator_teaches_its_actions_and_is_checked() {
     c.demonstrator = Some("no-such".into());
     let e = setup(&c).err().unwrap().one_line();
     assert!(e.contains("demonstrator `no-such`"), "{e}");
+}
+
+#[test]
+fn the_shield_labels_unsafe_actions_and_resumes_bit_identically() {
+    let cfg = TrainConfig {
+        scenario: "encounter".into(),
+        robots: Some(5),
+        obstacles: Some(8),
+        steps: Some(60),
+        shield_coef: 5.0,
+        lr: 2e-3,
+        episodes: 24,
+        ..tiny()
+    };
+    let a = tmp("shield-a");
+    let pulled = RefCell::new(0.0);
+    let sa = train(&cfg, &a, None, &|p| {
+        *pulled.borrow_mut() += p.update.shield_pulled
+    })
+    .unwrap();
+    assert!(*pulled.borrow() > 0.0, "the encounters hold unsafe states");
+    let rows_a = rows(&a.join(SHIELD_CSV));
+    assert_eq!(rows_a[0], SHIELD_HEADER);
+    assert_eq!(rows_a.len(), 13);
+    // Samples the shield labels were pulled (the term's effect on a distribution is
+    // `safety_loss`'s test); the weights differ from a run without it (below).
+    let agreement: Vec<f64> = rows_a[1..]
+        .iter()
+        .map(|r| r.split(',').nth(2).unwrap().parse().unwrap())
+        .collect();
+    assert!(agreement.iter().all(|a| (0.0..=1.0).contains(a)));
+    // Resumes bit for bit.
+    let b = tmp("shield-b");
+    let ckpt = a.join("checkpoints").join("batch-000011");
+    let sb = train(&cfg, &b, Some(&ckpt), &|_| {}).unwrap();
+    assert_eq!(
+        load_actor(&sa.weights).unwrap().params,
+        load_actor(&sb.weights).unwrap().params
+    );
+    assert_eq!(rows(&b.join(SHIELD_CSV)), rows_a);
+    // Without the term the run trains to other weights.
+    let c = tmp("shield-c");
+    let plain = TrainConfig {
+        shield_coef: 0.0,
+        ..cfg.clone()
+    };
+    let sc = train(&plain, &c, None, &|_| {}).unwrap();
+    assert!(!c.join(SHIELD_CSV).exists());
+    assert_ne!(
+        load_actor(&sa.weights).unwrap().params,
+        load_actor(&sc.weights).unwrap().params
+    );
+    // QMIX has no policy loss to add it to; a negative β_s is an error.
+    for bad in [
+        TrainConfig {
+            shield_coef: 1.0,
+            ..tiny_for(Algorithm::Qmix)
+        },
+        TrainConfig {
+            shield_coef: -1.0,
+            ..tiny()
+        },
+    ] {
+        let e = setup(&bad).err().unwrap().one_line();
+        assert!(e.contains("shield_coef"), "{e}");
+    }
+    for d in [a, b, c] {
+        std::fs::remove_dir_all(d).ok();
+    }
 }

@@ -13,11 +13,13 @@
 
 use super::critic::{ValueFn, ValueScratch};
 use super::loss::{
-    policy_loss, target_loss, value_loss, PolicyStats, PolicyTarget, Target, TargetStats,
+    policy_loss, safety_loss, target_loss, value_loss, PolicyStats, PolicyTarget, Target,
+    TargetStats,
 };
 use super::rollout::Episode;
 use crate::nn::param::clip_global_norm;
 use crate::nn::{ActorCache, ActorNet, Adam, Batch};
+use crate::shield::ActionSet;
 use murmur_world::{action, Vec2, N_ACTIONS};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -113,6 +115,12 @@ pub struct UpdateStats {
     pub demo_agreement: f64,
     /// Demonstrated samples per minibatch (mean).
     pub demo_pulled: f64,
+    /// Mean −log Σ_{k safe} π_k over the samples the shield labels (0 without `shield_coef`).
+    pub shield_unsafe_logp: f64,
+    /// Share of the shield-labelled samples whose most probable action is safe.
+    pub shield_agreement: f64,
+    /// Shield-labelled samples per minibatch (mean).
+    pub shield_pulled: f64,
 }
 
 /// One shard's buffers, kept across minibatches.
@@ -137,6 +145,10 @@ struct Shard {
     /// Per sample the target distribution (B × 130).
     demo_target: Vec<f32>,
     demo_stats: TargetStats,
+    /// Per sample β_s w of the safety term and the shield's safe set.
+    shield_pull: Vec<f32>,
+    safe: Vec<ActionSet>,
+    shield_stats: TargetStats,
     dv: Vec<f32>,
     g_actor: Vec<f32>,
     g_critic: Vec<f32>,
@@ -176,6 +188,8 @@ impl Shard {
         self.demo_pull.clear();
         self.demo.clear();
         self.demo_target.clear();
+        self.shield_pull.clear();
+        self.safe.clear();
         for &(e, s) in idx {
             let ep = &c.episodes[e as usize];
             let s = s as usize;
@@ -221,6 +235,12 @@ impl Shard {
                 }
             }
             self.demo_target.extend_from_slice(&p);
+            // Labelled where some action is unsafe and some is safe.
+            let set = ep.safe.get(s).copied().unwrap_or(ActionSet::ALL);
+            let labelled = ep.active[s] && set != ActionSet::ALL && !set.is_empty();
+            self.shield_pull
+                .push(if labelled { ep.shield_coef } else { 0.0 });
+            self.safe.push(set);
             self.returns
                 .push(((ep.returns[s] as f64 - c.value_norm.0) / c.value_norm.1) as f32);
         }
@@ -258,6 +278,16 @@ impl Shard {
                 Target::Probs(&self.demo_target),
                 Some(&self.demo),
                 &self.demo_pull,
+                c.n_active,
+                &mut self.dlogp,
+            );
+        }
+        self.shield_stats = TargetStats::default();
+        if self.shield_pull.iter().any(|&b| b > 0.0) {
+            self.shield_stats = safety_loss(
+                &self.actor_cache.logp,
+                &self.safe,
+                &self.shield_pull,
                 c.n_active,
                 &mut self.dlogp,
             );
@@ -347,7 +377,7 @@ pub fn update(
     let mut g_actor = vec![0.0f32; l.actor.n_params()];
     let mut g_critic = vec![0.0f32; l.critic.n_params()];
     let mut st = UpdateStats::default();
-    let (mut teacher, mut demo) = (TargetStats::default(), TargetStats::default());
+    let (mut teacher, mut demo, mut shield) = <(TargetStats, TargetStats, TargetStats)>::default();
     for _ in 0..up.epochs {
         shuffle(&mut refs, &mut rng);
         for mb in refs.chunks(up.minibatch) {
@@ -379,6 +409,7 @@ pub fn update(
             let mut ps = PolicyStats::default();
             let mut ts = TargetStats::default();
             let mut ds = TargetStats::default();
+            let mut ss = TargetStats::default();
             let mut vl = 0.0;
             for sh in &shards[..used] {
                 for (a, &b) in g_actor.iter_mut().zip(&sh.g_actor) {
@@ -390,6 +421,7 @@ pub fn update(
                 ps.add(&sh.stats);
                 ts.add(&sh.teacher_stats);
                 ds.add(&sh.demo_stats);
+                ss.add(&sh.shield_stats);
                 vl += sh.value_loss;
             }
             let na = clip_global_norm(&mut g_actor, up.max_grad_norm);
@@ -399,8 +431,9 @@ pub fn update(
                 l.actor_adam.step(l.actor_params, &g_actor, up.lr);
                 l.critic_adam.step(l.critic_params, &g_critic, up.lr);
             }
-            st.policy_loss += ps.loss + ts.loss + ds.loss;
+            st.policy_loss += ps.loss + ts.loss + ds.loss + ss.loss;
             demo.add(&ds);
+            shield.add(&ss);
             st.value_loss += vl;
             teacher.add(&ts);
             let act = ps.active.max(1.0);
@@ -425,6 +458,9 @@ pub fn update(
     st.demo_cross_entropy = demo.sum / demo.pulled.max(1.0);
     st.demo_agreement = demo.agree / demo.pulled.max(1.0);
     st.demo_pulled = demo.pulled / k;
+    st.shield_unsafe_logp = shield.sum / shield.pulled.max(1.0);
+    st.shield_agreement = shield.agree / shield.pulled.max(1.0);
+    st.shield_pulled = shield.pulled / k;
     st
 }
 

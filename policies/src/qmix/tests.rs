@@ -27,6 +27,7 @@ fn episode(robots: usize, steps: usize, actor: &ActorNet, params: &[f32], eps: f
         Behaviour::EpsGreedy(eps),
         5,
         None,
+        None,
     )
 }
 
