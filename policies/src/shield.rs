@@ -252,30 +252,55 @@ impl ActionSet {
 }
 
 /// The shield's check on its own, for training (`shield_coef`): which actions a robot can
-/// take and still stop clear of everything it sees.
+/// take and still stop clear of everything it sees, by `margin` beyond contact.
 #[derive(Clone, Copy, Debug)]
 pub struct SafetyCheck {
     model: Model,
 }
 
+/// How far (m) the robot-clearance of the least bad actions may fall short of the best one's
+/// and still count among them (when no action is safe).
+const LEAST_BAD_SPREAD: f32 = 0.01;
+
 impl SafetyCheck {
-    pub fn new(params: &WorldParams) -> Self {
+    /// The shield's check with its own margin ([`SHIELD_MARGIN`]) or a wider one: training
+    /// labels can ask for more room than the run-time filter needs.
+    pub fn new(params: &WorldParams, margin: f32) -> Self {
         SafetyCheck {
-            model: Model::new(params),
+            model: Model {
+                margin,
+                ..Model::new(params)
+            },
         }
     }
 
     /// The safe actions of the robot observing `obs` ([`ActionSet::ALL`] when nothing is
-    /// near; a stopped robot's commands take no effect, so all of them are safe).
+    /// near; a stopped robot's commands take no effect, so all of them are safe). When no
+    /// action is safe, the least bad ones, ranked as the shield ranks them (clear of the
+    /// obstacles first, then the most clearance to the robots, within 1 cm): never empty.
     pub fn safe_actions(&self, obs: &Observation) -> ActionSet {
         let m = &self.model;
         if obs.stopped || m.nothing_near(obs) {
             return ActionSet::ALL;
         }
+        let slack: [Slack; N_ACTIONS] =
+            std::array::from_fn(|k| m.slack(obs, action::decode(k, obs.v, obs.target_v)));
         let mut set = ActionSet::default();
-        for k in 0..N_ACTIONS {
-            if m.slack(obs, action::decode(k, obs.v, obs.target_v)).safe() {
+        for (k, s) in slack.iter().enumerate() {
+            if s.safe() {
                 set.insert(k);
+            }
+        }
+        if set.is_empty() {
+            let best = slack
+                .iter()
+                .fold(slack[0], |b, &s| if s.better(b) { s } else { b });
+            let (clear, value) = best.rank();
+            for (k, s) in slack.iter().enumerate() {
+                let (c, v) = s.rank();
+                if c == clear && v >= value - LEAST_BAD_SPREAD {
+                    set.insert(k);
+                }
             }
         }
         set
@@ -539,7 +564,7 @@ mod tests {
 
     #[test]
     fn the_safe_set_leaves_out_what_the_shield_replaces() {
-        let check = SafetyCheck::new(&WorldParams::default());
+        let check = SafetyCheck::new(&WorldParams::default(), SHIELD_MARGIN);
         assert_eq!(
             check.safe_actions(&obs(Vec2::new(0.8, 0.0))),
             ActionSet::ALL
@@ -560,6 +585,38 @@ mod tests {
             "full push on is unsafe"
         );
         assert!(set.contains(action::ACTION_BRAKE), "braking is safe");
+        // A wider margin asks for more room: fewer actions, all of them safe at the narrow one.
+        let wide = SafetyCheck::new(&WorldParams::default(), 0.1).safe_actions(&o);
+        assert!(wide.len() < set.len(), "{} vs {}", wide.len(), set.len());
+        assert!((0..N_ACTIONS).all(|k| !wide.contains(k) || set.contains(k)));
+    }
+
+    #[test]
+    fn with_nothing_safe_the_label_is_the_least_bad_actions() {
+        // `cornered_between_a_wall_and_a_robot_it_keeps_off_the_wall`'s robot.
+        let mut o = obs(Vec2::ZERO);
+        for k in [15, 16, 17] {
+            o.lidar[k] = 0.172;
+        }
+        o.others.push(Neighbor {
+            id: 1,
+            rel_p: Vec2::new(0.45, 0.0),
+            rel_v: Vec2::new(-1.0, 0.0),
+        });
+        let m = Model::new(&WorldParams::default());
+        let slack = |k: usize| m.slack(&o, action::decode(k, o.v, o.target_v));
+        assert!((0..N_ACTIONS).all(|k| !slack(k).safe()));
+        let set = SafetyCheck::new(&WorldParams::default(), SHIELD_MARGIN).safe_actions(&o);
+        assert!(!set.is_empty() && set.len() < N_ACTIONS);
+        let best = (0..N_ACTIONS)
+            .map(&slack)
+            .filter(|s| s.obstacles >= 0.0)
+            .map(|s| s.robots)
+            .fold(f32::MIN, f32::max);
+        for k in (0..N_ACTIONS).filter(|&k| set.contains(k)) {
+            let s = slack(k);
+            assert!(s.obstacles >= 0.0 && s.robots >= best - 0.01, "{k}: {s:?}");
+        }
     }
 
     #[test]

@@ -43,7 +43,8 @@
 //!   policy loss gains β_s · (−log Σ_{k safe} π(k|o)) on every active sample where some action
 //!   is unsafe (and some is safe): the probability of choosing an unsafe action is pushed down,
 //!   the safe actions keep their ratios. The shield only labels; the robots act on the policy's
-//!   own samples. Per `[[mix]]` entry like `teacher_coef`.
+//!   own samples. Per `[[mix]]` entry like `teacher_coef`; `shield_margin` (m, default the
+//!   run-time shield's 0.02) is the clearance the labels ask for.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
@@ -159,6 +160,13 @@ fn one() -> u32 {
     1
 }
 
+/// The run-time shield's margin, as the config's default.
+const SHIELD_MARGIN: f64 = crate::shield::SHIELD_MARGIN as f64;
+
+fn is_shield_margin(v: &f64) -> bool {
+    *v == SHIELD_MARGIN
+}
+
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
 }
@@ -234,6 +242,10 @@ pub struct TrainConfig {
     /// 0: the shield is not asked).
     #[serde(skip_serializing_if = "is_zero")]
     pub shield_coef: f64,
+    /// The clearance (m) beyond contact the shield's labels ask for (default the run-time
+    /// shield's [`crate::shield::SHIELD_MARGIN`]); wider, they come earlier and more often.
+    #[serde(skip_serializing_if = "is_shield_margin")]
+    pub shield_margin: f64,
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
     /// How an episode's mixture entry is chosen.
@@ -285,6 +297,7 @@ impl Default for TrainConfig {
             demonstrator_coef: 0.0,
             demonstrator_sigma: 0.0,
             shield_coef: 0.0,
+            shield_margin: SHIELD_MARGIN,
             mix: Vec::new(),
             mix_draw: MixDraw::Random,
             actor: ActorConfig::default(),
@@ -423,6 +436,7 @@ impl TrainConfig {
             false,
         )?;
         in_range("shield_coef", self.shield_coef, 0.0, 100.0, false)?;
+        in_range("shield_margin", self.shield_margin, 0.0, 1.0, false)?;
         if self.algorithm == Algorithm::Qmix && self.uses_shield() {
             return Err(
                 "shield_coef is for the PPO family's policy loss, not algorithm = \"qmix\"".into(),

@@ -559,8 +559,12 @@ fn train_inner(
                         ),
                         _ => None,
                     };
-                    let safety = (spec.shield_coef > 0.0)
-                        .then(|| crate::shield::SafetyCheck::new(spec.world.params()));
+                    let safety = (spec.shield_coef > 0.0).then(|| {
+                        crate::shield::SafetyCheck::new(
+                            spec.world.params(),
+                            config.shield_margin as f32,
+                        )
+                    });
                     let mut ep = rollout::collect(
                         spec.world,
                         spec.steps,

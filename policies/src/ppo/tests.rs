@@ -801,9 +801,14 @@ fn the_shield_labels_unsafe_actions_and_resumes_bit_identically() {
             shield_coef: -1.0,
             ..tiny()
         },
+        TrainConfig {
+            shield_coef: 1.0,
+            shield_margin: 2.0,
+            ..tiny()
+        },
     ] {
         let e = setup(&bad).err().unwrap().one_line();
-        assert!(e.contains("shield_coef"), "{e}");
+        assert!(e.contains("shield_"), "{e}");
     }
     for d in [a, b, c] {
         std::fs::remove_dir_all(d).ok();
