@@ -37,6 +37,7 @@
 use crate::policy::{Decision, Policy, PolicyRng};
 use murmur_world::action::{self, ActionDist, N_ACTIONS};
 use murmur_world::lidar::N_SECTORS;
+use murmur_world::observation::Neighbor;
 use murmur_world::{Observation, Vec2, WorldParams};
 
 /// The suffix that wraps a policy name in the shield (`ppo-aa+shield`).
@@ -156,24 +157,45 @@ impl Model {
     /// braking paths (1 mm of rounding to spare). Sound: true only where [`Model::slack`]
     /// would find every action safe.
     fn nothing_near(&self, obs: &Observation) -> bool {
-        const SPARE: f32 = 1e-3;
-        let speed = (obs.v.length() + self.a_max * self.dt).min(self.v_max);
-        let reach = self.path_length(speed) + SPARE;
+        let reach = self.reach(obs);
         let wall = self.radius + self.margin + reach;
         if obs.lidar.iter().any(|&d| d < self.d_o_max && d < wall) {
             return false;
         }
-        let keep = 2.0 * self.radius + self.margin + reach;
-        obs.neighbors.iter().chain(&obs.others).all(|n| {
-            let other = self.path_length((obs.v + n.rel_v).length());
-            n.rel_p.length() >= keep + other
-        })
+        obs.neighbors
+            .iter()
+            .chain(&obs.others)
+            .all(|n| self.out_of_reach(obs, reach, n))
+    }
+
+    /// The longest braking path any action of this step can start, with 1 mm of rounding to
+    /// spare.
+    fn reach(&self, obs: &Observation) -> f32 {
+        const SPARE: f32 = 1e-3;
+        let speed = (obs.v.length() + self.a_max * self.dt).min(self.v_max);
+        self.path_length(speed) + SPARE
+    }
+
+    /// Whether robot `n` is further than both braking paths and the clearance: no action can
+    /// make it unsafe.
+    fn out_of_reach(&self, obs: &Observation, reach: f32, n: &Neighbor) -> bool {
+        let other = self.path_length((obs.v + n.rel_v).length());
+        n.rel_p.length() >= 2.0 * self.radius + self.margin + reach + other
     }
 
     /// The slack of acceleration `a` for the robot observing `obs`.
     fn slack(&self, obs: &Observation, a: Vec2) -> Slack {
+        self.slack_among(obs, obs.neighbors.iter().chain(&obs.others), a)
+    }
+
+    /// [`Model::slack`] with only `robots` counted.
+    fn slack_among<'a>(
+        &self,
+        obs: &Observation,
+        robots: impl Iterator<Item = &'a Neighbor>,
+        a: Vec2,
+    ) -> Slack {
         let v1 = self.next_velocity(obs.v, a);
-        let robots = obs.neighbors.iter().chain(&obs.others);
         Slack {
             obstacles: self.obstacle_slack(&obs.lidar, v1),
             robots: robots.fold(f32::INFINITY, |s, n| {
@@ -283,28 +305,45 @@ impl SafetyCheck {
         if obs.stopped || m.nothing_near(obs) {
             return ActionSet::ALL;
         }
-        let slack: [Slack; N_ACTIONS] =
-            std::array::from_fn(|k| m.slack(obs, action::decode(k, obs.v, obs.target_v)));
-        let mut set = ActionSet::default();
+        // The robots out of reach cannot make an action unsafe, nor decide which is least
+        // bad (their slack is ≥ 0); leaving them out spares most of the work in a dense flock.
+        let reach = m.reach(obs);
+        let near: Vec<&Neighbor> = obs
+            .neighbors
+            .iter()
+            .chain(&obs.others)
+            .filter(|n| !m.out_of_reach(obs, reach, n))
+            .collect();
+        let slack: [Slack; N_ACTIONS] = std::array::from_fn(|k| {
+            let a = action::decode(k, obs.v, obs.target_v);
+            m.slack_among(obs, near.iter().copied(), a)
+        });
+        least_bad(&slack)
+    }
+}
+
+/// The safe actions among `slack`'s, or when none is safe the least bad ones (see
+/// [`SafetyCheck::safe_actions`]).
+fn least_bad(slack: &[Slack; N_ACTIONS]) -> ActionSet {
+    let mut set = ActionSet::default();
+    for (k, s) in slack.iter().enumerate() {
+        if s.safe() {
+            set.insert(k);
+        }
+    }
+    if set.is_empty() {
+        let best = slack
+            .iter()
+            .fold(slack[0], |b, &s| if s.better(b) { s } else { b });
+        let (clear, value) = best.rank();
         for (k, s) in slack.iter().enumerate() {
-            if s.safe() {
+            let (c, v) = s.rank();
+            if c == clear && v >= value - LEAST_BAD_SPREAD {
                 set.insert(k);
             }
         }
-        if set.is_empty() {
-            let best = slack
-                .iter()
-                .fold(slack[0], |b, &s| if s.better(b) { s } else { b });
-            let (clear, value) = best.rank();
-            for (k, s) in slack.iter().enumerate() {
-                let (c, v) = s.rank();
-                if c == clear && v >= value - LEAST_BAD_SPREAD {
-                    set.insert(k);
-                }
-            }
-        }
-        set
     }
+    set
 }
 
 /// A policy under the shield.
@@ -620,10 +659,11 @@ mod tests {
     }
 
     #[test]
-    fn nothing_near_holds_only_where_every_action_is_safe() {
+    fn nothing_near_holds_only_where_every_action_is_safe_and_the_label_is_the_whole_check() {
         use rand::{RngExt, SeedableRng};
         let params = WorldParams::default();
         let m = Model::new(&params);
+        let check = SafetyCheck::new(&params, SHIELD_MARGIN);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let mut near = 0;
         for _ in 0..4000 {
@@ -643,6 +683,23 @@ mod tests {
                     rel_v: Vec2::new(rng2.random_range(-1.5..1.5), rng2.random_range(-1.5..1.5)),
                 });
             }
+            // Flockmates, near and far, at a little relative speed.
+            for id in 0..rng2.random_range(0..6) {
+                o.neighbors.push(Neighbor {
+                    id: 10 + id,
+                    rel_p: Vec2::new(rng2.random_range(-1.2..1.2), rng2.random_range(-1.2..1.2)),
+                    rel_v: Vec2::new(rng2.random_range(-0.3..0.3), rng2.random_range(-0.3..0.3)),
+                });
+            }
+            // The label leaves out the robots out of reach and is still the whole check's.
+            let all: [Slack; N_ACTIONS] =
+                std::array::from_fn(|k| m.slack(&o, action::decode(k, o.v, o.target_v)));
+            let brute = if o.stopped || m.nothing_near(&o) {
+                ActionSet::ALL
+            } else {
+                least_bad(&all)
+            };
+            assert_eq!(check.safe_actions(&o), brute, "{o:?}");
             if m.nothing_near(&o) {
                 for k in 0..N_ACTIONS {
                     let s = m.slack(&o, action::decode(k, o.v, o.target_v));
@@ -653,6 +710,6 @@ mod tests {
             }
         }
         // Both branches are exercised.
-        assert!(near > 400 && near < 3600, "{near} of 4000 near");
+        assert!(near > 400 && near < 3900, "{near} of 4000 near");
     }
 }
