@@ -595,11 +595,52 @@ impl ChildLogs {
 }
 
 /// A loopback endpoint with a port that was free a moment ago (the world of a zenoh launch).
+///
+/// The world process binds it later, so the port is chosen below the kernel's ephemeral range
+/// (`/proc/sys/net/ipv4/ip_local_port_range`): a port from `bind(…:0)` is given back to that
+/// range when the probe closes, and any outgoing connection (zenoh opens many) may take it as
+/// its local port before the world binds it — concurrent zenoh launches did collide so. Below
+/// the range only another explicit choice can take it. Falls back to the OS's pick.
 fn free_loopback_endpoint() -> Result<String> {
+    let low = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()
+        .and_then(|t| t.split_whitespace().next()?.parse::<u16>().ok())
+        .unwrap_or(32768);
+    const FIRST: u16 = 10_000;
+    if low > FIRST + 1000 {
+        // Pseudo-random start (per process and call), then probe in turn.
+        use std::hash::{BuildHasher, Hasher};
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u32(std::process::id());
+        let span = u64::from(low - FIRST);
+        let start = h.finish() % span;
+        for k in 0..256u64 {
+            let port = FIRST + ((start + k * 7919) % span) as u16;
+            if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
+                return Ok(format!("tcp/127.0.0.1:{port}"));
+            }
+        }
+    }
     let l = std::net::TcpListener::bind("127.0.0.1:0").context("cannot find a free TCP port")?;
     let port = l
         .local_addr()
         .context("cannot find a free TCP port")?
         .port();
     Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_worlds_port_is_free_and_outside_the_ephemeral_range() {
+        let at = super::free_loopback_endpoint().unwrap();
+        let port: u16 = at.rsplit_once(':').unwrap().1.parse().unwrap();
+        std::net::TcpListener::bind(("127.0.0.1", port)).expect("still free");
+        if let Ok(range) = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range") {
+            let low: u16 = range.split_whitespace().next().unwrap().parse().unwrap();
+            if low > 11_000 {
+                assert!((10_000..low).contains(&port), "{port} vs {range}");
+            }
+        }
+    }
 }
