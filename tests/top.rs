@@ -361,8 +361,10 @@ fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory(
         .map(|&(k, _)| k)
         .filter(|&k| k > 0 && k < 4000)
         .collect();
+    // Seen mid-run at least once; with the final report's 4000 that is movement (an idle
+    // machine runs the 4000 steps in ≈ 0.4 s, which may leave the dashboard one screen).
     assert!(
-        !moving.is_empty() && shown.len() >= 2,
+        !moving.is_empty(),
         "the counter should move while the run goes: {shown:?}"
     );
     // The rest of the last screen: the stages, the robots and the slowest agents.
