@@ -301,7 +301,8 @@ impl Dashboard {
     }
 }
 
-/// 4 robots, lock-step: long enough (a second or more) for several screen updates.
+/// 4 robots, lock-step, 16000 steps: on an idle machine ≈ 1.6 s (4000 steps took 0.4 s and left
+/// the dashboard, which redraws every 100 ms, one screen), so many screens on any machine.
 const FLAGS: [&str; 8] = [
     "--robots",
     "4",
@@ -310,7 +311,7 @@ const FLAGS: [&str; 8] = [
     "--seed",
     "7",
     "--steps",
-    "4000",
+    "16000",
 ];
 
 #[test]
@@ -332,7 +333,7 @@ fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory(
         Some(reference.as_str()),
         "{v}"
     );
-    assert_eq!(v["steps"], 4000);
+    assert_eq!(v["steps"], 16000);
     if cfg!(feature = "live") {
         let shown = d.last.split("live ws://127.0.0.1:").nth(1);
         let port: String = shown
@@ -353,18 +354,17 @@ fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory(
         "the counter never went down: {shown:?}"
     );
     assert!(
-        shown.iter().all(|&(_, n)| n == 4000),
+        shown.iter().all(|&(_, n)| n == 16000),
         "planned steps: {shown:?}"
     );
     let moving: Vec<u64> = shown
         .iter()
         .map(|&(k, _)| k)
-        .filter(|&k| k > 0 && k < 4000)
+        .filter(|&k| k > 0 && k < 16000)
         .collect();
-    // Seen mid-run at least once; with the final report's 4000 that is movement (an idle
-    // machine runs the 4000 steps in ≈ 0.4 s, which may leave the dashboard one screen).
+    // Two screens mid-run with different counters (`shown` has no repeats): it moved.
     assert!(
-        !moving.is_empty(),
+        moving.len() >= 2,
         "the counter should move while the run goes: {shown:?}"
     );
     // The rest of the last screen: the stages, the robots and the slowest agents.
