@@ -19,7 +19,7 @@ checkpoints: the mean of the three suites' success rates minus 0.01 per contact 
 episode of encounter and crossing (a collision-free crossing is the goal); `grid_ok` says
 whether the paper grid stays within GRID_BOUNDS (choose the best score among those).
 
-Uses `target/release/murmur` (build it first); runs at whatever priority it is started with
+Uses `target/release/murmur` (build it first; `MURMUR_BIN=path` for another); runs at whatever priority it is started with
 (start it with `nice -n 19` beside a training run).
 """
 
@@ -31,7 +31,9 @@ import sys
 import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-MURMUR = os.path.join(ROOT, "target", "release", "murmur")
+# `MURMUR_BIN` names another binary (a copy beside a training run, so that rebuilding
+# target/release mid-validation cannot change what is measured).
+MURMUR = os.environ.get("MURMUR_BIN") or os.path.join(ROOT, "target", "release", "murmur")
 SUITES = [("paper", 3), ("encounter", 12), ("crossing", 6)]
 FIRST_SEED = 2000
 # The paper-grid bounds a shipped policy must keep (the issue's acceptance, and the shipped
