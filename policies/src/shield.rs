@@ -152,20 +152,23 @@ impl Model {
         closest - keep
     }
 
-    /// Whether every acceleration is safe, by bounds alone: no wedge reads closer than the
-    /// longest braking path this step can start, and no robot is closer than both robots'
-    /// braking paths (1 mm of rounding to spare). Sound: true only where [`Model::slack`]
-    /// would find every action safe.
-    fn nothing_near(&self, obs: &Observation) -> bool {
+    /// What some action of this step could come too close to, by bounds alone: whether a
+    /// wedge reads closer than the longest braking path this step can start, and the robots
+    /// closer than both robots' braking paths (1 mm of rounding to spare). Sound: the robots
+    /// left out have slack ≥ 0 for every action, and with no wedge near every action's
+    /// obstacle slack is ≥ 0 too.
+    fn near<'a>(&self, obs: &'a Observation) -> Near<'a> {
         let reach = self.reach(obs);
         let wall = self.radius + self.margin + reach;
-        if obs.lidar.iter().any(|&d| d < self.d_o_max && d < wall) {
-            return false;
+        Near {
+            wedge: obs.lidar.iter().any(|&d| d < self.d_o_max && d < wall),
+            robots: obs
+                .neighbors
+                .iter()
+                .chain(&obs.others)
+                .filter(|n| !self.out_of_reach(obs, reach, n))
+                .collect(),
         }
-        obs.neighbors
-            .iter()
-            .chain(&obs.others)
-            .all(|n| self.out_of_reach(obs, reach, n))
     }
 
     /// The longest braking path any action of this step can start, with 1 mm of rounding to
@@ -202,6 +205,31 @@ impl Model {
                 s.min(self.robot_slack(n.rel_p, obs.v + n.rel_v, v1))
             }),
         }
+    }
+
+    /// Every action's slack (`accel[k]`: action k's acceleration) with only `robots` counted.
+    fn slacks(
+        &self,
+        obs: &Observation,
+        robots: &[&Neighbor],
+        accel: &[Vec2; N_ACTIONS],
+    ) -> [Slack; N_ACTIONS] {
+        std::array::from_fn(|k| self.slack_among(obs, robots.iter().copied(), accel[k]))
+    }
+}
+
+/// What a robot's actions of this step could come too close to ([`Model::near`]).
+struct Near<'a> {
+    /// Some LiDAR wedge is within reach.
+    wedge: bool,
+    /// The robots within reach (the others cannot make any action unsafe).
+    robots: Vec<&'a Neighbor>,
+}
+
+impl Near<'_> {
+    /// Nothing is: every action is safe.
+    fn is_clear(&self) -> bool {
+        !self.wedge && self.robots.is_empty()
     }
 }
 
@@ -302,24 +330,22 @@ impl SafetyCheck {
     /// obstacles first, then the most clearance to the robots, within 1 cm): never empty.
     pub fn safe_actions(&self, obs: &Observation) -> ActionSet {
         let m = &self.model;
-        if obs.stopped || m.nothing_near(obs) {
+        if obs.stopped {
             return ActionSet::ALL;
         }
         // The robots out of reach cannot make an action unsafe, nor decide which is least
         // bad (their slack is ≥ 0); leaving them out spares most of the work in a dense flock.
-        let reach = m.reach(obs);
-        let near: Vec<&Neighbor> = obs
-            .neighbors
-            .iter()
-            .chain(&obs.others)
-            .filter(|n| !m.out_of_reach(obs, reach, n))
-            .collect();
-        let slack: [Slack; N_ACTIONS] = std::array::from_fn(|k| {
-            let a = action::decode(k, obs.v, obs.target_v);
-            m.slack_among(obs, near.iter().copied(), a)
-        });
-        least_bad(&slack)
+        let near = m.near(obs);
+        if near.is_clear() {
+            return ActionSet::ALL;
+        }
+        least_bad(&m.slacks(obs, &near.robots, &actions(obs)))
     }
+}
+
+/// Every action's acceleration for the robot observing `obs`.
+fn actions(obs: &Observation) -> [Vec2; N_ACTIONS] {
+    std::array::from_fn(|k| action::decode(k, obs.v, obs.target_v))
 }
 
 /// The safe actions among `slack`'s, or when none is safe the least bad ones (see
@@ -388,10 +414,17 @@ impl Policy for Shielded {
     }
 }
 
-/// The decision that replaces an unsafe one (see the module's documentation).
+/// The decision that replaces an unsafe one (see the module's documentation). The robots out
+/// of reach are left out of its 130 checks: they change no action's safety nor the ranking
+/// of the unsafe ones (both read the nearest robot's slack, and theirs is ≥ 0).
 fn filter(m: &Model, obs: &Observation, d: Decision) -> Decision {
-    let accel: [Vec2; N_ACTIONS] = std::array::from_fn(|k| action::decode(k, obs.v, obs.target_v));
-    let slack: [Slack; N_ACTIONS] = std::array::from_fn(|k| m.slack(obs, accel[k]));
+    filter_among(m, obs, &m.near(obs).robots, d)
+}
+
+/// [`filter`] with only `robots` counted.
+fn filter_among(m: &Model, obs: &Observation, robots: &[&Neighbor], d: Decision) -> Decision {
+    let accel = actions(obs);
+    let slack = m.slacks(obs, robots, &accel);
     let safe = |k: usize| slack[k].safe();
     let mut dist = d.dist;
     for (k, p) in dist.iter_mut().enumerate() {
@@ -421,7 +454,9 @@ fn filter(m: &Model, obs: &Observation, d: Decision) -> Decision {
             // Nothing is safe: the least violation, braking to a stop included.
             let stop = m.brake(obs.v);
             let best = (0..N_ACTIONS).fold(0, |b, k| if slack[k].better(slack[b]) { k } else { b });
-            if m.slack(obs, stop).better(slack[best]) {
+            if m.slack_among(obs, robots.iter().copied(), stop)
+                .better(slack[best])
+            {
                 stop
             } else {
                 accel[best]
@@ -540,10 +575,9 @@ mod tests {
         assert_eq!(d.dist[side], 1.0);
     }
 
-    #[test]
-    fn cornered_between_a_wall_and_a_robot_it_keeps_off_the_wall() {
-        // At rest 0.172 m from a wall on the left, a robot 0.45 m to the right closing at
-        // 1 m/s: no action keeps clear of the robot, and backing away from it means the wall.
+    /// At rest 0.172 m from a wall on the left, a robot 0.45 m to the right closing at 1 m/s:
+    /// no action keeps clear of the robot, and backing away from it means the wall.
+    fn cornered() -> Observation {
         let mut o = obs(Vec2::ZERO);
         for k in [15, 16, 17] {
             o.lidar[k] = 0.172;
@@ -553,6 +587,12 @@ mod tests {
             rel_p: Vec2::new(0.45, 0.0),
             rel_v: Vec2::new(-1.0, 0.0),
         });
+        o
+    }
+
+    #[test]
+    fn cornered_between_a_wall_and_a_robot_it_keeps_off_the_wall() {
+        let o = cornered();
         let m = Model::new(&WorldParams::default());
         let left = Vec2::new(-0.5, 0.0);
         let s = m.slack(&o, left);
@@ -632,16 +672,7 @@ mod tests {
 
     #[test]
     fn with_nothing_safe_the_label_is_the_least_bad_actions() {
-        // `cornered_between_a_wall_and_a_robot_it_keeps_off_the_wall`'s robot.
-        let mut o = obs(Vec2::ZERO);
-        for k in [15, 16, 17] {
-            o.lidar[k] = 0.172;
-        }
-        o.others.push(Neighbor {
-            id: 1,
-            rel_p: Vec2::new(0.45, 0.0),
-            rel_v: Vec2::new(-1.0, 0.0),
-        });
+        let o = cornered();
         let m = Model::new(&WorldParams::default());
         let slack = |k: usize| m.slack(&o, action::decode(k, o.v, o.target_v));
         assert!((0..N_ACTIONS).all(|k| !slack(k).safe()));
@@ -658,58 +689,117 @@ mod tests {
         }
     }
 
-    #[test]
-    fn nothing_near_holds_only_where_every_action_is_safe_and_the_label_is_the_whole_check() {
+    /// A random observation: some LiDAR wedges, up to 3 robots of other flocks near and far
+    /// at any relative speed, up to 5 flockmates at a little relative speed.
+    fn random_obs(rng: &mut rand_chacha::ChaCha8Rng, m: &Model) -> Observation {
         use rand::{RngExt, SeedableRng};
+        let mut v = || Vec2::new(rng.random_range(-0.9..0.9), rng.random_range(-0.9..0.9));
+        let mut o = obs(v().clamp_length_max(m.v_max));
+        o.target_v = v();
+        let mut rng2 = rand_chacha::ChaCha8Rng::seed_from_u64(rng.random());
+        for d in o.lidar.iter_mut() {
+            if rng2.random::<f32>() < 0.1 {
+                *d = rng2.random_range(0.15..m.d_o_max);
+            }
+        }
+        for id in 0..rng2.random_range(0..4) {
+            o.others.push(Neighbor {
+                id,
+                rel_p: Vec2::new(rng2.random_range(-2.0..2.0), rng2.random_range(-2.0..2.0)),
+                rel_v: Vec2::new(rng2.random_range(-1.5..1.5), rng2.random_range(-1.5..1.5)),
+            });
+        }
+        for id in 0..rng2.random_range(0..6) {
+            o.neighbors.push(Neighbor {
+                id: 10 + id,
+                rel_p: Vec2::new(rng2.random_range(-1.2..1.2), rng2.random_range(-1.2..1.2)),
+                rel_v: Vec2::new(rng2.random_range(-0.3..0.3), rng2.random_range(-0.3..0.3)),
+            });
+        }
+        o
+    }
+
+    fn all_robots(o: &Observation) -> Vec<&Neighbor> {
+        o.neighbors.iter().chain(&o.others).collect()
+    }
+
+    #[test]
+    fn what_is_not_near_cannot_make_an_action_unsafe_and_the_label_is_the_whole_check() {
+        use rand::SeedableRng;
         let params = WorldParams::default();
         let m = Model::new(&params);
         let check = SafetyCheck::new(&params, SHIELD_MARGIN);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let mut near = 0;
+        let (mut near, mut left_out) = (0, 0);
         for _ in 0..4000 {
-            let mut v = || Vec2::new(rng.random_range(-0.9..0.9), rng.random_range(-0.9..0.9));
-            let mut o = obs(v().clamp_length_max(m.v_max));
-            o.target_v = v();
-            let mut rng2 = rand_chacha::ChaCha8Rng::seed_from_u64(rng.random());
-            for d in o.lidar.iter_mut() {
-                if rng2.random::<f32>() < 0.1 {
-                    *d = rng2.random_range(0.15..m.d_o_max);
-                }
+            let o = random_obs(&mut rng, &m);
+            let all = m.slacks(&o, &all_robots(&o), &actions(&o));
+            let n = m.near(&o);
+            left_out += all_robots(&o).len() - n.robots.len();
+            // The robots left out have slack ≥ 0 for every action; with no wedge near, so
+            // has every action's obstacle slack.
+            let far: Vec<&Neighbor> = all_robots(&o)
+                .into_iter()
+                .filter(|r| !n.robots.iter().any(|q| std::ptr::eq(*q, *r)))
+                .collect();
+            for (k, a) in actions(&o).into_iter().enumerate() {
+                assert!(
+                    m.slack_among(&o, far.iter().copied(), a).robots >= 0.0,
+                    "{o:?} {k}"
+                );
+                assert!(n.wedge || all[k].obstacles >= 0.0, "{o:?} action {k}");
             }
-            for id in 0..rng2.random_range(0..4) {
-                o.others.push(Neighbor {
-                    id,
-                    rel_p: Vec2::new(rng2.random_range(-2.0..2.0), rng2.random_range(-2.0..2.0)),
-                    rel_v: Vec2::new(rng2.random_range(-1.5..1.5), rng2.random_range(-1.5..1.5)),
-                });
-            }
-            // Flockmates, near and far, at a little relative speed.
-            for id in 0..rng2.random_range(0..6) {
-                o.neighbors.push(Neighbor {
-                    id: 10 + id,
-                    rel_p: Vec2::new(rng2.random_range(-1.2..1.2), rng2.random_range(-1.2..1.2)),
-                    rel_v: Vec2::new(rng2.random_range(-0.3..0.3), rng2.random_range(-0.3..0.3)),
-                });
-            }
-            // The label leaves out the robots out of reach and is still the whole check's.
-            let all: [Slack; N_ACTIONS] =
-                std::array::from_fn(|k| m.slack(&o, action::decode(k, o.v, o.target_v)));
-            let brute = if o.stopped || m.nothing_near(&o) {
+            // The label leaves them out and is still the whole check's.
+            let brute = if o.stopped || n.is_clear() {
                 ActionSet::ALL
             } else {
                 least_bad(&all)
             };
             assert_eq!(check.safe_actions(&o), brute, "{o:?}");
-            if m.nothing_near(&o) {
-                for k in 0..N_ACTIONS {
-                    let s = m.slack(&o, action::decode(k, o.v, o.target_v));
-                    assert!(s.safe(), "{o:?} action {k}: {s:?}");
-                }
-            } else {
+            if !n.is_clear() {
                 near += 1;
             }
         }
-        // Both branches are exercised.
+        // Both branches are exercised, and robots are left out.
         assert!(near > 400 && near < 3900, "{near} of 4000 near");
+        assert!(left_out > 1000, "{left_out} robots left out");
+    }
+
+    #[test]
+    fn the_filter_leaving_out_the_robots_out_of_reach_decides_as_the_whole_check() {
+        use rand::{RngExt, SeedableRng};
+        let m = Model::new(&WorldParams::default());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut replaced = 0;
+        for _ in 0..3000 {
+            let o = random_obs(&mut rng, &m);
+            // A learned distribution (mass on some actions, none on others) or a one-hot.
+            let mut dist = [0.0f32; N_ACTIONS];
+            let k = rng.random_range(0..N_ACTIONS);
+            if rng.random::<bool>() {
+                for p in dist.iter_mut() {
+                    if rng.random::<f32>() < 0.3 {
+                        *p = rng.random::<f32>();
+                    }
+                }
+                let mass: f32 = dist.iter().sum();
+                dist.iter_mut().for_each(|p| *p /= mass.max(1e-6));
+            } else {
+                dist[k] = 1.0;
+            }
+            let d = Decision {
+                dist,
+                accel: action::decode(k, o.v, o.target_v),
+            };
+            if m.slack(&o, d.accel).safe() {
+                continue; // the filter only sees unsafe decisions
+            }
+            replaced += 1;
+            let whole = filter_among(&m, &o, &all_robots(&o), d.clone());
+            let got = filter(&m, &o, d);
+            assert_eq!(got.accel, whole.accel, "{o:?}");
+            assert_eq!(got.dist, whole.dist, "{o:?}");
+        }
+        assert!(replaced > 300, "{replaced} unsafe decisions");
     }
 }
