@@ -447,8 +447,7 @@ impl TrainConfig {
         }
         for (kind, who, coef, entry, what) in kinds {
             in_range(&format!("{kind}_coef"), coef, 0.0, 100.0, false)?;
-            let pulled = coef > 0.0 || self.mix.iter().any(|m| entry(m).is_some_and(|c| c > 0.0));
-            match (who, pulled) {
+            match (who, self.pulled(coef, entry)) {
                 (None, true) => {
                     return Err(crate::error::invalid!(
                         "{kind}_coef > 0 needs `{kind}` ({what})"
@@ -523,11 +522,12 @@ impl TrainConfig {
 
     /// Whether any episode asks the shield for labels (`shield_coef` > 0 here or in an entry).
     pub fn uses_shield(&self) -> bool {
-        self.shield_coef > 0.0
-            || self
-                .mix
-                .iter()
-                .any(|m| m.shield_coef.is_some_and(|c| c > 0.0))
+        self.pulled(self.shield_coef, |m| m.shield_coef)
+    }
+
+    /// Whether a pull's coefficient is > 0 here (`global`) or in some [[mix]] entry (`entry`).
+    fn pulled(&self, global: f64, entry: fn(&MixEntry) -> Option<f64>) -> bool {
+        global > 0.0 || self.mix.iter().any(|m| entry(m).is_some_and(|c| c > 0.0))
     }
 
     /// Independent critics the PPO family trains (1: shared).
