@@ -608,12 +608,12 @@ fn free_loopback_endpoint() -> Result<String> {
         .unwrap_or(32768);
     const FIRST: u16 = 10_000;
     if low > FIRST + 1000 {
-        // Pseudo-random start (per process and call), then probe in turn.
-        use std::hash::{BuildHasher, Hasher};
-        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-        h.write_u32(std::process::id());
+        // A random start (RandomState's keys differ per process and per call), then probe in
+        // turn.
+        use std::hash::BuildHasher;
+        let h = std::collections::hash_map::RandomState::new().build_hasher();
         let span = u64::from(low - FIRST);
-        let start = h.finish() % span;
+        let start = std::hash::Hasher::finish(&h) % span;
         for k in 0..256u64 {
             let port = FIRST + ((start + k * 7919) % span) as u16;
             if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
