@@ -9,7 +9,7 @@
 
 mod common;
 
-use common::{hash_of, murmur, run_ok, venv_python};
+use common::{hash_of, murmur, run_ok, venv_python, TempDir};
 use murmur_record::RecordingReader;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -38,12 +38,6 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 
 fn view_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/view")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("view-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
 }
 
 /// An interpreter with the pinned readers (see the module docs).
@@ -88,8 +82,9 @@ fn ok(args: &[&str]) -> Output {
 
 #[test]
 fn recordings_and_exports_decode_with_the_reference_mcap_reader_to_the_recorded_frames() {
+    let dir = TempDir::new("view-export");
     let _s = serial();
-    let a = scratch("run.mcap");
+    let a = dir.join("run.mcap");
     let a = a.to_str().unwrap();
     ok(&[&["run", "--json", "--record", a][..], &SMALL].concat());
     let v = check_recording(Path::new(a), 3, 2);
@@ -99,9 +94,9 @@ fn recordings_and_exports_decode_with_the_reference_mcap_reader_to_the_recorded_
     );
     ok(&["replay", a, "--verify"]);
     // A swarm run's recording without view channels, given them by `murmur export`.
-    let b = scratch("launch-none.mcap");
+    let b = dir.join("launch-none.mcap");
     let b = b.to_str().unwrap();
-    let c = scratch("launch-exported.mcap");
+    let c = dir.join("launch-exported.mcap");
     let c = c.to_str().unwrap();
     let launch = [
         &["launch", "--transport", "threads", "--json"][..],
@@ -130,7 +125,7 @@ fn recordings_and_exports_decode_with_the_reference_mcap_reader_to_the_recorded_
     assert_eq!(steps(b), steps(c));
     // One robot's LiDAR rays, drawn by export as by a run.
     assert_eq!(lidar_rays(c), (15, 0));
-    let d = scratch("launch-exported-lidar.mcap");
+    let d = dir.join("launch-exported-lidar.mcap");
     let d = d.to_str().unwrap();
     ok(&["export", b, "--out", d, "--view-lidar", "2"]);
     assert_eq!(lidar_rays(d), (15, 15));
@@ -146,11 +141,12 @@ fn recordings_and_exports_decode_with_the_reference_mcap_reader_to_the_recorded_
 
 #[test]
 fn the_trajectory_is_the_same_with_every_view_option() {
+    let dir = TempDir::new("view-hash");
     let _s = serial();
     let plain = hash_of(&murmur(&[&["run", "--json"][..], &SMALL].concat()));
-    let f = scratch("hash-run.mcap");
+    let f = dir.join("hash-run.mcap");
     let f = f.to_str().unwrap();
-    let g = scratch("hash-launch.mcap");
+    let g = dir.join("hash-launch.mcap");
     let g = g.to_str().unwrap();
     let mut runs: Vec<Vec<&str>> = vec![
         vec!["run", "--json", "--record", f, "--record-view", "scene"],
@@ -208,9 +204,10 @@ fn lidar_rays(file: &str) -> (usize, usize) {
 
 #[test]
 fn view_lidar_draws_the_chosen_robots_rays_in_every_step_of_a_recording() {
+    let dir = TempDir::new("view-lidar");
     let _s = serial();
     for cmd in ["run", "launch"] {
-        let f = scratch(&format!("lidar-{cmd}.mcap"));
+        let f = dir.join(&format!("lidar-{cmd}.mcap"));
         let f = f.to_str().unwrap();
         ok(&[&[cmd, "--record", f, "--view-lidar", "1"][..], &SMALL].concat());
         assert_eq!(lidar_rays(f), (15, 15), "{cmd}");
@@ -231,35 +228,59 @@ impl Drop for Kill {
     }
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 #[test]
 #[cfg_attr(not(feature = "live"), ignore = "needs the live feature")]
 fn a_live_run_serves_the_scene_to_a_foxglove_websocket_client_that_is_not_murmur() {
+    let dir = TempDir::new("view-live");
     let _s = serial();
     let py = python();
-    let addr = format!("127.0.0.1:{}", free_port());
-    let rec = scratch("live.mcap");
+    let rec = dir.join("live.mcap");
     // Long enough to outlast the client; ended by SIGINT at a step boundary, which finishes
     // the recording.
     let mut child = Command::new(MURMUR)
         .args(["launch", "--transport", "threads"])
         // SMALL's robots, obstacles and seed.
         .args(&SMALL[..6])
-        .args(["--steps", "1000000", "--json", "--live", &addr, "--record"])
+        // Port 0: the system chooses (a port probed beforehand could be taken meanwhile).
+        .args([
+            "--steps",
+            "1000000",
+            "--json",
+            "--live",
+            "127.0.0.1:0",
+            "--record",
+        ])
         .arg(&rec)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .expect("murmur starts");
-    let stderr = child.stderr.take().unwrap();
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
     let mut child = Kill(child);
+    // The port it bound, from its log line; the rest of its log is read meanwhile.
+    let mut err = Vec::new();
+    let addr = loop {
+        let mut line = String::new();
+        if stderr.read_line(&mut line).unwrap() == 0 {
+            panic!("murmur ended before serving the live view: {err:?}");
+        }
+        let bound = line.split("live view on ws://").nth(1).map(|a| {
+            a.chars()
+                .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':')
+                .collect::<String>()
+        });
+        err.push(line.trim_end().to_string());
+        if let Some(a) = bound {
+            break a;
+        }
+    };
+    assert!(
+        addr.rsplit_once(':')
+            .and_then(|(_, p)| p.parse::<u16>().ok())
+            .is_some_and(|p| p != 0),
+        "{err:?}"
+    );
+    let rest = std::thread::spawn(move || stderr.lines().map_while(Result::ok).collect::<Vec<_>>());
     let client = Command::new(&py)
         .arg(view_dir().join("live_client.py"))
         .args([&addr, "3"])
@@ -278,10 +299,7 @@ fn a_live_run_serves_the_scene_to_a_foxglove_websocket_client_that_is_not_murmur
         );
         std::thread::sleep(Duration::from_millis(20));
     };
-    let err: Vec<String> = BufReader::new(stderr)
-        .lines()
-        .map_while(Result::ok)
-        .collect();
+    err.extend(rest.join().unwrap());
     assert!(
         client.status.success(),
         "live_client.py: {}{}\nmurmur: {err:?}",
@@ -289,11 +307,6 @@ fn a_live_run_serves_the_scene_to_a_foxglove_websocket_client_that_is_not_murmur
         String::from_utf8_lossy(&client.stderr)
     );
     assert_eq!(status.code(), Some(1), "interrupted: {err:?}");
-    assert!(
-        err.iter()
-            .any(|l| l.contains(&format!("live view on ws://{addr}"))),
-        "{err:?}"
-    );
     // Every message decodes to the robots' positions: those the recording holds at its step.
     let mut r = RecordingReader::open(&rec).unwrap();
     let mut frames = std::collections::HashMap::new();
