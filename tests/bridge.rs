@@ -9,7 +9,9 @@
 
 mod common;
 
-use common::{assert_left_nothing, fails_with, files_of, run_id, run_ok, venv_python, Guard};
+use common::{
+    assert_left_nothing, fails_with, files_of, run_id, run_ok, venv_python, Guard, TempDir,
+};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -76,7 +78,8 @@ fn py_bridge(args: &[&str]) -> Command {
 }
 
 /// `murmur describe FLAGS --json [extra]`, written to a file; returns its path and JSON.
-fn describe(tag: &str, flags: &[&str], extra: &[&str]) -> (PathBuf, Value) {
+/// `murmur describe`'s JSON for `flags`, also written to `dir` (for the bridge to read).
+fn describe(dir: &TempDir, tag: &str, flags: &[&str], extra: &[&str]) -> (PathBuf, Value) {
     let out = Command::new(MURMUR)
         .arg("describe")
         .args(flags)
@@ -90,14 +93,13 @@ fn describe(tag: &str, flags: &[&str], extra: &[&str]) -> (PathBuf, Value) {
         String::from_utf8_lossy(&out.stderr)
     );
     let v: Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
-    let path = Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("describe-{tag}-{}.json", std::process::id()));
+    let path = dir.join(&format!("describe-{tag}.json"));
     std::fs::write(&path, &out.stdout).unwrap();
     (path, v)
 }
 
-fn write_scenario(name: &str, text: &str) -> String {
-    let p = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("{name}.toml"));
+fn write_scenario(dir: &TempDir, name: &str, text: &str) -> String {
+    let p = dir.join(&format!("{name}.toml"));
     std::fs::write(&p, text).unwrap();
     p.to_string_lossy().to_string()
 }
@@ -106,8 +108,9 @@ fn write_scenario(name: &str, text: &str) -> String {
 /// agents fly Vásárhelyi's controller: the shipped `ppo-aa`, trained with flocks that start
 /// at their target, holds the formation but does not close a 3 m gap: tracking 3.09 m →
 /// 3.16 m in 10 s, in `murmur run` as behind the bridge.)
-fn tracking_scenario() -> String {
+fn tracking_scenario(dir: &TempDir) -> String {
     write_scenario(
+        dir,
         "bridge-track",
         r#"name = "bridge-track"
 description = "six robots at rest, their target 3 m away: the flock must close in"
@@ -129,8 +132,9 @@ radius = 0.4
 /// Two flocks that see each other, spawned moving, a closed path target and a non-convex
 /// obstacle. With every control cycle lost (`--drop 0.99 --drop-burst 1000`) the robots
 /// keep their first command and some hit each other or an obstacle: collided and stopped.
-fn two_flock_scenario() -> String {
+fn two_flock_scenario(dir: &TempDir) -> String {
     write_scenario(
+        dir,
         "bridge-two-flocks",
         r#"name = "bridge-two-flocks"
 description = "two flocks side by side that drift into each other and into obstacles"
@@ -165,7 +169,8 @@ points = [[-3.0, -1.5], [-1.2, -1.5], [-1.2, 0.5], [-1.6, 0.5], [-1.6, -1.1], [-
 
 /// The bridge's encoder gives murmur's frame bytes for the described state.
 fn check_frame(tag: &str, flags: &[&str], extra: &[&str]) -> Value {
-    let (path, d) = describe(tag, flags, extra);
+    let dir = TempDir::new(&format!("bridge-frame-{tag}"));
+    let (path, d) = describe(&dir, tag, flags, extra);
     let out = py_bridge(&["check-frame", "--describe", &path.to_string_lossy()])
         .output()
         .expect("python runs");
@@ -236,7 +241,8 @@ fn bridge_frames_are_murmurs_bytes() {
     let d = check_frame("course", &["--scenario", "course"], &["--advance", "40"]);
     assert_eq!(d["frame"]["header"]["step"], 40);
     // Two flocks, status bits: collided and stopped, failed.
-    let s = two_flock_scenario();
+    let dir = TempDir::new("bridge-two-flocks");
+    let s = two_flock_scenario(&dir);
     let flags = [
         "--scenario",
         &s,
@@ -335,9 +341,10 @@ fn swarm(
     agent_extra: &dyn Fn(usize) -> Vec<String>,
     bridge_extra: &[&str],
 ) -> (Value, Vec<std::process::ExitStatus>, Duration) {
-    let (path, d) = describe(run, scenario_flags, &[]);
+    let dir = TempDir::new(run);
+    let (path, d) = describe(&dir, run, scenario_flags, &[]);
     let n = d["n_robots"].as_u64().unwrap() as usize;
-    let log = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("{run}.csv"));
+    let log = dir.join("bridge-log.csv");
     let mut procs = Procs {
         children: Vec::new(),
         _guard: Guard(run.to_string()),
@@ -425,7 +432,8 @@ fn p(report: &Value, stage: &str, q: &str) -> f64 {
 fn lockstep_six_agents_follow_the_python_bridge() {
     let _s = serial();
     let run = run_id("bridge-ls");
-    let s = tracking_scenario();
+    let dir = TempDir::new("bridge-ls-scenario");
+    let s = tracking_scenario(&dir);
     let flags = [
         "--scenario",
         s.as_str(),
@@ -499,7 +507,8 @@ fn lockstep_behind_the_bridge_is_murmur_runs_trajectory() {
 fn realtime_six_agents_follow_the_python_bridge() {
     let _s = serial();
     let run = run_id("bridge-rt");
-    let s = tracking_scenario();
+    let dir = TempDir::new("bridge-rt-scenario");
+    let s = tracking_scenario(&dir);
     // 30 control periods at 10 Hz: 3 s of real time, 360 ticks at 120 Hz.
     let flags = [
         "--scenario",
@@ -551,7 +560,8 @@ fn realtime_six_agents_follow_the_python_bridge() {
 fn the_python_bridge_brakes_a_killed_agents_robot_and_goes_on() {
     let _s = serial();
     let run = run_id("bridge-kill");
-    let s = tracking_scenario();
+    let dir = TempDir::new("bridge-kill-scenario");
+    let s = tracking_scenario(&dir);
     let flags = [
         "--scenario",
         s.as_str(),
@@ -592,7 +602,8 @@ fn the_python_bridge_brakes_a_killed_agents_robot_and_goes_on() {
 fn realtime_bridge_brakes_a_killed_agents_robot_and_goes_on() {
     let _s = serial();
     let run = run_id("bridge-rt-kill");
-    let s = tracking_scenario();
+    let dir = TempDir::new("bridge-rt-kill-scenario");
+    let s = tracking_scenario(&dir);
     let flags = [
         "--scenario",
         s.as_str(),
