@@ -7,10 +7,27 @@ use crate::{ActionSelection, LearnedPolicy};
 use murmur_world::{RobotInit, Vec2, World, WorldParams};
 use std::cell::RefCell;
 
-fn tmp(name: &str) -> PathBuf {
+/// A fresh scratch directory (not created: the runs make their own), removed with what is in
+/// it when dropped — also when the test fails.
+fn tmp(name: &str) -> Tmp {
     let d = std::env::temp_dir().join(format!("murmur-ppo-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
-    d
+    Tmp(d)
+}
+
+struct Tmp(PathBuf);
+
+impl std::ops::Deref for Tmp {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Tmp {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
 }
 
 /// 4 robots, 30 steps, 2 episodes per batch, 1 epoch, small networks.
@@ -128,7 +145,6 @@ fn tiny_run_learns_writes_its_curve_and_a_loadable_policy() {
     let d = crate::decide(&mut pol, &obs, &dists, &mut crate::policy_rng(0, 0), 1.0);
     assert!((d.dist.iter().sum::<f32>() - 1.0).abs() < 1e-4);
     world.step(&vec![d.accel; world.len()]);
-    std::fs::remove_dir_all(&out).ok();
 }
 
 #[test]
@@ -202,9 +218,6 @@ fn resuming_continues_bit_identically_whatever_the_thread_count() {
         e.contains("actor shape") && e.contains("batch-000001"),
         "{e}"
     );
-    for d in [a, b, c, tmp("resume-d")] {
-        std::fs::remove_dir_all(d).ok();
-    }
 }
 
 #[test]
@@ -227,7 +240,6 @@ fn ablations_train_too() {
         let f: Vec<f64> = row.split(',').map(|x| x.parse().unwrap()).collect();
         assert!((f[3] - f[5]).abs() < 1e-5, "{row}");
     }
-    std::fs::remove_dir_all(&out).ok();
 }
 
 #[test]
@@ -253,7 +265,6 @@ fn bad_configs_are_errors() {
     .unwrap_err()
     .one_line();
     assert!(e.contains("/nonexistent/ckpt"), "{e}");
-    std::fs::remove_dir_all(tmp("bad")).ok();
 }
 
 #[test]
@@ -566,9 +577,6 @@ fn every_algorithm_trains_a_loadable_policy_and_resumes_bit_identically() {
                 .one_line();
             assert!(e.contains(&format!("algorithm = \"{name}\"")), "{e}");
         }
-        for d in [a, b, tmp("algo-x")] {
-            std::fs::remove_dir_all(d).ok();
-        }
     }
 }
 
@@ -617,9 +625,6 @@ fn a_teacher_pulls_the_policy_towards_it_and_resumes_bit_identically() {
     };
     train(&plain, &c, None, &|p| assert_eq!(p.update.teacher_kl, 0.0)).unwrap();
     assert!(!c.join(TEACHER_CSV).exists());
-    for d in [a, b, c] {
-        std::fs::remove_dir_all(d).ok();
-    }
 }
 
 #[test]
@@ -716,9 +721,6 @@ fn a_demonstrator_teaches_its_actions_and_is_checked() {
         load_actor(&sa.weights).unwrap().params,
         load_actor(&sc.weights).unwrap().params
     );
-    for d in [a, b, c] {
-        std::fs::remove_dir_all(d).ok();
-    }
     // Checked like the teacher; an unknown demonstrator is named.
     let err = |c: &TrainConfig| c.validate().unwrap_err().one_line();
     let mut c = tiny();
@@ -809,8 +811,5 @@ fn the_shield_labels_unsafe_actions_and_resumes_bit_identically() {
     ] {
         let e = setup(&bad).err().unwrap().one_line();
         assert!(e.contains("shield_"), "{e}");
-    }
-    for d in [a, b, c] {
-        std::fs::remove_dir_all(d).ok();
     }
 }
