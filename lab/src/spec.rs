@@ -334,7 +334,11 @@ mod tests {
             "/../scenarios/paper-grid.toml"
         ))
         .unwrap();
-        let path = std::env::temp_dir().join(format!("murmur-spec-{}.toml", std::process::id()));
+        let path = tempfile::Builder::new()
+            .suffix(".toml")
+            .tempfile()
+            .unwrap()
+            .into_temp_path();
         std::fs::write(&path, &text).unwrap();
         let mut from_file = spec.clone();
         from_file.scenario = path.to_string_lossy().into_owned();
@@ -342,7 +346,6 @@ mod tests {
         // An edited file, another seed, a fault: another hash.
         std::fs::write(&path, text.replace("speed_max = 0.0", "speed_max = 0.1")).unwrap();
         assert_ne!(from_file.config_hash().unwrap(), h);
-        std::fs::remove_file(&path).ok();
         assert_ne!(spec.clone().seed(4).config_hash().unwrap(), h);
         let mut faulty = spec.clone();
         faulty.faults.drop = Some(0.1);

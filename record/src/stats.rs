@@ -113,11 +113,13 @@ mod tests {
     fn stats_count_what_was_recorded_and_time_the_stamped_commands() {
         let out = Shared::new(usize::MAX);
         record(out.clone(), 4).0.finish().unwrap();
-        let path =
-            std::env::temp_dir().join(format!("murmur-record-{}-stats.mcap", std::process::id()));
+        let path = tempfile::Builder::new()
+            .suffix(".mcap")
+            .tempfile()
+            .unwrap()
+            .into_temp_path();
         std::fs::write(&path, out.get()).unwrap();
         let r = stats(&path).unwrap();
-        std::fs::remove_file(&path).ok();
         // Robot 2 sends nothing at step 2.
         assert_eq!((r.about.steps, r.commands, r.distributions), (4, 11, 11));
         assert_eq!(r.file_bytes, out.get().len() as u64);

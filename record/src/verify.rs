@@ -242,8 +242,12 @@ mod tests {
     use murmur_runtime::world_node::header;
     use murmur_world::{Overrides, Scenario, World};
 
-    fn temp(name: &str) -> std::path::PathBuf {
-        std::env::temp_dir().join(format!("murmur-record-{}-{name}", std::process::id()))
+    /// `name` in a fresh directory, removed with it when the directory is dropped (also
+    /// when the test fails).
+    fn temp(name: &str) -> (tempfile::TempDir, std::path::PathBuf) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(name);
+        (dir, path)
     }
 
     const SEED: u64 = 3;
@@ -333,14 +337,14 @@ mod tests {
 
     #[test]
     fn a_recorded_run_verifies_and_a_changed_decision_does_not() {
-        let good = temp("verify-good.mcap");
+        let (_good, good) = temp("verify-good.mcap");
         recorded_run(&good, false);
         let r = verify(&good).unwrap();
         assert!(r.ok, "{r:?}");
         assert_eq!((r.steps_checked, r.decisions_checked), (12, 48));
         assert_eq!(r.verdict().unwrap(), None);
 
-        let bad = temp("verify-bad.mcap");
+        let (_bad, bad) = temp("verify-bad.mcap");
         recorded_run(&bad, true);
         let r = verify(&bad).unwrap();
         let m = r.first_mismatch.as_ref().expect("a mismatch");
@@ -358,8 +362,6 @@ mod tests {
             e.to_string().contains("robot 1 at step 5: acceleration"),
             "{e}"
         );
-        std::fs::remove_file(good).ok();
-        std::fs::remove_file(bad).ok();
     }
 
     /// A recording of one step whose metadata names `policy`, fingerprinted as if the run's
@@ -375,7 +377,7 @@ mod tests {
 
     #[test]
     fn a_forged_policy_is_named_as_forged_metadata_and_never_read_as_a_file() {
-        let path = temp("verify-forged.mcap");
+        let (_forged, path) = temp("verify-forged.mcap");
         // Edited after writing: the fingerprint says so, naming what the metadata claims.
         forged(&path, "/etc/passwd", "olfati-saber");
         let e = verify(&path).unwrap_err();
@@ -400,28 +402,25 @@ mod tests {
         let text = murmur_policies::one_line(&verify(&path).unwrap_err());
         assert!(text.contains("unknown policy"), "{text}");
         assert!(text.len() < 1000, "{} bytes", text.len());
-        std::fs::remove_file(path).ok();
     }
 
     #[test]
     fn a_recording_that_is_not_a_regular_file_is_refused_without_blocking() {
-        let fifo = temp("verify-fifo.mcap");
+        let (_fifo, fifo) = temp("verify-fifo.mcap");
         let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
         // SAFETY: plain mkfifo(3) on a path this test owns.
         assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
         let e = verify(&fifo).unwrap_err();
         assert!(matches!(e, RecordError::NotAFile { .. }), "{e}");
-        std::fs::remove_file(fifo).ok();
     }
 
     #[test]
     fn a_recording_without_its_scenario_is_refused() {
         let out = Shared::new(usize::MAX);
         record(out.clone(), 2).0.finish().unwrap();
-        let path = temp("verify-none.mcap");
+        let (_none, path) = temp("verify-none.mcap");
         std::fs::write(&path, out.get()).unwrap();
         let e = verify(&path).unwrap_err();
         assert!(matches!(e, RecordError::NoScenario { .. }), "{e}");
-        std::fs::remove_file(path).ok();
     }
 }

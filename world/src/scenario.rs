@@ -1240,8 +1240,8 @@ mod hostile {
     fn files_that_are_not_scenarios_are_refused_at_once() {
         let e = Scenario::load("/dev/zero").unwrap_err().one_line();
         assert!(e.contains("not a regular file"), "{e}");
-        let dir = std::env::temp_dir().join(format!("murmur-hostile-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let fifo = dir.join("fifo.toml");
         let made = std::process::Command::new("mkfifo").arg(&fifo).status();
         if made.is_ok_and(|s| s.success()) {
@@ -1269,6 +1269,5 @@ mod hostile {
             e.len(),
             &e[..200]
         );
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -617,36 +617,30 @@ mod tests {
     use murmur_world::WorldParams;
     use std::path::PathBuf;
 
-    /// A file in this process's temporary directory, removed with the directory (once
-    /// empty) when dropped, also when the test fails.
-    struct Tmp(PathBuf);
+    /// A file `name` in a fresh directory, removed with it when dropped (also when the test
+    /// fails).
+    struct Tmp {
+        _dir: tempfile::TempDir,
+        path: PathBuf,
+    }
 
     impl std::ops::Deref for Tmp {
         type Target = PathBuf;
         fn deref(&self) -> &PathBuf {
-            &self.0
+            &self.path
         }
     }
 
     impl AsRef<std::path::Path> for Tmp {
         fn as_ref(&self) -> &std::path::Path {
-            &self.0
-        }
-    }
-
-    impl Drop for Tmp {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_file(&self.0);
-            if let Some(d) = self.0.parent() {
-                let _ = std::fs::remove_dir(d);
-            }
+            &self.path
         }
     }
 
     fn tmp(name: &str) -> Tmp {
-        let d = std::env::temp_dir().join(format!("murmur-nn-io-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        Tmp(d.join(name))
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(name);
+        Tmp { _dir: dir, path }
     }
 
     fn small_cfg() -> ActorConfig {

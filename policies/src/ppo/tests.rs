@@ -7,26 +7,26 @@ use crate::{ActionSelection, LearnedPolicy};
 use murmur_world::{RobotInit, Vec2, World, WorldParams};
 use std::cell::RefCell;
 
-/// A fresh scratch directory (not created: the runs make their own), removed with what is in
-/// it when dropped — also when the test fails.
+/// A run directory `name` (not created: the runs make their own) in a fresh scratch
+/// directory, removed with it when dropped — also when the test fails.
 fn tmp(name: &str) -> Tmp {
-    let d = std::env::temp_dir().join(format!("murmur-ppo-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    Tmp(d)
+    let scratch = tempfile::tempdir().unwrap();
+    let path = scratch.path().join(name);
+    Tmp {
+        _dir: scratch,
+        path,
+    }
 }
 
-struct Tmp(PathBuf);
+struct Tmp {
+    _dir: tempfile::TempDir,
+    path: PathBuf,
+}
 
 impl std::ops::Deref for Tmp {
     type Target = Path;
     fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Tmp {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
+        &self.path
     }
 }
 

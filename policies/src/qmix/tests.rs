@@ -162,9 +162,8 @@ fn the_replay_buffer_keeps_the_newest_episodes_and_round_trips_exactly() {
     assert_eq!(r.episodes[0].robots, 4);
     assert_eq!(r.transitions(), 10);
     assert_eq!(r.locate(7), (1, 2));
-    let dir = std::env::temp_dir().join(format!("murmur-replay-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("replay.bin");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("replay.bin");
     r.save(&path).unwrap();
     assert_eq!(Replay::load(&path).unwrap(), r);
     // Any damage is an error that names the file, never a panic.
@@ -178,5 +177,4 @@ fn the_replay_buffer_keeps_the_newest_episodes_and_round_trips_exactly() {
     }
     std::fs::write(&path, &bytes[..bytes.len() / 3]).unwrap();
     assert!(Replay::load(&path).is_err());
-    std::fs::remove_dir_all(&dir).ok();
 }
