@@ -34,4 +34,6 @@ pub mod learned;
 pub mod nn;
 pub mod ppo;
 pub mod qmix;
+#[cfg(test)]
+mod scratch;
 pub use learned::{ActionSelection, LearnedPolicy};

@@ -615,33 +615,8 @@ pub fn load_params(
 mod tests {
     use super::*;
     use murmur_world::WorldParams;
-    use std::path::PathBuf;
 
-    /// A file `name` in a fresh directory, removed with it when dropped (also when the test
-    /// fails).
-    struct Tmp {
-        _dir: tempfile::TempDir,
-        path: PathBuf,
-    }
-
-    impl std::ops::Deref for Tmp {
-        type Target = PathBuf;
-        fn deref(&self) -> &PathBuf {
-            &self.path
-        }
-    }
-
-    impl AsRef<std::path::Path> for Tmp {
-        fn as_ref(&self) -> &std::path::Path {
-            &self.path
-        }
-    }
-
-    fn tmp(name: &str) -> Tmp {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join(name);
-        Tmp { _dir: dir, path }
-    }
+    use crate::scratch::{tmp, Tmp};
 
     fn small_cfg() -> ActorConfig {
         ActorConfig {

@@ -7,28 +7,7 @@ use crate::{ActionSelection, LearnedPolicy};
 use murmur_world::{RobotInit, Vec2, World, WorldParams};
 use std::cell::RefCell;
 
-/// A run directory `name` (not created: the runs make their own) in a fresh scratch
-/// directory, removed with it when dropped — also when the test fails.
-fn tmp(name: &str) -> Tmp {
-    let scratch = tempfile::tempdir().unwrap();
-    let path = scratch.path().join(name);
-    Tmp {
-        _dir: scratch,
-        path,
-    }
-}
-
-struct Tmp {
-    _dir: tempfile::TempDir,
-    path: PathBuf,
-}
-
-impl std::ops::Deref for Tmp {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.path
-    }
-}
+use crate::scratch::tmp;
 
 /// 4 robots, 30 steps, 2 episodes per batch, 1 epoch, small networks.
 fn tiny() -> TrainConfig {
