@@ -761,7 +761,7 @@ mod tests {
             }
         }
         // Both branches are exercised, and robots are left out.
-        assert!(near > 400 && near < 3900, "{near} of 4000 near");
+        assert!(near > 400 && near < 3600, "{near} of 4000 near");
         assert!(left_out > 1000, "{left_out} robots left out");
     }
 
