@@ -602,20 +602,16 @@ impl ChildLogs {
 /// its local port before the world binds it — concurrent zenoh launches did collide so. Below
 /// the range only another explicit choice can take it. Falls back to the OS's pick.
 fn free_loopback_endpoint() -> Result<String> {
-    let low = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
-        .ok()
-        .and_then(|t| t.split_whitespace().next()?.parse::<u16>().ok())
-        .unwrap_or(32768);
-    const FIRST: u16 = 10_000;
-    if low > FIRST + 1000 {
+    let low = ephemeral_low().unwrap_or(32768);
+    if low > FIRST_PORT + 1000 {
         // A random start (RandomState's keys differ per process and per call), then probe in
         // turn.
         use std::hash::BuildHasher;
         let h = std::collections::hash_map::RandomState::new().build_hasher();
-        let span = u64::from(low - FIRST);
+        let span = u64::from(low - FIRST_PORT);
         let start = std::hash::Hasher::finish(&h) % span;
         for k in 0..256u64 {
-            let port = FIRST + ((start + k * 7919) % span) as u16;
+            let port = FIRST_PORT + ((start + k * 7919) % span) as u16;
             if std::net::TcpListener::bind(("127.0.0.1", port)).is_ok() {
                 return Ok(format!("tcp/127.0.0.1:{port}"));
             }
@@ -629,6 +625,19 @@ fn free_loopback_endpoint() -> Result<String> {
     Ok(format!("tcp/127.0.0.1:{port}"))
 }
 
+/// The lowest port [`free_loopback_endpoint`] chooses below the ephemeral range.
+const FIRST_PORT: u16 = 10_000;
+
+/// The first port of the kernel's ephemeral range, if it says.
+fn ephemeral_low() -> Option<u16> {
+    std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -636,10 +645,9 @@ mod tests {
         let at = super::free_loopback_endpoint().unwrap();
         let port: u16 = at.rsplit_once(':').unwrap().1.parse().unwrap();
         std::net::TcpListener::bind(("127.0.0.1", port)).expect("still free");
-        if let Ok(range) = std::fs::read_to_string("/proc/sys/net/ipv4/ip_local_port_range") {
-            let low: u16 = range.split_whitespace().next().unwrap().parse().unwrap();
-            if low > 11_000 {
-                assert!((10_000..low).contains(&port), "{port} vs {range}");
+        if let Some(low) = super::ephemeral_low() {
+            if low > super::FIRST_PORT + 1000 {
+                assert!((super::FIRST_PORT..low).contains(&port), "{port} vs {low}");
             }
         }
     }
