@@ -77,8 +77,8 @@ fn py_bridge(args: &[&str]) -> Command {
     c
 }
 
-/// `murmur describe FLAGS --json [extra]`, written to a file; returns its path and JSON.
-/// `murmur describe`'s JSON for `flags`, also written to `dir` (for the bridge to read).
+/// `murmur describe FLAGS --json [extra]`, written to a file in `dir` (for the bridge to
+/// read); returns its path and JSON.
 fn describe(dir: &TempDir, tag: &str, flags: &[&str], extra: &[&str]) -> (PathBuf, Value) {
     let out = Command::new(MURMUR)
         .arg("describe")
