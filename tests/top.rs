@@ -301,8 +301,8 @@ impl Dashboard {
     }
 }
 
-/// 4 robots, lock-step, 16000 steps: on an idle machine ≈ 1.6 s (4000 steps took 0.4 s and left
-/// the dashboard, which redraws every 100 ms, one screen), so many screens on any machine.
+/// 4 robots, lock-step, 16000 steps: the dashboard (redrawn every 100 ms) showed 5–7 counters
+/// in three runs on the 2-core VM; 4000 steps took 0.4 s on an idle machine and left it one.
 const FLAGS: [&str; 8] = [
     "--robots",
     "4",
