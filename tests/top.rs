@@ -301,22 +301,17 @@ impl Dashboard {
     }
 }
 
-/// 4 robots, lock-step, 16000 steps: the dashboard (redrawn every 100 ms) showed 5–7 counters
-/// in three runs on the 2-core VM; 4000 steps took 0.4 s on an idle machine and left it one.
-const FLAGS: [&str; 8] = [
-    "--robots",
-    "4",
-    "--obstacles",
-    "3",
-    "--seed",
-    "7",
-    "--steps",
-    "16000",
-];
+/// 4 robots, lock-step, [`STEPS`] steps.
+const FLAGS: [&str; 6] = ["--robots", "4", "--obstacles", "3", "--seed", "7"];
+/// 16000 steps: the dashboard (redrawn every 100 ms) showed 5–7 counters in three runs on the
+/// 2-core VM; 4000 steps took 0.4 s on an idle machine and left it one.
+const STEPS: u64 = 16000;
 
 #[test]
 fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory() {
-    let reference = hash_of(&murmur(&[&["run", "--json"][..], &FLAGS].concat()));
+    let steps = STEPS.to_string();
+    let flags = [&FLAGS[..], &["--steps", &steps]].concat();
+    let reference = hash_of(&murmur(&[&["run", "--json"][..], &flags].concat()));
     let run = run_id("top");
     let _guard = Guard(run.clone());
     // With the live view on a port the system chooses, the dashboard shows the one it chose.
@@ -325,7 +320,7 @@ fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory(
     } else {
         &[]
     };
-    let mut d = Dashboard::start(&[&["--json", "--run", &run][..], live, &FLAGS].concat());
+    let mut d = Dashboard::start(&[&["--json", "--run", &run][..], live, &flags].concat());
     let (code, v) = d.finish("step");
     assert_eq!(code, Some(0), "{}", d.raw);
     assert_eq!(
@@ -333,7 +328,7 @@ fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory(
         Some(reference.as_str()),
         "{v}"
     );
-    assert_eq!(v["steps"], 16000);
+    assert_eq!(v["steps"], STEPS);
     if cfg!(feature = "live") {
         let shown = d.last.split("live ws://127.0.0.1:").nth(1);
         let port: String = shown
@@ -354,13 +349,13 @@ fn the_dashboard_shows_the_step_counter_moving_and_the_run_keeps_its_trajectory(
         "the counter never went down: {shown:?}"
     );
     assert!(
-        shown.iter().all(|&(_, n)| n == 16000),
+        shown.iter().all(|&(_, n)| n == STEPS),
         "planned steps: {shown:?}"
     );
     let moving: Vec<u64> = shown
         .iter()
         .map(|&(k, _)| k)
-        .filter(|&k| k > 0 && k < 16000)
+        .filter(|&k| k > 0 && k < STEPS)
         .collect();
     // Two screens mid-run with different counters (`shown` has no repeats): it moved.
     assert!(
