@@ -341,7 +341,7 @@ fn swarm(
     agent_extra: &dyn Fn(usize) -> Vec<String>,
     bridge_extra: &[&str],
 ) -> (Value, Vec<std::process::ExitStatus>, Duration) {
-    let dir = TempDir::new(run);
+    let dir = TempDir::of_run(run);
     let (path, d) = describe(&dir, run, scenario_flags, &[]);
     let n = d["n_robots"].as_u64().unwrap() as usize;
     let log = dir.join("bridge-log.csv");

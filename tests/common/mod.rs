@@ -253,7 +253,12 @@ pub struct TempDir(pub PathBuf);
 
 impl TempDir {
     pub fn new(tag: &str) -> Self {
-        let dir = std::env::temp_dir().join(run_id(tag));
+        Self::of_run(&run_id(tag))
+    }
+
+    /// The directory of a run whose id ([`run_id`]) the caller already has.
+    pub fn of_run(run: &str) -> Self {
+        let dir = std::env::temp_dir().join(run);
         std::fs::create_dir_all(&dir).expect("temp dir");
         TempDir(dir)
     }
