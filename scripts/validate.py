@@ -2,6 +2,7 @@
 """Score training checkpoints on validation seeds, to choose the weights to ship.
 
     python3 scripts/validate.py runs/enc-aa/checkpoints [--every 5] [--last 10] [--out FILE]
+        [--paper-seeds 3] [--encounter-seeds 12] [--crossing-seeds 6]
 
 For every checkpoint directory `batch-NNNNNN` (its `actor.safetensors`) not yet in the output
 CSV (default `<checkpoints>/../validation-v2.csv`; `validation.csv` holds the rows scored
@@ -13,7 +14,11 @@ never the test seeds (1000..) that docs/results and the acceptance numbers use:
 - crossing, 6 seeds (2000-2005): two flocks of 100 head-on (other obstacles than the test
   seeds'; 2 seeds until phase 8 swung by +-0.3 in success between neighbouring checkpoints),
 
-and appends one row per checkpoint: per suite the mean success rate, the worst paper cell's
+by default; `--paper-seeds` etc. set the counts (seeds from 2000 on). A file holds one
+protocol (its `seeds` column). Confirm a checkpoint that passes with more seeds into another
+file (`--paper-seeds 9 --crossing-seeds 12`): with 3 seeds, one contact in a 10-robot episode
+moves a cell by 0.033, and stage 4's 3-seed grid scores of 0.998-0.999 came out at
+0.986-0.993 over 9 seeds. It appends one row per checkpoint: per suite the mean success rate, the worst paper cell's
 success, robot and obstacle contact onsets per episode, order and tracking. `score` ranks
 checkpoints: the mean of the three suites' success rates minus 0.01 per contact onset per
 episode of encounter and crossing (a collision-free crossing is the goal); `grid_ok` says
@@ -34,7 +39,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # `MURMUR_BIN` names another binary (a copy beside a training run, so that rebuilding
 # target/release mid-validation cannot change what is measured).
 MURMUR = os.environ.get("MURMUR_BIN") or os.path.join(ROOT, "target", "release", "murmur")
-SUITES = [("paper", 3), ("encounter", 12), ("crossing", 6)]
+SUITES = ["paper", "encounter", "crossing"]
+DEFAULT_SEEDS = {"paper": 3, "encounter": 12, "crossing": 6}
 FIRST_SEED = 2000
 # The paper-grid bounds a shipped policy must keep (the issue's acceptance, and the shipped
 # single-flock policy's tracking on the grid): a checkpoint outside them is not shipped, however
@@ -43,9 +49,9 @@ GRID_BOUNDS = {"paper_success": (">=", 0.995), "paper_worst_cell": (">=", 0.98),
                "paper_order": (">=", 0.92), "paper_tracking": ("<=", 2.14)}
 COLUMNS = ["checkpoint", "batch", "world_steps", "score", "grid_ok"] + [
     f"{s}_{m}"
-    for s, _ in SUITES
+    for s in SUITES
     for m in ["success", "worst_cell", "robot_collisions", "obstacle_collisions", "order", "tracking"]
-]
+] + ["seeds"]
 
 
 def world_steps(ckpt):
@@ -83,12 +89,25 @@ def main():
     ap.add_argument("--every", type=int, default=1, help="only every k-th checkpoint")
     ap.add_argument("--last", type=int, default=0, help="only the last k checkpoints")
     ap.add_argument("--out")
+    for suite in SUITES:
+        ap.add_argument(f"--{suite}-seeds", type=int, default=DEFAULT_SEEDS[suite],
+                        help=f"{suite} seeds from {FIRST_SEED} (default {DEFAULT_SEEDS[suite]})")
     a = ap.parse_args()
+    seeds = {suite: getattr(a, f"{suite}_seeds") for suite in SUITES}
+    if any(n < 1 for n in seeds.values()):
+        sys.exit(f"validate.py: seed counts must be >= 1, got {seeds}")
+    protocol = "/".join(str(seeds[s]) for s in SUITES)
     out = a.out or os.path.join(os.path.dirname(os.path.abspath(a.checkpoints)), "validation-v2.csv")
     done = set()
     if os.path.exists(out):
         with open(out) as f:
-            done = {r["checkpoint"] for r in csv.DictReader(f)}
+            r = csv.DictReader(f)
+            rows = list(r)
+        # Rows scored on other seeds are not comparable: one file, one protocol.
+        if r.fieldnames != COLUMNS or any(row["seeds"] != protocol for row in rows):
+            sys.exit(f"validate.py: {out} holds rows of another format or other seed counts "
+                     f"than paper/encounter/crossing {protocol}; write to another --out")
+        done = {row["checkpoint"] for row in rows}
     names = sorted(n for n in os.listdir(a.checkpoints) if n.startswith("batch-") and not n.endswith(".tmp"))
     names = names[:: a.every]
     if a.last:
@@ -104,14 +123,15 @@ def main():
             ckpt = os.path.join(a.checkpoints, name)
             row = {"checkpoint": name, "batch": int(name.split("-")[1]), "world_steps": world_steps(ckpt)}
             policy = os.path.join(ckpt, "actor.safetensors")
-            for suite, seeds in SUITES:
-                for k, v in run_suite(policy, suite, seeds).items():
+            row["seeds"] = protocol
+            for suite in SUITES:
+                for k, v in run_suite(policy, suite, seeds[suite]).items():
                     row[f"{suite}_{k}"] = round(v, 4)
             contacts = sum(row[f"{s}_{k}"] for s in ("encounter", "crossing")
                            for k in ("robot_collisions", "obstacle_collisions"))
             row["grid_ok"] = all(row[k] >= v if op == ">=" else row[k] <= v
                                  for k, (op, v) in GRID_BOUNDS.items())
-            row["score"] = round(sum(row[f"{s}_success"] for s, _ in SUITES) / len(SUITES) - 0.01 * contacts, 4)
+            row["score"] = round(sum(row[f"{s}_success"] for s in SUITES) / len(SUITES) - 0.01 * contacts, 4)
             w.writerow(row)
             f.flush()
             print(", ".join(f"{k} {row[k]}" for k in ["checkpoint", "score", "grid_ok", "paper_success", "paper_worst_cell",
