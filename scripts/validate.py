@@ -18,8 +18,9 @@ by default; `--paper-seeds` etc. set the counts (seeds from 2000 on). A file hol
 protocol (its `seeds` column). Confirm a checkpoint that passes with more seeds into another
 file (`--paper-seeds 9 --crossing-seeds 12`): with 3 seeds, one contact in a 10-robot episode
 moves a cell by 0.033, and stage 4's 3-seed grid scores of 0.998-0.999 came out at
-0.986-0.993 over 9 seeds. It appends one row per checkpoint: per suite the mean success rate, the worst paper cell's
-success, robot and obstacle contact onsets per episode, order and tracking. `score` ranks
+0.986-0.993 over 9 seeds. It appends one row per checkpoint: per suite the mean success rate,
+the worst paper cell's success, robot and obstacle contact onsets per episode, order and
+tracking. `score` ranks
 checkpoints: the mean of the three suites' success rates minus 0.01 per contact onset per
 episode of encounter and crossing (a collision-free crossing is the goal); `grid_ok` says
 whether the paper grid stays within GRID_BOUNDS (choose the best score among those).
