@@ -93,13 +93,13 @@ fn describe(dir: &TempDir, tag: &str, flags: &[&str], extra: &[&str]) -> (PathBu
         String::from_utf8_lossy(&out.stderr)
     );
     let v: Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
-    let path = dir.join(&format!("describe-{tag}.json"));
+    let path = dir.join(format!("describe-{tag}.json"));
     std::fs::write(&path, &out.stdout).unwrap();
     (path, v)
 }
 
 fn write_scenario(dir: &TempDir, name: &str, text: &str) -> String {
-    let p = dir.join(&format!("{name}.toml"));
+    let p = dir.join(format!("{name}.toml"));
     std::fs::write(&p, text).unwrap();
     p.to_string_lossy().to_string()
 }

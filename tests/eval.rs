@@ -1,38 +1,14 @@
 //! `murmur eval` as a user runs it: files, their contents, determinism, bad input.
 
 mod common;
-use common::{fails_with, json, murmur, tiny_train_config};
+use common::{fails_with, json, murmur, tiny_train_config, TempDir};
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 /// A fresh temporary directory for one test, removed when dropped (also when it fails).
-struct TmpDir(PathBuf);
-
-impl std::ops::Deref for TmpDir {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for TmpDir {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for TmpDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn tmp(tag: &str) -> TmpDir {
-    let d = std::env::temp_dir().join(format!("murmur-eval-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    TmpDir(d)
+fn tmp(tag: &str) -> TempDir {
+    TempDir::new(&format!("eval-{tag}"))
 }
 
 /// `episodes.csv` as (header, rows of fields).

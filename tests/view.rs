@@ -207,7 +207,7 @@ fn view_lidar_draws_the_chosen_robots_rays_in_every_step_of_a_recording() {
     let dir = TempDir::new("view-lidar");
     let _s = serial();
     for cmd in ["run", "launch"] {
-        let f = dir.join(&format!("lidar-{cmd}.mcap"));
+        let f = dir.join(format!("lidar-{cmd}.mcap"));
         let f = f.to_str().unwrap();
         ok(&[&[cmd, "--record", f, "--view-lidar", "1"][..], &SMALL].concat());
         assert_eq!(lidar_rays(f), (15, 15), "{cmd}");
