@@ -40,8 +40,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # `MURMUR_BIN` names another binary (a copy beside a training run, so that rebuilding
 # target/release mid-validation cannot change what is measured).
 MURMUR = os.environ.get("MURMUR_BIN") or os.path.join(ROOT, "target", "release", "murmur")
-SUITES = ["paper", "encounter", "crossing"]
 DEFAULT_SEEDS = {"paper": 3, "encounter": 12, "crossing": 6}
+SUITES = list(DEFAULT_SEEDS)
 FIRST_SEED = 2000
 # The paper-grid bounds a shipped policy must keep (the acceptance, and the shipped
 # single-flock policy's tracking on the grid): a checkpoint outside them is not shipped, however
