@@ -37,7 +37,9 @@
 //!   covers the rest.
 //!
 //! The scales are stored in the weights file and used from there at inference, so a policy
-//! always sees the features it was trained on.
+//! always sees the features it was trained on. So is the obstacle margin
+//! ([`FeatureScales::lidar_margin`], 0 unless set): the sectors 7..39 are computed from
+//! d_k - margin for every hit d_k < d_o,max.
 
 use murmur_world::{Neighbor, Observation, WorldParams, N_SECTORS};
 use serde::{Deserialize, Serialize};
@@ -91,6 +93,11 @@ pub struct FeatureScales {
     pub v_max: f32,
     /// d_o,max (m), for the LiDAR sectors.
     pub d_o_max: f32,
+    /// Obstacle margin m (m): the policy reads every LiDAR hit m closer than it is, so it keeps
+    /// m more clearance than it learned to keep (obstacle inflation, as a costmap inflates
+    /// obstacles). 0 (the default, and every file without the field): the sector as measured.
+    #[serde(default)]
+    pub lidar_margin: f32,
 }
 
 impl FeatureScales {
@@ -101,10 +108,21 @@ impl FeatureScales {
             d_in: p.open.d_in,
             v_max: p.physics.v_max,
             d_o_max: p.open.d_o_max,
+            lidar_margin: 0.0,
         }
     }
 
-    /// Every scale finite and > 0.
+    /// These scales without the obstacle margin: what the world's parameters fix. A teacher
+    /// (which reads the trainee's features) and a resumed checkpoint must agree on this part;
+    /// the margin may change between stages of a run.
+    pub fn of_world(&self) -> Self {
+        Self {
+            lidar_margin: 0.0,
+            ..*self
+        }
+    }
+
+    /// Every scale finite and > 0, the margin in [0, d_o,max).
     pub fn validate(&self) -> Result<(), crate::Error> {
         for (name, v) in [
             ("scale_pos", self.pos),
@@ -117,6 +135,13 @@ impl FeatureScales {
                     "{name} must be a finite number > 0, got {v}"
                 ));
             }
+        }
+        let m = self.lidar_margin;
+        if !(m.is_finite() && (0.0..self.d_o_max).contains(&m)) {
+            return Err(crate::error::invalid!(
+                "lidar_margin must be a finite number in [0, d_o_max = {}), got {m}",
+                self.d_o_max
+            ));
         }
         Ok(())
     }
@@ -136,6 +161,12 @@ impl FeatureScales {
         out[6] = if obs.stopped { 1.0 } else { 0.0 };
         let inv = 1.0 / self.d_o_max;
         for (o, &d) in out[7..N_OWN_V1].iter_mut().zip(&obs.lidar) {
+            // A hit (d < d_o,max) is read `lidar_margin` closer; nothing in range stays 0.
+            let d = if d < self.d_o_max {
+                d - self.lidar_margin
+            } else {
+                d
+            };
             *o = 1.0 - (d * inv).clamp(0.0, 1.0);
         }
         // The nearest N_OTHERS of `obs.others` (ascending by id, so a stable insertion by
@@ -214,6 +245,45 @@ mod tests {
         assert_eq!(&h[2..], &[1.0, 0.0]);
         // No other flock: every slot is 0.
         assert!(f[N_OWN_V1..].iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn the_obstacle_margin_moves_every_hit_closer_and_leaves_empty_sectors_empty() {
+        let s = FeatureScales::from_params(&WorldParams::default());
+        let m = FeatureScales {
+            lidar_margin: 0.1,
+            ..s
+        };
+        let mut obs = Observation {
+            lidar: [2.0; N_SECTORS],
+            ..Default::default()
+        };
+        obs.lidar[3] = 1.0;
+        obs.lidar[4] = 0.05; // closer than the margin: read as touching
+        let (mut f, mut g) = ([0.0; N_OWN], [0.0; N_OWN]);
+        s.own(&obs, &mut f);
+        m.own(&obs, &mut g);
+        assert_eq!(f[7 + 3], 0.5);
+        assert!((g[7 + 3] - 0.55).abs() < 1e-6, "{}", g[7 + 3]);
+        assert_eq!(g[7 + 4], 1.0);
+        // Nothing in range (d = d_o,max) stays the zero input; other features are untouched.
+        assert_eq!(g[7], 0.0);
+        for k in (0..N_OWN).filter(|&k| k != 7 + 3 && k != 7 + 4) {
+            assert_eq!(f[k], g[k], "feature {k}");
+        }
+        assert_eq!(m.of_world(), s);
+        assert!(FeatureScales {
+            lidar_margin: 2.0,
+            ..s
+        }
+        .validate()
+        .is_err());
+        assert!(FeatureScales {
+            lidar_margin: f32::NAN,
+            ..s
+        }
+        .validate()
+        .is_err());
     }
 
     #[test]

@@ -13,6 +13,7 @@
 //! | `nbr_embed`, `value_dim` (actor), `own_embed`, `hidden` | `64`, `64`, `64`, `128,128` |
 //! | `state_embed` (centralized critic only), `copies` (critic, absent = 1) | `64`, `50` |
 //! | `scale_pos`, `scale_d_in`, `scale_v_max`, `scale_d_o_max` | the [`FeatureScales`] |
+//! | `lidar_margin` (absent in older files: 0) | `0`, `0.06`: [`FeatureScales::lidar_margin`] |
 //! | `checksum` | FNV-1a 64 of every tensor's little-endian bytes, in layout order |
 //!
 //! Tensors are F32, named as the layers register them (`nbr_embed.weight` `[64, 4]`,
@@ -214,6 +215,7 @@ fn common_meta(net: &str, scales: &FeatureScales, hidden: &[usize]) -> Meta {
     put("scale_d_in", scales.d_in.to_string());
     put("scale_v_max", scales.v_max.to_string());
     put("scale_d_o_max", scales.d_o_max.to_string());
+    put("lidar_margin", scales.lidar_margin.to_string());
     put(
         "hidden",
         hidden
@@ -357,6 +359,10 @@ impl MetaReader<'_> {
             d_in: self.f32("scale_d_in")?,
             v_max: self.f32("scale_v_max")?,
             d_o_max: self.f32("scale_d_o_max")?,
+            lidar_margin: match self.meta.contains_key("lidar_margin") {
+                true => self.f32("lidar_margin")?,
+                false => 0.0,
+            },
         };
         scales.validate().map_err(|e| self.err(e.to_string()))?;
         Ok((scales, file_layout))
@@ -792,6 +798,33 @@ mod tests {
     }
 
     #[test]
+    fn the_obstacle_margin_is_kept_with_the_weights_and_absent_means_zero() {
+        let (path, net, p) = saved("margin-src.safetensors");
+        let dst = tmp("margin-006.safetensors");
+        let scales = FeatureScales {
+            lidar_margin: 0.06,
+            ..FeatureScales::from_params(&WorldParams::default())
+        };
+        save_actor(&dst, &net, &p, &scales, &Meta::new()).unwrap();
+        let l = load_actor(&dst).unwrap();
+        assert_eq!((l.scales, l.params), (scales, p));
+        // Files written before the field existed read as margin 0.
+        let f = read_tensors(&path).unwrap();
+        let mut m = f.metadata.clone();
+        assert_eq!(m.remove("lidar_margin").as_deref(), Some("0"));
+        let old = tmp("margin-absent.safetensors");
+        let names: Vec<(String, Vec<usize>, &[f32])> = f
+            .tensors
+            .iter()
+            .map(|(n, (s, d))| (n.clone(), s.clone(), d.as_slice()))
+            .collect();
+        write_tensors(&old, &names, &m).unwrap();
+        let l = load_actor(&old).unwrap();
+        assert_eq!(l.scales.lidar_margin, 0.0);
+        assert!(!l.metadata.contains_key("lidar_margin"));
+    }
+
+    #[test]
     fn layout_and_shape_mismatches_are_clear_errors() {
         let (path, _, _) = saved("mismatch-src.safetensors");
         let cases = [
@@ -803,6 +836,9 @@ mod tests {
             ("nbr_embed", "9", "shape"),
             ("value_dim", "x", "`value_dim`"),
             ("scale_d_in", "-1", "scale_d_in"),
+            ("lidar_margin", "x", "`lidar_margin` = `x` is not a number"),
+            ("lidar_margin", "-0.01", "lidar_margin must be"),
+            ("lidar_margin", "2", "lidar_margin must be"),
             ("format", "other", "`format`"),
         ];
         for (key, value, want) in cases {

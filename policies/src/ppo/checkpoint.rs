@@ -243,7 +243,7 @@ impl TrainState {
         let (critic_params, critic_layout) = critic
             .load(&dir.join(critic.file_name()), scales)
             .map_err(|e| e.context(format!("checkpoint `{}`", dir.display())))?;
-        if a.scales != *scales {
+        if a.scales.of_world() != scales.of_world() {
             return Err(err(format!(
                 "feature scales {:?} differ from this scenario's {:?}",
                 a.scales, scales

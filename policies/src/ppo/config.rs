@@ -45,6 +45,9 @@
 //!   the safe actions keep their ratios. The shield only labels; the robots act on the policy's
 //!   own samples. Per `[[mix]]` entry like `teacher_coef`; `shield_margin` (m, default the
 //!   run-time shield's 0.02) is the clearance the labels ask for.
+//! - `lidar_margin` (m): the trained policy reads every LiDAR hit this much closer (obstacle
+//!   inflation, [`crate::nn::FeatureScales::lidar_margin`]); it is written into the weights,
+//!   so the deployed policy reads its sectors as it was trained to.
 
 use super::rollout::RewardMode;
 use crate::nn::{ActorConfig, AdamConfig, CriticConfig};
@@ -246,6 +249,13 @@ pub struct TrainConfig {
     /// shield's [`crate::shield::SHIELD_MARGIN`]); wider, they come earlier and more often.
     #[serde(skip_serializing_if = "is_shield_margin")]
     pub shield_margin: f64,
+    /// Obstacle margin (m) of the trained policy's features ([`FeatureScales::lidar_margin`]:
+    /// every LiDAR hit read this much closer), written into its weights (0: none). A run may
+    /// resume with another margin; a teacher reads the trainee's features, margin included.
+    ///
+    /// [`FeatureScales::lidar_margin`]: crate::nn::FeatureScales::lidar_margin
+    #[serde(skip_serializing_if = "is_zero")]
+    pub lidar_margin: f64,
     /// Episode mixture; empty: every episode is `scenario` with `robots`/`obstacles`.
     pub mix: Vec<MixEntry>,
     /// How an episode's mixture entry is chosen.
@@ -298,6 +308,7 @@ impl Default for TrainConfig {
             demonstrator_sigma: 0.0,
             shield_coef: 0.0,
             shield_margin: SHIELD_MARGIN,
+            lidar_margin: 0.0,
             mix: Vec::new(),
             mix_draw: MixDraw::Random,
             actor: ActorConfig::default(),
@@ -437,6 +448,7 @@ impl TrainConfig {
         )?;
         in_range("shield_coef", self.shield_coef, 0.0, 100.0, false)?;
         in_range("shield_margin", self.shield_margin, 0.0, 1.0, false)?;
+        in_range("lidar_margin", self.lidar_margin, 0.0, 1.0, false)?;
         if self.algorithm == Algorithm::Qmix && self.uses_shield() {
             return Err(
                 "shield_coef is for the PPO family's policy loss, not algorithm = \"qmix\"".into(),

@@ -100,7 +100,7 @@ impl Critic {
                 (p, sc, FileLayout::V2)
             }
         };
-        if got_scales != *scales {
+        if got_scales.of_world() != scales.of_world() {
             return Err(crate::error::invalid!(
                 "`{}`: feature scales {got_scales:?} differ from this scenario's {scales:?}",
                 path.display()

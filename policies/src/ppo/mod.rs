@@ -320,10 +320,14 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
         mixed.push((sc, entry));
     }
     let scenario = &mixed[0].0;
-    let scales = FeatureScales::from_params(&scenario.params);
+    let scales = FeatureScales {
+        lidar_margin: config.lidar_margin as f32,
+        ..FeatureScales::from_params(&scenario.params)
+    };
+    scales.validate().map_err(|e| e.context("train config"))?;
     if let Some((sc, e)) = mixed
         .iter()
-        .find(|(sc, _)| FeatureScales::from_params(&sc.params) != scales)
+        .find(|(sc, _)| FeatureScales::from_params(&sc.params) != scales.of_world())
     {
         return Err(crate::error::invalid!(
             "train config: scenario `{}` has other world parameters than `{}` ({} vs {}); \
@@ -340,7 +344,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
         Some(name) => {
             let t = crate::learned_actor(name)
                 .map_err(|e| e.context(format!("train config: teacher `{name}`")))?;
-            if t.scales != scales {
+            if t.scales.of_world() != scales.of_world() {
                 return Err(crate::error::invalid!(
                     "train config: teacher `{name}` scales its observations for other world \
                      parameters than scenario `{}`",

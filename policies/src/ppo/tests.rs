@@ -200,6 +200,45 @@ fn resuming_continues_bit_identically_whatever_the_thread_count() {
 }
 
 #[test]
+fn the_obstacle_margin_is_trained_with_written_and_may_change_on_resume() {
+    let cfg = TrainConfig {
+        lidar_margin: 0.05,
+        ..tiny()
+    };
+    let a = tmp("margin-a");
+    let sa = train(&cfg, &a, None, &|_| {}).unwrap();
+    assert_eq!(load_actor(&sa.weights).unwrap().scales.lidar_margin, 0.05);
+    // The features the run collected were read with the margin: another margin, another run.
+    let p = tmp("margin-plain");
+    let plain = train(&tiny(), &p, None, &|_| {}).unwrap();
+    assert_ne!(
+        load_actor(&sa.weights).unwrap().params,
+        load_actor(&plain.weights).unwrap().params
+    );
+    // A stage may resume with another margin (fine-tuning under inflation).
+    let ckpt = a.join("checkpoints").join("batch-000001");
+    let wider = TrainConfig {
+        lidar_margin: 0.1,
+        ..cfg.clone()
+    };
+    let b = tmp("margin-b");
+    let sb = train(&wider, &b, Some(&ckpt), &|_| {}).unwrap();
+    assert_eq!(load_actor(&sb.weights).unwrap().scales.lidar_margin, 0.1);
+    // Out of range: refused by the config's check.
+    for (m, want) in [
+        (-0.1, "lidar_margin must be in [0, 1]"),
+        (f64::NAN, "lidar_margin"),
+    ] {
+        let bad = TrainConfig {
+            lidar_margin: m,
+            ..tiny()
+        };
+        let e = bad.validate().unwrap_err().one_line();
+        assert!(e.contains(want), "{m}: {e}");
+    }
+}
+
+#[test]
 fn ablations_train_too() {
     let mut cfg = tiny();
     cfg.episodes = 2;
