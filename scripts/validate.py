@@ -2,17 +2,22 @@
 """Score training checkpoints on validation seeds, to choose the weights to ship.
 
     python3 scripts/validate.py runs/enc-aa/checkpoints [--every 5] [--last 10] [--out FILE]
-        [--paper-seeds 3] [--encounter-seeds 12] [--crossing-seeds 6]
+        [--paper-seeds 3] [--encounter-seeds 12] [--crossing-seeds 6] [--dense-seeds 10]
 
 For every checkpoint directory `batch-NNNNNN` (its `actor.safetensors`) not yet in the output
 CSV (default `<checkpoints>/../validation-v2.csv`; `validation.csv` holds the rows scored
-with 2 crossing seeds, not comparable), runs `murmur eval` on validation seeds only —
+with 2 crossing seeds, not comparable), runs `murmur eval` (`murmur run` for the dense
+meetings) on validation seeds only —
 never the test seeds (1000..) that docs/results and the acceptance numbers use:
 
 - paper grid, 9 cells x 3 seeds (2000-2002),
 - encounter, 12 seeds (2000-2011): 2-4 flocks that meet, a new layout per seed,
 - crossing, 6 seeds (2000-2005): two flocks of 100 head-on (other obstacles than the test
   seeds'; 2 seeds until phase 8 swung by +-0.3 in success between neighbouring checkpoints),
+- dense, 10 seeds (2000-2009): `docs/results/shield/dense-encounter.toml`, 2-4 flocks of 40-80
+  robots at 0.2-0.4 m/s among 40 obstacles, a family no training recipe holds (added when
+  stage 6's 950, better than 720 on all three suites above, turned out worse here: success
+  0.925 with 14.5 contact onsets per episode against 0.956 / 9.3),
 
 by default; `--paper-seeds` etc. set the counts (seeds from 2000 on). A file holds one
 protocol (its `seeds` column). Confirm a checkpoint that passes with more seeds into another
@@ -21,7 +26,7 @@ moves a cell by 0.033, and stage 4's 3-seed grid scores of 0.998-0.999 came out 
 0.986-0.993 over 9 seeds. It appends one row per checkpoint: per suite the mean success rate,
 the worst paper cell's success, robot and obstacle contact onsets per episode, order and
 tracking. `score` ranks
-checkpoints: the mean of the three suites' success rates minus 0.01 per contact onset per
+checkpoints: the mean of the four suites' success rates minus 0.01 per contact onset per
 episode of encounter and crossing (a collision-free crossing is the goal); `grid_ok` says
 whether the paper grid stays within GRID_BOUNDS (choose the best score among those).
 
@@ -31,6 +36,7 @@ Uses `target/release/murmur` (build it first; `MURMUR_BIN=path` for another); ru
 
 import argparse
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -40,7 +46,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # `MURMUR_BIN` names another binary (a copy beside a training run, so that rebuilding
 # target/release mid-validation cannot change what is measured).
 MURMUR = os.environ.get("MURMUR_BIN") or os.path.join(ROOT, "target", "release", "murmur")
-DEFAULT_SEEDS = {"paper": 3, "encounter": 12, "crossing": 6}
+DEFAULT_SEEDS = {"paper": 3, "encounter": 12, "crossing": 6, "dense": 10}
+# The dense meetings not in the training (2-4 flocks of 40-80 robots, 40 obstacles; the family
+# docs/results/shield/ measures on seeds 5000-5009 and 6000-6009), one `murmur run` per seed.
+DENSE_SCENARIO = os.path.join(ROOT, "docs", "results", "shield", "dense-encounter.toml")
 SUITES = list(DEFAULT_SEEDS)
 FIRST_SEED = 2000
 # The paper-grid bounds a shipped policy must keep (the issue's acceptance, and the shipped
@@ -56,13 +65,31 @@ COLUMNS = ["checkpoint", "batch", "world_steps", "score", "grid_ok"] + [
 
 
 def world_steps(ckpt):
-    import json
 
     with open(os.path.join(ckpt, "state.json")) as f:
         return json.load(f)["world_steps"]
 
 
+def run_dense(policy, seeds):
+    rows = []
+    for seed in range(FIRST_SEED, FIRST_SEED + seeds):
+        cmd = [MURMUR, "run", "--scenario", DENSE_SCENARIO, "--seed", str(seed), "--policy", policy, "--json"]
+        rows.append(json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout))
+    return rows
+
+
 def run_suite(policy, suite, seeds):
+    if suite == "dense":
+        rows = run_dense(policy, seeds)
+        mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)
+        return {
+            "success": mean("success_rate"),
+            "worst_cell": mean("success_rate"),
+            "robot_collisions": mean("robot_collisions"),
+            "obstacle_collisions": mean("obstacle_collisions"),
+            "order": mean("order"),
+            "tracking": mean("tracking"),
+        }
     with tempfile.TemporaryDirectory() as out:
         cmd = [MURMUR, "eval", "--suite", suite, "--seeds", str(seeds), "--first-seed",
                str(FIRST_SEED), "--policies", f"ckpt={policy}", "--out", out]
@@ -137,7 +164,7 @@ def main():
             f.flush()
             print(", ".join(f"{k} {row[k]}" for k in ["checkpoint", "score", "grid_ok", "paper_success", "paper_worst_cell",
                                                        "paper_tracking", "encounter_success", "crossing_success",
-                                                       "crossing_robot_collisions"]), file=sys.stderr)
+                                                       "crossing_robot_collisions", "dense_success"]), file=sys.stderr)
 
 
 if __name__ == "__main__":
