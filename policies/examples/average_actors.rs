@@ -16,7 +16,8 @@
 //! not noise around a better point between them.
 
 use murmur_policies::nn::io::{load_actor, save_actor};
-use std::path::{Path, PathBuf};
+use murmur_world::limits::same_file;
+use std::path::PathBuf;
 
 fn main() {
     if let Err(e) = run() {
@@ -33,12 +34,7 @@ fn run() -> Result<(), String> {
     if inputs.is_empty() {
         return Err("usage: average_actors OUT.safetensors IN.safetensors...".into());
     }
-    let same = |a: &Path, b: &Path| {
-        a.canonicalize()
-            .ok()
-            .is_some_and(|a| b.canonicalize().ok() == Some(a))
-    };
-    if let Some(p) = inputs.iter().find(|p| same(out, p)) {
+    if let Some(p) = inputs.iter().find(|p| same_file(out, p)) {
         return Err(format!(
             "{}: the output may not be one of the inputs",
             p.display()

@@ -14,7 +14,8 @@
 //! [`FeatureScales::lidar_margin`]: murmur_policies::nn::FeatureScales::lidar_margin
 
 use murmur_policies::nn::io::{load_actor, save_actor};
-use std::path::{Path, PathBuf};
+use murmur_world::limits::same_file;
+use std::path::PathBuf;
 
 fn main() {
     if let Err(e) = run() {
@@ -32,12 +33,7 @@ fn run() -> Result<(), String> {
     let margin: f32 = margin
         .parse()
         .map_err(|_| format!("margin `{margin}` is not a number (metres)"))?;
-    let same = |a: &Path, b: &Path| {
-        a.canonicalize()
-            .ok()
-            .is_some_and(|a| b.canonicalize().ok() == Some(a))
-    };
-    if same(&input, &out) {
+    if same_file(&input, &out) {
         return Err(format!(
             "{}: the output may not be the input",
             out.display()
