@@ -320,6 +320,12 @@ impl MetaReader<'_> {
         s.parse()
             .map_err(|_| self.err(format!("metadata field `{key}` = `{s}` is not a number")))
     }
+    fn opt_f32(&self, key: &str) -> Result<Option<f32>, WeightsError> {
+        match self.meta.contains_key(key) {
+            true => self.f32(key).map(Some),
+            false => Ok(None),
+        }
+    }
     fn list(&self, key: &str) -> Result<Vec<usize>, WeightsError> {
         let s = self.get(key)?;
         if s.is_empty() {
@@ -359,10 +365,7 @@ impl MetaReader<'_> {
             d_in: self.f32("scale_d_in")?,
             v_max: self.f32("scale_v_max")?,
             d_o_max: self.f32("scale_d_o_max")?,
-            lidar_margin: match self.meta.contains_key("lidar_margin") {
-                true => self.f32("lidar_margin")?,
-                false => 0.0,
-            },
+            lidar_margin: self.opt_f32("lidar_margin")?.unwrap_or(0.0),
         };
         scales.validate().map_err(|e| self.err(e.to_string()))?;
         Ok((scales, file_layout))
