@@ -65,12 +65,12 @@ COLUMNS = ["checkpoint", "batch", "world_steps", "score", "grid_ok"] + [
 
 
 def world_steps(ckpt):
-
     with open(os.path.join(ckpt, "state.json")) as f:
         return json.load(f)["world_steps"]
 
 
 def run_dense(policy, seeds):
+    """The dense meetings' episodes, one `murmur run --json` object per seed."""
     rows = []
     for seed in range(FIRST_SEED, FIRST_SEED + seeds):
         cmd = [MURMUR, "run", "--scenario", DENSE_SCENARIO, "--seed", str(seed), "--policy", policy, "--json"]
@@ -78,29 +78,25 @@ def run_dense(policy, seeds):
     return rows
 
 
-def run_suite(policy, suite, seeds):
-    if suite == "dense":
-        rows = run_dense(policy, seeds)
-        mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)
-        return {
-            "success": mean("success_rate"),
-            "worst_cell": mean("success_rate"),
-            "robot_collisions": mean("robot_collisions"),
-            "obstacle_collisions": mean("obstacle_collisions"),
-            "order": mean("order"),
-            "tracking": mean("tracking"),
-        }
+def run_eval(policy, suite, seeds):
+    """A `murmur eval` suite's episodes, the rows of its episodes.csv."""
     with tempfile.TemporaryDirectory() as out:
         cmd = [MURMUR, "eval", "--suite", suite, "--seeds", str(seeds), "--first-seed",
                str(FIRST_SEED), "--policies", f"ckpt={policy}", "--out", out]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         with open(os.path.join(out, "episodes.csv")) as f:
-            rows = list(csv.DictReader(f))
+            return list(csv.DictReader(f))
+
+
+def run_suite(policy, suite, seeds):
+    rows = run_dense(policy, seeds) if suite == "dense" else run_eval(policy, suite, seeds)
     mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)
-    cells = {}
-    for r in rows:
-        cells.setdefault((r["robots"], r["obstacles"]), []).append(float(r["success_rate"]))
-    worst = min(sum(v) / len(v) for v in cells.values()) if suite == "paper" else mean("success_rate")
+    worst = mean("success_rate")
+    if suite == "paper":
+        cells = {}
+        for r in rows:
+            cells.setdefault((r["robots"], r["obstacles"]), []).append(float(r["success_rate"]))
+        worst = min(sum(v) / len(v) for v in cells.values())
     return {
         "success": mean("success_rate"),
         "worst_cell": worst,
@@ -134,7 +130,7 @@ def main():
         # Rows scored on other seeds are not comparable: one file, one protocol.
         if r.fieldnames != COLUMNS or any(row["seeds"] != protocol for row in rows):
             sys.exit(f"validate.py: {out} holds rows of another format or other seed counts "
-                     f"than paper/encounter/crossing {protocol}; write to another --out")
+                     f"than {'/'.join(SUITES)} {protocol}; write to another --out")
         done = {row["checkpoint"] for row in rows}
     names = sorted(n for n in os.listdir(a.checkpoints) if n.startswith("batch-") and not n.endswith(".tmp"))
     names = names[:: a.every]
