@@ -147,6 +147,7 @@ pub fn write_tensors(
         path: path.to_path_buf(),
         problem: WeightsProblem::Format(e),
     })?;
+    let buf = sorted_header(buf).map_err(|e| WeightsError::invalid(path, e))?;
     let tmp = path.with_extension("safetensors.tmp");
     std::fs::write(&tmp, &buf)
         .and_then(|_| std::fs::rename(&tmp, path))
@@ -154,6 +155,34 @@ pub fn write_tensors(
             path: path.to_path_buf(),
             problem: WeightsProblem::Write(e),
         })
+}
+
+/// `buf` (a serialized safetensors file) with its JSON header's keys in sorted order, so that
+/// the same tensors and metadata always give the same bytes: safetensors takes the metadata as
+/// a std `HashMap` and writes it in that map's (per-process random) order. The tensor data and
+/// the offsets into it are unchanged; the header is padded with spaces to 8 bytes as
+/// safetensors pads it.
+fn sorted_header(buf: Vec<u8>) -> Result<Vec<u8>, String> {
+    let bad = |e: &dyn std::fmt::Display| format!("re-reading the written header: {e}");
+    let n = buf
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize)
+        .filter(|&n| n <= buf.len() - 8)
+        .ok_or_else(|| bad(&"header length out of range"))?;
+    let mut header: BTreeMap<String, serde_json::Value> =
+        serde_json::from_slice(&buf[8..8 + n]).map_err(|e| bad(&e))?;
+    if let Some(m) = header.get_mut("__metadata__") {
+        let sorted: BTreeMap<String, String> =
+            serde_json::from_value(m.take()).map_err(|e| bad(&e))?;
+        *m = serde_json::to_value(sorted).map_err(|e| bad(&e))?;
+    }
+    let mut text = serde_json::to_vec(&header).map_err(|e| bad(&e))?;
+    text.resize(text.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + text.len() + buf.len() - 8 - n);
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&buf[8 + n..]);
+    Ok(out)
 }
 
 /// Read every tensor (F32 only) and the metadata of `path`.
@@ -730,6 +759,24 @@ mod tests {
             .all(|r| r[N_OWN_V1..].iter().all(|&x| x == 0.0) && r[0] != 0.0));
         assert_eq!(up.iter().filter(|&&x| x != 0.0).count(), flat.len());
         assert!(FileLayout::V1.upgrade(&net.layout, &flat[1..]).is_err());
+    }
+
+    #[test]
+    fn the_same_weights_always_give_the_same_bytes() {
+        // The metadata passes through a std HashMap (random order per map); writing the same
+        // actor several times must still give one file, byte for byte.
+        let (path, net, p) = saved("bytes.safetensors");
+        let first = std::fs::read(&path).unwrap();
+        let scales = FeatureScales::from_params(&WorldParams::default());
+        let mut extra = Meta::new();
+        extra.insert("episodes".into(), "12".into());
+        for k in 0..4 {
+            let again = tmp(&format!("bytes-again-{k}.safetensors"));
+            save_actor(&again, &net, &p, &scales, &extra).unwrap();
+            assert_eq!(std::fs::read(&again).unwrap(), first, "write {k}");
+        }
+        assert_eq!(first.len() % 8, 0, "header padded to 8 bytes");
+        assert_eq!(load_actor(&path).unwrap().params, p);
     }
 
     #[test]
