@@ -831,3 +831,70 @@ fn the_shield_labels_unsafe_actions_and_resumes_bit_identically() {
         assert!(e.contains("shield_"), "{e}");
     }
 }
+
+/// `name` if it names a file in the repository (`policies/...`, also `FILE+shield`), made
+/// absolute from the workspace root; a scenario's or policy's plain name as it is.
+fn from_root(root: &Path, name: &str) -> String {
+    if name.contains(".toml") || name.contains(".safetensors") {
+        root.join(name).display().to_string()
+    } else {
+        name.to_owned()
+    }
+}
+
+/// Every TOML file under `policies/recipes` is either a train config — whose mixture,
+/// teacher and demonstrator load and whose first ten batches' worlds are drawn and built as
+/// training draws them — or a scenario that loads. A recipe that names a moved file, or a
+/// mixture entry whose first layouts cannot be placed, fails here rather than hours into a run.
+#[test]
+fn every_committed_recipe_loads_and_draws_its_worlds() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let mut files = Vec::new();
+    let mut dirs = vec![root.join("policies/recipes")];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else if p.extension().is_some_and(|x| x == "toml") {
+                files.push(p);
+            }
+        }
+    }
+    files.sort();
+    let (mut configs, mut scenarios) = (0, 0);
+    for path in &files {
+        let text = std::fs::read_to_string(path).unwrap();
+        let name = path.display().to_string();
+        let mut config = match TrainConfig::from_toml(&name, &text) {
+            Ok(c) => c,
+            Err(as_config) => {
+                if let Err(as_scenario) = Scenario::load(&name) {
+                    panic!(
+                        "{name} is neither a train config ({}) nor a scenario ({as_scenario})",
+                        as_config.one_line()
+                    );
+                }
+                scenarios += 1;
+                continue;
+            }
+        };
+        config.scenario = from_root(root, &config.scenario);
+        config.teacher = config.teacher.map(|t| from_root(root, &t));
+        config.demonstrator = config.demonstrator.map(|d| from_root(root, &d));
+        for entry in &mut config.mix {
+            entry.scenario = from_root(root, &entry.scenario);
+        }
+        let s = setup(&config).unwrap_or_else(|e| panic!("{name}: {}", e.one_line()));
+        let per_batch: u64 = s.mix.iter().map(|(_, m)| m.weight as u64).sum();
+        for e in 0..10 * per_batch.max(config.episodes_per_batch as u64) {
+            s.episode(&config, e, mix(config.seed, 2 * e))
+                .unwrap_or_else(|err| panic!("{name}: episode {e}: {}", err.one_line()));
+        }
+        configs += 1;
+    }
+    assert!(
+        configs >= 10 && scenarios >= 3,
+        "{configs} configs, {scenarios} scenarios"
+    );
+}
