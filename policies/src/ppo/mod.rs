@@ -221,6 +221,12 @@ struct EpisodeSpec {
 }
 
 impl Setup {
+    /// Episode `e` of a run as training draws it: [`Setup::episode`] with the run's seed for
+    /// it (the rollout's own stream is `mix(config.seed, 2 * e + 1)`).
+    fn episode_of_run(&self, config: &TrainConfig, e: u64) -> Result<EpisodeSpec, crate::Error> {
+        self.episode(config, e, mix(config.seed, 2 * e))
+    }
+
     /// The world of episode `e`, its step count, its reward and teacher pull: the mixture entry
     /// (drawn from `seed`, or episode `e`'s turn, as `config.mix_draw` says) and the robot and
     /// obstacle counts (drawn from `seed`); the world is built from `seed`.
@@ -554,7 +560,7 @@ fn train_inner(
                 .into_par_iter()
                 .map(|k| {
                     let e = state.episodes + k;
-                    let spec = s.episode(config, e, mix(config.seed, 2 * e))?;
+                    let spec = s.episode_of_run(config, e)?;
                     let mut demos = match &config.demonstrator {
                         Some(name) if spec.demo_coef > 0.0 => Some(
                             (0..spec.world.len())

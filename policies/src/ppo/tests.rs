@@ -317,7 +317,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     let s = setup(&cfg).unwrap();
     let (mut train_eps, mut grid_eps) = (0, 0);
     for e in 0..40u64 {
-        let spec = s.episode(&cfg, e, mix(cfg.seed, 2 * e)).unwrap();
+        let spec = s.episode_of_run(&cfg, e).unwrap();
         let (w, reward) = (&spec.world, spec.reward);
         let penalties = (reward.collision_penalty, reward.obstacle_penalty);
         assert_eq!(spec.steps, 30);
@@ -339,7 +339,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     strat.mix_draw = config::MixDraw::Stratified;
     let s2 = setup(&strat).unwrap();
     for e in 0..12u64 {
-        let w = s2.episode(&strat, e, mix(cfg.seed, 2 * e)).unwrap().world;
+        let w = s2.episode_of_run(&strat, e).unwrap().world;
         let grid = w.len() == 6 && w.scene().obstacles.len() == 4;
         assert_eq!(grid, e % 4 != 0, "episode {e}: {} robots", w.len());
     }
@@ -888,7 +888,7 @@ fn every_committed_recipe_loads_and_draws_its_worlds() {
         let s = setup(&config).unwrap_or_else(|e| panic!("{name}: {}", e.one_line()));
         let per_batch: u64 = s.mix.iter().map(|(_, m)| m.weight as u64).sum();
         for e in 0..10 * per_batch.max(config.episodes_per_batch as u64) {
-            s.episode(&config, e, mix(config.seed, 2 * e))
+            s.episode_of_run(&config, e)
                 .unwrap_or_else(|err| panic!("{name}: episode {e}: {}", err.one_line()));
         }
         configs += 1;
