@@ -138,54 +138,14 @@ fn beta<T: Real>(accumulate: bool) -> T {
     }
 }
 
-/// Y (+)= X · Wᵀ with X m×k, W n×k, Y m×n (the forward product of a linear layer).
-pub fn matmul_nt<T: Real>(
-    m: usize,
-    k: usize,
-    n: usize,
-    x: &[T],
-    w: &[T],
-    y: &mut [T],
-    accumulate: bool,
-) {
-    assert!(x.len() >= m * k && w.len() >= n * k && y.len() >= m * n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            y[..m * n].fill(T::ZERO);
-        }
-        return;
-    }
-    // SAFETY: the lengths are checked above; strides describe X (k, 1), Wᵀ (1, k), Y (n, 1).
-    unsafe {
-        T::gemm_raw(
-            m,
-            k,
-            n,
-            T::ONE,
-            x.as_ptr(),
-            k as isize,
-            1,
-            w.as_ptr(),
-            1,
-            k as isize,
-            beta(accumulate),
-            y.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
-}
-
-/// C (+)= A · B with A m×k, B k×n, C m×n (a linear layer's input gradient dX = dY · W).
-pub fn matmul_nn<T: Real>(
-    m: usize,
-    k: usize,
-    n: usize,
+/// C (+)= A · B for the m×k operand A and the k×n operand B as laid out in `a` and `b` by
+/// their (row, column) strides, C m×n row-major; the three products below are its layouts.
+fn matmul_strided<T: Real>(
+    (m, k, n): (usize, usize, usize),
     a: &[T],
+    (rsa, csa): (usize, usize),
     b: &[T],
+    (rsb, csb): (usize, usize),
     c: &mut [T],
     accumulate: bool,
 ) {
@@ -199,7 +159,8 @@ pub fn matmul_nn<T: Real>(
         }
         return;
     }
-    // SAFETY: the lengths are checked above; A (k, 1), B (n, 1), C (n, 1).
+    // SAFETY: every layout below spans exactly m·k elements of A and k·n of B (checked above),
+    // C is row-major m×n.
     unsafe {
         T::gemm_raw(
             m,
@@ -207,17 +168,45 @@ pub fn matmul_nn<T: Real>(
             n,
             T::ONE,
             a.as_ptr(),
-            k as isize,
-            1,
+            rsa as isize,
+            csa as isize,
             b.as_ptr(),
-            n as isize,
-            1,
+            rsb as isize,
+            csb as isize,
             beta(accumulate),
             c.as_mut_ptr(),
             n as isize,
             1,
         )
     }
+}
+
+/// Y (+)= X · Wᵀ with X m×k, W n×k, Y m×n (the forward product of a linear layer).
+pub fn matmul_nt<T: Real>(
+    m: usize,
+    k: usize,
+    n: usize,
+    x: &[T],
+    w: &[T],
+    y: &mut [T],
+    accumulate: bool,
+) {
+    // X (k, 1), Wᵀ (1, k).
+    matmul_strided((m, k, n), x, (k, 1), w, (1, k), y, accumulate);
+}
+
+/// C (+)= A · B with A m×k, B k×n, C m×n (a linear layer's input gradient dX = dY · W).
+pub fn matmul_nn<T: Real>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[T],
+    b: &[T],
+    c: &mut [T],
+    accumulate: bool,
+) {
+    // A (k, 1), B (n, 1).
+    matmul_strided((m, k, n), a, (k, 1), b, (n, 1), c, accumulate);
 }
 
 /// C (+)= Aᵀ · B with A k×m, B k×n, C m×n (a linear layer's weight gradient dW = dYᵀ · X).
@@ -230,35 +219,8 @@ pub fn matmul_tn<T: Real>(
     c: &mut [T],
     accumulate: bool,
 ) {
-    assert!(a.len() >= k * m && b.len() >= k * n && c.len() >= m * n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            c[..m * n].fill(T::ZERO);
-        }
-        return;
-    }
-    // SAFETY: the lengths are checked above; Aᵀ (1, m), B (n, 1), C (n, 1).
-    unsafe {
-        T::gemm_raw(
-            m,
-            k,
-            n,
-            T::ONE,
-            a.as_ptr(),
-            1,
-            m as isize,
-            b.as_ptr(),
-            n as isize,
-            1,
-            beta(accumulate),
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
+    // Aᵀ (1, m), B (n, 1).
+    matmul_strided((m, k, n), a, (1, m), b, (n, 1), c, accumulate);
 }
 
 /// Σ a_k b_k with eight partial sums (so the compiler can vectorise the reduction).
