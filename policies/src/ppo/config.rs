@@ -37,7 +37,9 @@
 //!   loss gains β_d · (−log π(a_demo|o)) per active sample, a_demo the action nearest the
 //!   demonstrator's acceleration (labels on the learner's own states, as DAgger's), or with
 //!   `demonstrator_sigma` σ > 0 the cross-entropy to the actions weighted by how close their
-//!   acceleration is to the demonstrator's. Per `[[mix]]` entry like `teacher_coef`.
+//!   acceleration is to the demonstrator's. Per `[[mix]]` entry like `teacher_coef`, and an
+//!   entry may name its own `demonstrator` (one episode kind labelled by an expert too slow for
+//!   all of them, e.g. `dmpc` on the grid and `hpfc` on the meetings).
 //! - `shield_coef` β_s: the safety filter of `<policy>+shield` ([`crate::shield`]) checks, at
 //!   every step, which actions would still let the robot stop clear of everything it sees; the
 //!   policy loss gains β_s · (−log Σ_{k safe} π(k|o)) on every active sample where some action
@@ -140,6 +142,11 @@ pub struct MixEntry {
     /// `demonstrator_coef`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub demonstrator_coef: Option<f64>,
+    /// This entry's demonstrator (None: the config's `demonstrator`), so that one kind of
+    /// episode can learn from an expert too slow to ask on every episode (`dmpc` on the paper
+    /// grid while `hpfc` labels the meetings).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demonstrator: Option<String>,
     /// This entry's weight β_s of the safety term (None: the config's `shield_coef`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_coef: Option<f64>,
@@ -423,22 +430,13 @@ impl TrainConfig {
     /// policy loss.
     fn validate_teacher(&self) -> Result<(), crate::Error> {
         type Coef = fn(&MixEntry) -> Option<f64>;
-        let kinds: [(&str, &Option<String>, f64, Coef, &str); 2] = [
-            (
-                "teacher",
-                &self.teacher,
-                self.teacher_coef,
-                |m| m.teacher_coef,
-                "an actor weights file or a shipped policy's name",
-            ),
-            (
-                "demonstrator",
-                &self.demonstrator,
-                self.demonstrator_coef,
-                |m| m.demonstrator_coef,
-                "a policy's name",
-            ),
-        ];
+        let kinds: [(&str, &Option<String>, f64, Coef, &str); 1] = [(
+            "teacher",
+            &self.teacher,
+            self.teacher_coef,
+            |m| m.teacher_coef,
+            "an actor weights file or a shipped policy's name",
+        )];
         in_range(
             "demonstrator_sigma",
             self.demonstrator_sigma,
@@ -454,9 +452,7 @@ impl TrainConfig {
                 "shield_coef is for the PPO family's policy loss, not algorithm = \"qmix\"".into(),
             );
         }
-        if self.demonstrator_sigma > 0.0 && self.demonstrator.is_none() {
-            return Err("demonstrator_sigma is for a `demonstrator`'s target".into());
-        }
+        self.validate_demonstrators()?;
         for (kind, who, coef, entry, what) in kinds {
             in_range(&format!("{kind}_coef"), coef, 0.0, 100.0, false)?;
             match (who, self.pulled(coef, entry)) {
@@ -479,6 +475,94 @@ impl TrainConfig {
             }
         }
         Ok(())
+    }
+
+    /// Every episode kind that asks a demonstrator names one (its own or the config's), every
+    /// demonstrator named is asked by some episode kind, and QMIX asks none.
+    fn validate_demonstrators(&self) -> Result<(), crate::Error> {
+        in_range(
+            "demonstrator_coef",
+            self.demonstrator_coef,
+            0.0,
+            100.0,
+            false,
+        )?;
+        let kinds = self.demonstrator_kinds();
+        let mut global_used = false;
+        for (k, who, coef, own) in &kinds {
+            let at = k.map(|k| format!("mix[{k}].")).unwrap_or_default();
+            match (who, *coef > 0.0) {
+                (None, true) => {
+                    return Err(crate::error::invalid!(
+                        "{at}demonstrator_coef > 0 needs `demonstrator` (a policy's name)"
+                    ))
+                }
+                (Some(d), false) if *own => {
+                    return Err(crate::error::invalid!(
+                        "{at}demonstrator = \"{d}\" is unused: set {at}demonstrator_coef > 0"
+                    ))
+                }
+                (Some(_), true) => global_used |= !own,
+                _ => {}
+            }
+        }
+        if let (Some(d), false) = (&self.demonstrator, global_used) {
+            return Err(crate::error::invalid!(
+                "demonstrator = \"{d}\" is unused: set demonstrator_coef (or a [[mix]] entry's \
+                 without its own demonstrator) > 0"
+            ));
+        }
+        let used = self.uses_demonstrator();
+        if self.demonstrator_sigma > 0.0 && !used {
+            return Err("demonstrator_sigma is for a `demonstrator`'s target".into());
+        }
+        if used && self.algorithm == Algorithm::Qmix {
+            return Err(
+                "demonstrator is for the PPO family's policy loss, not algorithm = \"qmix\"".into(),
+            );
+        }
+        Ok(())
+    }
+
+    /// Per episode kind (a [[mix]] entry's index, None for a config without entries): the
+    /// demonstrator it asks, β_d, and whether the name is the entry's own.
+    fn demonstrator_kinds(&self) -> Vec<(Option<usize>, Option<&str>, f64, bool)> {
+        if self.mix.is_empty() {
+            return vec![(
+                None,
+                self.demonstrator.as_deref(),
+                self.demonstrator_coef,
+                false,
+            )];
+        }
+        self.mix
+            .iter()
+            .enumerate()
+            .map(|(k, m)| {
+                let own = m.demonstrator.is_some();
+                let who = m.demonstrator.as_deref().or(self.demonstrator.as_deref());
+                let coef = m.demonstrator_coef.unwrap_or(self.demonstrator_coef);
+                (Some(k), who, coef, own)
+            })
+            .collect()
+    }
+
+    /// The demonstrators some episode kind asks (β_d > 0), each once, in the config's order.
+    pub fn demonstrators(&self) -> Vec<&str> {
+        let mut names: Vec<&str> = Vec::new();
+        for (_, who, coef, _) in self.demonstrator_kinds() {
+            if let Some(d) = who.filter(|_| coef > 0.0) {
+                if !names.contains(&d) {
+                    names.push(d);
+                }
+            }
+        }
+        names
+    }
+
+    /// Whether any episode asks a demonstrator.
+    pub fn uses_demonstrator(&self) -> bool {
+        !self.demonstrators().is_empty()
     }
 
     /// The algorithm's own fields, and what it needs of the others.

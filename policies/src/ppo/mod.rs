@@ -216,6 +216,8 @@ struct EpisodeSpec {
     teacher_coef: f32,
     /// β_d of the demonstrator's cross-entropy (0: no demonstrator asked).
     demo_coef: f32,
+    /// The demonstrator asked (the entry's own or the config's; None when β_d is 0).
+    demonstrator: Option<String>,
     /// β_s of the safety term (0: the shield is not asked).
     shield_coef: f32,
 }
@@ -276,12 +278,19 @@ impl Setup {
             collision_penalty: collision as f32,
             obstacle_penalty: obstacle as f32,
         };
+        let demo_coef = entry.demonstrator_coef.unwrap_or(config.demonstrator_coef) as f32;
         Ok(EpisodeSpec {
             world,
             steps: sc.steps as usize,
             reward,
             teacher_coef: entry.teacher_coef.unwrap_or(config.teacher_coef) as f32,
-            demo_coef: entry.demonstrator_coef.unwrap_or(config.demonstrator_coef) as f32,
+            demo_coef,
+            demonstrator: entry
+                .demonstrator
+                .as_ref()
+                .or(config.demonstrator.as_ref())
+                .filter(|_| demo_coef > 0.0)
+                .cloned(),
             shield_coef: entry.shield_coef.unwrap_or(config.shield_coef) as f32,
         })
     }
@@ -299,6 +308,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
             obstacle_penalty: None,
             teacher_coef: None,
             demonstrator_coef: None,
+            demonstrator: None,
             shield_coef: None,
         }]
     } else {
@@ -368,7 +378,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
         }
         None => None,
     };
-    if let Some(name) = &config.demonstrator {
+    for name in config.demonstrators() {
         crate::make(name, &scenario.params)
             .map_err(|e| e.context(format!("train config: demonstrator `{name}`")))?;
     }
@@ -526,7 +536,7 @@ fn train_inner(
     };
     let mut teacher_csv = extra_csv(config.teacher.is_some(), TEACHER_CSV, TEACHER_HEADER)?;
     let mut demo_csv = extra_csv(
-        config.demonstrator.is_some(),
+        config.uses_demonstrator(),
         DEMONSTRATOR_CSV,
         DEMONSTRATOR_HEADER,
     )?;
@@ -561,8 +571,8 @@ fn train_inner(
                 .map(|k| {
                     let e = state.episodes + k;
                     let spec = s.episode_of_run(config, e)?;
-                    let mut demos = match &config.demonstrator {
-                        Some(name) if spec.demo_coef > 0.0 => Some(
+                    let mut demos = match &spec.demonstrator {
+                        Some(name) => Some(
                             (0..spec.world.len())
                                 .map(|_| crate::make(name, spec.world.params()))
                                 .collect::<Result<Vec<_>, _>>()?,

@@ -300,6 +300,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             obstacle_penalty: None,
             teacher_coef: None,
             demonstrator_coef: None,
+            demonstrator: None,
             shield_coef: None,
         },
         config::MixEntry {
@@ -311,6 +312,7 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
             obstacle_penalty: Some(7.0),
             teacher_coef: None,
             demonstrator_coef: None,
+            demonstrator: None,
             shield_coef: None,
         },
     ];
@@ -667,6 +669,7 @@ fn teacher_configs_are_checked() {
         obstacle_penalty: None,
         teacher_coef: Some(0.5),
         demonstrator_coef: None,
+        demonstrator: None,
         shield_coef: None,
     }];
     c.validate().unwrap();
@@ -759,6 +762,84 @@ fn a_demonstrator_teaches_its_actions_and_is_checked() {
     c.demonstrator = Some("no-such".into());
     let e = setup(&c).err().unwrap().one_line();
     assert!(e.contains("demonstrator `no-such`"), "{e}");
+}
+
+#[test]
+fn a_mix_entry_asks_its_own_demonstrator_and_is_checked() {
+    let entry = |demonstrator: Option<&str>, coef: Option<f64>| config::MixEntry {
+        scenario: "train".into(),
+        weight: 1,
+        robots: None,
+        obstacles: None,
+        collision_penalty: None,
+        obstacle_penalty: None,
+        teacher_coef: None,
+        demonstrator_coef: coef,
+        demonstrator: demonstrator.map(Into::into),
+        shield_coef: None,
+    };
+    let mut cfg = TrainConfig {
+        mix_draw: config::MixDraw::Stratified,
+        mix: vec![entry(Some("olfati-saber"), Some(5.0)), entry(None, None)],
+        ..tiny()
+    };
+    // Only the first entry's episodes ask, and they ask its demonstrator.
+    let s = setup(&cfg).unwrap();
+    for e in 0..6u64 {
+        let spec = s.episode_of_run(&cfg, e).unwrap();
+        let asked = (e % 2 == 0).then_some("olfati-saber");
+        assert_eq!(spec.demonstrator.as_deref(), asked, "episode {e}");
+        assert_eq!(spec.demo_coef, if e % 2 == 0 { 5.0 } else { 0.0 });
+    }
+    assert_eq!(cfg.demonstrators(), ["olfati-saber"]);
+    let out = tmp("demo-entry");
+    train(&cfg, &out, None, &|p| assert!(p.update.demo_pulled > 0.0)).unwrap();
+    assert_eq!(
+        rows(&out.join(DEMONSTRATOR_CSV)).len(),
+        3,
+        "header + 2 batches"
+    );
+    // The config's demonstrator serves the entries without their own.
+    cfg.demonstrator = Some("hpfc".into());
+    cfg.mix[1].demonstrator_coef = Some(1.0);
+    let s = setup(&cfg).unwrap();
+    assert_eq!(
+        s.episode_of_run(&cfg, 1).unwrap().demonstrator.as_deref(),
+        Some("hpfc")
+    );
+    assert_eq!(cfg.demonstrators(), ["olfati-saber", "hpfc"]);
+    // Each name is asked by some entry, each asking entry has a name; unknown names are named.
+    let err = |c: &TrainConfig| c.validate().unwrap_err().one_line();
+    let mut c = cfg.clone();
+    c.mix[1].demonstrator_coef = Some(0.0);
+    assert!(
+        err(&c).contains("demonstrator = \"hpfc\" is unused"),
+        "{}",
+        err(&c)
+    );
+    let mut c = cfg.clone();
+    c.mix[0].demonstrator_coef = None;
+    assert!(
+        err(&c).contains("mix[0].demonstrator = \"olfati-saber\" is unused"),
+        "{}",
+        err(&c)
+    );
+    let mut c = cfg.clone();
+    c.demonstrator = None;
+    assert!(
+        err(&c).contains("mix[1].demonstrator_coef > 0 needs `demonstrator`"),
+        "{}",
+        err(&c)
+    );
+    let mut c = cfg.clone();
+    c.mix[0].demonstrator = Some("no-such".into());
+    let e = setup(&c).err().unwrap().one_line();
+    assert!(e.contains("demonstrator `no-such`"), "{e}");
+    // A run's config.toml keeps the entries' own demonstrators.
+    assert_eq!(
+        TrainConfig::from_toml("config", &cfg.to_toml()).unwrap(),
+        cfg
+    );
 }
 
 #[test]
@@ -884,6 +965,7 @@ fn every_committed_recipe_loads_and_draws_its_worlds() {
         config.demonstrator = config.demonstrator.map(|d| from_root(root, &d));
         for entry in &mut config.mix {
             entry.scenario = from_root(root, &entry.scenario);
+            entry.demonstrator = entry.demonstrator.take().map(|d| from_root(root, &d));
         }
         let s = setup(&config).unwrap_or_else(|e| panic!("{name}: {}", e.one_line()));
         let per_batch: u64 = s.mix.iter().map(|(_, m)| m.weight as u64).sum();
