@@ -152,6 +152,25 @@ pub struct MixEntry {
     pub shield_coef: Option<f64>,
 }
 
+impl MixEntry {
+    /// An entry of weight 1 drawing `scenario` as it is: its own robot and obstacle counts,
+    /// the config's penalties and coefficients.
+    pub fn of(scenario: impl Into<String>) -> Self {
+        Self {
+            scenario: scenario.into(),
+            weight: 1,
+            robots: None,
+            obstacles: None,
+            collision_penalty: None,
+            obstacle_penalty: None,
+            teacher_coef: None,
+            demonstrator_coef: None,
+            demonstrator: None,
+            shield_coef: None,
+        }
+    }
+}
+
 /// How an episode's `[[mix]]` entry is chosen.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

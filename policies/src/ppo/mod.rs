@@ -299,18 +299,7 @@ impl Setup {
 fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
     config.validate()?;
     let entries = if config.mix.is_empty() {
-        vec![config::MixEntry {
-            scenario: config.scenario.clone(),
-            weight: 1,
-            robots: None,
-            obstacles: None,
-            collision_penalty: None,
-            obstacle_penalty: None,
-            teacher_coef: None,
-            demonstrator_coef: None,
-            demonstrator: None,
-            shield_coef: None,
-        }]
+        vec![config::MixEntry::of(config.scenario.clone())]
     } else {
         config.mix.clone()
     };

@@ -292,28 +292,17 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     cfg.obstacles = None;
     cfg.mix = vec![
         config::MixEntry {
-            scenario: "train".into(),
-            weight: 1,
             robots: Some([3, 5]),
             obstacles: Some([0, 2]),
-            collision_penalty: None,
-            obstacle_penalty: None,
-            teacher_coef: None,
-            demonstrator_coef: None,
-            demonstrator: None,
-            shield_coef: None,
+            ..config::MixEntry::of("train")
         },
         config::MixEntry {
-            scenario: "paper-grid".into(),
             weight: 3,
             robots: Some([6, 6]),
             obstacles: Some([4, 4]),
             collision_penalty: Some(2.5),
             obstacle_penalty: Some(7.0),
-            teacher_coef: None,
-            demonstrator_coef: None,
-            demonstrator: None,
-            shield_coef: None,
+            ..config::MixEntry::of("paper-grid")
         },
     ];
     let s = setup(&cfg).unwrap();
@@ -661,16 +650,8 @@ fn teacher_configs_are_checked() {
     // A mix entry's own coefficient counts as a pull and is range-checked.
     c.teacher_coef = 0.0;
     c.mix = vec![config::MixEntry {
-        scenario: "train".into(),
-        weight: 1,
-        robots: None,
-        obstacles: None,
-        collision_penalty: None,
-        obstacle_penalty: None,
         teacher_coef: Some(0.5),
-        demonstrator_coef: None,
-        demonstrator: None,
-        shield_coef: None,
+        ..config::MixEntry::of("train")
     }];
     c.validate().unwrap();
     let s = setup(&c).unwrap();
@@ -767,16 +748,9 @@ fn a_demonstrator_teaches_its_actions_and_is_checked() {
 #[test]
 fn a_mix_entry_asks_its_own_demonstrator_and_is_checked() {
     let entry = |demonstrator: Option<&str>, coef: Option<f64>| config::MixEntry {
-        scenario: "train".into(),
-        weight: 1,
-        robots: None,
-        obstacles: None,
-        collision_penalty: None,
-        obstacle_penalty: None,
-        teacher_coef: None,
         demonstrator_coef: coef,
         demonstrator: demonstrator.map(Into::into),
-        shield_coef: None,
+        ..config::MixEntry::of("train")
     };
     let mut cfg = TrainConfig {
         mix_draw: config::MixDraw::Stratified,
