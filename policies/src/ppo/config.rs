@@ -448,14 +448,6 @@ impl TrainConfig {
     /// A pull needs its teacher (or demonstrator), a teacher needs a pull, and QMIX has no
     /// policy loss.
     fn validate_teacher(&self) -> Result<(), crate::Error> {
-        type Coef = fn(&MixEntry) -> Option<f64>;
-        let kinds: [(&str, &Option<String>, f64, Coef, &str); 1] = [(
-            "teacher",
-            &self.teacher,
-            self.teacher_coef,
-            |m| m.teacher_coef,
-            "an actor weights file or a shipped policy's name",
-        )];
         in_range(
             "demonstrator_sigma",
             self.demonstrator_sigma,
@@ -472,28 +464,20 @@ impl TrainConfig {
             );
         }
         self.validate_demonstrators()?;
-        for (kind, who, coef, entry, what) in kinds {
-            in_range(&format!("{kind}_coef"), coef, 0.0, 100.0, false)?;
-            match (who, self.pulled(coef, entry)) {
-                (None, true) => {
-                    return Err(crate::error::invalid!(
-                        "{kind}_coef > 0 needs `{kind}` ({what})"
-                    ))
-                }
-                (Some(t), false) => {
-                    return Err(crate::error::invalid!(
-                        "{kind} = \"{t}\" is unused: set {kind}_coef (or a [[mix]] entry's) > 0"
-                    ))
-                }
-                (Some(_), true) if self.algorithm == Algorithm::Qmix => {
-                    return Err(crate::error::invalid!(
-                        "{kind} is for the PPO family's policy loss, not algorithm = \"qmix\""
-                    ))
-                }
-                _ => {}
-            }
+        in_range("teacher_coef", self.teacher_coef, 0.0, 100.0, false)?;
+        match (&self.teacher, self.pulled(self.teacher_coef, |m| m.teacher_coef)) {
+            (None, true) => Err(
+                "teacher_coef > 0 needs `teacher` (an actor weights file or a shipped policy's name)"
+                    .into(),
+            ),
+            (Some(t), false) => Err(crate::error::invalid!(
+                "teacher = \"{t}\" is unused: set teacher_coef (or a [[mix]] entry's) > 0"
+            )),
+            (Some(_), true) if self.algorithm == Algorithm::Qmix => Err(
+                "teacher is for the PPO family's policy loss, not algorithm = \"qmix\"".into(),
+            ),
+            _ => Ok(()),
         }
-        Ok(())
     }
 
     /// Every episode kind that asks a demonstrator names one (its own or the config's), every
