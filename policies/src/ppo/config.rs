@@ -527,6 +527,15 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// The demonstrator an entry's episodes ask and its β_d: the entry's own name and
+    /// coefficient, else the config's (the name may be None, or the coefficient 0: not asked).
+    pub fn demonstrator_of<'a>(&'a self, m: &'a MixEntry) -> (Option<&'a str>, f64) {
+        (
+            m.demonstrator.as_deref().or(self.demonstrator.as_deref()),
+            m.demonstrator_coef.unwrap_or(self.demonstrator_coef),
+        )
+    }
+
     /// Per episode kind (a [[mix]] entry's index, None for a config without entries): the
     /// demonstrator it asks, β_d, and whether the name is the entry's own.
     fn demonstrator_kinds(&self) -> Vec<(Option<usize>, Option<&str>, f64, bool)> {
@@ -542,10 +551,8 @@ impl TrainConfig {
             .iter()
             .enumerate()
             .map(|(k, m)| {
-                let own = m.demonstrator.is_some();
-                let who = m.demonstrator.as_deref().or(self.demonstrator.as_deref());
-                let coef = m.demonstrator_coef.unwrap_or(self.demonstrator_coef);
-                (Some(k), who, coef, own)
+                let (who, coef) = self.demonstrator_of(m);
+                (Some(k), who, coef, m.demonstrator.is_some())
             })
             .collect()
     }

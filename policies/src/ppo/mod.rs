@@ -278,19 +278,14 @@ impl Setup {
             collision_penalty: collision as f32,
             obstacle_penalty: obstacle as f32,
         };
-        let demo_coef = entry.demonstrator_coef.unwrap_or(config.demonstrator_coef) as f32;
+        let (demonstrator, demo_coef) = config.demonstrator_of(entry);
         Ok(EpisodeSpec {
             world,
             steps: sc.steps as usize,
             reward,
             teacher_coef: entry.teacher_coef.unwrap_or(config.teacher_coef) as f32,
-            demo_coef,
-            demonstrator: entry
-                .demonstrator
-                .as_ref()
-                .or(config.demonstrator.as_ref())
-                .filter(|_| demo_coef > 0.0)
-                .cloned(),
+            demo_coef: demo_coef as f32,
+            demonstrator: demonstrator.filter(|_| demo_coef > 0.0).map(str::to_owned),
             shield_coef: entry.shield_coef.unwrap_or(config.shield_coef) as f32,
         })
     }
