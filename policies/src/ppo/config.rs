@@ -46,7 +46,7 @@
 //!   is unsafe (and some is safe): the probability of choosing an unsafe action is pushed down,
 //!   the safe actions keep their ratios. The shield only labels; the robots act on the policy's
 //!   own samples. Per `[[mix]]` entry like `teacher_coef`; `shield_margin` (m, default the
-//!   run-time shield's 0.02) is the clearance the labels ask for.
+//!   run-time shield's 0.02, also per entry) is the clearance the labels ask for.
 //! - `lidar_margin` (m): the trained policy reads every LiDAR hit this much closer (obstacle
 //!   inflation, [`crate::nn::FeatureScales::lidar_margin`]); it is written into the weights,
 //!   so the deployed policy reads its sectors as it was trained to.
@@ -150,6 +150,11 @@ pub struct MixEntry {
     /// This entry's weight β_s of the safety term (None: the config's `shield_coef`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_coef: Option<f64>,
+    /// The clearance (m) this entry's safety labels ask for (None: the config's
+    /// `shield_margin`), so the meetings can ask for more room than the paper grid, where a
+    /// wide margin holds the robots back from the target.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield_margin: Option<f64>,
 }
 
 impl MixEntry {
@@ -167,6 +172,7 @@ impl MixEntry {
             demonstrator_coef: None,
             demonstrator: None,
             shield_coef: None,
+            shield_margin: None,
         }
     }
 }
@@ -437,6 +443,9 @@ impl TrainConfig {
                 if let Some(c) = c {
                     in_range(&format!("mix[{k}].{field}"), c, 0.0, 100.0, false)?;
                 }
+            }
+            if let Some(margin) = m.shield_margin {
+                in_range(&format!("mix[{k}].shield_margin"), margin, 0.0, 1.0, false)?;
             }
         }
         self.validate_teacher()?;

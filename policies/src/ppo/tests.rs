@@ -887,6 +887,39 @@ fn the_shield_labels_unsafe_actions_and_resumes_bit_identically() {
     }
 }
 
+#[test]
+fn a_mix_entry_asks_the_shield_for_its_own_margin() {
+    let entry = |margin| config::MixEntry {
+        robots: Some([5, 5]),
+        obstacles: Some([8, 8]),
+        shield_margin: margin,
+        ..config::MixEntry::of("encounter")
+    };
+    let cfg = |margin| TrainConfig {
+        steps: Some(40),
+        shield_coef: 5.0,
+        episodes: 2,
+        mix: vec![entry(margin)],
+        ..tiny()
+    };
+    let margin_of = |c: &TrainConfig| setup(c).unwrap().episode(c, 0, 1).unwrap().shield_margin;
+    assert_eq!(margin_of(&cfg(Some(0.4))), 0.4);
+    assert_eq!(margin_of(&cfg(None)), crate::shield::SHIELD_MARGIN);
+    // The labels are asked at the entry's margin: a wider one finds more actions unsafe.
+    let pulled = |margin| {
+        let out = tmp("entry-margin");
+        let total = RefCell::new(0.0);
+        train(&cfg(margin), &out, None, &|p| {
+            *total.borrow_mut() += p.update.shield_pulled
+        })
+        .unwrap();
+        total.into_inner()
+    };
+    assert!(pulled(Some(0.4)) > pulled(None));
+    let e = setup(&cfg(Some(1.5))).err().unwrap().one_line();
+    assert!(e.contains("mix[0].shield_margin"), "{e}");
+}
+
 /// `name` if it names a file in the repository (`policies/...`, also `FILE+shield`), made
 /// absolute from the workspace root; a scenario's or policy's plain name as it is.
 fn from_root(root: &Path, name: &str) -> String {
