@@ -51,6 +51,29 @@ pub fn inner_name(name: &str) -> Option<&str> {
 /// Clearance kept beyond contact (m): covers the f32 rounding of positions and readings.
 pub const SHIELD_MARGIN: f32 = 0.02;
 
+/// The clearances (m) a safety check keeps beyond contact: to the obstacles it sees and to the
+/// robots it knows the velocity of. Training labels may ask for a wide berth around obstacles
+/// without spreading the flock (a wide robot clearance pushes neighbours apart, and a wider
+/// flock tracks its target from further away).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Clearance {
+    pub obstacles: f32,
+    pub robots: f32,
+}
+
+impl Clearance {
+    /// The run-time shield's: [`SHIELD_MARGIN`] to everything.
+    pub const SHIELD: Clearance = Clearance::uniform(SHIELD_MARGIN);
+
+    /// The same clearance to the obstacles and the robots.
+    pub const fn uniform(margin: f32) -> Self {
+        Clearance {
+            obstacles: margin,
+            robots: margin,
+        }
+    }
+}
+
 /// The shield's model of the robot: the world's dynamics and contact rules.
 #[derive(Clone, Copy, Debug)]
 struct Model {
@@ -60,7 +83,7 @@ struct Model {
     radius: f32,
     /// LiDAR range: a reading at the cap is free space.
     d_o_max: f32,
-    margin: f32,
+    margin: Clearance,
     /// cos and sin of half a LiDAR sector.
     half_cos: f32,
     half_sin: f32,
@@ -75,7 +98,7 @@ impl Model {
             v_max: params.physics.v_max,
             radius: params.physics.radius,
             d_o_max: params.open.d_o_max,
-            margin: SHIELD_MARGIN,
+            margin: Clearance::SHIELD,
             half_cos: half.cos(),
             half_sin: half.sin(),
         }
@@ -105,7 +128,7 @@ impl Model {
         let speed = v1.length();
         let len = self.path_length(speed);
         let dir = if speed > 0.0 { v1 / speed } else { Vec2::ZERO };
-        let keep = self.radius + self.margin;
+        let keep = self.radius + self.margin.obstacles;
         let mut slack = f32::INFINITY;
         for (k, &d) in lidar.iter().enumerate() {
             if d >= self.d_o_max {
@@ -131,7 +154,7 @@ impl Model {
     /// after this step), less the contact distance, when this step's velocity is `v1`.
     fn robot_slack(&self, rel_p: Vec2, v_j: Vec2, v1: Vec2) -> f32 {
         let dv = self.a_max * self.dt;
-        let keep = 2.0 * self.radius + self.margin;
+        let keep = 2.0 * self.radius + self.margin.robots;
         let (mut p, mut vi, mut vj) = (rel_p, v1, v_j);
         let mut closest = p.length();
         // At most enough steps to stop the faster of the two.
@@ -159,7 +182,7 @@ impl Model {
     /// obstacle slack is ≥ 0 too.
     fn near<'a>(&self, obs: &'a Observation) -> Near<'a> {
         let reach = self.reach(obs);
-        let wall = self.radius + self.margin + reach;
+        let wall = self.radius + self.margin.obstacles + reach;
         Near {
             wedge: obs.lidar.iter().any(|&d| d < self.d_o_max && d < wall),
             robots: obs
@@ -183,7 +206,7 @@ impl Model {
     /// make it unsafe.
     fn out_of_reach(&self, obs: &Observation, reach: f32, n: &Neighbor) -> bool {
         let other = self.path_length((obs.v + n.rel_v).length());
-        n.rel_p.length() >= 2.0 * self.radius + self.margin + reach + other
+        n.rel_p.length() >= 2.0 * self.radius + self.margin.robots + reach + other
     }
 
     /// The slack of acceleration `a` for the robot observing `obs`.
@@ -313,9 +336,9 @@ pub struct SafetyCheck {
 const LEAST_BAD_SPREAD: f32 = 0.01;
 
 impl SafetyCheck {
-    /// The shield's check with its own margin ([`SHIELD_MARGIN`]) or a wider one: training
-    /// labels can ask for more room than the run-time filter needs.
-    pub fn new(params: &WorldParams, margin: f32) -> Self {
+    /// The shield's check with its own clearance ([`Clearance::SHIELD`]) or a wider one:
+    /// training labels can ask for more room than the run-time filter needs.
+    pub fn new(params: &WorldParams, margin: Clearance) -> Self {
         SafetyCheck {
             model: Model {
                 margin,
@@ -629,6 +652,36 @@ mod tests {
     }
 
     #[test]
+    fn the_robots_clearance_is_kept_apart_from_the_obstacles() {
+        // A neighbour 0.36 m to the side at the same velocity, nothing else near: steering at
+        // it can break a wide robot clearance, never a wide obstacle clearance.
+        let mut o = obs(Vec2::new(0.8, 0.0));
+        o.neighbors.push(Neighbor {
+            id: 1,
+            rel_p: Vec2::new(0.0, 0.36),
+            rel_v: Vec2::ZERO,
+        });
+        let safe = |c| SafetyCheck::new(&WorldParams::default(), c).safe_actions(&o);
+        let narrow = safe(Clearance::SHIELD);
+        let wide_robots = safe(Clearance {
+            obstacles: SHIELD_MARGIN,
+            robots: 0.1,
+        });
+        assert!(
+            wide_robots.len() < narrow.len(),
+            "{} vs {}",
+            wide_robots.len(),
+            narrow.len()
+        );
+        assert!((0..N_ACTIONS).all(|k| !wide_robots.contains(k) || narrow.contains(k)));
+        let wide_obstacles = safe(Clearance {
+            obstacles: 0.3,
+            robots: SHIELD_MARGIN,
+        });
+        assert_eq!(wide_obstacles, narrow);
+    }
+
+    #[test]
     fn an_action_set_holds_all_130_actions() {
         assert_eq!(ActionSet::ALL.len(), N_ACTIONS);
         assert!((0..N_ACTIONS).all(|k| ActionSet::ALL.contains(k)));
@@ -643,7 +696,7 @@ mod tests {
 
     #[test]
     fn the_safe_set_leaves_out_what_the_shield_replaces() {
-        let check = SafetyCheck::new(&WorldParams::default(), SHIELD_MARGIN);
+        let check = SafetyCheck::new(&WorldParams::default(), Clearance::SHIELD);
         assert_eq!(
             check.safe_actions(&obs(Vec2::new(0.8, 0.0))),
             ActionSet::ALL
@@ -665,9 +718,25 @@ mod tests {
         );
         assert!(set.contains(action::ACTION_BRAKE), "braking is safe");
         // A wider margin asks for more room: fewer actions, all of them safe at the narrow one.
-        let wide = SafetyCheck::new(&WorldParams::default(), 0.1).safe_actions(&o);
-        assert!(wide.len() < set.len(), "{} vs {}", wide.len(), set.len());
-        assert!((0..N_ACTIONS).all(|k| !wide.contains(k) || set.contains(k)));
+        let wide = |c| SafetyCheck::new(&WorldParams::default(), c).safe_actions(&o);
+        let wide_obstacles = wide(Clearance {
+            obstacles: 0.1,
+            robots: SHIELD_MARGIN,
+        });
+        assert!(
+            wide_obstacles.len() < set.len(),
+            "{} vs {}",
+            wide_obstacles.len(),
+            set.len()
+        );
+        assert!((0..N_ACTIONS).all(|k| !wide_obstacles.contains(k) || set.contains(k)));
+        assert_eq!(wide(Clearance::uniform(0.1)), wide_obstacles);
+        // Only a wall is near: the robots' clearance changes nothing.
+        let wide_robots = wide(Clearance {
+            obstacles: SHIELD_MARGIN,
+            robots: 0.3,
+        });
+        assert_eq!(wide_robots, set);
     }
 
     #[test]
@@ -676,7 +745,7 @@ mod tests {
         let m = Model::new(&WorldParams::default());
         let slack = |k: usize| m.slack(&o, action::decode(k, o.v, o.target_v));
         assert!((0..N_ACTIONS).all(|k| !slack(k).safe()));
-        let set = SafetyCheck::new(&WorldParams::default(), SHIELD_MARGIN).safe_actions(&o);
+        let set = SafetyCheck::new(&WorldParams::default(), Clearance::SHIELD).safe_actions(&o);
         assert!(!set.is_empty() && set.len() < N_ACTIONS);
         let best = (0..N_ACTIONS)
             .map(&slack)
@@ -728,7 +797,7 @@ mod tests {
         use rand::SeedableRng;
         let params = WorldParams::default();
         let m = Model::new(&params);
-        let check = SafetyCheck::new(&params, SHIELD_MARGIN);
+        let check = SafetyCheck::new(&params, Clearance::SHIELD);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let (mut near, mut left_out) = (0, 0);
         for _ in 0..4000 {

@@ -46,7 +46,8 @@
 //!   is unsafe (and some is safe): the probability of choosing an unsafe action is pushed down,
 //!   the safe actions keep their ratios. The shield only labels; the robots act on the policy's
 //!   own samples. Per `[[mix]]` entry like `teacher_coef`; `shield_margin` (m, default the
-//!   run-time shield's 0.02, also per entry) is the clearance the labels ask for.
+//!   run-time shield's 0.02, also per entry) is the clearance the labels ask for, and
+//!   `shield_robot_margin` (also per entry) a different one to the robots.
 //! - `lidar_margin` (m): the trained policy reads every LiDAR hit this much closer (obstacle
 //!   inflation, [`crate::nn::FeatureScales::lidar_margin`]); it is written into the weights,
 //!   so the deployed policy reads its sectors as it was trained to.
@@ -155,6 +156,10 @@ pub struct MixEntry {
     /// wide margin holds the robots back from the target.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_margin: Option<f64>,
+    /// The clearance (m) this entry's labels keep to the robots (None: the config's
+    /// `shield_robot_margin`, else this entry's `shield_margin`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield_robot_margin: Option<f64>,
 }
 
 impl MixEntry {
@@ -173,6 +178,22 @@ impl MixEntry {
             demonstrator: None,
             shield_coef: None,
             shield_margin: None,
+            shield_robot_margin: None,
+        }
+    }
+
+    /// The clearances this entry's safety labels ask for: `shield_margin` (the entry's, else
+    /// the config's) to the obstacles, and to the robots unless a `shield_robot_margin` (the
+    /// entry's, else the config's) says otherwise.
+    pub fn shield_clearance(&self, config: &TrainConfig) -> crate::shield::Clearance {
+        let margin = self.shield_margin.unwrap_or(config.shield_margin);
+        let robots = self
+            .shield_robot_margin
+            .or(config.shield_robot_margin)
+            .unwrap_or(margin);
+        crate::shield::Clearance {
+            obstacles: margin as f32,
+            robots: robots as f32,
         }
     }
 }
@@ -281,6 +302,10 @@ pub struct TrainConfig {
     /// shield's [`crate::shield::SHIELD_MARGIN`]); wider, they come earlier and more often.
     #[serde(skip_serializing_if = "is_shield_margin")]
     pub shield_margin: f64,
+    /// The clearance (m) the labels keep to the robots, when it differs from `shield_margin`
+    /// (None: the same): a wide berth around obstacles need not spread the flock.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shield_robot_margin: Option<f64>,
     /// Obstacle margin (m) of the trained policy's features ([`FeatureScales::lidar_margin`]:
     /// every LiDAR hit read this much closer), written into its weights (0: none). A run may
     /// resume with another margin; a teacher reads the trainee's features, margin included.
@@ -340,6 +365,7 @@ impl Default for TrainConfig {
             demonstrator_sigma: 0.0,
             shield_coef: 0.0,
             shield_margin: SHIELD_MARGIN,
+            shield_robot_margin: None,
             lidar_margin: 0.0,
             mix: Vec::new(),
             mix_draw: MixDraw::Random,
@@ -444,8 +470,13 @@ impl TrainConfig {
                     in_range(&format!("mix[{k}].{field}"), c, 0.0, 100.0, false)?;
                 }
             }
-            if let Some(margin) = m.shield_margin {
-                in_range(&format!("mix[{k}].shield_margin"), margin, 0.0, 1.0, false)?;
+            for (field, margin) in [
+                ("shield_margin", m.shield_margin),
+                ("shield_robot_margin", m.shield_robot_margin),
+            ] {
+                if let Some(margin) = margin {
+                    in_range(&format!("mix[{k}].{field}"), margin, 0.0, 1.0, false)?;
+                }
             }
         }
         self.validate_teacher()?;
@@ -466,6 +497,9 @@ impl TrainConfig {
         )?;
         in_range("shield_coef", self.shield_coef, 0.0, 100.0, false)?;
         in_range("shield_margin", self.shield_margin, 0.0, 1.0, false)?;
+        if let Some(margin) = self.shield_robot_margin {
+            in_range("shield_robot_margin", margin, 0.0, 1.0, false)?;
+        }
         in_range("lidar_margin", self.lidar_margin, 0.0, 1.0, false)?;
         if self.algorithm == Algorithm::Qmix && self.uses_shield() {
             return Err(

@@ -220,8 +220,8 @@ struct EpisodeSpec {
     demonstrator: Option<String>,
     /// β_s of the safety term (0: the shield is not asked).
     shield_coef: f32,
-    /// The clearance (m) the safety labels ask for (the entry's, else the config's).
-    shield_margin: f32,
+    /// The clearances the safety labels ask for ([`config::MixEntry::shield_clearance`]).
+    shield_margin: crate::shield::Clearance,
 }
 
 impl Setup {
@@ -289,7 +289,7 @@ impl Setup {
             demo_coef: demo_coef as f32,
             demonstrator: demonstrator.filter(|_| demo_coef > 0.0).map(str::to_owned),
             shield_coef: entry.shield_coef.unwrap_or(config.shield_coef) as f32,
-            shield_margin: entry.shield_margin.unwrap_or(config.shield_margin) as f32,
+            shield_margin: entry.shield_clearance(config),
         })
     }
 }

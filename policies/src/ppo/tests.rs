@@ -889,6 +889,7 @@ fn the_shield_labels_unsafe_actions_and_resumes_bit_identically() {
 
 #[test]
 fn a_mix_entry_asks_the_shield_for_its_own_margin() {
+    use crate::shield::Clearance;
     let entry = |margin| config::MixEntry {
         robots: Some([5, 5]),
         obstacles: Some([8, 8]),
@@ -903,8 +904,22 @@ fn a_mix_entry_asks_the_shield_for_its_own_margin() {
         ..tiny()
     };
     let margin_of = |c: &TrainConfig| setup(c).unwrap().episode(c, 0, 1).unwrap().shield_margin;
-    assert_eq!(margin_of(&cfg(Some(0.4))), 0.4);
-    assert_eq!(margin_of(&cfg(None)), crate::shield::SHIELD_MARGIN);
+    assert_eq!(margin_of(&cfg(Some(0.4))), Clearance::uniform(0.4));
+    assert_eq!(margin_of(&cfg(None)), Clearance::SHIELD);
+    // The robots' clearance: the entry's, else the config's, else the entry's margin.
+    let mut c = cfg(Some(0.4));
+    c.shield_robot_margin = Some(0.1);
+    let split = Clearance {
+        obstacles: 0.4,
+        robots: 0.1,
+    };
+    assert_eq!(margin_of(&c), split);
+    c.shield_robot_margin = None;
+    c.mix[0].shield_robot_margin = Some(0.1);
+    assert_eq!(margin_of(&c), split);
+    c.mix[0].shield_robot_margin = Some(-0.1);
+    let e = setup(&c).err().unwrap().one_line();
+    assert!(e.contains("mix[0].shield_robot_margin"), "{e}");
     // The labels are asked at the entry's margin: a wider one finds more actions unsafe.
     let pulled = |margin| {
         let out = tmp("entry-margin");
