@@ -52,9 +52,8 @@ pub fn inner_name(name: &str) -> Option<&str> {
 pub const SHIELD_MARGIN: f32 = 0.02;
 
 /// The clearances (m) a safety check keeps beyond contact: to the obstacles it sees and to the
-/// robots it knows the velocity of. Training labels may ask for a wide berth around obstacles
-/// without spreading the flock (a wide robot clearance pushes neighbours apart, and a wider
-/// flock tracks its target from further away).
+/// robots it knows the velocity of. The run-time shield keeps [`SHIELD_MARGIN`] to both;
+/// training labels may ask for more, and for a different berth to each.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Clearance {
     pub obstacles: f32,

@@ -152,8 +152,7 @@ pub struct MixEntry {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_coef: Option<f64>,
     /// The clearance (m) this entry's safety labels ask for (None: the config's
-    /// `shield_margin`), so the meetings can ask for more room than the paper grid, where a
-    /// wide margin holds the robots back from the target.
+    /// `shield_margin`), so one kind of episode can ask for more room than another.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_margin: Option<f64>,
     /// The clearance (m) this entry's labels keep to the robots (None: the config's
@@ -303,7 +302,7 @@ pub struct TrainConfig {
     #[serde(skip_serializing_if = "is_shield_margin")]
     pub shield_margin: f64,
     /// The clearance (m) the labels keep to the robots, when it differs from `shield_margin`
-    /// (None: the same): a wide berth around obstacles need not spread the flock.
+    /// (None: the same), so the berth to the obstacles and to the robots can be set apart.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_robot_margin: Option<f64>,
     /// Obstacle margin (m) of the trained policy's features ([`FeatureScales::lidar_margin`]:

@@ -221,7 +221,7 @@ struct EpisodeSpec {
     /// β_s of the safety term (0: the shield is not asked).
     shield_coef: f32,
     /// The clearances the safety labels ask for ([`config::MixEntry::shield_clearance`]).
-    shield_margin: crate::shield::Clearance,
+    shield_clearance: crate::shield::Clearance,
 }
 
 impl Setup {
@@ -289,7 +289,7 @@ impl Setup {
             demo_coef: demo_coef as f32,
             demonstrator: demonstrator.filter(|_| demo_coef > 0.0).map(str::to_owned),
             shield_coef: entry.shield_coef.unwrap_or(config.shield_coef) as f32,
-            shield_margin: entry.shield_clearance(config),
+            shield_clearance: entry.shield_clearance(config),
         })
     }
 }
@@ -567,7 +567,7 @@ fn train_inner(
                         _ => None,
                     };
                     let safety = (spec.shield_coef > 0.0).then(|| {
-                        crate::shield::SafetyCheck::new(spec.world.params(), spec.shield_margin)
+                        crate::shield::SafetyCheck::new(spec.world.params(), spec.shield_clearance)
                     });
                     let mut ep = rollout::collect(
                         spec.world,

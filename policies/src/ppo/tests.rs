@@ -903,7 +903,7 @@ fn a_mix_entry_asks_the_shield_for_its_own_margin() {
         mix: vec![entry(margin)],
         ..tiny()
     };
-    let margin_of = |c: &TrainConfig| setup(c).unwrap().episode(c, 0, 1).unwrap().shield_margin;
+    let margin_of = |c: &TrainConfig| setup(c).unwrap().episode(c, 0, 1).unwrap().shield_clearance;
     assert_eq!(margin_of(&cfg(Some(0.4))), Clearance::uniform(0.4));
     assert_eq!(margin_of(&cfg(None)), Clearance::SHIELD);
     // The robots' clearance: the entry's, else the config's, else the entry's margin.
