@@ -520,56 +520,31 @@ impl Scenario {
             } else {
                 ro.count
             };
-            let (lo, hi) = (Vec2::from(ro.min), Vec2::from(ro.max));
-            let mut placed: Vec<(Vec2, f32)> = obstacles
-                .iter()
-                .map(|o: &Obstacle| {
-                    let c = (o.aabb.min + o.aabb.max) * 0.5;
-                    (c, (o.aabb.max - c).length())
-                })
-                .collect();
-            let mut attempts = 0usize;
-            let mut drawn = 0usize;
-            while drawn < count {
-                attempts += 1;
-                if attempts > 2000 + 500 * count {
-                    if ro.random_count {
-                        // The count is a random draw of "up to count": keep what fits.
-                        break;
+            let fixed = obstacles.len();
+            // A fixed count that jams (the early draws leave no room for the last ones) is
+            // drawn again from scratch on a fresh stream: layouts that fit on the first pass
+            // are unchanged, and a dense box fails only when it jams every time.
+            let mut restart = 0u64;
+            loop {
+                match place_random_obstacles(ro, count, &mut rng, &mut obstacles, &keep_clear)? {
+                    Ok(()) => break,
+                    Err(_) if ro.random_count => break,
+                    // Far short of the count: the box is too small, not unlucky.
+                    Err(drawn) if restart == OBSTACLE_RESTARTS || drawn * 10 < count * 9 => {
+                        return Err(invalid!(
+                            "could not place {count} random obstacles without overlap in the box {:?}..{:?} \
+                             (placed {drawn} in draw {}); lower --obstacles or widen obstacles.random",
+                            ro.min,
+                            ro.max,
+                            restart + 1
+                        ));
                     }
-                    return Err(invalid!(
-                        "could not place {count} random obstacles without overlap in the box {:?}..{:?} \
-                         (placed {drawn}); lower --obstacles or widen obstacles.random",
-                        ro.min, ro.max
-                    ));
+                    Err(_) => {
+                        restart += 1;
+                        obstacles.truncate(fixed);
+                        rng = rng_for(OBSTACLE_RESTART_STREAM + restart);
+                    }
                 }
-                let c = Vec2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
-                let rad = rng.random_range(ro.radius[0]..=ro.radius[1]);
-                let polygon = rng.random::<f32>() < ro.polygon_fraction;
-                let sides = rng.random_range(3..=6usize);
-                let phase = rng.random_range(0.0..TAU);
-                let clear = |(q, qr): &(Vec2, f32)| c.distance(*q) >= rad + qr + ro.clearance;
-                if !placed.iter().all(clear) || !keep_clear.iter().all(clear) {
-                    continue;
-                }
-                let spec = if polygon {
-                    ObstacleSpec::Polygon {
-                        points: (0..sides)
-                            .map(|k| {
-                                let a = phase + TAU * k as f32 / sides as f32;
-                                [c.x + rad * a.cos(), c.y + rad * a.sin()]
-                            })
-                            .collect(),
-                    }
-                } else {
-                    ObstacleSpec::Circle {
-                        center: c.into(),
-                        radius: rad,
-                    }
-                };
-                obstacles.push(Obstacle::new(spec)?);
-                placed.push((c, rad));
-                drawn += 1;
             }
         }
         let scene = StaticScene::new(obstacles, self.arena.as_ref());
@@ -839,6 +814,69 @@ impl Encounter {
 }
 
 /// The `n` points of a triangular lattice with spacing `d` nearest the origin, centred.
+/// How often a jammed fixed count of random obstacles (at least 90 % of it placed) is drawn
+/// again ([`place_random_obstacles`]).
+const OBSTACLE_RESTARTS: u64 = 16;
+/// The first of the random streams of those new draws (well clear of the streams in use).
+const OBSTACLE_RESTART_STREAM: u64 = 1 << 32;
+
+/// Draw `count` random obstacles of `ro` with `rng`, each clear of those already in
+/// `obstacles` (the fixed ones and the drawn ones) and of `keep_clear`, and push them onto
+/// `obstacles`. `Ok(Err(drawn))` when the attempts ran out with only `drawn` placed (what fits
+/// of them stays in `obstacles`); the outer error is a malformed obstacle.
+fn place_random_obstacles(
+    ro: &RandomObstacles,
+    count: usize,
+    rng: &mut ChaCha8Rng,
+    obstacles: &mut Vec<Obstacle>,
+    keep_clear: &[(Vec2, f32)],
+) -> Result<Result<(), usize>, Invalid> {
+    let (lo, hi) = (Vec2::from(ro.min), Vec2::from(ro.max));
+    let mut placed: Vec<(Vec2, f32)> = obstacles
+        .iter()
+        .map(|o: &Obstacle| {
+            let c = (o.aabb.min + o.aabb.max) * 0.5;
+            (c, (o.aabb.max - c).length())
+        })
+        .collect();
+    let mut attempts = 0usize;
+    let mut drawn = 0usize;
+    while drawn < count {
+        attempts += 1;
+        if attempts > 2000 + 500 * count {
+            return Ok(Err(drawn));
+        }
+        let c = Vec2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
+        let rad = rng.random_range(ro.radius[0]..=ro.radius[1]);
+        let polygon = rng.random::<f32>() < ro.polygon_fraction;
+        let sides = rng.random_range(3..=6usize);
+        let phase = rng.random_range(0.0..TAU);
+        let clear = |(q, qr): &(Vec2, f32)| c.distance(*q) >= rad + qr + ro.clearance;
+        if !placed.iter().all(clear) || !keep_clear.iter().all(clear) {
+            continue;
+        }
+        let spec = if polygon {
+            ObstacleSpec::Polygon {
+                points: (0..sides)
+                    .map(|k| {
+                        let a = phase + TAU * k as f32 / sides as f32;
+                        [c.x + rad * a.cos(), c.y + rad * a.sin()]
+                    })
+                    .collect(),
+            }
+        } else {
+            ObstacleSpec::Circle {
+                center: c.into(),
+                radius: rad,
+            }
+        };
+        obstacles.push(Obstacle::new(spec)?);
+        placed.push((c, rad));
+        drawn += 1;
+    }
+    Ok(Ok(()))
+}
+
 pub fn lattice_points(n: usize, d: f32) -> Vec<Vec2> {
     let h = d * 3f32.sqrt() / 2.0;
     let k = ((n as f32).sqrt().ceil() as i32) + 2;
@@ -1207,6 +1245,41 @@ mod hostile {
             .err()
             .unwrap();
         assert!(e.one_line().contains("start in contact"), "{e}");
+    }
+
+    #[test]
+    fn a_dense_box_that_jams_is_drawn_again_and_a_box_too_small_still_fails() {
+        let mut s = Scenario::load("paper-grid").unwrap();
+        s.apply(&Overrides {
+            robots: Some(10),
+            obstacles: Some(50),
+            ..Default::default()
+        })
+        .unwrap();
+        // Seed 2237's first draw jams at 49 of 50 (the paper suite's seeds from 2129 met it);
+        // the second draw places all 50.
+        for seed in [2237, 2009, 2236] {
+            assert_eq!(
+                s.build(seed).unwrap().scene().obstacles.len(),
+                50,
+                "seed {seed}"
+            );
+        }
+        // Far short of the count (the box is too small): no new draws, the first one's error.
+        s.apply(&Overrides {
+            obstacles: Some(500),
+            ..Default::default()
+        })
+        .unwrap();
+        let e = s
+            .build(1)
+            .err()
+            .expect("500 obstacles do not fit")
+            .one_line();
+        assert!(
+            e.contains("could not place 500") && e.contains("draw 1"),
+            "{e}"
+        );
     }
 
     #[test]
