@@ -526,25 +526,25 @@ impl Scenario {
             // are unchanged, and a dense box fails only when it jams every time.
             let mut restart = 0u64;
             loop {
-                match place_random_obstacles(ro, count, &mut rng, &mut obstacles, &keep_clear)? {
-                    Ok(()) => break,
-                    Err(_) if ro.random_count => break,
-                    // Far short of the count: the box is too small, not unlucky.
-                    Err(drawn) if restart == OBSTACLE_RESTARTS || drawn * 10 < count * 9 => {
-                        return Err(invalid!(
-                            "could not place {count} random obstacles without overlap in the box {:?}..{:?} \
-                             (placed {drawn} in draw {}); lower --obstacles or widen obstacles.random",
-                            ro.min,
-                            ro.max,
-                            restart + 1
-                        ));
-                    }
-                    Err(_) => {
-                        restart += 1;
-                        obstacles.truncate(fixed);
-                        rng = rng_for(OBSTACLE_RESTART_STREAM + restart);
-                    }
+                let drawn =
+                    place_random_obstacles(ro, count, &mut rng, &mut obstacles, &keep_clear)?;
+                // The count of `random_count` is "up to count": what fits is kept.
+                if drawn == count || ro.random_count {
+                    break;
                 }
+                // Far short of the count: the box is too small, not unlucky.
+                if restart == OBSTACLE_RESTARTS || drawn * 10 < count * 9 {
+                    return Err(invalid!(
+                        "could not place {count} random obstacles without overlap in the box {:?}..{:?} \
+                         (placed {drawn} in draw {}); lower --obstacles or widen obstacles.random",
+                        ro.min,
+                        ro.max,
+                        restart + 1
+                    ));
+                }
+                restart += 1;
+                obstacles.truncate(fixed);
+                rng = rng_for(OBSTACLE_RESTART_STREAM + restart);
             }
         }
         let scene = StaticScene::new(obstacles, self.arena.as_ref());
@@ -813,7 +813,6 @@ impl Encounter {
     }
 }
 
-/// The `n` points of a triangular lattice with spacing `d` nearest the origin, centred.
 /// How often a jammed fixed count of random obstacles (at least 90 % of it placed) is drawn
 /// again ([`place_random_obstacles`]).
 const OBSTACLE_RESTARTS: u64 = 16;
@@ -822,15 +821,15 @@ const OBSTACLE_RESTART_STREAM: u64 = 1 << 32;
 
 /// Draw `count` random obstacles of `ro` with `rng`, each clear of those already in
 /// `obstacles` (the fixed ones and the drawn ones) and of `keep_clear`, and push them onto
-/// `obstacles`. `Ok(Err(drawn))` when the attempts ran out with only `drawn` placed (what fits
-/// of them stays in `obstacles`); the outer error is a malformed obstacle.
+/// `obstacles`. Returns how many it placed: fewer than `count` when the attempts ran out (what
+/// fits of them stays in `obstacles`); the error is a malformed obstacle.
 fn place_random_obstacles(
     ro: &RandomObstacles,
     count: usize,
     rng: &mut ChaCha8Rng,
     obstacles: &mut Vec<Obstacle>,
     keep_clear: &[(Vec2, f32)],
-) -> Result<Result<(), usize>, Invalid> {
+) -> Result<usize, Invalid> {
     let (lo, hi) = (Vec2::from(ro.min), Vec2::from(ro.max));
     let mut placed: Vec<(Vec2, f32)> = obstacles
         .iter()
@@ -844,7 +843,7 @@ fn place_random_obstacles(
     while drawn < count {
         attempts += 1;
         if attempts > 2000 + 500 * count {
-            return Ok(Err(drawn));
+            break;
         }
         let c = Vec2::new(rng.random_range(lo.x..=hi.x), rng.random_range(lo.y..=hi.y));
         let rad = rng.random_range(ro.radius[0]..=ro.radius[1]);
@@ -874,9 +873,10 @@ fn place_random_obstacles(
         placed.push((c, rad));
         drawn += 1;
     }
-    Ok(Ok(()))
+    Ok(drawn)
 }
 
+/// The `n` points of a triangular lattice with spacing `d` nearest the origin, centred.
 pub fn lattice_points(n: usize, d: f32) -> Vec<Vec2> {
     let h = d * 3f32.sqrt() / 2.0;
     let k = ((n as f32).sqrt().ceil() as i32) + 2;
@@ -1257,7 +1257,7 @@ mod hostile {
         })
         .unwrap();
         // Seed 2237's first draw jams at 49 of 50 (the paper suite's seeds from 2129 met it);
-        // the second draw places all 50.
+        // a new draw places all 50.
         for seed in [2237, 2009, 2236] {
             assert_eq!(
                 s.build(seed).unwrap().scene().obstacles.len(),
