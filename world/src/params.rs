@@ -131,6 +131,30 @@ pub struct WorldParams {
 }
 
 impl WorldParams {
+    /// These parameters with `patch` laid over them: a partial `[params]` table (the keys of a
+    /// scenario's `[params]`, e.g. `{ grf = { c_t1 = 0.01 } }`) replaces the values it names and
+    /// keeps the rest. An unknown key or a bad value is an error naming it.
+    pub fn overlay(&self, patch: &toml::Table) -> Result<Self, Invalid> {
+        fn merge(base: &mut toml::Table, patch: &toml::Table) {
+            for (k, v) in patch {
+                match (base.get_mut(k), v) {
+                    (Some(toml::Value::Table(b)), toml::Value::Table(p)) => merge(b, p),
+                    _ => {
+                        base.insert(k.clone(), v.clone());
+                    }
+                }
+            }
+        }
+        let mut table = toml::Table::try_from(self)
+            .map_err(|e| invalid!("params: cannot represent the parameters as TOML: {e}"))?;
+        merge(&mut table, patch);
+        let out: Self = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| invalid!("params: {}", e.message().trim()))?;
+        out.validate().map_err(|e| e.within("params."))?;
+        Ok(out)
+    }
+
     /// Check every number for NaN/inf and its sign; the message names the field.
     pub fn validate(&self) -> Result<(), Invalid> {
         let p = &self.physics;
@@ -176,5 +200,39 @@ impl WorldParams {
             return Err("open.d_in and open.d_o_max must be ≤ 50 m".into());
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn patch(text: &str) -> toml::Table {
+        text.parse().unwrap()
+    }
+
+    #[test]
+    fn an_overlay_replaces_what_it_names_and_keeps_the_rest() {
+        let base = WorldParams::default();
+        let out = base.overlay(&patch("grf = { c_t1 = 0.01 }")).unwrap();
+        assert_eq!(out.grf.c_t1, 0.01);
+        let mut expect = base;
+        expect.grf.c_t1 = 0.01;
+        assert_eq!(out, expect, "nothing but grf.c_t1 changes");
+        // The same number as a scenario file's `[params.grf] c_t1 = 0.01` gives, bit for bit.
+        let file: WorldParams = toml::from_str("[grf]\nc_t1 = 0.01").unwrap();
+        assert_eq!(out.grf.c_t1.to_bits(), file.grf.c_t1.to_bits());
+        assert_eq!(base.overlay(&toml::Table::new()).unwrap(), base);
+    }
+
+    #[test]
+    fn an_overlay_names_an_unknown_key_and_a_bad_value() {
+        let base = WorldParams::default();
+        let e = base.overlay(&patch("grf = { c_t9 = 1.0 }")).unwrap_err();
+        assert!(e.0.contains("c_t9"), "{e}");
+        let e = base.overlay(&patch("physics = { dt = -1.0 }")).unwrap_err();
+        assert!(e.0.contains("params.physics.dt"), "{e}");
+        let e = base.overlay(&patch("grf = 3")).unwrap_err();
+        assert!(e.0.starts_with("params:"), "{e}");
     }
 }

@@ -159,6 +159,12 @@ pub struct MixEntry {
     /// `shield_robot_margin`, else this entry's `shield_margin`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shield_robot_margin: Option<f64>,
+    /// World parameters laid over the scenario's for this entry's episodes: a partial
+    /// `[params]` table (`params = { grf = { c_t1 = 0.01 } }`: a stronger pull to the target in
+    /// the reward), so a reward shaped for training needs no copy of the scenario file. Every
+    /// entry must keep the observation scaling of the first (the policy has one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub params: Option<toml::Table>,
 }
 
 impl MixEntry {
@@ -178,6 +184,7 @@ impl MixEntry {
             shield_coef: None,
             shield_margin: None,
             shield_robot_margin: None,
+            params: None,
         }
     }
 

@@ -303,7 +303,12 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
     };
     let mut mixed = Vec::with_capacity(entries.len());
     for entry in entries {
-        let sc = Scenario::load(&entry.scenario)?;
+        let mut sc = Scenario::load(&entry.scenario)?;
+        if let Some(patch) = &entry.params {
+            sc.params = sc.params.overlay(patch).map_err(|e| {
+                crate::error::invalid!("train config: [[mix]] entry `{}`: {e}", entry.scenario)
+            })?;
+        }
         // Validate the overrides once, with the range ends.
         for (r, o) in [
             (entry.robots.map(|r| r[0]), entry.obstacles.map(|o| o[0])),

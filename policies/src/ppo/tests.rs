@@ -1002,3 +1002,66 @@ fn every_committed_recipe_loads_and_draws_its_worlds() {
         "{configs} configs, {scenarios} scenarios"
     );
 }
+
+#[test]
+fn a_mix_entry_lays_its_params_over_the_scenario_like_a_copy_of_the_file_would() {
+    // The copy: the built-in `train` with `[params.grf] c_t1 = 0.01` appended.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("train-tracking.toml");
+    let text = std::fs::read_to_string(root.join("scenarios/train.toml")).unwrap();
+    std::fs::write(&file, text + "\n[params.grf]\nc_t1 = 0.01\n").unwrap();
+    let patch: toml::Table = "grf = { c_t1 = 0.01 }".parse().unwrap();
+    let cfg = |entry: config::MixEntry| TrainConfig {
+        steps: Some(20),
+        episodes: 2,
+        mix: vec![entry],
+        ..tiny()
+    };
+    let over = cfg(config::MixEntry {
+        params: Some(patch),
+        ..config::MixEntry::of("train")
+    });
+    let copy = cfg(config::MixEntry::of(file.to_str().unwrap()));
+    let (a, b) = (setup(&over).unwrap(), setup(&copy).unwrap());
+    for e in 0..3u64 {
+        let (wa, wb) = (
+            a.episode(&over, e, 7).unwrap().world,
+            b.episode(&copy, e, 7).unwrap().world,
+        );
+        assert_eq!(wa.params().grf.c_t1, 0.01);
+        assert_eq!(wa.params(), wb.params());
+        assert_eq!(wa.positions(), wb.positions(), "episode {e}: the same draw");
+    }
+    // The run's config.toml keeps the entry's params and reads back to the same config.
+    let back = TrainConfig::from_toml("config.toml", &over.to_toml()).unwrap();
+    assert_eq!(back, over);
+    // An unknown key or a bad value names the entry and the field.
+    for (text, field) in [
+        ("grf = { c_t9 = 1.0 }", "c_t9"),
+        ("physics = { dt = 0.0 }", "params.physics.dt"),
+    ] {
+        let bad = cfg(config::MixEntry {
+            params: Some(text.parse().unwrap()),
+            ..config::MixEntry::of("train")
+        });
+        let e = setup(&bad).err().unwrap().one_line();
+        assert!(
+            e.contains("[[mix]] entry `train`") && e.contains(field),
+            "{e}"
+        );
+    }
+    // Parameters that change the observation's scaling are refused as another scenario's are.
+    let bad = TrainConfig {
+        mix: vec![
+            config::MixEntry::of("train"),
+            config::MixEntry {
+                params: Some("open = { d_o_max = 3.0 }".parse().unwrap()),
+                ..config::MixEntry::of("train")
+            },
+        ],
+        ..cfg(config::MixEntry::of("train"))
+    };
+    let e = setup(&bad).err().unwrap().one_line();
+    assert!(e.contains("one observation scaling"), "{e}");
+}
