@@ -3,7 +3,7 @@
 
 mod cli;
 
-use cli::{bench, describe, eval, export, render, replay, run, swarm, train};
+use cli::{average, bench, describe, eval, export, render, replay, run, swarm, train};
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -33,6 +33,9 @@ enum Command {
     Train(train::TrainArgs),
     /// The paper's evaluation: every policy over a grid of scenarios and seeds; CSV, summary, plots.
     Eval(eval::EvalArgs),
+    /// Average actor weights files of one network into one (a model soup of fine-tuned
+    /// checkpoints).
+    Average(average::AverageArgs),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -114,6 +117,7 @@ fn main() -> ExitCode {
         Command::World(args) => swarm::world(args),
         Command::Agent(args) => swarm::agent(args),
         Command::Bench(cmd) => bench::bench(cmd),
+        Command::Average(args) => average::run(args),
         Command::Train(args) => train::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Replay(args) => replay::run(args),

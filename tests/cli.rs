@@ -265,6 +265,45 @@ fn no_command_writes_over_its_own_input() {
 }
 
 #[test]
+fn average_writes_an_actor_that_runs_and_refuses_what_does_not_average() {
+    let dir = std::env::temp_dir().join(format!("murmur-cli-average-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let soup = dir.join("soup.safetensors");
+    let s = soup.to_str().unwrap();
+    let out = murmur(&["average", "--out", s, "ppo-aa", "ppo-aa"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The mean of one actor with itself is that actor: the same trajectory bit for bit.
+    let run = |policy: &str| {
+        let args = [
+            "run", "--policy", policy, "--robots", "6", "--steps", "40", "--seed", "3", "--json",
+        ];
+        json(&args)["trajectory_hash"].clone()
+    };
+    assert_eq!(run(s), run("ppo-aa"));
+    fails_with(&["average", "--out", s, "ppo-aa", s], "--out");
+    fails_with(
+        &["average", "--out", s, s, "ppo-aa"],
+        "is one of the inputs",
+    );
+    let other = dir.join("other.safetensors");
+    let o = other.to_str().unwrap();
+    fails_with(
+        &["average", "--out", o, "ppo-aa", "ppo"],
+        "`ppo` is another network than `ppo-aa`",
+    );
+    fails_with(
+        &["average", "--out", "soup.bin", "ppo-aa", "ppo-aa"],
+        "ends in .safetensors",
+    );
+    assert!(!other.exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn bad_scenario_files_name_file_line_and_field() {
     let dir = std::env::temp_dir().join(format!("murmur-cli-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

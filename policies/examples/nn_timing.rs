@@ -154,7 +154,7 @@ fn minibatch() {
             Learner {
                 actor: &actor,
                 actor_params: &mut ap,
-                teacher: None,
+                teachers: Vec::new(),
                 actor_adam: &mut aa,
                 critic: &critic,
                 critic_params: &mut cp,

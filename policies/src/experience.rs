@@ -46,6 +46,8 @@ pub struct Episode {
     pub mean_reward: f64,
     /// β of the KL to the teacher for this episode's samples (PPO with a `teacher`; 0: none).
     pub teacher_coef: f32,
+    /// Which of the run's teachers pulls this episode's samples (an index into the run's list).
+    pub teacher: u8,
     /// Per sample the demonstrator's action in the robot's place (empty: no demonstrator):
     /// the nearest action, and its acceleration with the robot's velocity and target
     /// velocity (which decode the actions), for a smoothed target.

@@ -27,6 +27,7 @@ pub use registry::{learned_actor, make, DEFAULT_POLICY, POLICY_NAMES};
 pub use vasarhelyi::Vasarhelyi;
 pub mod rollout;
 pub mod shield;
+pub mod soup;
 pub use rollout::Rollout;
 mod step;
 pub use step::Decider;

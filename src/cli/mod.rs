@@ -1,5 +1,6 @@
 //! The CLI's commands: clap flags, printing, plots and progress bars over the library.
 
+pub mod average;
 pub mod bench;
 pub mod describe;
 pub mod eval;

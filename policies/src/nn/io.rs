@@ -656,15 +656,7 @@ mod tests {
 
     use crate::scratch::{tmp, Tmp};
 
-    fn small_cfg() -> ActorConfig {
-        ActorConfig {
-            nbr_embed: 8,
-            value_dim: 6,
-            own_embed: 7,
-            hidden: vec![9],
-            ..Default::default()
-        }
-    }
+    use crate::nn::testutil::small_actor_cfg as small_cfg;
 
     fn saved(name: &str) -> (Tmp, ActorNet, Vec<f32>) {
         let net = ActorNet::new(&small_cfg()).unwrap();

@@ -1,4 +1,4 @@
-//! Helpers of the finite-difference gradient tests (f64 throughout).
+//! Helpers of the tests: finite-difference gradients (f64 throughout), a small actor.
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -51,4 +51,15 @@ pub fn assert_grad_close(what: &str, analytic: &[f64], numeric: &[f64]) {
         analytic.iter().any(|v| v.abs() > 1e-9),
         "{what}: gradient is identically zero"
     );
+}
+
+/// A small actor's sizes, for tests that save, load or average one.
+pub fn small_actor_cfg() -> super::net::ActorConfig {
+    super::net::ActorConfig {
+        nbr_embed: 8,
+        value_dim: 6,
+        own_embed: 7,
+        hidden: vec![9],
+        ..Default::default()
+    }
 }

@@ -31,7 +31,9 @@
 //!   β · KL(π_teacher(·|o) ‖ π(·|o)) per active sample, the teacher an actor weights file or a
 //!   shipped policy's name (`ppo-aa`), read on the same observation and keys. A `[[mix]]` entry's
 //!   own `teacher_coef` overrides the config's, so a policy can be held to the shipped one on
-//!   the single-flock episodes it already masters while it learns the meetings by itself.
+//!   the single-flock episodes it already masters while it learns the meetings by itself, and
+//!   its own `teacher` replaces the config's for its episodes (a run may have several teachers:
+//!   each minibatch asks each teacher about its own samples only).
 //! - `demonstrator` and `demonstrator_coef` β_d: any policy by name (`hpfc`, …) is asked, at
 //!   every step of the collected episodes, what it would do in each robot's place; the policy
 //!   loss gains β_d · (−log π(a_demo|o)) per active sample, a_demo the action nearest the
@@ -139,6 +141,11 @@ pub struct MixEntry {
     /// This entry's weight β of the KL to the teacher (None: the config's `teacher_coef`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher_coef: Option<f64>,
+    /// This entry's teacher (None: the config's `teacher`), so that one kind of episode can
+    /// learn from another policy than the rest (the single-flock policy on the small flocks of
+    /// the paper grid, a multi-flock one on the large).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<String>,
     /// This entry's weight β_d of the demonstrator's cross-entropy (None: the config's
     /// `demonstrator_coef`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -179,6 +186,7 @@ impl MixEntry {
             collision_penalty: None,
             obstacle_penalty: None,
             teacher_coef: None,
+            teacher: None,
             demonstrator_coef: None,
             demonstrator: None,
             shield_coef: None,
@@ -204,6 +212,14 @@ impl MixEntry {
     }
 }
 
+/// A pull of the policy loss towards another policy's choices, named by the config and by
+/// each `[[mix]]` entry ([`TrainConfig::pull_of`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Pull {
+    Teacher,
+    Demonstrator,
+}
+
 /// How an episode's `[[mix]]` entry is chosen.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -212,9 +228,9 @@ pub enum MixDraw {
     #[default]
     Random,
     /// In turn: episode e takes slot e mod Σweight of the entries laid out weight by weight,
-    /// so every Σweight consecutive episodes hold each entry exactly `weight` times (with
-    /// `episodes_per_batch` = Σweight, every batch is the whole mixture: no update is driven by
-    /// one kind of episode alone).
+    /// so every Σweight consecutive episodes hold each entry exactly `weight` times;
+    /// `episodes_per_batch` must be a multiple of Σweight, so every batch is the whole mixture
+    /// (no update is driven by one kind of episode alone).
     Stratified,
 }
 
@@ -485,6 +501,18 @@ impl TrainConfig {
                 }
             }
         }
+        let total: u64 = self.mix.iter().map(|m| m.weight as u64).sum();
+        if self.mix_draw == MixDraw::Stratified
+            && total > 0
+            && !(self.episodes_per_batch as u64).is_multiple_of(total)
+        {
+            return Err(crate::error::invalid!(
+                "mix_draw = \"stratified\" needs episodes_per_batch a multiple of the [[mix]] \
+                 weights' sum {total}, got {}: otherwise the batches take turns at parts of the \
+                 mixture",
+                self.episodes_per_batch
+            ));
+        }
         self.validate_teacher()?;
         self.actor.validate()?;
         self.critic.validate()?;
@@ -514,19 +542,25 @@ impl TrainConfig {
         }
         self.validate_demonstrators()?;
         in_range("teacher_coef", self.teacher_coef, 0.0, 100.0, false)?;
-        match (&self.teacher, self.pulled(self.teacher_coef, |m| m.teacher_coef)) {
-            (None, true) => Err(
-                "teacher_coef > 0 needs `teacher` (an actor weights file or a shipped policy's name)"
-                    .into(),
-            ),
-            (Some(t), false) => Err(crate::error::invalid!(
-                "teacher = \"{t}\" is unused: set teacher_coef (or a [[mix]] entry's) > 0"
-            )),
-            (Some(_), true) if self.algorithm == Algorithm::Qmix => Err(
+        self.check_named(Pull::Teacher)?;
+        if !self.teachers().is_empty() && self.algorithm == Algorithm::Qmix {
+            return Err(
                 "teacher is for the PPO family's policy loss, not algorithm = \"qmix\"".into(),
-            ),
-            _ => Ok(()),
+            );
         }
+        Ok(())
+    }
+
+    /// The teacher an entry's episodes are pulled towards and its β: the entry's own name and
+    /// coefficient, else the config's (the name may be None, or β 0: not pulled).
+    pub fn teacher_of<'a>(&'a self, m: &'a MixEntry) -> (Option<&'a str>, f64) {
+        let (who, coef, _) = self.pull_of(Pull::Teacher, Some(m));
+        (who, coef)
+    }
+
+    /// The teachers the run pulls towards, each once, in the order the episode kinds name them.
+    pub fn teachers(&self) -> Vec<&str> {
+        self.named(Pull::Teacher)
     }
 
     /// Every episode kind that asks a demonstrator names one (its own or the config's), every
@@ -539,31 +573,7 @@ impl TrainConfig {
             100.0,
             false,
         )?;
-        let kinds = self.demonstrator_kinds();
-        let mut global_used = false;
-        for (k, who, coef, own) in &kinds {
-            let at = k.map(|k| format!("mix[{k}].")).unwrap_or_default();
-            match (who, *coef > 0.0) {
-                (None, true) => {
-                    return Err(crate::error::invalid!(
-                        "{at}demonstrator_coef > 0 needs `demonstrator` (a policy's name)"
-                    ))
-                }
-                (Some(d), false) if *own => {
-                    return Err(crate::error::invalid!(
-                        "{at}demonstrator = \"{d}\" is unused: set {at}demonstrator_coef > 0"
-                    ))
-                }
-                (Some(_), true) => global_used |= !own,
-                _ => {}
-            }
-        }
-        if let (Some(d), false) = (&self.demonstrator, global_used) {
-            return Err(crate::error::invalid!(
-                "demonstrator = \"{d}\" is unused: set demonstrator_coef (or a [[mix]] entry's \
-                 without its own demonstrator) > 0"
-            ));
-        }
+        self.check_named(Pull::Demonstrator)?;
         let used = self.uses_demonstrator();
         if self.demonstrator_sigma > 0.0 && !used {
             return Err("demonstrator_sigma is for a `demonstrator`'s target".into());
@@ -579,44 +589,98 @@ impl TrainConfig {
     /// The demonstrator an entry's episodes ask and its β_d: the entry's own name and
     /// coefficient, else the config's (the name may be None, or the coefficient 0: not asked).
     pub fn demonstrator_of<'a>(&'a self, m: &'a MixEntry) -> (Option<&'a str>, f64) {
-        (
-            m.demonstrator.as_deref().or(self.demonstrator.as_deref()),
-            m.demonstrator_coef.unwrap_or(self.demonstrator_coef),
-        )
+        let (who, coef, _) = self.pull_of(Pull::Demonstrator, Some(m));
+        (who, coef)
     }
 
-    /// Per episode kind (a [[mix]] entry's index, None for a config without entries): the
-    /// demonstrator it asks, β_d, and whether the name is the entry's own.
-    fn demonstrator_kinds(&self) -> Vec<(Option<usize>, Option<&str>, f64, bool)> {
+    /// The demonstrators some episode kind asks (β_d > 0), each once, in the config's order.
+    pub fn demonstrators(&self) -> Vec<&str> {
+        self.named(Pull::Demonstrator)
+    }
+
+    /// Who pulls an episode kind's samples (`m`'s, None for a config without entries), with
+    /// what coefficient, and whether the name is the entry's own.
+    fn pull_of<'a>(&'a self, p: Pull, m: Option<&'a MixEntry>) -> (Option<&'a str>, f64, bool) {
+        let (global, global_coef) = match p {
+            Pull::Teacher => (self.teacher.as_deref(), self.teacher_coef),
+            Pull::Demonstrator => (self.demonstrator.as_deref(), self.demonstrator_coef),
+        };
+        let Some(m) = m else {
+            return (global, global_coef, false);
+        };
+        let (own, coef) = match p {
+            Pull::Teacher => (m.teacher.as_deref(), m.teacher_coef),
+            Pull::Demonstrator => (m.demonstrator.as_deref(), m.demonstrator_coef),
+        };
+        (own.or(global), coef.unwrap_or(global_coef), own.is_some())
+    }
+
+    /// Per episode kind (a [[mix]] entry's index, None for a config without entries):
+    /// [`Self::pull_of`].
+    fn kinds(&self, p: Pull) -> Vec<(Option<usize>, Option<&str>, f64, bool)> {
         if self.mix.is_empty() {
-            return vec![(
-                None,
-                self.demonstrator.as_deref(),
-                self.demonstrator_coef,
-                false,
-            )];
+            let (who, coef, own) = self.pull_of(p, None);
+            return vec![(None, who, coef, own)];
         }
         self.mix
             .iter()
             .enumerate()
             .map(|(k, m)| {
-                let (who, coef) = self.demonstrator_of(m);
-                (Some(k), who, coef, m.demonstrator.is_some())
+                let (who, coef, own) = self.pull_of(p, Some(m));
+                (Some(k), who, coef, own)
             })
             .collect()
     }
 
-    /// The demonstrators some episode kind asks (β_d > 0), each once, in the config's order.
-    pub fn demonstrators(&self) -> Vec<&str> {
+    /// The names some episode kind is pulled by (coefficient > 0), each once, in the order
+    /// the kinds name them.
+    fn named(&self, p: Pull) -> Vec<&str> {
         let mut names: Vec<&str> = Vec::new();
-        for (_, who, coef, _) in self.demonstrator_kinds() {
-            if let Some(d) = who.filter(|_| coef > 0.0) {
-                if !names.contains(&d) {
-                    names.push(d);
+        for (_, who, coef, _) in self.kinds(p) {
+            if let Some(n) = who.filter(|_| coef > 0.0) {
+                if !names.contains(&n) {
+                    names.push(n);
                 }
             }
         }
         names
+    }
+
+    /// Every episode kind pulled (coefficient > 0) names who pulls it (its own or the
+    /// config's), and every name given pulls some episode kind.
+    fn check_named(&self, p: Pull) -> Result<(), crate::Error> {
+        let (name, what) = match p {
+            Pull::Teacher => (
+                "teacher",
+                "an actor weights file or a shipped policy's name",
+            ),
+            Pull::Demonstrator => ("demonstrator", "a policy's name"),
+        };
+        let mut global_used = false;
+        for (k, who, coef, own) in self.kinds(p) {
+            let at = k.map(|k| format!("mix[{k}].")).unwrap_or_default();
+            match (who, coef > 0.0) {
+                (None, true) => {
+                    return Err(crate::error::invalid!(
+                        "{at}{name}_coef > 0 needs `{name}` ({what})"
+                    ))
+                }
+                (Some(n), false) if own => {
+                    return Err(crate::error::invalid!(
+                        "{at}{name} = \"{n}\" is unused: set {at}{name}_coef > 0"
+                    ))
+                }
+                (Some(_), true) => global_used |= !own,
+                _ => {}
+            }
+        }
+        if let (Some(n), false) = (self.pull_of(p, None).0, global_used) {
+            return Err(crate::error::invalid!(
+                "{name} = \"{n}\" is unused: set {name}_coef (or a [[mix]] entry's without its \
+                 own {name}) > 0"
+            ));
+        }
+        Ok(())
     }
 
     /// Whether any episode asks a demonstrator.

@@ -203,8 +203,8 @@ struct Setup {
     scales: FeatureScales,
     actor: ActorNet,
     critic: Critic,
-    /// The config's `teacher`, loaded.
-    teacher: Option<crate::nn::LoadedActor>,
+    /// The teachers ([`TrainConfig::teachers`]), loaded.
+    teachers: Vec<crate::nn::LoadedActor>,
 }
 
 /// One training episode before it is collected.
@@ -214,6 +214,8 @@ struct EpisodeSpec {
     reward: rollout::RewardSpec,
     /// β of the KL to the teacher (0: not pulled).
     teacher_coef: f32,
+    /// Which of the run's teachers (an index into [`TrainConfig::teachers`]; 0 when none).
+    teacher: u8,
     /// β_d of the demonstrator's cross-entropy (0: no demonstrator asked).
     demo_coef: f32,
     /// The demonstrator asked (the entry's own or the config's; None when β_d is 0).
@@ -281,11 +283,17 @@ impl Setup {
             obstacle_penalty: obstacle as f32,
         };
         let (demonstrator, demo_coef) = config.demonstrator_of(entry);
+        let (teacher, teacher_coef) = config.teacher_of(entry);
+        let teacher = teacher
+            .filter(|_| teacher_coef > 0.0)
+            .and_then(|t| config.teachers().iter().position(|&n| n == t))
+            .unwrap_or(0) as u8;
         Ok(EpisodeSpec {
             world,
             steps: sc.steps as usize,
             reward,
-            teacher_coef: entry.teacher_coef.unwrap_or(config.teacher_coef) as f32,
+            teacher_coef: teacher_coef as f32,
+            teacher,
             demo_coef: demo_coef as f32,
             demonstrator: demonstrator.filter(|_| demo_coef > 0.0).map(str::to_owned),
             shield_coef: entry.shield_coef.unwrap_or(config.shield_coef) as f32,
@@ -348,28 +356,34 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
     }
     let actor = ActorNet::new(&config.actor)?;
     let critic = Critic::new(config)?;
-    let teacher = match &config.teacher {
-        Some(name) => {
-            let t = crate::learned_actor(name)
-                .map_err(|e| e.context(format!("train config: teacher `{name}`")))?;
-            if t.scales.of_world() != scales.of_world() {
-                return Err(crate::error::invalid!(
-                    "train config: teacher `{name}` scales its observations for other world \
-                     parameters than scenario `{}`",
-                    mixed[0].1.scenario
-                ));
-            }
-            if t.net.uses_keys() && !actor.uses_keys() {
-                return Err(crate::error::invalid!(
-                    "train config: teacher `{name}` reads its neighbours' distributions \
-                     (action attention) but actor.variant = \"{}\" does not",
-                    config.actor.variant.name()
-                ));
-            }
-            Some(t)
+    let names = config.teachers();
+    if names.len() > u8::MAX as usize {
+        return Err(crate::error::invalid!(
+            "train config: {} teachers (at most {})",
+            names.len(),
+            u8::MAX
+        ));
+    }
+    let mut teachers = Vec::with_capacity(names.len());
+    for name in names {
+        let t = crate::learned_actor(name)
+            .map_err(|e| e.context(format!("train config: teacher `{name}`")))?;
+        if t.scales.of_world() != scales.of_world() {
+            return Err(crate::error::invalid!(
+                "train config: teacher `{name}` scales its observations for other world \
+                 parameters than scenario `{}`",
+                mixed[0].1.scenario
+            ));
         }
-        None => None,
-    };
+        if t.net.uses_keys() && !actor.uses_keys() {
+            return Err(crate::error::invalid!(
+                "train config: teacher `{name}` reads its neighbours' distributions \
+                 (action attention) but actor.variant = \"{}\" does not",
+                config.actor.variant.name()
+            ));
+        }
+        teachers.push(t);
+    }
     for name in config.demonstrators() {
         crate::make(name, &scenario.params)
             .map_err(|e| e.context(format!("train config: demonstrator `{name}`")))?;
@@ -379,7 +393,7 @@ fn setup(config: &TrainConfig) -> Result<Setup, crate::Error> {
         scales,
         actor,
         critic,
-        teacher,
+        teachers,
     })
 }
 
@@ -526,7 +540,7 @@ fn train_inner(
         })
         .transpose()
     };
-    let mut teacher_csv = extra_csv(config.teacher.is_some(), TEACHER_CSV, TEACHER_HEADER)?;
+    let mut teacher_csv = extra_csv(!s.teachers.is_empty(), TEACHER_CSV, TEACHER_HEADER)?;
     let mut demo_csv = extra_csv(
         config.uses_demonstrator(),
         DEMONSTRATOR_CSV,
@@ -587,6 +601,7 @@ fn train_inner(
                         safety.as_ref(),
                     );
                     ep.teacher_coef = spec.teacher_coef;
+                    ep.teacher = spec.teacher;
                     ep.demo_coef = spec.demo_coef;
                     ep.shield_coef = spec.shield_coef;
                     Ok(ep)
@@ -616,10 +631,14 @@ fn train_inner(
                 let learner = update::Learner {
                     actor: &s.actor,
                     actor_params: &mut state.actor_params,
-                    teacher: s.teacher.as_ref().map(|t| update::Teacher {
-                        net: &t.net,
-                        params: &t.params,
-                    }),
+                    teachers: s
+                        .teachers
+                        .iter()
+                        .map(|t| update::Teacher {
+                            net: &t.net,
+                            params: &t.params,
+                        })
+                        .collect(),
                     actor_adam: &mut state.actor_adam,
                     critic,
                     critic_params: &mut state.critic_params,

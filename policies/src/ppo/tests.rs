@@ -328,6 +328,12 @@ fn the_mixture_draws_every_entry_within_its_ranges_and_checks_them() {
     // slot order, whatever their seeds.
     let mut strat = cfg.clone();
     strat.mix_draw = config::MixDraw::Stratified;
+    let e = setup(&strat).err().unwrap().one_line();
+    assert!(
+        e.contains("episodes_per_batch a multiple of the [[mix]] weights' sum 4, got 2"),
+        "{e}"
+    );
+    strat.episodes_per_batch = 4;
     let s2 = setup(&strat).unwrap();
     for e in 0..12u64 {
         let w = s2.episode_of_run(&strat, e).unwrap().world;
@@ -674,6 +680,68 @@ fn teacher_configs_are_checked() {
 }
 
 #[test]
+fn each_mix_entry_is_pulled_towards_its_own_teacher() {
+    let file = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/weights/ppo-aa-checkpoint/actor.safetensors"
+    );
+    let entry = |teacher: Option<&str>| config::MixEntry {
+        teacher: teacher.map(str::to_owned),
+        teacher_coef: Some(5.0),
+        ..config::MixEntry::of("train")
+    };
+    let with = |mix: Vec<config::MixEntry>, teacher: Option<&str>| TrainConfig {
+        teacher: teacher.map(str::to_owned),
+        mix,
+        mix_draw: config::MixDraw::Stratified,
+        lr: 2e-3,
+        ..tiny()
+    };
+    // Entry 0 learns from the file, entry 1 from the shipped policy: two teachers, each
+    // episode pulled by its entry's.
+    let two = with(vec![entry(None), entry(Some("ppo-aa"))], Some(file));
+    two.validate().unwrap();
+    assert_eq!(two.teachers(), vec![file, "ppo-aa"]);
+    let s = setup(&two).unwrap();
+    assert_eq!(s.teachers.len(), 2);
+    let of = |c: &TrainConfig, e: u64| setup(c).unwrap().episode(c, e, 1).unwrap().teacher;
+    assert_eq!((of(&two, 0), of(&two, 1)), (0, 1));
+    // An entry naming the config's teacher is pulled exactly as by the config's; a second
+    // teacher changes what is learned.
+    let one = with(vec![entry(None), entry(None)], Some(file));
+    let named = with(vec![entry(Some(file)), entry(Some(file))], None);
+    let weights = |c: &TrainConfig, name: &str| {
+        let out = tmp(name);
+        let s = train(c, &out, None, &|p| assert!(p.update.teacher_pulled > 0.0)).unwrap();
+        assert!(out.join(TEACHER_CSV).exists());
+        load_actor(&s.weights).unwrap().params
+    };
+    let w_one = weights(&one, "teachers-one");
+    assert_eq!(weights(&named, "teachers-named"), w_one);
+    assert_ne!(weights(&two, "teachers-two"), w_one);
+    // An entry's teacher needs its pull; a config teacher every entry replaces is unused.
+    let err = |c: &TrainConfig| c.validate().unwrap_err().one_line();
+    let mut idle = with(vec![entry(None), entry(Some("ppo-aa"))], Some(file));
+    idle.mix[1].teacher_coef = Some(0.0);
+    let e = err(&idle);
+    assert!(
+        e.contains("mix[1].teacher = \"ppo-aa\" is unused: set mix[1].teacher_coef > 0"),
+        "{e}"
+    );
+    let shadowed = with(vec![entry(Some("ppo-aa"))], Some(file));
+    let e = err(&shadowed);
+    assert!(
+        e.contains("is unused") && e.contains("without its own teacher"),
+        "{e}"
+    );
+    let mut unknown = with(vec![entry(Some("no-such-policy"))], None);
+    unknown.validate().unwrap();
+    unknown.mix[0].teacher = Some("no-such-policy".into());
+    let e = setup(&unknown).err().unwrap().one_line();
+    assert!(e.contains("teacher `no-such-policy`"), "{e}");
+}
+
+#[test]
 fn a_demonstrator_teaches_its_actions_and_is_checked() {
     let cfg = TrainConfig {
         demonstrator: Some("olfati-saber".into()),
@@ -988,6 +1056,7 @@ fn every_committed_recipe_loads_and_draws_its_worlds() {
         for entry in &mut config.mix {
             entry.scenario = from_root(root, &entry.scenario);
             entry.demonstrator = entry.demonstrator.take().map(|d| from_root(root, &d));
+            entry.teacher = entry.teacher.take().map(|t| from_root(root, &t));
         }
         let s = setup(&config).unwrap_or_else(|e| panic!("{name}: {}", e.one_line()));
         let per_batch: u64 = s.mix.iter().map(|(_, m)| m.weight as u64).sum();

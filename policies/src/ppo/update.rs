@@ -135,8 +135,11 @@ struct Shard {
     robots: Vec<u32>,
     groups: HashMap<(u32, usize), u32>,
     dlogp: Vec<f32>,
-    /// Per sample β w of the teacher term, and the teacher's outputs.
+    /// Per sample β w of the teacher term and its teacher, one teacher's share of `pull`,
+    /// and that teacher's outputs.
     pull: Vec<f32>,
+    teacher_of: Vec<u8>,
+    teacher_pull: Vec<f32>,
     teacher_cache: ActorCache<f32>,
     teacher_stats: TargetStats,
     /// Per sample β_d w of the demonstrator term and the demonstrator's action.
@@ -164,7 +167,7 @@ struct Ctx<'a> {
     episodes: &'a [Episode],
     actor: &'a ActorNet,
     actor_params: &'a [f32],
-    teacher: Option<Teacher<'a>>,
+    teachers: &'a [Teacher<'a>],
     critic: &'a ValueFn,
     critic_params: &'a [f32],
     adv_norm: (f64, f64),
@@ -185,6 +188,7 @@ impl Shard {
         self.robots.clear();
         self.groups.clear();
         self.pull.clear();
+        self.teacher_of.clear();
         self.demo_pull.clear();
         self.demo.clear();
         self.demo_target.clear();
@@ -212,6 +216,7 @@ impl Shard {
             });
             self.pull
                 .push(if ep.active[s] { ep.teacher_coef } else { 0.0 });
+            self.teacher_of.push(ep.teacher);
             let demo = ep.demo.get(s).copied();
             let pull = match demo {
                 Some(_) if ep.active[s] => ep.demo_coef,
@@ -259,17 +264,29 @@ impl Shard {
             &mut self.dlogp,
         );
         self.teacher_stats = TargetStats::default();
-        if let Some(t) = c.teacher.filter(|_| self.pull.iter().any(|&b| b > 0.0)) {
+        for (k, t) in c.teachers.iter().enumerate() {
+            self.teacher_pull.clear();
+            self.teacher_pull
+                .extend(self.pull.iter().zip(&self.teacher_of).map(|(&b, &of)| {
+                    if of as usize == k {
+                        b
+                    } else {
+                        0.0
+                    }
+                }));
+            if self.teacher_pull.iter().all(|&b| b == 0.0) {
+                continue;
+            }
             t.net
                 .forward(t.params, &self.batch, &mut self.teacher_cache);
-            self.teacher_stats = target_loss(
+            self.teacher_stats.add(&target_loss(
                 &self.actor_cache.logp,
                 Target::LogProbs(&self.teacher_cache.logp),
                 None,
-                &self.pull,
+                &self.teacher_pull,
                 c.n_active,
                 &mut self.dlogp,
-            );
+            ));
         }
         self.demo_stats = TargetStats::default();
         if self.demo_pull.iter().any(|&b| b > 0.0) {
@@ -323,7 +340,7 @@ fn shuffle<T>(v: &mut [T], rng: &mut ChaCha8Rng) {
     }
 }
 
-/// The fixed actor a policy is pulled towards (`teacher` of the config).
+/// A fixed actor a policy is pulled towards (a `teacher` of the config or of a [[mix]] entry).
 #[derive(Clone, Copy)]
 pub struct Teacher<'a> {
     pub net: &'a ActorNet,
@@ -334,7 +351,8 @@ pub struct Teacher<'a> {
 pub struct Learner<'a> {
     pub actor: &'a ActorNet,
     pub actor_params: &'a mut Vec<f32>,
-    pub teacher: Option<Teacher<'a>>,
+    /// The run's teachers; an episode's `teacher` indexes them.
+    pub teachers: Vec<Teacher<'a>>,
     pub actor_adam: &'a mut Adam,
     pub critic: &'a ValueFn,
     pub critic_params: &'a mut Vec<f32>,
@@ -390,7 +408,7 @@ pub fn update(
                 episodes,
                 actor: l.actor,
                 actor_params: l.actor_params,
-                teacher: l.teacher,
+                teachers: &l.teachers,
                 critic: l.critic,
                 critic_params: l.critic_params,
                 adv_norm: (adv_mean, adv_std),
