@@ -1,4 +1,9 @@
-//! Weight averaging of actors: [`average_actors`].
+//! Weight averaging of actors: [`average_actors`] (`murmur average`).
+//!
+//! Measured, on validation seeds, as a way to damp the swings between neighbouring
+//! checkpoints: the means of phase 10's batches 1960+1980, 1940-2000 (4) and 1900-2040 (8)
+//! scored crossing success 0.80, 0.78 and 0.71 against 1980's own 0.85; soups of fine-tunes of
+//! stage 18's 960 lay between their ingredients on the paper grid (README, *Stages 25–31*).
 
 use crate::nn::features::FeatureScales;
 use crate::nn::io::{LoadedActor, Meta};

@@ -6,7 +6,8 @@ use anyhow::{anyhow, bail, Result};
 use clap::Args;
 use murmur_policies::nn::io::save_actor;
 use murmur_policies::soup::average_actors;
-use std::path::PathBuf;
+use murmur_world::limits::same_file;
+use std::path::{Path, PathBuf};
 
 #[derive(Args, Debug)]
 pub struct AverageArgs {
@@ -26,10 +27,10 @@ pub fn run(args: AverageArgs) -> Result<()> {
             args.out.display()
         );
     }
-    let out = std::fs::canonicalize(&args.out).ok();
     let mut actors = Vec::with_capacity(args.weights.len());
     for name in &args.weights {
-        if out.is_some() && std::fs::canonicalize(name).ok() == out {
+        // Only a `.safetensors` name is a file; the others are shipped policies.
+        if name.ends_with(".safetensors") && same_file(&args.out, Path::new(name)) {
             bail!("--out {} is one of the inputs", args.out.display());
         }
         let actor = murmur_policies::learned_actor(name).map_err(|e| anyhow!(e))?;
