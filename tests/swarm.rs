@@ -1184,6 +1184,56 @@ radius = 0.3
     );
 }
 
+#[test]
+fn every_action_selection_runs_in_process_in_lockstep_and_in_replay_alike() {
+    // A learned policy's action selection is part of its name; each is a different trajectory
+    // (`@greedy` is the plain name's), and each is the same in lock-step and in replay.
+    let dir = TempDir::new("selection");
+    let flags = [
+        "--robots",
+        "6",
+        "--obstacles",
+        "10",
+        "--steps",
+        "40",
+        "--seed",
+        "3",
+    ];
+    let run = |policy: &str| {
+        let out = json(&[&["run", "--json", "--policy", policy], &flags[..]].concat());
+        out["trajectory_hash"].as_str().unwrap().to_string()
+    };
+    let greedy = run("ppo-aa");
+    assert_eq!(run("ppo-aa@greedy"), greedy);
+    let mut seen = vec![greedy];
+    for policy in ["ppo-aa@sample", "ppo-aa@mean:0.15", "ppo@mean+shield"] {
+        let hash = run(policy);
+        assert!(!seen.contains(&hash), "{policy} is another trajectory");
+        let launched = lockstep_hash("selection", &[&["--policy", policy], &flags[..]].concat());
+        assert_eq!(launched, hash, "{policy}");
+        let rec = dir.join("sel.mcap");
+        let rec = rec.to_str().unwrap();
+        json(
+            &[
+                &["run", "--json", "--policy", policy, "--record", rec],
+                &flags[..],
+            ]
+            .concat(),
+        );
+        let verify = murmur(&["replay", "--verify", rec]);
+        assert!(
+            verify.status.success(),
+            "{policy}: {}",
+            String::from_utf8_lossy(&verify.stderr)
+        );
+        seen.push(hash);
+    }
+    let bad = murmur(&[&["run", "--policy", "hpfc@mean"], &flags[..]].concat());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && err.contains("hpfc@mean"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+}
+
 /// A launch of `flags` under `run` in the background, its output captured.
 fn spawn_launch(run: &str, flags: &[&str]) -> std::process::Child {
     Command::new(env!("CARGO_BIN_EXE_murmur"))

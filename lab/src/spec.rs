@@ -123,7 +123,8 @@ pub struct RunSpec {
     pub seed: u64,
     /// Episode length in control steps (None: the scenario's).
     pub steps: Option<u64>,
-    /// Policy of every robot: a built-in name or a `.safetensors` path.
+    /// Policy of every robot: a built-in name or a `.safetensors` path, with an action
+    /// selection (`@sample`, `@mean:R`) and `+shield` as [`murmur_policies::make`] takes them.
     pub policy: String,
     #[serde(default)]
     pub faults: FaultOverrides,

@@ -3,24 +3,102 @@
 //! Each robot owns a [`LearnedPolicy`]; the weights are shared (`Arc`) and each instance has
 //! its own scratch buffers, so deciding allocates nothing. The decision is
 //! `Decision { dist: π(·|o_i, {A_j}), accel: action::decode(k, v_i, v_c) }` with the action
-//! k drawn from π with the robot's rng ([`ActionSelection::Sample`], what training does) or
-//! the most probable one ([`ActionSelection::Greedy`], deterministic evaluation).
+//! k drawn from π with the robot's rng ([`ActionSelection::Sample`], what training does), the
+//! most probable one ([`ActionSelection::Greedy`], deterministic evaluation, what the shipped
+//! names do), or the π-weighted mean of the commands around the most probable one
+//! ([`ActionSelection::Mean`]). A policy name chooses one with a suffix
+//! ([`ActionSelection::split_name`]: `ppo-aa@sample`, `ppo-aa@mean:0.15`). Every selection
+//! publishes the same π; only the robot's own command differs.
 
 use crate::nn::{load_actor, ActorInference, ActorNet, FeatureScales, InferScratch, Variant};
 use crate::policy::{Decision, Policy, PolicyRng};
 use murmur_world::action::{self, ActionDist};
-use murmur_world::{Observation, N_ACTIONS};
+use murmur_world::{Observation, Vec2, N_ACTIONS};
 use rand::RngExt;
 use std::path::Path;
 use std::sync::Arc;
 
 /// How the action is chosen from the distribution.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ActionSelection {
     /// Draw k ~ π with the robot's policy rng.
     Sample,
     /// k = argmax π (ties to the lowest index); the rng is not used.
     Greedy,
+    /// a = Σ_j π_j a_j / Σ_j π_j over the actions j whose command a_j lies within `radius`
+    /// (m/s²) of the most probable action's: a continuous command from the 130 discrete ones
+    /// that does not average distinct modes (left of an obstacle and right of it) as long as
+    /// `radius` is small; `f32::INFINITY` is the whole expectation. The rng is not used.
+    Mean { radius: f32 },
+}
+
+/// What separates a learned policy's name from its [`ActionSelection`] (`ppo-aa@sample`).
+pub const SELECTION_SEPARATOR: char = '@';
+
+impl ActionSelection {
+    /// The suffixes [`Self::parse`] takes, for messages.
+    pub const FORMS: &'static str = "greedy, sample, mean (the whole expectation) or mean:R \
+(the commands within R m/s² of the most probable one's, R > 0)";
+
+    /// `greedy`, `sample`, `mean` or `mean:R`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "greedy" => Some(Self::Greedy),
+            "sample" => Some(Self::Sample),
+            "mean" => Some(Self::Mean {
+                radius: f32::INFINITY,
+            }),
+            _ => {
+                let r: f32 = s.strip_prefix("mean:")?.parse().ok()?;
+                (r.is_finite() && r > 0.0).then_some(Self::Mean { radius: r })
+            }
+        }
+    }
+
+    /// A policy name and the selection its suffix asks for: `ppo-aa@mean:0.15` → (`ppo-aa`,
+    /// `Some(Mean { radius: 0.15 })`); a name without [`SELECTION_SEPARATOR`] → (name, `None`).
+    /// A weights path is never split (`runs/a@b/policy.safetensors` is a path); an unknown
+    /// suffix is an error naming the forms.
+    pub fn split_name(name: &str) -> Result<(&str, Option<Self>), crate::Error> {
+        let split = name.rsplit_once(SELECTION_SEPARATOR);
+        let Some((base, sel)) = split.filter(|_| !name.ends_with(".safetensors")) else {
+            return Ok((name, None));
+        };
+        match Self::parse(sel) {
+            Some(s) => Ok((base, Some(s))),
+            None => Err(crate::Error::Invalid(format!(
+                "policy `{}`: unknown action selection `{}` (known: {})",
+                crate::error::short(name),
+                crate::error::short(sel),
+                Self::FORMS
+            ))),
+        }
+    }
+
+    /// The command of `dist` for a robot with velocity `v` whose flock moves at `v_c`.
+    fn command(self, dist: &ActionDist, v: Vec2, v_c: Vec2, rng: &mut PolicyRng) -> Vec2 {
+        match self {
+            Self::Sample => action::decode(sample_index(dist, rng), v, v_c),
+            Self::Greedy => action::decode(argmax(dist), v, v_c),
+            Self::Mean { radius } => {
+                let mode = action::decode(argmax(dist), v, v_c);
+                let (mut sum, mut weight) = (Vec2::ZERO, 0.0f32);
+                for (j, &p) in dist.iter().enumerate() {
+                    let a = action::decode(j, v, v_c);
+                    if (a - mode).length() <= radius {
+                        sum += a * p;
+                        weight += p;
+                    }
+                }
+                // The mode itself is always in; its probability is > 0 unless π is all zeros.
+                if weight > 0.0 {
+                    sum / weight
+                } else {
+                    mode
+                }
+            }
+        }
+    }
 }
 
 /// Draw an index from `probs` with one uniform number from `rng` (inverse CDF; an index with
@@ -140,13 +218,9 @@ impl Policy for LearnedPolicy {
         rng: &mut PolicyRng,
     ) -> Decision {
         let dist = self.distribution(obs, neighbor_dists);
-        let k = match self.selection {
-            ActionSelection::Sample => sample_index(&dist, rng),
-            ActionSelection::Greedy => argmax(&dist),
-        };
         Decision {
+            accel: self.selection.command(&dist, obs.v, obs.target_v, rng),
             dist,
-            accel: action::decode(k, obs.v, obs.target_v),
         }
     }
 }
@@ -315,6 +389,78 @@ mod tests {
         for (k, (&c, &p)) in counts.iter().zip(&d.dist).enumerate() {
             let f = c as f32 / trials as f32;
             assert!((f - p).abs() < 0.015, "action {k}: frequency {f} vs π {p}");
+        }
+    }
+
+    #[test]
+    fn mean_selection_averages_the_commands_around_the_mode_only() {
+        use murmur_world::action::{direction, MAGNITUDES, N_DIRECTIONS};
+        let (v, v_c) = (Vec2::new(0.1, 0.0), Vec2::new(0.3, 0.0));
+        let idx = |m: usize, l: usize| m * N_DIRECTIONS + l;
+        // Two modes: 0.5 m/s² along +x (with its neighbour direction) and along −x.
+        let mut dist = [0.0f32; N_ACTIONS];
+        dist[idx(3, 0)] = 0.4;
+        dist[idx(3, 1)] = 0.2;
+        dist[idx(3, N_DIRECTIONS / 2)] = 0.35;
+        dist[action::ACTION_FOLLOW] = 0.05;
+        let mut rng = policy_rng(1, 0);
+        let mut cmd = |sel: ActionSelection| sel.command(&dist, v, v_c, &mut rng);
+        let greedy = cmd(ActionSelection::Greedy);
+        assert_eq!(greedy, Vec2::new(MAGNITUDES[3], 0.0));
+        // A radius below the nearest other command is the greedy command.
+        assert_eq!(cmd(ActionSelection::Mean { radius: 1e-3 }), greedy);
+        // 0.15 m/s² takes the neighbour direction (0.098 away), not the other mode.
+        let local = cmd(ActionSelection::Mean { radius: 0.15 });
+        let want = (direction(0) * 0.4 + direction(1) * 0.2) * (MAGNITUDES[3] / 0.6);
+        assert!((local - want).length() < 1e-6, "{local} vs {want}");
+        // The whole expectation is pulled back by the opposite mode.
+        let all = cmd(ActionSelection::Mean {
+            radius: f32::INFINITY,
+        });
+        let expect: Vec2 = (0..N_ACTIONS)
+            .map(|k| action::decode(k, v, v_c) * dist[k])
+            .sum();
+        assert!((all - expect).length() < 1e-6, "{all} vs {expect}");
+        assert!(all.x < 0.2 && local.x > 0.45, "{all} {local}");
+    }
+
+    #[test]
+    fn a_selection_suffix_is_split_from_a_name_and_a_bad_one_is_named() {
+        fn split(n: &str) -> Result<(&str, Option<ActionSelection>), String> {
+            ActionSelection::split_name(n).map_err(|e| e.one_line())
+        }
+        assert_eq!(split("ppo-aa"), Ok(("ppo-aa", None)));
+        assert_eq!(
+            split("ppo-aa@sample"),
+            Ok(("ppo-aa", Some(ActionSelection::Sample)))
+        );
+        assert_eq!(
+            split("ppo@mean:0.15"),
+            Ok(("ppo", Some(ActionSelection::Mean { radius: 0.15 })))
+        );
+        assert_eq!(
+            split("runs/x@y/policy.safetensors@mean"),
+            Ok((
+                "runs/x@y/policy.safetensors",
+                Some(ActionSelection::Mean {
+                    radius: f32::INFINITY
+                })
+            ))
+        );
+        // A path is never split, whatever its directories are called.
+        assert_eq!(
+            split("runs/a@b/policy.safetensors"),
+            Ok(("runs/a@b/policy.safetensors", None))
+        );
+        for bad in [
+            "mean:0", "mean:-1", "mean:inf", "mean:NaN", "mean:", "argmax", "",
+        ] {
+            let name = format!("ppo-aa@{bad}");
+            let e = split(&name).unwrap_err();
+            assert!(
+                e.contains(&format!("`{bad}`")) && e.contains("mean:R"),
+                "{e}"
+            );
         }
     }
 

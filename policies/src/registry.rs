@@ -1,7 +1,7 @@
 //! Policies by name: the built-in controllers, the shipped learned weights, and weights
 //! files; [`make`] builds one robot's instance.
 
-use crate::learned::{ActionSelection, LearnedPolicy};
+use crate::learned::{ActionSelection, LearnedPolicy, SELECTION_SEPARATOR};
 use crate::nn::{load_actor, load_actor_bytes, ActorInference, LoadedActor, PackedStore};
 use crate::policy::Policy;
 use crate::shield::{self, Shielded, SHIELD_SUFFIX};
@@ -56,7 +56,9 @@ pub type WeightsHome<'a> =
     &'a dyn Fn(&[f32]) -> Result<PackedStore, Box<dyn std::error::Error + Send + Sync>>;
 
 /// Build one robot's policy by name. A learned policy (`ppo-aa`, `ppo`, or a path to a weights
-/// file) picks its most probable action (deterministic evaluation). Any name followed by
+/// file) picks its most probable action (deterministic evaluation), or, after
+/// [`SELECTION_SEPARATOR`], the [`ActionSelection`] its suffix names (`ppo-aa@sample`,
+/// `ppo-aa@mean:0.15`; see [`ActionSelection::split_name`]). Any name followed by
 /// [`SHIELD_SUFFIX`] (`ppo-aa+shield`, `hpfc+shield`) is that policy under the safety filter
 /// of [`crate::shield`].
 pub fn make(name: &str, params: &WorldParams) -> Result<Box<dyn Policy>, crate::Error> {
@@ -81,6 +83,15 @@ pub fn make_with(
             params,
         )));
     }
+    let full = name;
+    let (name, selection) = ActionSelection::split_name(name)?;
+    if selection.is_some() && is_controller(name) {
+        return Err(crate::Error::Invalid(format!(
+            "policy `{}`: {name} decides a command, not a distribution to choose an action \
+from; only learned policies (ppo-aa, ppo, a .safetensors file) take `{SELECTION_SEPARATOR}…`",
+            crate::error::short(full)
+        )));
+    }
     let learned = |w: Arc<ActorInference>| -> Result<Box<dyn Policy>, crate::Error> {
         let w = match home {
             Some(home) => {
@@ -88,7 +99,10 @@ pub fn make_with(
             }
             None => w,
         };
-        Ok(Box::new(LearnedPolicy::new(w, ActionSelection::Greedy)))
+        Ok(Box::new(LearnedPolicy::new(
+            w,
+            selection.unwrap_or(ActionSelection::Greedy),
+        )))
     };
     match name {
         "olfati-saber" => Ok(Box::new(crate::OlfatiSaber::new(params))),
@@ -106,8 +120,8 @@ pub fn make_with(
             })
             .map_err(|e| match e {
                 // Here, unlike where a teacher is named, any policy may take the shield.
-                crate::Error::UnknownPolicy { name, .. } => crate::Error::UnknownPolicy {
-                    name,
+                crate::Error::UnknownPolicy { .. } => crate::Error::UnknownPolicy {
+                    name: full.to_string(),
                     known: known_names(),
                 },
                 e => e,
@@ -134,10 +148,16 @@ pub fn learned_actor(name: &str) -> Result<LoadedActor, crate::Error> {
     }
 }
 
+/// A built-in controller (it decides a command, no distribution to choose from).
+fn is_controller(name: &str) -> bool {
+    POLICY_NAMES.contains(&name) && !SHIPPED.iter().any(|(n, _)| *n == name)
+}
+
 /// What an unknown policy name is told it could have been.
 fn known_names() -> String {
     format!(
-        "{}, any of them followed by `{SHIELD_SUFFIX}`",
+        "{}, any of them followed by `{SHIELD_SUFFIX}`, a learned one's action selection before \
+that (`ppo-aa{SELECTION_SEPARATOR}mean:0.15`)",
         POLICY_NAMES.join(", ")
     )
 }

@@ -26,7 +26,8 @@ pub struct ScenarioArgs {
     /// Episode length in control steps (default: the scenario's).
     #[arg(long)]
     pub steps: Option<u64>,
-    /// Policy of every robot.
+    /// Policy of every robot: a built-in name or a `.safetensors` path; a learned one may end
+    /// in `@greedy` (its default), `@sample` or `@mean[:R]`, any one in `+shield`.
     #[arg(long, default_value = DEFAULT_POLICY)]
     pub policy: String,
     /// Fault: probability that a robot's control cycle is lost (sets faults.drop).

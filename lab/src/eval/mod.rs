@@ -177,6 +177,19 @@ pub fn weights_label(path: &str) -> String {
     }
 }
 
+/// The label of an unlabelled `--policies` entry: a weights path's [`weights_label`] with the
+/// rest of the name after it (`runs/x/policy.safetensors@mean+shield` → `x@mean+shield`), any
+/// other name itself.
+fn policy_label(item: &str) -> String {
+    match item.find(".safetensors") {
+        Some(end) => {
+            let (path, rest) = item.split_at(end + ".safetensors".len());
+            format!("{}{rest}", weights_label(path))
+        }
+        None => item.to_string(),
+    }
+}
+
 /// `--policies` of an evaluation on `scenario`: labels and specs, each checked to build.
 pub fn parse_policy_list(list: &str, scenario: &str) -> Result<Vec<PolicySpec>> {
     let params = *RunSpec::new(scenario)
@@ -193,8 +206,7 @@ pub fn parse_policy_list(list: &str, scenario: &str) -> Result<Vec<PolicySpec>> 
         let (label, spec) = match item.split_once('=') {
             Some((l, p)) if !l.trim().is_empty() => (l.trim().to_string(), p.trim().to_string()),
             Some(_) => fail!("--policies: `{item}` has no label before `=`"),
-            None if item.ends_with(".safetensors") => (weights_label(item), item.to_string()),
-            None => (item.to_string(), item.to_string()),
+            None => (policy_label(item), item.to_string()),
         };
         make(&spec, &params).map_err(|e| Error::bad(Setting::Policies, e))?;
         if out.iter().any(|p| p.label == label) {
@@ -454,4 +466,20 @@ pub struct FaultsSummary {
     pub out: String,
     pub files: Vec<String>,
     pub points: Vec<Point>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::policy_label;
+
+    #[test]
+    fn an_unlabelled_entry_is_labelled_by_its_run_and_keeps_its_suffixes() {
+        assert_eq!(
+            policy_label("ppo-aa@mean:0.15+shield"),
+            "ppo-aa@mean:0.15+shield"
+        );
+        assert_eq!(policy_label("runs/x/policy.safetensors"), "x");
+        assert_eq!(policy_label("runs/x/policy.safetensors@sample"), "x@sample");
+        assert_eq!(policy_label("w/mine.safetensors+shield"), "mine+shield");
+    }
 }
