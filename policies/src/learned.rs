@@ -543,7 +543,13 @@ mod tests {
             assert!(alloc_count::allocations() > probe);
             let before = alloc_count::allocations();
             let mut sum = 0.0;
-            for _ in 0..50 {
+            let selections = [
+                ActionSelection::Sample,
+                ActionSelection::Greedy,
+                ActionSelection::Mean { radius: 0.15 },
+            ];
+            for k in 0..60 {
+                pol.set_selection(selections[k % selections.len()]);
                 for (obs, r) in &cases {
                     let d = decide(&mut pol, obs, r, &mut prng, 1.0);
                     sum += d.accel.x;
