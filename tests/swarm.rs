@@ -1207,19 +1207,20 @@ fn every_action_selection_runs_in_process_in_lockstep_and_in_replay_alike() {
     assert_eq!(run("ppo-aa@greedy"), greedy);
     let mut seen = vec![greedy];
     for policy in ["ppo-aa@sample", "ppo-aa@mean:0.15", "ppo@mean+shield"] {
-        let hash = run(policy);
-        assert!(!seen.contains(&hash), "{policy} is another trajectory");
-        let launched = lockstep_hash("selection", &[&["--policy", policy], &flags[..]].concat());
-        assert_eq!(launched, hash, "{policy}");
+        // One recorded run gives both the trajectory and the file replay checks.
         let rec = dir.join("sel.mcap");
         let rec = rec.to_str().unwrap();
-        json(
+        let out = json(
             &[
                 &["run", "--json", "--policy", policy, "--record", rec],
                 &flags[..],
             ]
             .concat(),
         );
+        let hash = out["trajectory_hash"].as_str().unwrap().to_string();
+        assert!(!seen.contains(&hash), "{policy} is another trajectory");
+        let launched = lockstep_hash("selection", &[&["--policy", policy], &flags[..]].concat());
+        assert_eq!(launched, hash, "{policy}");
         let verify = murmur(&["replay", "--verify", rec]);
         assert!(
             verify.status.success(),

@@ -2,11 +2,11 @@
 //!
 //! Each robot owns a [`LearnedPolicy`]; the weights are shared (`Arc`) and each instance has
 //! its own scratch buffers, so deciding allocates nothing. The decision is
-//! `Decision { dist: π(·|o_i, {A_j}), accel: action::decode(k, v_i, v_c) }` with the action
-//! k drawn from π with the robot's rng ([`ActionSelection::Sample`], what training does), the
-//! most probable one ([`ActionSelection::Greedy`], deterministic evaluation, what the shipped
-//! names do), or the π-weighted mean of the commands around the most probable one
-//! ([`ActionSelection::Mean`]). A policy name chooses one with a suffix
+//! `Decision { dist: π(·|o_i, {A_j}), accel }`: the command `action::decode(k, v_i, v_c)` of
+//! an action k drawn from π with the robot's rng ([`ActionSelection::Sample`], what training
+//! does) or of the most probable one ([`ActionSelection::Greedy`], deterministic evaluation,
+//! what the shipped names do), or the π-weighted mean of the commands around the most
+//! probable one's ([`ActionSelection::Mean`]). A policy name chooses one with a suffix
 //! ([`ActionSelection::split_name`]: `ppo-aa@sample`, `ppo-aa@mean:0.15`). Every selection
 //! publishes the same π; only the robot's own command differs.
 
